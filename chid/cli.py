@@ -1,0 +1,118 @@
+"""Command-line tools of the chid package (``[project.scripts]`` entry points)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (and exit status 2)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _fail(prog: str, message: str) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 1
+
+
+def generate_parser() -> argparse.ArgumentParser:
+    from chid.scenes import SCENE_MODES
+
+    p = _Parser(prog="chid-generate", description="Generate CHID push pairs into an HDF5 file.")
+    p.add_argument("--split", required=True, choices=("train", "test"),
+                   help="object kinds and defaults of this split")
+    p.add_argument("--pairs", type=int, default=None,
+                   help="number of pairs (default: the paper's 31628 train / 7907 test)")
+    p.add_argument("--out", required=True, type=Path, help="output HDF5 file")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--difficulty", choices=SCENE_MODES, default="mixed",
+                   help="easy (clear gaps), difficult (tightly packed) or mixed (default)")
+    p.add_argument("--easy-share", type=float, default=0.5,
+                   help="share of easy scenes in mixed mode (default 0.5)")
+    p.add_argument("--objects", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
+                   help="objects per scene (default 3 6 train, 3 8 test)")
+    p.add_argument("--pushes-per-scene", type=int, default=5,
+                   help="pushes chained in one scene (default 5)")
+    p.add_argument("--catalogue", type=Path, default=None,
+                   help="JSON manifest of your own meshes instead of the built-in 30 kinds")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same command")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _check_output(out: Path) -> str | None:
+    if out.is_dir():
+        return f"--out {out} is a directory; give a file name"
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        return f"the folder of --out ({parent}) does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"cannot write to {parent}"
+    return None
+
+
+def generate_main(argv=None) -> int:
+    """chid-generate: make a CHID split with the paper's defaults."""
+    prog = "chid-generate"
+    args = generate_parser().parse_args(argv)
+    if args.pairs is not None and args.pairs < 1:
+        return _fail(prog, f"--pairs must be at least 1, got {args.pairs}")
+    if args.workers < 1:
+        return _fail(prog, f"--workers must be at least 1, got {args.workers}")
+    if args.objects is not None and not 1 <= args.objects[0] <= args.objects[1]:
+        return _fail(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
+                           f"{args.objects[1]}")
+    problem = _check_output(args.out)
+    if problem:
+        return _fail(prog, problem)
+
+    from chid.catalogue import ManifestError, load_catalogue
+    from chid.generate import GenerateConfig, GenerateError, generate
+
+    try:
+        config = GenerateConfig.for_split(
+            args.split, pairs=args.pairs, objects=tuple(args.objects) if args.objects else None,
+            difficulty=args.difficulty, seed=args.seed, pushes_per_scene=args.pushes_per_scene,
+            catalogue=str(args.catalogue.resolve()) if args.catalogue else None)
+        import dataclasses
+        config = dataclasses.replace(config, scene=dataclasses.replace(config.scene,
+                                                                       easy_share=args.easy_share))
+        catalogue = load_catalogue(config.catalogue)
+        if not catalogue.in_split(config.split):
+            raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
+    except (ValueError, ManifestError) as e:
+        return _fail(prog, str(e))
+    t0 = time.perf_counter()
+    try:
+        stats = generate(config, args.out, workers=args.workers, resume=args.resume,
+                         progress=not args.quiet)
+    except GenerateError as e:
+        return _fail(prog, str(e))
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; finished shards are kept, rerun with --resume", file=sys.stderr)
+        return 130
+    seconds = time.perf_counter() - t0
+    size = args.out.stat().st_size
+    sep = stats.separations / max(stats.pairs, 1)
+    print(f"wrote {args.out}: {stats.pairs} pairs from {stats.scenes} scenes "
+          f"({config.split}, {config.scene.difficulty}, {config.scene.objects_min}-"
+          f"{config.scene.objects_max} objects)\n"
+          f"labels: {sep:.1%} separation (1), {1 - sep:.1%} aggregation (0)\n"
+          f"rejected: {stats.rejected_scenes} scenes not at rest or overlapping after settling, "
+          f"{stats.rejected_pushes} pushes that never came to rest, "
+          f"{stats.blocked_starts} blocked pusher starts (all resampled)\n"
+          f"time: {seconds:.1f} s this run ({stats.pairs / max(seconds, 1e-9):.1f} pairs/s with "
+          f"{args.workers} worker{'s' if args.workers > 1 else ''}); "
+          f"file: {size / 1e6:.1f} MB, {size / max(stats.pairs, 1) / 1e3:.1f} KB per pair")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(generate_main())

@@ -1,0 +1,130 @@
+"""Serving CHID to PyTorch: :class:`PushPairs` and the per-pair metadata table.
+
+The HDF5 handle is opened lazily, once per process, on first item access; a ``DataLoader`` with
+``num_workers > 0`` therefore gives every worker its own handle. Reading an item reads only that
+pair's chunks.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Callable, Iterable
+
+import numpy as np
+import pandas as pd
+import torch
+from torch.utils.data import Dataset
+
+from chid import schema
+from chid.scenes import DIFFICULTIES
+
+_META_FIELDS = ("label", "scene/id", "scene/seed", "scene/push_index", "scene/num_objects",
+                "scene/difficulty", "push/direction", "push/length", "separation/before",
+                "separation/after", "separation/out_of_workspace")
+
+
+def pair_metadata(path: str | os.PathLike) -> pd.DataFrame:
+    """One row per pair: label, scene, push and separation fields, and the scene's object kinds.
+
+    Reads only the small per-pair arrays, never the maps. Columns use ``_`` for ``/``;
+    ``difficulty`` is "easy"/"difficult"; ``kinds`` is a tuple of object-kind names.
+    """
+    with schema.open_pairs(path) as f:
+        cols = {name.replace("/", "_"): f[name][...] for name in _META_FIELDS}
+        start = f["push/start"][...]
+        names = json.loads(f.attrs["kinds"])
+        kinds = f["objects/kind"][...]
+    df = pd.DataFrame(cols)
+    df.insert(0, "pair", np.arange(len(df)))
+    df["push_start_x"], df["push_start_y"] = start[:, 0], start[:, 1]
+    df["difficulty"] = pd.Categorical.from_codes(df.pop("scene_difficulty"), DIFFICULTIES)
+    df["kinds"] = [tuple(names[k] for k in row if k >= 0) for row in kinds]
+    return df
+
+
+class PushPairs(Dataset):
+    """Before/after push pairs of a CHID file as a ``torch.utils.data.Dataset``.
+
+    Each item is a dict with ``before`` and ``after`` (1 x S x S float32 tensors, heights above
+    the table in meters), ``label`` (int64 tensor, 1 = separation) and ``index`` (the pair's row
+    in the file); with ``color=True`` also ``before_color``/``after_color`` (3 x S x S uint8),
+    with ``seg=True`` ``before_seg``/``after_seg`` (S x S int64), with ``metadata=True`` a
+    ``meta`` dict of the pair's scalar fields.
+
+    Filters select pairs by ``num_objects`` (an int or iterable of ints), ``difficulty``
+    ("easy"/"difficult" or an iterable) and ``kinds`` (pairs whose scene holds any of these
+    object kinds). ``transform`` is applied to the item dict and returns a dict.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, color: bool = False, seg: bool = False,
+                 metadata: bool = False, transform: Callable[[dict], dict] | None = None,
+                 num_objects: int | Iterable[int] | None = None,
+                 difficulty: str | Iterable[str] | None = None,
+                 kinds: str | Iterable[str] | None = None):
+        self.path = os.fspath(path)
+        self.color, self.seg, self.metadata, self.transform = color, seg, metadata, transform
+        self.frame = pair_metadata(self.path)
+        with schema.open_pairs(self.path) as f:
+            self.scale_m = float(f["before/depth"].attrs["scale_m"])
+            self.kind_names = json.loads(f.attrs["kinds"])
+        keep = np.ones(len(self.frame), bool)
+        if num_objects is not None:
+            keep &= self.frame["scene_num_objects"].isin(_as_list(num_objects)).to_numpy()
+        if difficulty is not None:
+            wanted = _as_list(difficulty)
+            unknown = set(wanted) - set(DIFFICULTIES)
+            if unknown:
+                raise ValueError(f"unknown difficulty {sorted(unknown)}; choose from {DIFFICULTIES}")
+            keep &= self.frame["difficulty"].isin(wanted).to_numpy()
+        if kinds is not None:
+            wanted = set(_as_list(kinds))
+            unknown = wanted - set(self.kind_names)
+            if unknown:
+                raise ValueError(f"unknown object kinds {sorted(unknown)}; the file has "
+                                 f"{', '.join(self.kind_names)}")
+            keep &= np.array([bool(wanted.intersection(k)) for k in self.frame["kinds"]])
+        self.frame = self.frame[keep].reset_index(drop=True)
+        self.indices = self.frame["pair"].to_numpy()
+        self._file, self._pid = None, None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _h5(self):
+        if self._file is None or self._pid != os.getpid():
+            self._file, self._pid = schema.open_pairs(self.path), os.getpid()
+        return self._file
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_file"], state["_pid"] = None, None  # never ship an open handle to a worker
+        return state
+
+    def _depth(self, f, name: str, j: int) -> torch.Tensor:
+        return torch.from_numpy(f[name][j].astype(np.float32) * self.scale_m)[None]
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"pair {i} out of range for {len(self)} pairs")
+        j = int(self.indices[i])
+        f = self._h5()
+        item = {"before": self._depth(f, "before/depth", j), "after": self._depth(f, "after/depth", j),
+                "label": torch.tensor(int(f["label"][j]), dtype=torch.int64), "index": j}
+        if self.color:
+            for when in ("before", "after"):
+                item[f"{when}_color"] = torch.from_numpy(f[f"{when}/color"][j]).permute(2, 0, 1)
+        if self.seg:
+            for when in ("before", "after"):
+                item[f"{when}_seg"] = torch.from_numpy(f[f"{when}/seg"][j].astype(np.int64))
+        if self.metadata:
+            item["meta"] = self.frame.iloc[i].to_dict()
+        return self.transform(item) if self.transform else item
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _as_list(x) -> list:
+    return [x] if isinstance(x, (str, int, np.integer)) else list(x)

@@ -1,0 +1,377 @@
+"""Generating CHID: the shard plan, one shard as a pure unit of work, the local pool, merge, resume.
+
+The job is cut into shards of ``shard_size`` pairs. Shard ``k`` is a pure function of the config
+and ``k``: its scenes draw their seeds from ``SeedSequence(seed, spawn_key=(k, scene, attempt))``
+and each scene starts from a freshly reset PyBullet world, so the output depends on the seed and
+config only, never on how many workers ran or in what order. A shard is written to a temporary
+file and renamed when complete; the final file is merged from the shards the same way. Any
+process that can call :func:`run_shard` (a local pool here, a cluster engine elsewhere) can make
+the shards.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import multiprocessing
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from chid import schema
+from chid.catalogue import load_catalogue
+from chid.maps import object_geometry, render_state_maps
+from chid.push import PushConfig, direction_angle, push_candidates
+from chid.scenes import DIFFICULTIES, SceneConfig, sample_scene
+from chid.separation import LabelConfig, nearest_clearance, push_label, separation_score
+from chid.sim import PhysicsConfig, Simulation
+from chid.workspace import Camera, Workspace
+
+PAPER_PAIRS = {"train": 31628, "test": 7907}           # the paper's CHID sizes
+PAPER_OBJECTS = {"train": (3, 6), "test": (3, 8)}      # n objects per scene
+
+
+class GenerateError(RuntimeError):
+    """The job cannot start or continue as asked (existing output, changed config ...)."""
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything that determines a generated file. Stored as JSON in the file's ``config``."""
+
+    split: str = "train"
+    pairs: int = PAPER_PAIRS["train"]
+    seed: int = 0
+    pushes_per_scene: int = 5       # pushes chained in one scene; each after is the next before
+    shard_size: int = 100           # pairs per shard (part of the output's definition)
+    catalogue: str | None = None    # manifest path, None = the built-in 30 kinds
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    push: PushConfig = field(default_factory=PushConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    workspace: Workspace = field(default_factory=Workspace)
+
+    def __post_init__(self):
+        if self.split not in PAPER_PAIRS:
+            raise ValueError(f"unknown split {self.split!r}; choose from {tuple(PAPER_PAIRS)}")
+        if self.pairs < 1:
+            raise ValueError(f"pairs must be at least 1, got {self.pairs}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be non-negative, got {self.seed}")
+        if self.pushes_per_scene < 1 or self.shard_size < 1:
+            raise ValueError("pushes_per_scene and shard_size must be at least 1")
+        if self.scene.objects_max > 255:
+            raise ValueError("at most 255 objects per scene")
+
+    @classmethod
+    def for_split(cls, split: str, pairs: int | None = None, objects: tuple[int, int] | None = None,
+                  difficulty: str = "mixed", **kw) -> "GenerateConfig":
+        """The paper's defaults for ``split`` with the given overrides."""
+        if split not in PAPER_PAIRS:
+            raise ValueError(f"unknown split {split!r}; choose from {tuple(PAPER_PAIRS)}")
+        lo, hi = objects or PAPER_OBJECTS[split]
+        scene = SceneConfig(objects_min=lo, objects_max=hi, difficulty=difficulty)
+        return cls(split=split, pairs=PAPER_PAIRS[split] if pairs is None else pairs, scene=scene, **kw)
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.pairs / self.shard_size)
+
+    def shard_pairs(self, index: int) -> int:
+        return min(self.shard_size, self.pairs - index * self.shard_size)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "GenerateConfig":
+        d = _tuples(json.loads(text))
+        ws = d.pop("workspace")
+        ws = Workspace(**{**ws, "camera": Camera(**ws["camera"])})
+        return cls(scene=SceneConfig(**d.pop("scene")), push=PushConfig(**d.pop("push")),
+                   label=LabelConfig(**d.pop("label")), physics=PhysicsConfig(**d.pop("physics")),
+                   workspace=ws, **d)
+
+
+def _tuples(x):
+    if isinstance(x, dict):
+        return {k: _tuples(v) for k, v in x.items()}
+    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def scene_seed(root_seed: int, shard: int, scene: int, attempt: int) -> int:
+    """The 64-bit seed of a scene try; the scene and its pushes follow from it alone."""
+    lo, hi = np.random.SeedSequence(root_seed, spawn_key=(shard, scene, attempt)).generate_state(2)
+    return int(lo) | int(hi) << 32
+
+
+def scene_id(shard: int, scene: int) -> int:
+    return shard * 100_000 + scene
+
+
+@functools.lru_cache(maxsize=4)
+def _catalogue(manifest: str | None):
+    return load_catalogue(manifest)
+
+
+# --- one shard ---------------------------------------------------------------------------------
+
+@dataclass
+class ShardStats:
+    pairs: int = 0
+    separations: int = 0
+    scenes: int = 0
+    rejected_scenes: int = 0      # scenes not valid after settling, resampled
+    rejected_pushes: int = 0      # pushes after which the scene did not come to rest
+    blocked_starts: int = 0       # pusher start points overlapping an object, resampled
+    physics_steps: int = 0
+    renders: int = 0
+
+    def add(self, other: "ShardStats") -> None:
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+
+
+class _Scene:
+    """A loaded scene's per-object data, padded to ``max_objects`` rows for storage."""
+
+    def __init__(self, sim: Simulation, spec, catalogue, config: GenerateConfig):
+        self.sim, self.config = sim, config
+        kinds = [catalogue.kinds[o.kind] for o in spec.objects]
+        self.geoms = [object_geometry(k.parts, k.planes, o.scale) for k, o in zip(kinds, spec.objects)]
+        self.colors = [o.color for o in spec.objects]
+        m = config.scene.objects_max
+        self.kinds = np.full(m, -1, np.int16)
+        self.kinds[:len(spec.objects)] = [o.kind for o in spec.objects]
+
+    def observe(self) -> dict:
+        cfg, n, m = self.config, len(self.geoms), self.config.scene.objects_max
+        poses = self.sim.poses()
+        clearance = nearest_clearance(self.sim.distances(cfg.label.clearance_cap), cfg.label.clearance_cap)
+        maps = render_state_maps(self.geoms, self.colors, poses, cfg.workspace)
+        pose_pad = np.full((m, 7), np.nan, np.float32)
+        pose_pad[:n] = poses
+        clear_pad = np.full(m, np.nan, np.float32)
+        clear_pad[:n] = clearance
+        return {"maps": maps, "pose": pose_pad, "clearance": clear_pad,
+                "score": separation_score(clearance, cfg.label.clearance_cap),
+                "out": bool(self.sim.out_of_workspace().any())}
+
+
+def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty) -> dict:
+    return {
+        "before/depth": schema.depth_to_units(before["maps"].depth),
+        "before/color": before["maps"].color, "before/seg": before["maps"].seg,
+        "after/depth": schema.depth_to_units(after["maps"].depth),
+        "after/color": after["maps"].color, "after/seg": after["maps"].seg,
+        "label": push_label(before["score"], after["score"], after["out"], config.label.margin),
+        "push/start": np.asarray(push.start, np.float32), "push/direction": np.uint8(push.direction),
+        "push/length": np.float32(push.length), "push/target": np.uint8(push.target),
+        "separation/before": np.float32(before["score"]), "separation/after": np.float32(after["score"]),
+        "separation/out_of_workspace": np.uint8(after["out"]),
+        "objects/kind": scene.kinds, "objects/pose_before": before["pose"],
+        "objects/pose_after": after["pose"], "objects/clearance_before": before["clearance"],
+        "objects/clearance_after": after["clearance"],
+        "scene/id": np.int64(sid), "scene/seed": np.uint64(seed), "scene/push_index": np.uint8(k),
+        "scene/num_objects": np.uint8(n), "scene/difficulty": np.uint8(DIFFICULTIES.index(difficulty)),
+    }
+
+
+def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple[dict, ShardStats]:
+    """Make shard ``index``'s pairs in ``sim``: stacked arrays of the schema, and counts."""
+    catalogue = _catalogue(config.catalogue)
+    want, stats, records = config.shard_pairs(index), ShardStats(), []
+    steps0 = sim.steps
+    local = 0
+    while len(records) < want:
+        for attempt in range(1000):
+            seed = scene_seed(config.seed, index, local, attempt)
+            rng = np.random.default_rng(seed)
+            spec = sample_scene(rng, catalogue, config.split, config.scene, config.workspace.center)
+            if sim.load_scene(spec, catalogue):
+                break
+            stats.rejected_scenes += 1
+        else:
+            raise GenerateError(f"shard {index}: 1000 scenes in a row were invalid; check the catalogue")
+        stats.scenes += 1
+        scene = _Scene(sim, spec, catalogue, config)
+        before = scene.observe()
+        stats.renders += 1
+        for k in range(config.pushes_per_scene):
+            if len(records) >= want:
+                break
+            outcome = None
+            for push in push_candidates(rng, before["maps"].seg, config.workspace, config.push):
+                outcome = sim.push(push.start, float(direction_angle(push.direction)), push.length)
+                if outcome != "blocked":
+                    break
+                stats.blocked_starts += 1
+            if outcome == "moving":
+                stats.rejected_pushes += 1  # the scene never came to rest: the chain is spoiled
+            if outcome != "done":
+                break
+            after = scene.observe()
+            stats.renders += 1
+            records.append(_pair_record(config, scene, before, after, push, seed,
+                                        scene_id(index, local), k, len(spec.objects), spec.difficulty))
+            if after["out"]:
+                break  # an object is gone from the table; start a new scene
+            before = after
+        local += 1
+    arrays = {name: np.stack([r[name] for r in records]) for name in records[0]}
+    stats.pairs = len(records)
+    stats.separations = int(arrays["label"].sum())
+    stats.physics_steps = sim.steps - steps0
+    return arrays, stats
+
+
+def _write(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
+    n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    with schema.create_file(tmp, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
+                            split=config.split, config_json=config.to_json(),
+                            workspace_json=config.workspace.to_json(), kinds=catalogue_names,
+                            extra_attrs=attrs) as f:
+        for name, a in arrays.items():
+            f[name][...] = a
+    os.replace(tmp, path)
+
+
+def shard_path(directory: Path, index: int) -> Path:
+    return Path(directory) / f"shard-{index:05d}.h5"
+
+
+def run_shard(config: GenerateConfig, index: int, directory: str | os.PathLike,
+              sim: Simulation | None = None) -> ShardStats:
+    """Config + shard index -> a complete shard file in ``directory`` (atomic). Returns its counts."""
+    own = sim is None
+    sim = sim or Simulation(config.workspace, config.physics)
+    try:
+        arrays, stats = simulate_shard(config, index, sim)
+    finally:
+        if own:
+            sim.close()
+    names = _catalogue(config.catalogue).names
+    _write(shard_path(directory, index), arrays, config, names,
+           {"shard_index": index, "stats": json.dumps(dataclasses.asdict(stats))})
+    return stats
+
+
+# --- the local pool ----------------------------------------------------------------------------
+
+_worker_sim: Simulation | None = None
+
+
+def _pool_run(config_json: str, index: int, directory: str) -> tuple[int, dict]:
+    global _worker_sim  # one PyBullet client per worker process, reused across its shards
+    config = GenerateConfig.from_json(config_json)
+    if _worker_sim is None:
+        _worker_sim = Simulation(config.workspace, config.physics)
+    return index, dataclasses.asdict(run_shard(config, index, directory, _worker_sim))
+
+
+def _shard_stats(path: Path) -> ShardStats:
+    with schema.open_pairs(path) as f:
+        return ShardStats(**json.loads(f.attrs["stats"]))
+
+
+def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: ShardStats) -> None:
+    """Concatenate the shards into ``out`` (atomic); image chunks are copied still compressed."""
+    names = _catalogue(config.catalogue).names
+    tmp = out.with_name(out.name + ".tmp")
+    size, m = config.workspace.size, config.scene.objects_max
+    with schema.create_file(tmp, n=config.pairs, size=size, max_objects=m, split=config.split,
+                            config_json=config.to_json(), workspace_json=config.workspace.to_json(),
+                            kinds=names, extra_attrs={"stats": json.dumps(dataclasses.asdict(stats))}) as f:
+        offset = 0
+        for k in range(config.num_shards):
+            with schema.open_pairs(shard_path(directory, k)) as s:
+                n = int(s.attrs["num_pairs"])
+                for fld in schema.FIELDS:
+                    src, dst = s[fld.name], f[fld.name]
+                    if fld.image:
+                        zeros = (0,) * (src.ndim - 1)
+                        for i in range(n):
+                            mask, chunk = src.id.read_direct_chunk((i, *zeros))
+                            dst.id.write_direct_chunk((offset + i, *zeros), chunk, mask)
+                    else:
+                        dst[offset:offset + n] = src[...]
+                offset += n
+        if offset != config.pairs:
+            raise GenerateError(f"shards hold {offset} pairs, expected {config.pairs}")
+    os.replace(tmp, out)
+
+
+def parts_dir(out: Path) -> Path:
+    return out.with_name(out.name + ".parts")
+
+
+def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
+             progress: bool = True) -> ShardStats:
+    """Make ``out`` from ``config`` with ``workers`` processes; ``resume`` finishes a killed run."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    parts = parts_dir(out)
+    plan = parts / "plan.json"
+    if out.exists():
+        if not resume:
+            raise GenerateError(f"{out} exists; pass --resume to finish an interrupted run, "
+                                f"or remove it")
+        with schema.open_pairs(out) as f:
+            if f.attrs["config"] != config.to_json():
+                raise GenerateError(f"{out} was made with a different configuration")
+            stats = ShardStats(**json.loads(f.attrs["stats"]))
+        shutil.rmtree(parts, ignore_errors=True)
+        return stats
+    if parts.exists():
+        if not resume:
+            raise GenerateError(f"{parts} holds an unfinished run; pass --resume to continue it, "
+                                f"or remove it")
+        if not plan.exists() or plan.read_text() != config.to_json():
+            raise GenerateError(f"{parts} was started with a different configuration; rerun with "
+                                f"the same arguments or remove it")
+    else:
+        parts.mkdir(parents=True)
+        tmp = parts / "plan.json.tmp"
+        tmp.write_text(config.to_json())
+        os.replace(tmp, plan)
+    for stale in parts.glob("*.tmp"):
+        stale.unlink()
+    _catalogue(config.catalogue)  # build mesh caches once, before the workers need them
+    todo = [k for k in range(config.num_shards) if not shard_path(parts, k).exists()]
+    stats = ShardStats()
+    for k in set(range(config.num_shards)) - set(todo):
+        stats.add(_shard_stats(shard_path(parts, k)))
+    bar = tqdm(total=config.pairs, initial=stats.pairs, unit="pair", disable=not progress,
+               desc=f"chid {config.split}", smoothing=0.1)
+    try:
+        if workers == 1:
+            sim = Simulation(config.workspace, config.physics)
+            try:
+                for k in todo:
+                    s = run_shard(config, k, parts, sim)
+                    stats.add(s)
+                    bar.update(s.pairs)
+            finally:
+                sim.close()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+                futures = [pool.submit(_pool_run, config.to_json(), k, str(parts)) for k in todo]
+                for fut in as_completed(futures):
+                    _, s = fut.result()
+                    stats.add(ShardStats(**s))
+                    bar.update(s["pairs"])
+    finally:
+        bar.close()
+    merge_shards(config, parts, out, stats)
+    shutil.rmtree(parts)
+    return stats
+

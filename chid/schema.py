@@ -1,0 +1,189 @@
+"""The CHID push-pair HDF5 schema: fields, dtypes, units, version, validation.
+
+One file holds N pairs as stacked arrays with the pair index first. Image fields are chunked
+one pair per chunk and gzip-compressed with the shuffle filter (lossless); per-pair scalars are
+chunked in blocks. The table :data:`FIELDS` is the schema; ``docs/schema.md`` is generated from
+it (``python -m chid.schema``). Only this module, the writer in :mod:`chid.generate` and
+:mod:`chid.dataset` open HDF5 files.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+
+FORMAT = "chid-push-pairs"
+SCHEMA_VERSION = 1
+DEPTH_SCALE_M = 1e-4      # depth maps are uint16 in units of 0.1 mm
+COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
+SCALAR_CHUNK = 4096
+
+
+class SchemaError(ValueError):
+    """A file or an array does not follow the CHID schema."""
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    dtype: str
+    shape: tuple[str, ...]  # trailing dims: "S" = map size, "M" = max objects, or a number
+    units: str
+    frame: str
+    doc: str
+
+    @property
+    def image(self) -> bool:
+        return "S" in self.shape
+
+    def concrete_shape(self, size: int, max_objects: int) -> tuple[int, ...]:
+        return tuple(size if d == "S" else max_objects if d == "M" else int(d) for d in self.shape)
+
+
+_MAPS = [
+    ("depth", "uint16", ("S", "S"), f"{DEPTH_SCALE_M} m (attr scale_m)", "robot, top-down",
+     "depth-state-map: height above the table"),
+    ("color", "uint8", ("S", "S", "3"), "RGB", "robot, top-down", "color-state-map"),
+    ("seg", "uint8", ("S", "S"), "object index", "robot, top-down",
+     "0 = table, i + 1 = the scene's i-th object"),
+]
+FIELDS: tuple[Field, ...] = tuple(
+    [Field(f"{when}/{n}", d, s, u, fr, f"{doc}, {when} the push") for when in ("before", "after")
+     for n, d, s, u, fr, doc in _MAPS]
+    + [
+        Field("label", "uint8", (), "-", "-", "1 = separation, 0 = aggregation (chid.separation)"),
+        Field("push/start", "float32", ("2",), "m", "robot", "pusher start (x, y)"),
+        Field("push/direction", "uint8", (), "index", "robot",
+              "0..15, heading k * 22.5 deg from +x towards +y"),
+        Field("push/length", "float32", (), "m", "-", "pusher travel"),
+        Field("push/target", "uint8", (), "object index", "-", "0-based object the push started beside"),
+        Field("separation/before", "float32", (), "-", "-", "separation score S in [0, 1] before"),
+        Field("separation/after", "float32", (), "-", "-", "separation score S in [0, 1] after"),
+        Field("separation/out_of_workspace", "uint8", (), "bool", "-",
+              "1 if an object left the workspace (label is then 0)"),
+        Field("objects/kind", "int16", ("M",), "kind index", "-",
+              "index into root attr kinds; -1 = no object"),
+        Field("objects/pose_before", "float32", ("M", "7"), "m, quaternion xyzw", "robot",
+              "object poses before; NaN = no object"),
+        Field("objects/pose_after", "float32", ("M", "7"), "m, quaternion xyzw", "robot",
+              "object poses after; NaN = no object"),
+        Field("objects/clearance_before", "float32", ("M",), "m", "-",
+              "distance to the nearest other object, capped; NaN = no object"),
+        Field("objects/clearance_after", "float32", ("M",), "m", "-",
+              "distance to the nearest other object, capped; NaN = no object"),
+        Field("scene/id", "int64", (), "-", "-", "scene index, unique in the file"),
+        Field("scene/seed", "uint64", (), "-", "-", "seed that rebuilds the scene and its pushes"),
+        Field("scene/push_index", "uint8", (), "-", "-", "position of the push in its scene's chain"),
+        Field("scene/num_objects", "uint8", (), "-", "-", "n objects in the scene"),
+        Field("scene/difficulty", "uint8", (), "-", "-", "0 = easy, 1 = difficult"),
+    ])
+FIELD_BY_NAME = {f.name: f for f in FIELDS}
+ROOT_ATTRS = ("format", "schema_version", "split", "config", "workspace", "kinds", "max_objects",
+              "num_pairs")
+
+
+def validate_arrays(arrays: dict, size: int, max_objects: int, n: int | None = None) -> int:
+    """Check a dict of stacked arrays against the schema; return N. Lists every problem at once."""
+    problems = []
+    missing = sorted(set(FIELD_BY_NAME) - set(arrays))
+    extra = sorted(set(arrays) - set(FIELD_BY_NAME))
+    if missing:
+        problems.append(f"missing fields: {', '.join(missing)}")
+    if extra:
+        problems.append(f"unknown fields: {', '.join(extra)}")
+    for name in sorted(set(arrays) & set(FIELD_BY_NAME)):
+        f, a = FIELD_BY_NAME[name], arrays[name]
+        if n is None:
+            n = a.shape[0] if a.ndim else 0
+        want = (n, *f.concrete_shape(size, max_objects))
+        if a.dtype != np.dtype(f.dtype):
+            problems.append(f"{name}: dtype {a.dtype}, expected {f.dtype}")
+        if a.shape != want:
+            problems.append(f"{name}: shape {a.shape}, expected {want}")
+    if problems:
+        raise SchemaError("; ".join(problems))
+    return n or 0
+
+
+def create_file(path, *, n: int, size: int, max_objects: int, split: str, config_json: str,
+                workspace_json: str, kinds: list[str], extra_attrs: dict | None = None) -> h5py.File:
+    """Create an empty schema-conforming file for N pairs (datasets allocated, not filled)."""
+    f = h5py.File(path, "w", track_order=True)
+    for fld in FIELDS:
+        shape = (n, *fld.concrete_shape(size, max_objects))
+        chunks = (1, *shape[1:]) if fld.image else (min(max(n, 1), SCALAR_CHUNK), *shape[1:])
+        ds = f.create_dataset(fld.name, shape=shape, dtype=fld.dtype, chunks=chunks,
+                              track_times=False, **COMPRESSION)
+        ds.attrs["units"], ds.attrs["frame"], ds.attrs["doc"] = fld.units, fld.frame, fld.doc
+        if fld.name.endswith("/depth"):
+            ds.attrs["scale_m"] = DEPTH_SCALE_M
+    f.attrs.update({"format": FORMAT, "schema_version": SCHEMA_VERSION, "split": split,
+                    "config": config_json, "workspace": workspace_json,
+                    "kinds": json.dumps(kinds), "max_objects": max_objects, "num_pairs": n,
+                    **(extra_attrs or {})})
+    return f
+
+
+def depth_to_units(depth_m: np.ndarray) -> np.ndarray:
+    """Heights in meters -> stored uint16 (0.1 mm steps, 6.5 m range)."""
+    return np.round(np.clip(depth_m, 0.0, 6.5) / DEPTH_SCALE_M).astype(np.uint16)
+
+
+def open_pairs(path: str | os.PathLike) -> h5py.File:
+    """Open a CHID file read-only after checking that it is one, of this schema version, complete.
+
+    Raises :class:`SchemaError` with a sentence saying what is wrong.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise SchemaError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise SchemaError(f"{path}: not a readable HDF5 file (truncated or foreign?): {e}") from None
+    try:
+        if f.attrs.get("format") != FORMAT:
+            raise SchemaError(f"{path}: not a CHID push-pair file (format attribute "
+                              f"{f.attrs.get('format')!r}, expected {FORMAT!r})")
+        version = int(f.attrs.get("schema_version", -1))
+        if version != SCHEMA_VERSION:
+            raise SchemaError(f"{path}: schema version {version}, this chid reads version "
+                              f"{SCHEMA_VERSION}; regenerate it or use a matching chid release")
+        missing = [a for a in ROOT_ATTRS if a not in f.attrs]
+        if missing:
+            raise SchemaError(f"{path}: missing root attributes {missing}")
+        n, size, m = int(f.attrs["num_pairs"]), None, int(f.attrs["max_objects"])
+        size = json.loads(f.attrs["workspace"])["size"]
+        problems = []
+        for fld in FIELDS:
+            if fld.name not in f:
+                problems.append(f"missing dataset {fld.name}")
+                continue
+            ds, want = f[fld.name], (n, *fld.concrete_shape(size, m))
+            if ds.shape != want or ds.dtype != np.dtype(fld.dtype):
+                problems.append(f"{fld.name}: {ds.dtype}{ds.shape}, expected {fld.dtype}{want}")
+        if problems:
+            raise SchemaError(f"{path}: " + "; ".join(problems))
+    except SchemaError:
+        f.close()
+        raise
+    except (OSError, KeyError, ValueError) as e:
+        f.close()
+        raise SchemaError(f"{path}: damaged CHID file: {e}") from None
+    return f
+
+
+def schema_markdown() -> str:
+    """The schema table as Markdown (written to docs/schema.md)."""
+    rows = ["| field | dtype | shape | units | frame | meaning |", "|---|---|---|---|---|---|"]
+    for f in FIELDS:
+        shape = "(N" + "".join(f", {d}" for d in f.shape) + ")"
+        rows.append(f"| `{f.name}` | {f.dtype} | {shape} | {f.units} | {f.frame} | {f.doc} |")
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":
+    print(schema_markdown(), end="")

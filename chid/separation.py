@@ -1,0 +1,53 @@
+"""How separated a scene is, and the push label that follows from it.
+
+Definitions (all distances in meters, between objects' collision geometry in the simulator):
+
+* clearance c_i of object i: the distance to its nearest other object (0 when touching or
+  overlapping; ``cap`` when it has no neighbour closer than ``cap``).
+* separation score S = mean_i min(c_i, cap) / cap, in [0, 1]: 1 when every object has a
+  gripper finger's room around it, 0 when every object touches another.
+* label: 1 (separation) when S_after - S_before > margin and no object left the workspace;
+  0 (aggregation) otherwise. A push that moves an object out of the workspace is always 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    # A parallel-jaw finger needs about 2 cm beside an object to close around it
+    # (the released grasp boxes put the fingers 10-16 px = 3.5-5.6 cm from the grasp centre).
+    clearance_cap: float = 0.02
+    # S must rise by more than this: one object of a 5-object scene gaining 2 mm of room.
+    margin: float = 0.02
+
+    def __post_init__(self):
+        if self.clearance_cap <= 0 or not 0 <= self.margin < 1:
+            raise ValueError("need clearance_cap > 0 and 0 <= margin < 1")
+
+
+def nearest_clearance(distances: np.ndarray, cap: float) -> np.ndarray:
+    """(n,) clearance of each object from an (n, n) matrix of pairwise distances (m).
+
+    Off-diagonal entries are distances (negative = penetration); the diagonal is ignored.
+    Results lie in [0, cap].
+    """
+    d = np.array(distances, float)
+    np.fill_diagonal(d, np.inf)
+    return np.clip(d.min(axis=1, initial=np.inf), 0.0, cap)
+
+
+def separation_score(clearances: np.ndarray, cap: float) -> float:
+    """S = mean(min(c_i, cap) / cap) over objects; 1.0 for an empty scene."""
+    c = np.asarray(clearances, float)
+    return float(np.mean(np.minimum(c, cap) / cap)) if c.size else 1.0
+
+
+def push_label(s_before, s_after, out_of_workspace, margin: float):
+    """1 = separation, 0 = aggregation; works elementwise on arrays (relabel without re-simulating)."""
+    s_before, s_after = np.asarray(s_before, float), np.asarray(s_after, float)
+    label = (s_after - s_before > margin) & ~np.asarray(out_of_workspace, bool)
+    return label.astype(np.uint8)

@@ -1,0 +1,295 @@
+"""A PyBullet client's life: connect, build a scene, push, settle, read poses and distances.
+
+This is the only module of :mod:`chid` that talks to PyBullet. Every call passes the client id
+of its own :class:`Simulation`, so several simulations can live in one process.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+from chid.catalogue import Catalogue
+from chid.maps import TABLE_COLOR
+from chid.scenes import SceneSpec
+from chid.workspace import Camera, Workspace
+
+PARKED = (0.0, 0.0, 5.0)  # where the pusher waits, far above the table and out of every view
+# PyBullet wraps every convex mesh part in a 1 mm collision margin: bodies touch when their
+# margins meet, and distances are measured between the margin surfaces.
+COLLISION_MARGIN = 0.001
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Simulation constants. Units: seconds, meters, newtons."""
+
+    # PyBullet's defaults are 1/240 s and 50 solver iterations; 1/120 s and 10 iterations run
+    # ~3x faster and give the same labels for the same pushes (bench/physics_fidelity.py).
+    time_step: float = 1 / 120
+    solver_iterations: int = 10
+    gravity: float = 9.81
+    cone_friction: bool = False         # PyBullet's default is the cone; Bullet's classic pyramid
+                                        # approximation is ~20% faster and pushes alike
+    static_linear: float = 0.005        # m/s: below this every object counts as at rest
+    static_angular: float = 0.1         # rad/s
+    settle_max_s: float = 2.0           # a scene still moving after this is invalid
+    settle_check_every: int = 4         # steps between rest checks
+    max_penetration: float = 0.002      # m: deeper overlap of two objects is invalid
+    # The pusher is a closed two-finger gripper tip (Robotiq-85 sized): 2 cm along the push,
+    # 2.5 cm across, 6 cm tall, its bottom 5 mm above the table.
+    pusher_half_extents: tuple[float, float, float] = (0.01, 0.0125, 0.03)
+    pusher_clearance: float = 0.005
+    pusher_speed: float = 0.3           # m/s; slower pushes cost proportionally more steps
+    pusher_max_force: float = 200.0
+
+    def __post_init__(self):
+        if self.time_step <= 0 or self.solver_iterations < 1 or self.pusher_speed <= 0:
+            raise ValueError("time_step, solver_iterations and pusher_speed must be positive")
+
+
+def _quat_yaw(yaw: float) -> list[float]:
+    return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
+
+
+class Simulation:
+    """One PyBullet DIRECT client holding at most one scene at a time.
+
+    ``visuals=True`` also creates visual shapes so that :meth:`render_rgbd` can take camera
+    pictures; the dataset's state maps do not need them (see :mod:`chid.maps`).
+    """
+
+    def __init__(self, workspace: Workspace = Workspace(), physics: PhysicsConfig = PhysicsConfig(),
+                 visuals: bool = False):
+        self.workspace, self.physics, self.visuals = workspace, physics, visuals
+        self.client = pb.connect(pb.DIRECT)
+        self.bodies: list[int] = []
+        self.steps = 0  # physics steps taken by this client, for benchmarks
+        self.reset()
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Empty the world: table plane and parked pusher only. Fresh state, hence reproducible."""
+        c, ph = self.client, self.physics
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0, 0, -ph.gravity, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=ph.time_step,
+                                     numSolverIterations=ph.solver_iterations,
+                                     enableConeFriction=int(ph.cone_friction),
+                                     deterministicOverlappingPairs=1, physicsClientId=c)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
+        table_vis = -1
+        if self.visuals:
+            table_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[2, 2, 1e-3],
+                                             visualFramePosition=[0, 0, -1e-3],
+                                             rgbaColor=[*TABLE_COLOR, 1.0], physicsClientId=c)
+        self.table = pb.createMultiBody(0, plane, table_vis, basePosition=[0, 0, self.workspace.z_min],
+                                        physicsClientId=c)
+        box = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=ph.pusher_half_extents,
+                                      physicsClientId=c)
+        self.pusher = pb.createMultiBody(1.0, box, basePosition=PARKED, physicsClientId=c)
+        pb.changeDynamics(self.pusher, -1, lateralFriction=0.5, physicsClientId=c)
+        self._pusher_joint = pb.createConstraint(self.pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
+                                                 [0, 0, 0], PARKED, physicsClientId=c)
+        self.bodies = []
+
+    def close(self) -> None:
+        if self.client is not None and pb.isConnected(self.client):
+            pb.disconnect(self.client)
+        self.client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- building scenes -----------------------------------------------------------------------
+    def spawn(self, kind, scale, color, xy, yaw: float) -> int:
+        """Add one object resting on the table at robot-frame ``xy`` (m) with heading ``yaw`` (rad)."""
+        c = self.client
+        scale = [float(s) for s in scale]
+        col = pb.createCollisionShape(pb.GEOM_MESH, fileName=kind.collision_file, meshScale=scale,
+                                      physicsClientId=c)
+        vis = -1
+        if self.visuals:
+            vis = pb.createVisualShape(pb.GEOM_MESH, vertices=(kind.visual_vertices * scale).tolist(),
+                                       indices=kind.visual_faces.ravel().tolist(),
+                                       rgbaColor=[*color, 1.0], physicsClientId=c)
+        mass = kind.mass_kg * float(np.prod(scale))
+        body = pb.createMultiBody(mass, col, vis, basePosition=[xy[0], xy[1], self.workspace.z_min
+                                                                + 5e-4],
+                                  baseOrientation=_quat_yaw(yaw), physicsClientId=c)
+        pb.changeDynamics(body, -1, lateralFriction=kind.friction, rollingFriction=1e-4,
+                          spinningFriction=1e-3, physicsClientId=c)
+        self.bodies.append(body)
+        return body
+
+    def _move(self, body: int, xy, yaw: float) -> None:
+        pb.resetBasePositionAndOrientation(body, [xy[0], xy[1], self.workspace.z_min + 5e-4],
+                                           _quat_yaw(yaw), physicsClientId=self.client)
+
+    def _closer_than(self, body: int, others, gap: float) -> bool:
+        for other in others:
+            if pb.getClosestPoints(body, other, gap, physicsClientId=self.client):
+                return True
+        return False
+
+    def load_scene(self, spec: SceneSpec, catalogue: Catalogue) -> bool:
+        """Build ``spec`` packed around its centre, settle, and say whether the result is valid.
+
+        Packing: the first object sits at the centre; each next one comes in from far away along
+        its own bearing towards the centroid of those placed, and stops where its collision
+        geometry is ``gap`` from the nearest placed object (bisection to 0.1 mm).
+        """
+        self.reset()
+        placed: list[int] = []
+        for obj in spec.objects:
+            kind = catalogue.kinds[obj.kind]
+            if not placed:
+                self.spawn(kind, obj.scale, obj.color, spec.center, obj.yaw)
+                placed.append(self.bodies[-1])
+                continue
+            anchor = np.mean([self.position(b)[:2] for b in placed], axis=0)
+            bearing = np.array([np.cos(obj.bearing), np.sin(obj.bearing)])
+            body = self.spawn(kind, obj.scale, obj.color, anchor + bearing, obj.yaw)
+            far = 0.1 + max(np.linalg.norm(self.position(b)[:2] - anchor) for b in placed) \
+                + float(np.max(kind.extents[:2] * obj.scale[:2]))
+            good, step = far, 0.01
+            self._move(body, anchor + bearing * good, obj.yaw)
+            while good > 0:
+                r = max(good - step, 0.0)
+                self._move(body, anchor + bearing * r, obj.yaw)
+                if self._closer_than(body, placed, obj.gap):
+                    break
+                good = r
+            bad = max(good - step, 0.0)
+            if good > 0:
+                for _ in range(7):
+                    mid = (good + bad) / 2
+                    self._move(body, anchor + bearing * mid, obj.yaw)
+                    if self._closer_than(body, placed, obj.gap):
+                        bad = mid
+                    else:
+                        good = mid
+            self._move(body, anchor + bearing * good, obj.yaw)
+            placed.append(body)
+        return self.settle() and self.is_valid()
+
+    # --- state ---------------------------------------------------------------------------------
+    def position(self, body: int) -> np.ndarray:
+        return np.array(pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0])
+
+    def poses(self) -> np.ndarray:
+        """(n, 7) float64 object poses: x, y, z (m, robot frame), quaternion x, y, z, w."""
+        out = np.empty((len(self.bodies), 7))
+        for i, b in enumerate(self.bodies):
+            pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
+            out[i, :3], out[i, 3:] = pos, orn
+        return out
+
+    def distances(self, cap: float) -> np.ndarray:
+        """(n, n) closest distance in meters between objects' collision surfaces, capped at ``cap``.
+
+        Surfaces as PyBullet simulates them, i.e. with :data:`COLLISION_MARGIN` around each part,
+        so touching objects are 0 apart. Negative entries are penetration; the diagonal is ``cap``.
+        """
+        n = len(self.bodies)
+        d = np.full((n, n), float(cap))
+        for i in range(n):
+            for j in range(i + 1, n):
+                pts = pb.getClosestPoints(self.bodies[i], self.bodies[j], cap,
+                                          physicsClientId=self.client)
+                if pts:
+                    d[i, j] = d[j, i] = min(cap, min(p[8] for p in pts))
+        return d
+
+    def is_static(self) -> bool:
+        ph = self.physics
+        for b in self.bodies:
+            lin, ang = pb.getBaseVelocity(b, physicsClientId=self.client)
+            if max(map(abs, lin)) > ph.static_linear or max(map(abs, ang)) > ph.static_angular:
+                return False
+        return True
+
+    def out_of_workspace(self) -> np.ndarray:
+        """(n,) bool: the object's origin has left the mapped table square."""
+        poses = self.poses()
+        return ~self.workspace.contains(poses[:, :2]) | (poses[:, 2] < self.workspace.z_min - 0.05)
+
+    def is_valid(self) -> bool:
+        """At rest, no two objects overlapping deeper than allowed, everything on the table."""
+        return (self.is_static() and not self.out_of_workspace().any()
+                and -self.distances(0.0).min(initial=0.0) <= self.physics.max_penetration)
+
+    # --- dynamics ------------------------------------------------------------------------------
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            pb.stepSimulation(physicsClientId=self.client)
+        self.steps += n
+
+    def settle(self) -> bool:
+        """Step until every object is at rest; False if still moving after ``settle_max_s``."""
+        ph = self.physics
+        for _ in range(int(np.ceil(ph.settle_max_s / ph.time_step / ph.settle_check_every))):
+            self.step(ph.settle_check_every)
+            if self.is_static():
+                return True
+        return False
+
+    def _place_pusher(self, xyz, yaw: float) -> None:
+        orn = _quat_yaw(yaw)
+        pb.resetBasePositionAndOrientation(self.pusher, xyz, orn, physicsClientId=self.client)
+        pb.resetBaseVelocity(self.pusher, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+        pb.changeConstraint(self._pusher_joint, list(xyz), orn, maxForce=self.physics.pusher_max_force,
+                            physicsClientId=self.client)
+
+    def push(self, start_xy, angle: float, length: float) -> str:
+        """Push from ``start_xy`` (m) along heading ``angle`` (rad, from +x towards +y) for ``length`` m.
+
+        The pusher appears at the start (returns False, touching nothing, if it would overlap an
+        object there), moves at constant speed, is withdrawn, and the scene settles.
+
+        Returns "done", "blocked" (start overlaps an object; nothing moved) or "moving" (the
+        scene did not come to rest within ``settle_max_s``).
+        """
+        ph = self.physics
+        z = self.workspace.z_min + ph.pusher_clearance + ph.pusher_half_extents[2]
+        start = np.asarray(start_xy, float)
+        self._place_pusher([start[0], start[1], z], angle)
+        if self._closer_than(self.pusher, self.bodies, 0.0):
+            self._place_pusher(PARKED, 0.0)
+            return "blocked"
+        heading = np.array([np.cos(angle), np.sin(angle)])
+        n = max(1, int(round(length / ph.pusher_speed / ph.time_step)))
+        orn = _quat_yaw(angle)
+        for k in range(1, n + 1):
+            x, y = start + heading * (length * k / n)
+            pb.changeConstraint(self._pusher_joint, [x, y, z], orn, maxForce=ph.pusher_max_force,
+                                physicsClientId=self.client)
+            self.step()
+        self._place_pusher(PARKED, 0.0)
+        return "done" if self.settle() else "moving"
+
+    # --- cameras -------------------------------------------------------------------------------
+    def render_rgbd(self, camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A pinhole RGB-D picture of the scene (needs ``visuals=True``).
+
+        Returns color (H, W, 3) uint8 and depth (H, W) float32: z-distance along the optical axis
+        in meters, as a RealSense/Kinect driver gives it.
+        """
+        if not self.visuals:
+            raise RuntimeError("render_rgbd needs Simulation(visuals=True)")
+        cam = camera or self.workspace.camera
+        view = pb.computeViewMatrix(cam.position, cam.target, cam.up, physicsClientId=self.client)
+        proj = pb.computeProjectionMatrixFOV(cam.fov_y_deg, cam.width / cam.height, cam.near, cam.far,
+                                             physicsClientId=self.client)
+        _, _, rgba, zbuf, _ = pb.getCameraImage(cam.width, cam.height, view, proj, shadow=0,
+                                                renderer=pb.ER_TINY_RENDERER,
+                                                flags=pb.ER_NO_SEGMENTATION_MASK,
+                                                physicsClientId=self.client)
+        rgba = np.asarray(rgba, np.uint8).reshape(cam.height, cam.width, 4)
+        zbuf = np.asarray(zbuf, np.float64).reshape(cam.height, cam.width)
+        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * zbuf)
+        return rgba[..., :3].copy(), depth.astype(np.float32)

@@ -1,0 +1,1 @@
+"""PR-Net, the pushing reward network (paper section III-C). Built on :mod:`chid`."""

@@ -1,0 +1,34 @@
+import numpy as np
+import pytest
+
+from chid.separation import LabelConfig, nearest_clearance, push_label, separation_score
+
+
+def test_nearest_clearance_exact():
+    d = np.array([[9.0, 0.004, 0.03],
+                  [0.004, 9.0, -0.001],
+                  [0.03, -0.001, 9.0]])
+    assert np.allclose(nearest_clearance(d, cap=0.02), [0.004, 0.0, 0.0])
+    assert np.allclose(nearest_clearance(np.array([[0.0]]), cap=0.02), [0.02])  # alone: capped
+
+
+def test_separation_score_exact():
+    assert separation_score([0.0, 0.0, 0.0], 0.02) == 0.0
+    assert separation_score([0.02, 0.05, 0.1], 0.02) == 1.0
+    assert separation_score([0.01, 0.0, 0.02, 0.005], 0.02) == pytest.approx((0.5 + 0 + 1 + 0.25) / 4)
+    assert separation_score([], 0.02) == 1.0
+
+
+def test_label_rule():
+    margin = LabelConfig().margin
+    assert push_label(0.2, 0.2 + margin + 1e-6, False, margin) == 1
+    assert push_label(0.2, 0.2 + margin, False, margin) == 0   # must exceed the margin
+    assert push_label(0.5, 0.1, False, margin) == 0
+    assert push_label(0.1, 0.9, True, margin) == 0            # pushed out: always aggregation
+    labels = push_label([0.1, 0.1, 0.1], [0.5, 0.5, 0.1], [False, True, False], margin)
+    assert labels.tolist() == [1, 0, 0] and labels.dtype == np.uint8
+
+
+def test_label_config_validation():
+    with pytest.raises(ValueError):
+        LabelConfig(clearance_cap=0)
