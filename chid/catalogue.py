@@ -171,7 +171,7 @@ def convex_parts(mesh: trimesh.Trimesh, tag: str) -> list[np.ndarray]:
     """Convex collision parts of a mesh: the mesh itself if convex, else a cached V-HACD."""
     if mesh.is_convex:
         return [np.asarray(mesh.vertices)]
-    import pybullet
+    from chid.sim import convex_decomposition
 
     key = hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes()
                        + np.ascontiguousarray(mesh.faces).tobytes()).hexdigest()[:16]
@@ -181,7 +181,7 @@ def convex_parts(mesh: trimesh.Trimesh, tag: str) -> list[np.ndarray]:
         with tempfile.TemporaryDirectory() as tmp:
             src, dst = Path(tmp) / "in.obj", Path(tmp) / "out.obj"
             mesh.export(src)
-            pybullet.vhacd(str(src), str(dst), str(Path(tmp) / "log.txt"))
+            convex_decomposition(src, dst, Path(tmp) / "log.txt")
             if not dst.exists():
                 raise ManifestError(f"V-HACD failed on mesh {tag!r}")
             os.replace(dst, out)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -39,6 +40,8 @@ def generate_parser() -> argparse.ArgumentParser:
                    help="objects per scene (default 3 6 train, 3 8 test)")
     p.add_argument("--pushes-per-scene", type=int, default=5,
                    help="pushes chained in one scene (default 5)")
+    p.add_argument("--shard-size", type=int, default=100,
+                   help="pairs per shard, the unit of work and of resuming (default 100)")
     p.add_argument("--catalogue", type=Path, default=None,
                    help="JSON manifest of your own meshes instead of the built-in 30 kinds")
     p.add_argument("--resume", action="store_true",
@@ -80,8 +83,8 @@ def generate_main(argv=None) -> int:
         config = GenerateConfig.for_split(
             args.split, pairs=args.pairs, objects=tuple(args.objects) if args.objects else None,
             difficulty=args.difficulty, seed=args.seed, pushes_per_scene=args.pushes_per_scene,
+            shard_size=args.shard_size,
             catalogue=str(args.catalogue.resolve()) if args.catalogue else None)
-        import dataclasses
         config = dataclasses.replace(config, scene=dataclasses.replace(config.scene,
                                                                        easy_share=args.easy_share))
         catalogue = load_catalogue(config.catalogue)

@@ -7,10 +7,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-import pybullet as pb
+import os
+from pathlib import Path
 
-from chid.catalogue import Catalogue
+import numpy as np
+
+
+def _import_pybullet():
+    """Import pybullet without the build-time banner its C module prints on import."""
+    saved = [os.dup(1), os.dup(2)]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        import pybullet
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
+    return pybullet
+
+
+pb = _import_pybullet()
+
 from chid.maps import TABLE_COLOR
 from chid.scenes import SceneSpec
 from chid.workspace import Camera, Workspace
@@ -47,6 +67,11 @@ class PhysicsConfig:
     def __post_init__(self):
         if self.time_step <= 0 or self.solver_iterations < 1 or self.pusher_speed <= 0:
             raise ValueError("time_step, solver_iterations and pusher_speed must be positive")
+
+
+def convex_decomposition(src: Path, dst: Path, log: Path) -> None:
+    """PyBullet's V-HACD: split the mesh in OBJ ``src`` into convex parts, written to OBJ ``dst``."""
+    pb.vhacd(str(src), str(dst), str(log))
 
 
 def _quat_yaw(yaw: float) -> list[float]:
@@ -136,7 +161,7 @@ class Simulation:
                 return True
         return False
 
-    def load_scene(self, spec: SceneSpec, catalogue: Catalogue) -> bool:
+    def load_scene(self, spec: SceneSpec, catalogue) -> bool:
         """Build ``spec`` packed around its centre, settle, and say whether the result is valid.
 
         Packing: the first object sits at the centre; each next one comes in from far away along

@@ -1,0 +1,93 @@
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from chid.schema import open_pairs
+
+
+def _run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "chid.cli", *args], capture_output=True,
+                          text=True, cwd=cwd)
+
+
+def test_generate_smoke(tmp_path):
+    out = tmp_path / "test.h5"
+    r = _run("--split", "test", "--pairs", "6", "--objects", "7", "8", "--difficulty",
+             "difficult", "--seed", "9", "--out", str(out), "--workers", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "6 pairs" in r.stdout and "separation (1)" in r.stdout and "KB per pair" in r.stdout
+    with open_pairs(out) as f:
+        assert f.attrs["split"] == "test" and f.attrs["num_pairs"] == 6
+        assert set(f["scene/num_objects"][...]) <= {7, 8}
+        assert set(f["scene/difficulty"][...]) == {1}
+        config = json.loads(f.attrs["config"])
+        assert config["seed"] == 9 and config["scene"]["objects_max"] == 8
+
+
+def test_console_script_is_installed():
+    from pathlib import Path
+    script = Path(sys.executable).parent / "chid-generate"
+    r = subprocess.run([str(script), "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "--resume" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--split", "train", "--pairs", "-5"], "--pairs must be at least 1"),
+    (["--split", "train", "--pairs", "4", "--objects", "6", "3"], "MIN <= MAX"),
+    (["--split", "val", "--pairs", "4"], "invalid choice: 'val'"),
+    (["--split", "train", "--pairs", "4", "--workers", "0"], "--workers must be at least 1"),
+    (["--split", "train", "--pairs", "four"], "invalid int value"),
+    (["--split", "train", "--pairs", "4", "--catalogue", "missing.json"], "does not exist"),
+    (["--split", "train", "--pairs", "4", "--easy-share", "2"], "easy_share"),
+])
+def test_bad_arguments_fail_in_one_line_and_write_nothing(tmp_path, args, message):
+    out = tmp_path / "out.h5"
+    r = _run(*args, "--out", str(out), cwd=tmp_path)
+    assert r.returncode != 0
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_unwritable_output_fails_cleanly(tmp_path):
+    r = _run("--split", "train", "--pairs", "4", "--out", str(tmp_path / "no" / "such" / "x.h5"))
+    assert r.returncode != 0 and "does not exist" in r.stderr
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):
+            pytest.skip("running as a user that can write anywhere")
+        r = _run("--split", "train", "--pairs", "4", "--out", str(locked / "x.h5"))
+        assert r.returncode != 0 and "cannot write" in r.stderr
+    finally:
+        locked.chmod(0o700)
+
+
+def test_manifest_without_objects_of_the_split_is_refused(tmp_path):
+    import trimesh
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(tmp_path / "b.stl")
+    (tmp_path / "m.json").write_text(json.dumps({"objects": [
+        {"name": "b", "file": "b.stl", "mass": 0.1, "friction": 0.5, "split": "train"}]}))
+    r = _run("--split", "test", "--pairs", "4", "--catalogue", str(tmp_path / "m.json"),
+             "--out", str(tmp_path / "x.h5"))
+    assert r.returncode != 0 and "no objects of split 'test'" in r.stderr
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_generate_with_a_user_catalogue(tmp_path):
+    import trimesh
+    for name, ext in (("cube", (0.05, 0.05, 0.05)), ("brick", (0.08, 0.04, 0.03))):
+        trimesh.creation.box(ext).export(tmp_path / f"{name}.stl")
+    (tmp_path / "m.json").write_text(json.dumps({"objects": [
+        {"name": n, "file": f"{n}.stl", "mass": 0.1, "friction": 0.5, "split": "train"}
+        for n in ("cube", "brick")]}))
+    out = tmp_path / "mine.h5"
+    r = _run("--split", "train", "--pairs", "5", "--objects", "2", "3", "--catalogue",
+             str(tmp_path / "m.json"), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    with open_pairs(out) as f:
+        assert json.loads(f.attrs["kinds"]) == ["cube", "brick"]

@@ -1,0 +1,118 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from chid.generate import (GenerateConfig, GenerateError, generate, parts_dir, run_shard,
+                           scene_seed, shard_path)
+from chid.schema import FIELDS, open_pairs
+
+
+def _same_arrays(a, b):
+    with open_pairs(a) as fa, open_pairs(b) as fb:
+        for f in FIELDS:
+            x, y = fa[f.name][...], fb[f.name][...]
+            assert np.array_equal(x, y, equal_nan=np.issubdtype(x.dtype, np.floating)), f.name
+        assert fa.attrs["config"] == fb.attrs["config"]
+        assert fa.attrs["stats"] == fb.attrs["stats"]
+
+
+def test_small_file_content(small_file, small_config):
+    with open_pairs(small_file) as f:
+        assert f.attrs["num_pairs"] == 24 and f.attrs["split"] == "train"
+        n = f["scene/num_objects"][...]
+        assert ((3 <= n) & (n <= 6)).all()
+        kinds = f["objects/kind"][...]
+        assert ((kinds >= 0).sum(1) == n).all()
+        assert set(f["label"][...]) <= {0, 1}
+        assert (f["push/direction"][...] < 16).all()
+        assert np.allclose(f["push/length"][...], 0.15)
+        # The label follows from the stored scores, so it can be recomputed with another margin.
+        from chid.separation import push_label
+        assert np.array_equal(push_label(f["separation/before"][...], f["separation/after"][...],
+                                         f["separation/out_of_workspace"][...],
+                                         small_config.label.margin), f["label"][...])
+        # Chains: in a scene, the after maps of one push are the before maps of the next.
+        sid, k = f["scene/id"][...], f["scene/push_index"][...]
+        nxt = np.nonzero((sid[1:] == sid[:-1]) & (k[1:] == k[:-1] + 1))[0]
+        assert len(nxt) > 0
+        for i in nxt[:3]:
+            assert np.array_equal(f["after/depth"][i], f["before/depth"][i + 1])
+        names = __import__("json").loads(f.attrs["kinds"])
+        from chid.catalogue import builtin_catalogue
+        train = {k.name for k in builtin_catalogue().in_split("train")}
+        assert {names[i] for i in kinds[kinds >= 0]} <= train
+
+
+def test_output_does_not_depend_on_the_number_of_workers(tmp_path, small_file, small_config):
+    two = tmp_path / "two.h5"
+    generate(small_config, two, workers=2, progress=False)
+    _same_arrays(small_file, two)
+    assert not parts_dir(two).exists()
+
+
+def test_a_shard_is_a_pure_unit_of_work(tmp_path, small_file, small_config):
+    run_shard(small_config, 1, tmp_path)
+    with h5py.File(shard_path(tmp_path, 1)) as s, open_pairs(small_file) as f:
+        for fld in FIELDS:
+            a, b = s[fld.name][...], f[fld.name][8:16]
+            assert np.array_equal(a, b, equal_nan=np.issubdtype(a.dtype, np.floating)), fld.name
+
+
+def test_scene_seeds_differ_and_repeat():
+    seeds = {scene_seed(0, shard, scene, 0) for shard in range(4) for scene in range(50)}
+    assert len(seeds) == 200 and scene_seed(0, 1, 2, 0) == scene_seed(0, 1, 2, 0)
+    assert scene_seed(1, 1, 2, 0) != scene_seed(0, 1, 2, 0)
+
+
+def test_existing_output_is_never_overwritten(tmp_path, small_file, small_config):
+    out = tmp_path / "x.h5"
+    out.write_bytes(small_file.read_bytes())
+    with pytest.raises(GenerateError, match="exists; pass --resume"):
+        generate(small_config, out, progress=False)
+    other = GenerateConfig.for_split("train", pairs=24, shard_size=8, seed=4)
+    with pytest.raises(GenerateError, match="different configuration"):
+        generate(other, out, resume=True, progress=False)
+    # Resuming a complete file is a no-op that keeps it.
+    generate(small_config, out, resume=True, progress=False)
+    _same_arrays(small_file, out)
+
+
+def test_unfinished_run_needs_resume_and_the_same_config(tmp_path, small_config):
+    out = tmp_path / "y.h5"
+    parts = parts_dir(out)
+    parts.mkdir()
+    (parts / "plan.json").write_text(small_config.to_json())
+    with pytest.raises(GenerateError, match="unfinished run"):
+        generate(small_config, out, progress=False)
+    other = GenerateConfig.for_split("train", pairs=24, shard_size=8, seed=4)
+    with pytest.raises(GenerateError, match="different configuration"):
+        generate(other, out, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("wait_for", ["shard-00000.h5", "shard-00001.h5"])
+def test_resume_after_kill_9_gives_the_uninterrupted_result(tmp_path, small_file, wait_for):
+    out = tmp_path / "killed.h5"
+    cmd = [sys.executable, "-m", "chid.cli", "--split", "train", "--pairs", "24", "--shard-size",
+           "8", "--seed", "3", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    target = parts_dir(out) / wait_for
+    deadline = time.time() + 120
+    while not target.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists(), "the run finished before it could be killed"
+    assert target.exists()
+    refused = subprocess.run(cmd, capture_output=True, text=True)
+    assert refused.returncode != 0 and "--resume" in refused.stderr
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    _same_arrays(small_file, out)
+    assert not parts_dir(out).exists()
