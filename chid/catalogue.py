@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import ConvexHull
 
 from chid.maps import hull_planes
 
@@ -124,9 +125,39 @@ def _cached_collision_file(parts, tag: str) -> str:
     return str(path)
 
 
+MAX_PART_VERTICES = 128  # collision cost grows with hull size; 64 keeps smooth shapes within ~1 mm
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z * z)
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def simplify_convex(points, max_vertices: int = MAX_PART_VERTICES) -> np.ndarray:
+    """At most ``max_vertices`` points whose hull approximates the hull of ``points`` from inside.
+
+    Keeps the supporting vertex of the hull in each of a set of evenly spread directions, plus
+    the axis-aligned extremes so that bounding boxes are kept exactly. Units are unchanged.
+    """
+    hull = np.asarray(points, float)[ConvexHull(points).vertices]
+    if len(hull) <= max_vertices:
+        return hull
+    centre = hull.mean(0)
+    axes = np.vstack([np.eye(3), -np.eye(3)])
+    for n in range(max_vertices, 6, -4):
+        dirs = np.vstack([axes, _fibonacci_sphere(n - 6)])
+        keep = np.unique(np.argmax((hull - centre) @ dirs.T, axis=0))
+        if len(keep) <= max_vertices:
+            return hull[keep]
+    return hull[np.unique(np.argmax((hull - centre) @ axes.T, axis=0))]
+
+
 def _kind(name, split, parts, visual: trimesh.Trimesh, mass_kg, friction, colors, size_jitter,
           source) -> ObjectKind:
-    parts = tuple(np.asarray(p, np.float64) for p in parts)
+    parts = tuple(simplify_convex(p) for p in parts)
     return ObjectKind(name=name, split=split, parts=parts,
                       planes=tuple(hull_planes(p) for p in parts),
                       visual_vertices=np.asarray(visual.vertices, np.float64),

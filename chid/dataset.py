@@ -85,37 +85,42 @@ class PushPairs(Dataset):
             keep &= np.array([bool(wanted.intersection(k)) for k in self.frame["kinds"]])
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
-        self._file, self._pid = None, None
+        self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
+        self._file, self._pid, self._ds = None, None, {}
 
     def __len__(self) -> int:
         return len(self.indices)
 
-    def _h5(self):
-        if self._file is None or self._pid != os.getpid():
-            self._file, self._pid = schema.open_pairs(self.path), os.getpid()
-        return self._file
+    def _read(self, name: str, j: int) -> np.ndarray:
+        """Pair ``j`` of dataset ``name``, through this process's own file handle."""
+        if self._pid != os.getpid():
+            self._file, self._pid, self._ds = schema.open_pairs(self.path), os.getpid(), {}
+        ds = self._ds.get(name)
+        if ds is None:
+            ds = self._ds[name] = self._file[name]
+        return ds[j]
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_file"], state["_pid"] = None, None  # never ship an open handle to a worker
+        # Never ship an open handle to a DataLoader worker: each process opens its own.
+        state["_file"], state["_pid"], state["_ds"] = None, None, {}
         return state
 
-    def _depth(self, f, name: str, j: int) -> torch.Tensor:
-        return torch.from_numpy(f[name][j].astype(np.float32) * self.scale_m)[None]
+    def _depth(self, name: str, j: int) -> torch.Tensor:
+        return torch.from_numpy(self._read(name, j).astype(np.float32) * np.float32(self.scale_m))[None]
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
             raise IndexError(f"pair {i} out of range for {len(self)} pairs")
         j = int(self.indices[i])
-        f = self._h5()
-        item = {"before": self._depth(f, "before/depth", j), "after": self._depth(f, "after/depth", j),
-                "label": torch.tensor(int(f["label"][j]), dtype=torch.int64), "index": j}
+        item = {"before": self._depth("before/depth", j), "after": self._depth("after/depth", j),
+                "label": self._labels[i], "index": j}
         if self.color:
             for when in ("before", "after"):
-                item[f"{when}_color"] = torch.from_numpy(f[f"{when}/color"][j]).permute(2, 0, 1)
+                item[f"{when}_color"] = torch.from_numpy(self._read(f"{when}/color", j)).permute(2, 0, 1)
         if self.seg:
             for when in ("before", "after"):
-                item[f"{when}_seg"] = torch.from_numpy(f[f"{when}/seg"][j].astype(np.int64))
+                item[f"{when}_seg"] = torch.from_numpy(self._read(f"{when}/seg", j).astype(np.int64))
         if self.metadata:
             item["meta"] = self.frame.iloc[i].to_dict()
         return self.transform(item) if self.transform else item
@@ -123,7 +128,7 @@ class PushPairs(Dataset):
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
-            self._file = None
+        self._file, self._pid, self._ds = None, None, {}
 
 
 def _as_list(x) -> list:

@@ -31,9 +31,9 @@ class PushConfig:
     band_inner_px: int = 7        # push band = dilate(outer) - dilate(inner) of the object mask,
     band_outer_px: int = 15       # the released push mask: about 3-7 px outside each object
     # Share of pushes aimed at the target object (the 3 directions nearest the bearing to its
-    # closest pixel); the rest take any of the 16 directions. Chosen so that neither label falls
-    # below 35% on the default configuration (bench/label_balance.py).
-    aim_share: float = 0.8
+    # closest pixel); the rest take any of the 16 directions and mostly touch nothing. All
+    # aimed gives 41% separation labels on the default configuration (bench/label_balance.py).
+    aim_share: float = 1.0
     start_tries: int = 20         # band pixels tried before a scene's push is given up
 
     def __post_init__(self):

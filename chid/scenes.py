@@ -27,7 +27,7 @@ class SceneConfig:
     objects_max: int = 6                    # paper: n in [3, 6] train, [3, 8] test
     difficulty: str = "mixed"               # "easy", "difficult" or "mixed"
     easy_share: float = 0.5                 # share of easy scenes in "mixed"
-    easy_gap: tuple[float, float] = (0.01, 0.04)       # clear gaps, below and above a finger's width
+    easy_gap: tuple[float, float] = (0.005, 0.03)      # clear gaps, 1.5-9 px, up to 1.5 finger widths
     difficult_gap: tuple[float, float] = (0.0, 0.002)  # touching or nearly
     center_jitter: float = 0.08             # cluster centre within +-this of the workspace centre
 

@@ -1,8 +1,8 @@
 """The CHID push-pair HDF5 schema: fields, dtypes, units, version, validation.
 
 One file holds N pairs as stacked arrays with the pair index first. Image fields are chunked
-one pair per chunk and gzip-compressed with the shuffle filter (lossless); per-pair scalars are
-chunked in blocks. The table :data:`FIELDS` is the schema; ``docs/schema.md`` is generated from
+one pair per chunk and compressed losslessly (Blosc: Zstd with byte shuffle); per-pair scalars
+are chunked in blocks. The table :data:`FIELDS` is the schema; ``docs/schema.md`` is generated from
 it (``python -m chid.schema``). Only this module, the writer in :mod:`chid.generate` and
 :mod:`chid.dataset` open HDF5 files.
 """
@@ -13,12 +13,17 @@ import os
 from dataclasses import dataclass
 
 import h5py
+import hdf5plugin
 import numpy as np
 
 FORMAT = "chid-push-pairs"
 SCHEMA_VERSION = 1
 DEPTH_SCALE_M = 1e-4      # depth maps are uint16 in units of 0.1 mm
-COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
+# Blosc (Zstd, byte shuffle) is lossless, a little smaller than gzip-4 here and decodes ~4x faster
+# (bench/storage.py). Readers need the filter: ``import hdf5plugin`` in Python, or
+# HDF5_PLUGIN_PATH=$(python -c "import hdf5plugin; print(hdf5plugin.PLUGIN_PATH)") for h5dump.
+COMPRESSION = dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE))
+BLOSC_FILTER_ID = hdf5plugin.BLOSC_ID
 SCALAR_CHUNK = 4096
 
 

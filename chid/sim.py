@@ -45,8 +45,9 @@ COLLISION_MARGIN = 0.001
 class PhysicsConfig:
     """Simulation constants. Units: seconds, meters, newtons."""
 
-    # PyBullet's defaults are 1/240 s and 50 solver iterations; 1/120 s and 10 iterations run
-    # ~3x faster and give the same labels for the same pushes (bench/physics_fidelity.py).
+    # PyBullet's defaults are 1/240 s, 50 solver iterations and cone friction; this setting runs
+    # ~3x faster, and the same pushes get the same label in ~91% of cases
+    # (bench/physics_fidelity.py).
     time_step: float = 1 / 120
     solver_iterations: int = 10
     gravity: float = 9.81

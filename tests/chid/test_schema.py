@@ -29,7 +29,7 @@ def test_round_trip(tmp_path):
         for name, a in arrays.items():
             assert np.array_equal(f[name][...], a), name
         assert f["before/depth"].chunks == (1, 224, 224)
-        assert f["before/color"].compression == "gzip" and f["before/color"].shuffle
+        assert str(schema.BLOSC_FILTER_ID) in f["before/color"]._filters
         assert f["before/depth"].attrs["scale_m"] == schema.DEPTH_SCALE_M
         assert f.attrs["split"] == "train" and f.attrs["schema_version"] == schema.SCHEMA_VERSION
         assert GenerateConfig.from_json(f.attrs["config"]) == config
