@@ -12,7 +12,7 @@
 
 Numbers come from one run on a noisy machine; nothing is asserted.
 
-Run:  /work/venv/bin/python bench/generate_rate.py [--pairs 600] [--shard-size 100]
+Run:  python bench/generate_rate.py [--pairs 600] [--shard-size 100]
       [--scenes 5] [--steps 1000] [--out DIR]
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ out_of_workspace. ``--aim-share`` and ``--margin`` override ``config.push.aim_sh
 ``config.label.margin`` for tuning. The PushConfig comment's aim is that neither label falls
 below 35%; the smaller label share is printed against it (nothing is asserted).
 
-Run:  /work/venv/bin/python bench/label_balance.py [--pairs 1000] [--workers 2]
+Run:  python bench/label_balance.py [--pairs 1000] [--workers 2]
       [--aim-share F] [--margin F] [--seed 0] [--out DIR]
 """
 from __future__ import annotations

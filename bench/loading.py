@@ -6,7 +6,7 @@ batch (worker start, file open), then times 2 full epochs (each epoch starts its
 as in training) and prints pairs/s and MB/s of depth maps delivered. The target is 2000 pairs/s
 with W=2. One run on a noisy machine; nothing is asserted.
 
-Run:  /work/venv/bin/python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2]
+Run:  python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2]
       [--epochs 2] [--batch-size 64]
 """
 from __future__ import annotations

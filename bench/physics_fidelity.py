@@ -12,7 +12,7 @@ simulations' object positions before and after the push, and steps/s and wall ti
 each configuration. Scenes that fail to load (or whose push is blocked or never settles) in
 either simulation are skipped and counted. One run on a noisy machine; nothing is asserted.
 
-Run:  /work/venv/bin/python bench/physics_fidelity.py [--scenes 60] [--seed 0]
+Run:  python bench/physics_fidelity.py [--scenes 60] [--seed 0]
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ bytes per pair and the compression ratio. Finally checks that depth storage is l
 stored uint16 -> meters (as ``PushPairs`` converts it) -> ``schema.depth_to_units`` gives the
 identical uint16 for every pixel of every pair.
 
-Run:  /work/venv/bin/python bench/storage.py [--pairs 300] [--workers 2] [--file PATH] [--out PATH]
+Run:  python bench/storage.py [--pairs 300] [--workers 2] [--file PATH] [--out PATH]
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
 """
 __version__ = "0.1.0"
 
-__all__ = ["PushPairs", "pair_metadata", "Workspace", "GenerateConfig", "generate"]
+__all__ = ["PushPairs", "pair_metadata", "Workspace", "GenerateConfig"]
 
 
 def __getattr__(name):
@@ -14,7 +14,7 @@ def __getattr__(name):
     if name == "Workspace":
         from chid.workspace import Workspace
         return Workspace
-    if name in ("GenerateConfig", "generate"):
-        from chid import generate as _generate
-        return getattr(_generate, name)
+    if name == "GenerateConfig":
+        from chid.generate import GenerateConfig
+        return GenerateConfig
     raise AttributeError(f"module 'chid' has no attribute {name!r}")

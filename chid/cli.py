@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
@@ -82,11 +81,9 @@ def generate_main(argv=None) -> int:
     try:
         config = GenerateConfig.for_split(
             args.split, pairs=args.pairs, objects=tuple(args.objects) if args.objects else None,
-            difficulty=args.difficulty, seed=args.seed, pushes_per_scene=args.pushes_per_scene,
-            shard_size=args.shard_size,
+            difficulty=args.difficulty, easy_share=args.easy_share, seed=args.seed,
+            pushes_per_scene=args.pushes_per_scene, shard_size=args.shard_size,
             catalogue=str(args.catalogue.resolve()) if args.catalogue else None)
-        config = dataclasses.replace(config, scene=dataclasses.replace(config.scene,
-                                                                       easy_share=args.easy_share))
         catalogue = load_catalogue(config.catalogue)
         if not catalogue.in_split(config.split):
             raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
@@ -109,7 +106,7 @@ def generate_main(argv=None) -> int:
           f"{config.scene.objects_max} objects)\n"
           f"labels: {sep:.1%} separation (1), {1 - sep:.1%} aggregation (0)\n"
           f"rejected: {stats.rejected_scenes} scenes not at rest or overlapping after settling, "
-          f"{stats.rejected_pushes} pushes that never came to rest, "
+          f"{stats.rejected_pushes} pushes that left the scene moving or overlapping, "
           f"{stats.blocked_starts} blocked pusher starts (all resampled)\n"
           f"time: {seconds:.1f} s this run ({stats.pairs / max(seconds, 1e-9):.1f} pairs/s with "
           f"{args.workers} worker{'s' if args.workers > 1 else ''}); "

@@ -71,12 +71,13 @@ class GenerateConfig:
 
     @classmethod
     def for_split(cls, split: str, pairs: int | None = None, objects: tuple[int, int] | None = None,
-                  difficulty: str = "mixed", **kw) -> "GenerateConfig":
+                  difficulty: str = "mixed", easy_share: float = 0.5, **kw) -> "GenerateConfig":
         """The paper's defaults for ``split`` with the given overrides."""
         if split not in PAPER_PAIRS:
             raise ValueError(f"unknown split {split!r}; choose from {tuple(PAPER_PAIRS)}")
         lo, hi = objects or PAPER_OBJECTS[split]
-        scene = SceneConfig(objects_min=lo, objects_max=hi, difficulty=difficulty)
+        scene = SceneConfig(objects_min=lo, objects_max=hi, difficulty=difficulty,
+                            easy_share=easy_share)
         return cls(split=split, pairs=PAPER_PAIRS[split] if pairs is None else pairs, scene=scene, **kw)
 
     @property
@@ -128,7 +129,7 @@ class ShardStats:
     separations: int = 0
     scenes: int = 0
     rejected_scenes: int = 0      # scenes not valid after settling, resampled
-    rejected_pushes: int = 0      # pushes after which the scene did not come to rest
+    rejected_pushes: int = 0      # pushes after which the scene did not come to rest or overlaps
     blocked_starts: int = 0       # pusher start points overlapping an object, resampled
     physics_steps: int = 0
     renders: int = 0
@@ -153,7 +154,8 @@ class _Scene:
     def observe(self) -> dict:
         cfg, n, m = self.config, len(self.geoms), self.config.scene.objects_max
         poses = self.sim.poses()
-        clearance = nearest_clearance(self.sim.distances(cfg.label.clearance_cap), cfg.label.clearance_cap)
+        distances = self.sim.distances(cfg.label.clearance_cap)
+        clearance = nearest_clearance(distances, cfg.label.clearance_cap)
         maps = render_state_maps(self.geoms, self.colors, poses, cfg.workspace)
         pose_pad = np.full((m, 7), np.nan, np.float32)
         pose_pad[:n] = poses
@@ -161,7 +163,8 @@ class _Scene:
         clear_pad[:n] = clearance
         return {"maps": maps, "pose": pose_pad, "clearance": clear_pad,
                 "score": separation_score(clearance, cfg.label.clearance_cap),
-                "out": bool(self.sim.out_of_workspace().any())}
+                "out": bool(self.sim.out_of_workspace().any()),
+                "overlap": bool(-distances.min() > cfg.physics.max_penetration)}
 
 
 def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty) -> dict:
@@ -218,6 +221,9 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
                 break
             after = scene.observe()
             stats.renders += 1
+            if after["overlap"]:
+                stats.rejected_pushes += 1  # objects left interpenetrating: not a valid state
+                break
             records.append(_pair_record(config, scene, before, after, push, seed,
                                         scene_id(index, local), k, len(spec.objects), spec.difficulty))
             if after["out"]:
@@ -362,7 +368,9 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
             finally:
                 sim.close()
         else:
-            ctx = multiprocessing.get_context("spawn")
+            # The platform's default start method: fork on Linux, where workers inherit the
+            # catalogue built above (the parent never opens a PyBullet client), spawn elsewhere.
+            ctx = multiprocessing.get_context()
             with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
                 futures = [pool.submit(_pool_run, config.to_json(), k, str(parts)) for k in todo]
                 for fut in as_completed(futures):
