@@ -1,0 +1,65 @@
+"""Checkpoints that rebuild their model alone and never execute code when loaded.
+
+A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.save`` and read
+with ``torch.load(weights_only=True)``: a pickle that asks to run code is refused.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import torch
+
+from prnet.model import PRNet, PRNetConfig
+
+FORMAT = "prnet-checkpoint"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A file is not a PR-Net checkpoint this version can read, or is unsafe."""
+
+
+def save_checkpoint(path: str | os.PathLike, model: PRNet, **extra) -> None:
+    """Write ``model`` (its config, normalisation and weights) and ``extra`` entries atomically.
+
+    ``extra`` values must be tensors, state dicts or JSON-like (numbers, strings, lists, dicts).
+    """
+    path = Path(path)
+    state = {"format": FORMAT, "version": VERSION, "model_config": model.config.to_dict(),
+             "model": model.state_dict(), **extra}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """The checkpoint dict, after checking that it is a safe PR-Net checkpoint of this version."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: refused, it is not a plain weights file "
+                              f"(weights-only loading: {str(e).splitlines()[0]})") from None
+    except Exception as e:  # zip/EOF/format errors of damaged or foreign files
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({e})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a PR-Net checkpoint")
+    if state.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, "
+                              f"this prnet reads version {VERSION}")
+    return state
+
+
+def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> PRNet:
+    """Rebuild the model of a checkpoint, in eval mode on ``device``."""
+    state = read_checkpoint(path)
+    try:
+        model = PRNet(PRNetConfig.from_dict(state["model_config"]))
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: damaged PR-Net checkpoint ({str(e).splitlines()[0]})") from None
+    return model.to(device).eval()

@@ -1,0 +1,104 @@
+"""PR-Net (paper section III-C): two trunks, fusion convolutions, three fully connected layers.
+
+``PRNet(config)(before, after)`` takes two normalised (B, 3, S, S) images and returns (B, 2)
+logits, class 1 = separation. :func:`prepare` turns depth-state-maps in meters into those
+images with the fixed normalisation stored in every checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from prnet.backbones import get_backbone
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class PRNetConfig:
+    """The architecture and input normalisation; defaults are the paper's model."""
+
+    backbone: str = "vgg16"
+    shared_trunk: bool = False             # the paper: two separate trunks
+    # "late" (the paper): a trunk per map, features concatenated. "early": one trunk sees both
+    # maps stacked as 6 channels, so fine changes between them are compared from the first
+    # layer on; much cheaper, for the compact trunk only.
+    fusion: str = "late"
+    input_size: int = 224
+    head_channels: int = 512               # Conv1x1 2C -> 512, Conv3x3 512 -> 512
+    fc: tuple[int, int] = (2048, 512)
+    dropout: float = 0.5
+    # Normalisation: x = clip(h / height_range_m, 0, 1) replicated to 3 channels, then
+    # (x - mean) / std per channel. Lossless meters in, no 8-bit wrap-around (FACTS.md).
+    height_range_m: float = 0.25
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+
+    def __post_init__(self):
+        get_backbone(self.backbone)
+        if self.fusion not in ("late", "early"):
+            raise ValueError(f"fusion must be late or early, got {self.fusion!r}")
+        if self.fusion == "early" and self.backbone != "compact":
+            raise ValueError("early fusion needs the compact trunk")
+        if self.input_size % 32 or self.input_size < 96:
+            raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
+        if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
+            raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PRNetConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown PR-Net config fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def prepare(depth: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
+    """(B, 1, H, W) heights above the table in meters -> (B, 3, S, S) normalised network input."""
+    x = (depth / config.height_range_m).clamp(0.0, 1.0)
+    if x.shape[-1] != config.input_size or x.shape[-2] != config.input_size:
+        x = F.interpolate(x, size=(config.input_size, config.input_size), mode="area")
+    mean = x.new_tensor(config.mean).view(1, 3, 1, 1)
+    std = x.new_tensor(config.std).view(1, 3, 1, 1)
+    return (x.expand(-1, 3, -1, -1) - mean) / std
+
+
+class PRNet(nn.Module):
+    def __init__(self, config: PRNetConfig = PRNetConfig()):
+        super().__init__()
+        self.config = config
+        backbone = get_backbone(config.backbone)
+        early = config.fusion == "early"
+        self.trunk_before = backbone.build(6) if early else backbone.build()
+        self.trunk_after = self.trunk_before if config.shared_trunk or early else backbone.build()
+        c, h = backbone.channels * (1 if early else 2), config.head_channels
+        self.fuse = nn.Sequential(
+            nn.Conv2d(c, h, 1), nn.BatchNorm2d(h), nn.ReLU(inplace=True),
+            nn.Conv2d(h, h, 3), nn.BatchNorm2d(h), nn.ReLU(inplace=True))
+        side = config.input_size // 32 - 2      # the 3x3 convolution has no padding
+        fc1, fc2 = config.fc
+        self.classifier = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(h * side * side, fc1), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
+            nn.Linear(fc1, fc2), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
+            nn.Linear(fc2, 2))
+
+    def trunks(self) -> list[nn.Module]:
+        one = self.trunk_after is self.trunk_before
+        return [self.trunk_before] if one else [self.trunk_before, self.trunk_after]
+
+    def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        if self.config.fusion == "early":
+            fused = self.trunk_before(torch.cat([before, after], dim=1))
+        else:
+            fused = torch.cat([self.trunk_before(before), self.trunk_after(after)], dim=1)
+        return self.classifier(self.fuse(fused))

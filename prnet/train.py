@@ -1,0 +1,393 @@
+"""prnet-train: PR-Net as a standalone classifier on CHID pairs.
+
+Flat functions in order: ``load_data``, ``train_one_epoch``, ``evaluate``, ``main``,
+``get_args_parser``. Defaults are the paper's (VGG-16 trunks, SGD lr 1e-4, momentum 0.95,
+weight decay 2e-5, batch 32, 60 epochs, random horizontal and vertical flips); ``--quick`` is a
+configuration that trains on a laptop CPU in minutes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from prnet.backbones import BACKBONES, get_backbone, load_pretrained
+from prnet.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from prnet.model import PRNet, PRNetConfig, prepare
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    train: str
+    out: str
+    val: str | None = None
+    val_fraction: float = 0.1          # of the training scenes, when no --val file is given
+    model: PRNetConfig = field(default_factory=PRNetConfig)
+    epochs: int = 60
+    batch_size: int = 32
+    optimizer: str = "sgd"
+    lr: float = 1e-4
+    momentum: float = 0.95
+    weight_decay: float = 2e-5
+    schedule: str = "constant"         # the paper's fixed learning rate; or "cosine" decay to 0
+    flips: bool = True
+    reverse_negatives: bool = False    # add (after, before) pairs labelled 0 (released scheme)
+    pretrained: str | None = None      # local torchvision state dict, or "imagenet"
+    max_pairs: int | None = None       # train on the first N pairs only (for smoke runs)
+    seed: int = 0
+    workers: int = 2
+
+    def __post_init__(self):
+        if self.optimizer not in ("sgd", "adam"):
+            raise ValueError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"schedule must be constant or cosine, got {self.schedule!r}")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
+            raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
+        if self.val is None and not 0 < self.val_fraction < 1:
+            raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
+# to train on two CPU cores: a compact trunk of our own, smaller inputs and head, AdamW with
+# cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from ImageNet weights); "quick"
+# also fuses the two maps early (one trunk on 6 channels), about 1.6x cheaper than two trunks.
+PRESETS = {
+    "paper": {},
+    "cpu": dict(model=PRNetConfig(backbone="compact", input_size=160, head_channels=192,
+                                  fc=(512, 128)),
+                epochs=8, batch_size=64, optimizer="adam", lr=1e-3, weight_decay=1e-4,
+                schedule="cosine"),
+    "quick": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=128,
+                                    head_channels=128, fc=(256, 128)),
+                  epochs=6, batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4,
+                  schedule="cosine"),
+}
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+class _Pairs(Dataset):
+    """Depth pairs as prepared network input, with flips and optional reversed negatives."""
+
+    def __init__(self, pairs, model_config: PRNetConfig, flips: bool, reverse_negatives: bool):
+        self.pairs, self.model_config = pairs, model_config
+        self.flips, self.reverse = flips, reverse_negatives
+
+    def __len__(self):
+        return len(self.pairs) * (2 if self.reverse else 1)
+
+    def __getitem__(self, i):
+        item = self.pairs[i % len(self.pairs)]
+        before, after, label = item["before"], item["after"], item["label"]
+        if i >= len(self.pairs):          # time-reversed: undoing a push is aggregation
+            before, after, label = after, before, torch.tensor(0)
+        if self.flips:
+            dims = [d for d, flip in ((-1, torch.rand(()) < 0.5), (-2, torch.rand(()) < 0.5)) if flip]
+            if dims:
+                before, after = before.flip(dims), after.flip(dims)
+        cfg = self.model_config
+        return prepare(before[None], cfg)[0], prepare(after[None], cfg)[0], label
+
+
+def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row positions of (train, val) with whole scenes on one side: never split by pair."""
+    scenes = np.unique(frame["scene_id"].to_numpy())
+    rng = np.random.default_rng(seed)
+    val_scenes = rng.choice(scenes, size=max(1, int(round(len(scenes) * fraction))), replace=False)
+    is_val = frame["scene_id"].isin(val_scenes).to_numpy()
+    return np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
+
+
+def load_data(cfg: TrainConfig, generator: torch.Generator):
+    """(train loader, val loader, description) from the CHID files of ``cfg``."""
+    import chid
+
+    train_pairs = chid.PushPairs(cfg.train)
+    if cfg.max_pairs:
+        train_pairs = Subset(train_pairs, range(min(cfg.max_pairs, len(train_pairs))))
+        frame = train_pairs.dataset.frame.iloc[list(train_pairs.indices)]
+    else:
+        frame = train_pairs.frame
+    if cfg.val:
+        val_pairs = chid.PushPairs(cfg.val)
+        train_idx = np.arange(len(frame))
+    else:
+        train_idx, val_idx = scene_split(frame, cfg.val_fraction, cfg.seed)
+        val_pairs = Subset(train_pairs, val_idx)
+    train_set = _Pairs(Subset(train_pairs, train_idx), cfg.model, cfg.flips, cfg.reverse_negatives)
+    val_set = _Pairs(val_pairs, cfg.model, flips=False, reverse_negatives=False)
+    kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
+              persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
+    train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
+                              generator=generator, **kw)
+    val_loader = DataLoader(val_set, shuffle=False, **kw)
+    return train_loader, val_loader, f"{len(train_set)} train / {len(val_set)} val pairs"
+
+
+def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: int,
+                    progress: bool) -> dict:
+    from tqdm import tqdm
+
+    model.train()
+    loss_fn = nn.CrossEntropyLoss()
+    total = correct = 0
+    loss_sum = wait = 0.0
+    t_start = t_end = time.perf_counter()
+    bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", disable=not progress, leave=False)
+    for before, after, label in bar:
+        t_data = time.perf_counter()
+        wait += t_data - t_end
+        before, after, label = (before.to(device, non_blocking=True),
+                                after.to(device, non_blocking=True), label.to(device))
+        with torch.autocast(device.type, enabled=scaler.is_enabled()):
+            logits = model(before, after)
+            loss = loss_fn(logits, label)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        scheduler.step()
+        n = len(label)
+        total += n
+        loss_sum += loss.item() * n
+        correct += (logits.argmax(1) == label).sum().item()
+        t_end = time.perf_counter()
+        bar.set_postfix(loss=f"{loss_sum / total:.3f}", acc=f"{correct / total:.3f}",
+                        pairs_s=f"{total / max(t_end - t_start, 1e-9):.0f}")
+    bar.close()
+    elapsed = time.perf_counter() - t_start
+    return {"train_loss": loss_sum / max(total, 1), "train_acc": correct / max(total, 1),
+            "train_pairs_per_s": total / max(elapsed, 1e-9),
+            "data_wait_share": wait / max(elapsed, 1e-9)}
+
+
+@torch.inference_mode()
+def evaluate(model, loader, device) -> dict:
+    """Loss, accuracy and the per-pair P(separation) and labels over a loader."""
+    model.eval()
+    loss_fn = nn.CrossEntropyLoss(reduction="sum")
+    probs, labels, loss_sum = [], [], 0.0
+    for before, after, label in loader:
+        logits = model(before.to(device), after.to(device)).float()
+        loss_sum += loss_fn(logits, label.to(device)).item()
+        probs.append(torch.softmax(logits, 1)[:, 1].cpu())
+        labels.append(label)
+    p, y = torch.cat(probs).numpy(), torch.cat(labels).numpy()
+    return {"loss": loss_sum / max(len(y), 1), "acc": float(((p >= 0.5) == y).mean()) if len(y) else 0.0,
+            "probability": p, "label": y}
+
+
+def _plot_curves(rows: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [r["epoch"] for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    ax1.plot(epochs, [r["train_loss"] for r in rows], label="train")
+    ax1.plot(epochs, [r["val_loss"] for r in rows], label="val")
+    ax1.set(xlabel="epoch", ylabel="cross-entropy", title="loss")
+    ax2.plot(epochs, [r["train_acc"] for r in rows], label="train")
+    ax2.plot(epochs, [r["val_acc"] for r in rows], label="val")
+    ax2.set(xlabel="epoch", ylabel="accuracy", title="accuracy", ylim=(0.4, 1.0))
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_metrics_csv(rows: list[dict], path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(cfg.to_dict()))
+
+
+def make_optimizer(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum,
+                               weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def make_scheduler(cfg: TrainConfig, optimizer, steps_per_epoch: int):
+    """Per-step learning-rate schedule: constant (the paper) or cosine decay over all epochs."""
+    if cfg.schedule == "constant":
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.epochs * steps_per_epoch)
+
+
+def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
+         device: torch.device | None = None) -> dict:
+    """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png, config.json."""
+    out = Path(cfg.out)
+    last, best = out / "last.pt", out / "best.pt"
+    device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
+                              f"choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    generator = seed_everything(cfg.seed)
+    model = PRNet(cfg.model)
+    if cfg.pretrained:
+        backbone = get_backbone(cfg.model.backbone)
+        for trunk in model.trunks():
+            load_pretrained(trunk, backbone, cfg.pretrained)
+    model.to(device)
+    train_loader, val_loader, what = load_data(cfg, generator)
+    optimizer = make_optimizer(cfg, model)
+    scheduler = make_scheduler(cfg, optimizer, len(train_loader))
+    scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda")
+    rows, start, best_acc = [], 1, -1.0
+    if resume and last.exists():
+        state = read_checkpoint(last)
+        saved = {k: v for k, v in state["train_config"].items() if k != "epochs"}
+        if saved != {k: v for k, v in _jsonable(cfg).items() if k != "epochs"}:
+            raise CheckpointError(f"{last} was trained with another configuration; resume with "
+                                  f"the same arguments (only --epochs may change)")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        torch.set_rng_state(state["rng_cpu"])
+        generator.set_state(state["rng_loader"])
+        rows, best_acc, start = state["history"], state["best_acc"], state["epoch"] + 1
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    if progress:
+        print(f"prnet-train: {what}, {cfg.model.backbone} on {device}, epochs {start}..{cfg.epochs}",
+              file=sys.stderr)
+    for epoch in range(start, cfg.epochs + 1):
+        t0 = time.perf_counter()
+        row = {"epoch": epoch, **train_one_epoch(model, train_loader, optimizer, scheduler, scaler,
+                                                 device, epoch, progress)}
+        val = evaluate(model, val_loader, device)
+        row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
+        rows.append(row)
+        extra = dict(train_config=_jsonable(cfg), epoch=epoch,
+                     history=rows, val_acc=val["acc"])
+        if val["acc"] > best_acc:
+            best_acc = val["acc"]
+            save_checkpoint(best, model, **extra)
+        save_checkpoint(last, model, optimizer=optimizer.state_dict(),
+                        scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
+                        rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
+                        best_acc=best_acc, **extra)
+        _write_metrics_csv(rows, out / "metrics.csv")
+        _plot_curves(rows, out / "curves.png")
+        if progress:
+            print(f"epoch {epoch}: train loss {row['train_loss']:.4f} acc {row['train_acc']:.3f}, "
+                  f"val loss {row['val_loss']:.4f} acc {row['val_acc']:.3f}, "
+                  f"{row['train_pairs_per_s']:.0f} pairs/s, data wait {row['data_wait_share']:.0%}",
+                  file=sys.stderr)
+    return {"best_val_acc": best_acc, "history": rows}
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    from chid.cli import _Parser
+
+    p = _Parser(prog="prnet-train", description="Train PR-Net on CHID push pairs.")
+    p.add_argument("--train", required=True, help="CHID training file")
+    p.add_argument("--val", default=None, help="CHID validation file (default: cut from --train)")
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="share of training scenes held out when there is no --val (default 0.1)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--backbone", choices=sorted(BACKBONES), default=None, help="trunk (default vgg16)")
+    p.add_argument("--shared-trunk", action="store_true", help="one trunk for before and after")
+    p.add_argument("--input-size", type=int, default=None, help="network input side (default 224)")
+    p.add_argument("--epochs", type=int, default=None, help="default 60")
+    p.add_argument("--batch-size", type=int, default=None, help="default 32")
+    p.add_argument("--optimizer", choices=("sgd", "adam"), default=None, help="default sgd")
+    p.add_argument("--lr", type=float, default=None, help="default 1e-4")
+    p.add_argument("--momentum", type=float, default=None, help="default 0.95")
+    p.add_argument("--weight-decay", type=float, default=None, help="default 2e-5")
+    p.add_argument("--schedule", choices=("constant", "cosine"), default=None,
+                   help="learning rate schedule (default constant, as the paper)")
+    p.add_argument("--no-flips", action="store_true", help="no random horizontal/vertical flips")
+    p.add_argument("--reverse-negatives", action="store_true",
+                   help="add time-reversed pairs (after, before) labelled 0")
+    p.add_argument("--pretrained", default=None,
+                   help="PATH of a torchvision state dict, or 'imagenet' (needs the internet)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                   help="paper (default: VGG-16, the paper's training), cpu (the CPU "
+                        "configuration) or quick; explicit options override it")
+    p.add_argument("--quick", action="store_true", help="same as --preset quick")
+    p.add_argument("--max-pairs", type=int, default=None, help="use only the first N pairs")
+    p.add_argument("--workers", type=int, default=2, help="data loading processes (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def config_from_args(args) -> TrainConfig:
+    base = dict(PRESETS["quick" if args.quick else args.preset])
+    model = base.pop("model", PRNetConfig())
+    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size))
+                  if v is not None}
+    if args.shared_trunk:
+        model_over["shared_trunk"] = True
+    model = dataclasses.replace(model, **model_over)
+    over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
+                              ("optimizer", args.optimizer), ("lr", args.lr),
+                              ("momentum", args.momentum), ("weight_decay", args.weight_decay),
+                              ("schedule", args.schedule))
+            if v is not None}
+    return TrainConfig(train=args.train, val=args.val, val_fraction=args.val_fraction, out=args.out,
+                       model=model, flips=not args.no_flips, reverse_negatives=args.reverse_negatives,
+                       pretrained=args.pretrained, max_pairs=args.max_pairs, seed=args.seed,
+                       workers=args.workers, **{**base, **over})
+
+
+def cli(argv=None) -> int:
+    from chid.schema import SchemaError
+
+    args = get_args_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        for path in filter(None, (cfg.train, cfg.val)):
+            from chid.schema import open_pairs
+            open_pairs(path).close()
+        main(cfg, resume=args.resume, progress=not args.quiet)
+    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError, SchemaError,
+            CheckpointError) as e:
+        print(f"prnet-train: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("prnet-train: interrupted; rerun with --resume to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

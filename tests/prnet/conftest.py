@@ -1,0 +1,48 @@
+"""A separable toy CHID file: after a separating push (1) the map shows two blobs, else one."""
+import numpy as np
+import pytest
+
+from chid import schema
+from chid.catalogue import builtin_catalogue
+from chid.generate import GenerateConfig, _write
+from chid.schema import FIELDS
+
+
+def write_toy_file(path, n: int = 192, seed: int = 0):
+    config = GenerateConfig.for_split("train", pairs=n)
+    size, m = config.workspace.size, config.scene.objects_max
+    rng = np.random.default_rng(seed)
+    arrays = {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
+    for i in range(n):
+        label = i % 2
+        r, c = rng.integers(40, 150, size=2)
+        before = np.zeros((size, size))
+        before[r:r + 30, c:c + 30] = 0.05
+        after = np.zeros((size, size))
+        if label:
+            after[r:r + 30, c:c + 12] = 0.05
+            after[r:r + 30, c + 22:c + 34] = 0.05
+        else:
+            after[r:r + 30, c:c + 26] = 0.05
+        arrays["before/depth"][i] = schema.depth_to_units(before)
+        arrays["after/depth"][i] = schema.depth_to_units(after)
+        arrays["before/seg"][i] = before > 0
+        arrays["after/seg"][i] = after > 0
+        arrays["label"][i] = label
+        arrays["separation/after"][i] = 0.1 + 0.5 * label
+        arrays["scene/id"][i] = i // 2
+        arrays["scene/num_objects"][i] = 3 + i % 3
+        arrays["scene/difficulty"][i] = i % 2
+        arrays["objects/kind"][i] = [i % 4, 4, -1, -1, -1, -1]
+    _write(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
+    return path
+
+
+@pytest.fixture(scope="session")
+def toy_file(tmp_path_factory):
+    return write_toy_file(tmp_path_factory.mktemp("toy") / "toy.h5")
+
+
+@pytest.fixture(scope="session")
+def toy_test_file(tmp_path_factory):
+    return write_toy_file(tmp_path_factory.mktemp("toy") / "toy-test.h5", n=64, seed=1)

@@ -1,0 +1,63 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from prnet.evaluate import classification_metrics, run
+from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
+from prnet.train import TrainConfig, main
+from tests.prnet.test_train import TOY_TRAINING
+
+
+@pytest.fixture(scope="module")
+def trained(toy_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    main(TrainConfig(train=str(toy_file), out=str(out), **TOY_TRAINING), progress=False)
+    return out / "last.pt"
+
+
+def test_metrics_exact():
+    p = np.array([0.9, 0.8, 0.3, 0.6, 0.1, 0.2])
+    y = np.array([1, 1, 1, 0, 0, 0])
+    m = classification_metrics(p, y)
+    assert m["accuracy"] == pytest.approx(4 / 6)
+    assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3)
+    assert m["confusion"] == [[2, 1], [1, 2]]
+    assert m["roc_auc"] == pytest.approx(8 / 9)
+
+
+def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_path):
+    result = run(str(trained), str(toy_test_file), str(tmp_path), workers=0)
+    assert result["accuracy"] >= 0.9
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert {"accuracy", "precision", "recall", "f1", "roc_auc", "confusion", "breakdown"} <= set(saved)
+    assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind"}
+    assert sum(v["n"] for v in saved["breakdown"]["num_objects"].values()) == 64
+    for png in ("confusion.png", "roc.png", "reliability.png"):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert "| accuracy |" in (tmp_path / "metrics.md").read_text()
+
+
+def test_push_reward_for_one_pair_and_a_batch(trained, toy_test_file):
+    import chid
+    reward = PushReward(trained, device="cpu")
+    pairs = chid.PushPairs(toy_test_file)
+    items = [pairs[i] for i in range(16)]
+    one = reward(items[1]["before"][0].numpy(), items[1]["after"][0].numpy())
+    assert one.reward.shape == (1,) and one.reward[0] in (SEPARATION_REWARD, AGGREGATION_REWARD)
+    import torch
+    batch = reward(torch.stack([it["before"] for it in items]), torch.stack([it["after"] for it in items]))
+    labels = np.array([it["label"].item() for it in items])
+    assert batch.reward.shape == (16,) and ((batch.probability >= 0.5) == labels).mean() >= 0.8
+    assert np.array_equal(batch.reward == SEPARATION_REWARD, batch.probability >= 0.5)
+    with pytest.raises(ValueError, match="expected depth maps"):
+        reward(np.zeros((2, 2, 3, 4, 5)), np.zeros((2, 2, 3, 4, 5)))
+
+
+def test_eval_cli_errors(tmp_path, toy_test_file):
+    r = subprocess.run([sys.executable, "-m", "prnet.evaluate", "--checkpoint", str(tmp_path / "x.pt"),
+                        "--data", str(toy_test_file), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "no such checkpoint" in r.stderr and r.stderr.count("\n") == 1

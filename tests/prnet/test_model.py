@@ -1,0 +1,109 @@
+import pytest
+import torch
+from torchvision import models
+
+from prnet import PRNet, PRNetConfig, prepare
+from prnet.backbones import BACKBONES, get_backbone, load_pretrained
+
+
+def _count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_default_is_the_papers_architecture():
+    net = PRNet()
+    assert net.config.backbone == "vgg16" and not net.config.shared_trunk
+    assert net.trunk_before is not net.trunk_after
+    vgg = _count(models.vgg16().features)
+    assert _count(net.trunk_before) == _count(net.trunk_after) == vgg == 14_714_688
+    conv1, bn1, _, conv2, bn2, _ = net.fuse
+    assert (conv1.in_channels, conv1.out_channels, conv1.kernel_size) == (1024, 512, (1, 1))
+    assert (conv2.in_channels, conv2.out_channels, conv2.kernel_size, conv2.padding) == (512, 512, (3, 3), (0, 0))
+    fcs = [m for m in net.classifier if isinstance(m, torch.nn.Linear)]
+    assert [(f.in_features, f.out_features) for f in fcs] == [(12800, 2048), (2048, 512), (512, 2)]
+    assert [m.p for m in net.classifier if isinstance(m, torch.nn.Dropout)] == [0.5, 0.5]
+    head = (1024 * 512 + 512) + 2 * 512 + (512 * 512 * 9 + 512) + 2 * 512 \
+        + (12800 * 2048 + 2048) + (2048 * 512 + 512) + (512 * 2 + 2)
+    assert _count(net) == 2 * vgg + head == 59_582_594
+
+
+def test_feature_shapes_of_the_default():
+    net = PRNet().eval()
+    x = torch.zeros(1, 3, 224, 224)
+    with torch.no_grad():
+        f = net.trunk_before(x)
+        assert f.shape == (1, 512, 7, 7)
+        fused = net.fuse(torch.cat([f, f], 1))
+        assert fused.shape == (1, 512, 5, 5)
+        assert net(x, x).shape == (1, 2)
+
+
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_every_backbone_and_the_head_adapts(name):
+    cfg = PRNetConfig(backbone=name, input_size=128, head_channels=64, fc=(64, 32))
+    net = PRNet(cfg).eval()
+    x = torch.randn(2, 3, 128, 128)
+    with torch.no_grad():
+        assert net.trunk_before(x).shape == (2, get_backbone(name).channels, 4, 4)
+        assert net(x, x).shape == (2, 2)
+    shared = PRNet(PRNetConfig(backbone=name, input_size=128, head_channels=64, fc=(64, 32),
+                               shared_trunk=True))
+    assert _count(net) - _count(shared) == _count(net.trunk_after)
+
+
+def test_unknown_backbone_and_bad_sizes():
+    with pytest.raises(ValueError, match="unknown backbone 'alexnet'"):
+        PRNetConfig(backbone="alexnet")
+    with pytest.raises(ValueError, match="multiple of 32"):
+        PRNetConfig(input_size=100)
+
+
+def test_prepare_normalises_heights_in_meters():
+    cfg = PRNetConfig(input_size=224)
+    depth = torch.zeros(2, 1, 224, 224)
+    depth[:, :, :10] = 0.125           # half the height range
+    depth[:, :, 10:20] = 1.0           # clipped at the range, no wrap-around
+    x = prepare(depth, cfg)
+    assert x.shape == (2, 3, 224, 224)
+    mean, std = torch.tensor(cfg.mean), torch.tensor(cfg.std)
+    assert torch.allclose(x[0, :, 0, 0], (0.5 - mean) / std)
+    assert torch.allclose(x[0, :, 15, 0], (1.0 - mean) / std)
+    assert torch.allclose(x[0, :, 100, 0], (0.0 - mean) / std)
+    small = prepare(depth, PRNetConfig(input_size=128))
+    assert small.shape == (2, 3, 128, 128)
+
+
+def test_pretrained_from_a_local_state_dict(tmp_path):
+    ref = models.resnet18()
+    path = tmp_path / "resnet18.pth"
+    torch.save(ref.state_dict(), path)
+    net = PRNet(PRNetConfig(backbone="resnet18", input_size=128, head_channels=64, fc=(64, 32)))
+    load_pretrained(net.trunk_before, get_backbone("resnet18"), path)
+    assert torch.equal(net.trunk_before[0].weight, ref.conv1.weight)
+    assert torch.equal(net.trunk_before[7][1].conv2.weight, ref.layer4[1].conv2.weight)
+    with pytest.raises(ValueError, match="does not hold vgg16 weights"):
+        load_pretrained(PRNet().trunk_before, get_backbone("vgg16"), path)
+    with pytest.raises(FileNotFoundError):
+        load_pretrained(net.trunk_before, get_backbone("resnet18"), tmp_path / "none.pth")
+
+
+def test_imagenet_offline_fails_clearly(monkeypatch):
+    def offline(*a, **kw):
+        raise OSError("network is unreachable")
+
+    monkeypatch.setattr(models.ResNet18_Weights.DEFAULT.__class__, "get_state_dict", offline)
+    net = PRNet(PRNetConfig(backbone="resnet18", input_size=128))
+    with pytest.raises(RuntimeError, match="may be offline"):
+        load_pretrained(net.trunk_before, get_backbone("resnet18"), "imagenet")
+
+
+def test_early_fusion_stacks_both_maps_into_one_compact_trunk():
+    cfg = PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=64, fc=(64, 32))
+    net = PRNet(cfg).eval()
+    assert net.trunk_before is net.trunk_after and net.trunk_before[0].in_channels == 6
+    x, y = torch.randn(2, 3, 128, 128), torch.randn(2, 3, 128, 128)
+    with torch.no_grad():
+        assert net(x, y).shape == (2, 2)
+        assert not torch.equal(net(x, y), net(y, x))   # order matters: before, then after
+    with pytest.raises(ValueError, match="early fusion needs the compact trunk"):
+        PRNetConfig(backbone="vgg16", fusion="early")

@@ -1,0 +1,93 @@
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from prnet.checkpoint import read_checkpoint
+from prnet.model import PRNetConfig
+from prnet.train import PRESETS, TrainConfig, main, scene_split
+
+TINY = PRNetConfig(backbone="compact", input_size=96, head_channels=32, fc=(64, 32), dropout=0.1)
+# Cosine decay lets BatchNorm's running statistics catch up with the last weights.
+TOY_TRAINING = dict(model=TINY, epochs=10, batch_size=16, optimizer="adam", lr=3e-3,
+                    weight_decay=1e-4, schedule="cosine", workers=0, val_fraction=0.25)
+
+
+def _cfg(toy_file, out, **kw):
+    return TrainConfig(**{"train": str(toy_file), "out": str(out), **TOY_TRAINING, **kw})
+
+
+def test_training_learns_a_separable_toy_set(toy_file, tmp_path):
+    result = main(_cfg(toy_file, tmp_path / "run"), progress=False)
+    rows = result["history"]
+    assert rows[-1]["train_loss"] < 0.6 * rows[0]["train_loss"]
+    assert result["best_val_acc"] >= 0.9
+    run = tmp_path / "run"
+    for name in ("best.pt", "last.pt", "metrics.csv", "curves.png", "config.json"):
+        assert (run / name).exists(), name
+    with open(run / "metrics.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 10 and {"train_loss", "val_acc", "train_pairs_per_s", "data_wait_share"} <= set(table[0])
+    assert read_checkpoint(run / "best.pt")["val_acc"] == result["best_val_acc"]
+
+
+def test_resume_continues_exactly(toy_file, tmp_path):
+    kw = dict(schedule="constant")   # a cosine schedule's length depends on --epochs
+    full = main(_cfg(toy_file, tmp_path / "full", epochs=3, **kw), progress=False)
+    main(_cfg(toy_file, tmp_path / "cut", epochs=2, **kw), progress=False)
+    resumed = main(_cfg(toy_file, tmp_path / "cut", epochs=3, **kw), resume=True, progress=False)
+    assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3]
+    a = read_checkpoint(tmp_path / "full" / "last.pt")["model"]
+    b = read_checkpoint(tmp_path / "cut" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed["history"][-1]["val_loss"] == pytest.approx(full["history"][-1]["val_loss"])
+    with pytest.raises(FileExistsError, match="--resume"):
+        main(_cfg(toy_file, tmp_path / "cut", epochs=3, **kw), progress=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        main(_cfg(toy_file, tmp_path / "cut", epochs=4, lr=0.5, **kw), resume=True, progress=False)
+
+
+def test_validation_split_is_by_scene(toy_file):
+    import chid
+    frame = chid.PushPairs(toy_file).frame
+    train, val = scene_split(frame, 0.25, seed=0)
+    assert len(train) + len(val) == len(frame) and len(val) > 0
+    assert not set(frame["scene_id"].iloc[train]) & set(frame["scene_id"].iloc[val])
+
+
+def test_reversed_negatives_double_the_training_set(toy_file, tmp_path):
+    from prnet.train import load_data, seed_everything
+    cfg = _cfg(toy_file, tmp_path, reverse_negatives=True)
+    train, _, _ = load_data(cfg, seed_everything(0))
+    plain, _, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
+    assert len(train.dataset) == 2 * len(plain.dataset)
+    ds = train.dataset
+    b, a, y = ds[len(ds) // 2]
+    assert y.item() == 0
+
+
+def test_quick_configuration_deviates_only_where_it_says():
+    cfg = TrainConfig(train="x", out="y", **PRESETS["quick"])
+    assert cfg.model.backbone == "compact" and cfg.model.input_size == 128
+    assert cfg.model.fusion == "early" and TrainConfig(train="x", out="y").model.fusion == "late"
+    assert TrainConfig(train="x", out="y").model == PRNetConfig()   # paper defaults
+    d = TrainConfig(train="x", out="y")
+    assert (d.epochs, d.batch_size, d.optimizer, d.lr, d.momentum, d.weight_decay, d.flips) == \
+        (60, 32, "sgd", 1e-4, 0.95, 2e-5, True)
+
+
+def test_cli_smoke_and_errors(toy_file, tmp_path):
+    out = tmp_path / "cli"
+    r = subprocess.run([sys.executable, "-m", "prnet.train", "--train", str(toy_file), "--out",
+                        str(out), "--quick", "--epochs", "1", "--workers", "0", "--quiet"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert (out / "best.pt").exists()
+    r = subprocess.run([sys.executable, "-m", "prnet.train", "--train", str(tmp_path / "no.h5"),
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stderr.strip().count("\n") == 0 and "no such file" in r.stderr
+    assert not (tmp_path / "x").exists()
