@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
     """argparse that reports a bad argument in one line (and exit status 2)."""
 
     def error(self, message):
@@ -23,7 +23,7 @@ def _fail(prog: str, message: str) -> int:
 def generate_parser() -> argparse.ArgumentParser:
     from chid.scenes import SCENE_MODES
 
-    p = _Parser(prog="chid-generate", description="Generate CHID push pairs into an HDF5 file.")
+    p = OneLineParser(prog="chid-generate", description="Generate CHID push pairs into an HDF5 file.")
     p.add_argument("--split", required=True, choices=("train", "test"),
                    help="object kinds and defaults of this split")
     p.add_argument("--pairs", type=int, default=None,

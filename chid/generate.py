@@ -188,6 +188,8 @@ def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty
 
 def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple[dict, ShardStats]:
     """Make shard ``index``'s pairs in ``sim``: stacked arrays of the schema, and counts."""
+    if not 0 <= index < config.num_shards:
+        raise ValueError(f"shard {index} does not exist; the plan has shards 0..{config.num_shards - 1}")
     catalogue = _catalogue(config.catalogue)
     want, stats, records = config.shard_pairs(index), ShardStats(), []
     steps0 = sim.steps

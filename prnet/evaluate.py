@@ -141,10 +141,10 @@ def run(checkpoint: str, data: str, out: str, batch_size: int = 64, workers: int
 
 
 def cli(argv=None) -> int:
-    from chid.cli import _Parser
+    from chid.cli import OneLineParser
     from chid.schema import SchemaError, open_pairs
 
-    p = _Parser(prog="prnet-eval", description="Evaluate a PR-Net checkpoint on a CHID file.")
+    p = OneLineParser(prog="prnet-eval", description="Evaluate a PR-Net checkpoint on a CHID file.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True, help="CHID file, e.g. the test split")
     p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md and PNGs")

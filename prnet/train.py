@@ -314,9 +314,9 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
 
 
 def get_args_parser() -> argparse.ArgumentParser:
-    from chid.cli import _Parser
+    from chid.cli import OneLineParser
 
-    p = _Parser(prog="prnet-train", description="Train PR-Net on CHID push pairs.")
+    p = OneLineParser(prog="prnet-train", description="Train PR-Net on CHID push pairs.")
     p.add_argument("--train", required=True, help="CHID training file")
     p.add_argument("--val", default=None, help="CHID validation file (default: cut from --train)")
     p.add_argument("--val-fraction", type=float, default=0.1,
@@ -370,13 +370,12 @@ def config_from_args(args) -> TrainConfig:
 
 
 def cli(argv=None) -> int:
-    from chid.schema import SchemaError
+    from chid.schema import SchemaError, open_pairs
 
     args = get_args_parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
         for path in filter(None, (cfg.train, cfg.val)):
-            from chid.schema import open_pairs
             open_pairs(path).close()
         main(cfg, resume=args.resume, progress=not args.quiet)
     except (ValueError, FileExistsError, FileNotFoundError, RuntimeError, SchemaError,

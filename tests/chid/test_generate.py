@@ -64,6 +64,11 @@ def test_a_shard_is_a_pure_unit_of_work(tmp_path, small_file, small_config):
             assert np.array_equal(a, b, equal_nan=np.issubdtype(a.dtype, np.floating)), fld.name
 
 
+def test_shards_outside_the_plan_are_refused(tmp_path, small_config):
+    with pytest.raises(ValueError, match="shards 0..2"):
+        run_shard(small_config, 3, tmp_path)
+
+
 def test_scene_seeds_differ_and_repeat():
     seeds = {scene_seed(0, shard, scene, 0) for shard in range(4) for scene in range(50)}
     assert len(seeds) == 200 and scene_seed(0, 1, 2, 0) == scene_seed(0, 1, 2, 0)

@@ -1,0 +1,108 @@
+"""PR-Net training throughput per backbone, data-loading share, and reward latency, in one run.
+
+1. For each backbone: training pairs/s (forward, backward, SGD step) on batches of real CHID
+   pairs already in memory, at the given input size (default 224, the paper's) and batch size.
+2. For the quick preset: the share of a training step spent waiting for the DataLoader
+   (2 workers) when reading from the file, i.e. whether loading keeps up.
+3. Reward latency: ``prnet.PushReward`` scoring 16 candidate pairs in one batch, in ms (median
+   of 20 calls), for a checkpoint of the quick and of the cpu preset architecture.
+
+Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import chid
+from prnet.backbones import BACKBONES
+from prnet.checkpoint import save_checkpoint
+from prnet.model import PRNet, PRNetConfig, prepare
+from prnet.reward import PushReward
+from prnet.train import PRESETS, TrainConfig, load_data, seed_everything
+
+
+def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int) -> float:
+    model = PRNet(model_cfg).train()
+    opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.95)
+    before, after, label = (prepare(batch[0], model_cfg), prepare(batch[1], model_cfg), batch[2])
+    loss_fn = torch.nn.CrossEntropyLoss()
+    for i in range(steps + 1):
+        if i == 1:
+            t = time.perf_counter()   # the first step warms up the allocator
+        opt.zero_grad()
+        loss_fn(model(before, after), label).backward()
+        opt.step()
+    return steps * len(label) / (time.perf_counter() - t)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--file", required=True, help="a CHID file (train split)")
+    p.add_argument("--size", type=int, default=224, help="input size for the backbone table")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--steps", type=int, default=5, help="timed steps per backbone")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    pairs = chid.PushPairs(args.file)
+    items = [pairs[i] for i in range(args.batch)]
+    batch = [torch.stack([it["before"] for it in items]), torch.stack([it["after"] for it in items]),
+             torch.stack([it["label"] for it in items])]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}")
+    for name in BACKBONES:
+        cfg = PRNetConfig(backbone=name, input_size=args.size)
+        print(f"{name:20s} {args.size} px, two trunks: {train_rate(cfg, batch, args.steps):7.1f} "
+              f"training pairs/s")
+    for preset in ("cpu", "quick"):
+        cfg = PRESETS[preset]["model"]
+        print(f"preset {preset:13s} {cfg.input_size} px, {cfg.fusion} fusion: "
+              f"{train_rate(cfg, batch, args.steps * 4):7.1f} training pairs/s")
+
+    quick = TrainConfig(train=args.file, out="-", **PRESETS["quick"])
+    loader, _, _ = load_data(quick, seed_everything(0))
+    model = PRNet(quick.model).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    wait = compute = 0.0
+    timed = 0
+    t_end = time.perf_counter()
+    for i, (before, after, label) in enumerate(loader):
+        t_data = time.perf_counter()
+        opt.zero_grad()
+        torch.nn.functional.cross_entropy(model(before, after), label).backward()
+        opt.step()
+        if i >= 5:   # once the workers are running
+            wait += t_data - t_end
+            compute += time.perf_counter() - t_data
+            timed += 1
+        t_end = time.perf_counter()
+        if timed == 60:
+            break
+    print(f"quick preset from the file, 2 loader workers: {wait / (wait + compute):.1%} of the "
+          f"step time waiting for data ({(wait + compute) / timed * 1e3:.0f} ms per batch of "
+          f"{quick.batch_size})")
+
+    sixteen = items[:16]
+    b = torch.stack([it["before"] for it in sixteen])
+    a = torch.stack([it["after"] for it in sixteen])
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in ("quick", "cpu"):
+            path = Path(tmp) / f"{preset}.pt"
+            save_checkpoint(path, PRNet(PRESETS[preset]["model"]))
+            reward = PushReward(path, device="cpu")
+            reward(b, a)
+            times = []
+            for _ in range(20):
+                t = time.perf_counter()
+                reward(b, a)
+                times.append(time.perf_counter() - t)
+            print(f"reward latency, {preset} model, 16 pairs in one batch: "
+                  f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
+
+
+if __name__ == "__main__":
+    main()
