@@ -24,7 +24,7 @@ from prnet.backbones import BACKBONES
 from prnet.checkpoint import save_checkpoint
 from prnet.model import PRNet, PRNetConfig, prepare
 from prnet.reward import PushReward
-from prnet.train import PRESETS, TrainConfig, load_data, seed_everything
+from prnet.train import PRESETS, TrainConfig, forward, load_data, seed_everything
 
 
 def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int) -> float:
@@ -73,7 +73,7 @@ def main():
     for i, (before, after, label) in enumerate(loader):
         t_data = time.perf_counter()
         opt.zero_grad()
-        torch.nn.functional.cross_entropy(model(before, after), label).backward()
+        torch.nn.functional.cross_entropy(forward(model, before, after, "cpu"), label).backward()
         opt.step()
         if i >= 5:   # once the workers are running
             wait += t_data - t_end

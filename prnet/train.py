@@ -88,11 +88,14 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 class _Pairs(Dataset):
-    """Depth pairs as prepared network input, with flips and optional reversed negatives."""
+    """(before, after, label) depth pairs in meters, with flips and optional reversed negatives.
 
-    def __init__(self, pairs, model_config: PRNetConfig, flips: bool, reverse_negatives: bool):
-        self.pairs, self.model_config = pairs, model_config
-        self.flips, self.reverse = flips, reverse_negatives
+    Normalisation and resizing (:func:`prnet.model.prepare`) happen on whole batches in the
+    training process, where they are cheaper than per pair in the loader workers.
+    """
+
+    def __init__(self, pairs, flips: bool, reverse_negatives: bool):
+        self.pairs, self.flips, self.reverse = pairs, flips, reverse_negatives
 
     def __len__(self):
         return len(self.pairs) * (2 if self.reverse else 1)
@@ -106,8 +109,14 @@ class _Pairs(Dataset):
             dims = [d for d, flip in ((-1, torch.rand(()) < 0.5), (-2, torch.rand(()) < 0.5)) if flip]
             if dims:
                 before, after = before.flip(dims), after.flip(dims)
-        cfg = self.model_config
-        return prepare(before[None], cfg)[0], prepare(after[None], cfg)[0], label
+        return before, after, label
+
+
+def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device) -> torch.Tensor:
+    """Logits of a batch of (B, 1, H, W) depth pairs in meters."""
+    cfg = model.config
+    return model(prepare(before.to(device, non_blocking=True), cfg),
+                 prepare(after.to(device, non_blocking=True), cfg))
 
 
 def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -135,8 +144,8 @@ def load_data(cfg: TrainConfig, generator: torch.Generator):
     else:
         train_idx, val_idx = scene_split(frame, cfg.val_fraction, cfg.seed)
         val_pairs = Subset(train_pairs, val_idx)
-    train_set = _Pairs(Subset(train_pairs, train_idx), cfg.model, cfg.flips, cfg.reverse_negatives)
-    val_set = _Pairs(val_pairs, cfg.model, flips=False, reverse_negatives=False)
+    train_set = _Pairs(Subset(train_pairs, train_idx), cfg.flips, cfg.reverse_negatives)
+    val_set = _Pairs(val_pairs, flips=False, reverse_negatives=False)
     kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
@@ -158,10 +167,9 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
     for before, after, label in bar:
         t_data = time.perf_counter()
         wait += t_data - t_end
-        before, after, label = (before.to(device, non_blocking=True),
-                                after.to(device, non_blocking=True), label.to(device))
+        label = label.to(device)
         with torch.autocast(device.type, enabled=scaler.is_enabled()):
-            logits = model(before, after)
+            logits = forward(model, before, after, device)
             loss = loss_fn(logits, label)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -189,7 +197,7 @@ def evaluate(model, loader, device) -> dict:
     loss_fn = nn.CrossEntropyLoss(reduction="sum")
     probs, labels, loss_sum = [], [], 0.0
     for before, after, label in loader:
-        logits = model(before.to(device), after.to(device)).float()
+        logits = forward(model, before, after, device).float()
         loss_sum += loss_fn(logits, label.to(device)).item()
         probs.append(torch.softmax(logits, 1)[:, 1].cpu())
         labels.append(label)
