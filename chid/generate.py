@@ -164,7 +164,7 @@ class _Scene:
         return {"maps": maps, "pose": pose_pad, "clearance": clear_pad,
                 "score": separation_score(clearance, cfg.label.clearance_cap),
                 "out": bool(self.sim.out_of_workspace().any()),
-                "overlap": bool(-distances.min() > cfg.physics.max_penetration)}
+                "overlap": self.sim.overlapping(distances)}
 
 
 def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty) -> dict:

@@ -244,10 +244,15 @@ class Simulation:
         poses = self.poses()
         return ~self.workspace.contains(poses[:, :2]) | (poses[:, 2] < self.workspace.z_min - 0.05)
 
+    def overlapping(self, distances: np.ndarray | None = None) -> bool:
+        """Two objects overlap deeper than ``max_penetration``; ``distances`` as :meth:`distances`
+        gives them (computed here when not given)."""
+        d = self.distances(0.0) if distances is None else distances
+        return bool(-d.min(initial=0.0) > self.physics.max_penetration)
+
     def is_valid(self) -> bool:
         """At rest, no two objects overlapping deeper than allowed, everything on the table."""
-        return (self.is_static() and not self.out_of_workspace().any()
-                and -self.distances(0.0).min(initial=0.0) <= self.physics.max_penetration)
+        return self.is_static() and not self.out_of_workspace().any() and not self.overlapping()
 
     # --- dynamics ------------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:

@@ -46,18 +46,13 @@ def breakdowns(frame: pd.DataFrame) -> dict:
 def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
     """The pair metadata of a CHID file with the model's P(separation) per pair."""
     import chid
-    from prnet.train import _Pairs, forward
+    from prnet.train import _Pairs, evaluate
 
     pairs = chid.PushPairs(path)
     loader = DataLoader(_Pairs(pairs, flips=False, reverse_negatives=False),
                         batch_size=batch_size, num_workers=workers)
-    probs = []
-    with torch.inference_mode():
-        for before, after, _ in loader:
-            logits = forward(model, before, after, device).float()
-            probs.append(torch.softmax(logits, 1)[:, 1].cpu())
     frame = pairs.frame.copy()
-    frame["probability"] = torch.cat(probs).numpy()
+    frame["probability"] = evaluate(model, loader, device)["probability"]
     return frame
 
 
