@@ -26,10 +26,10 @@ import numpy as np
 
 from chid import schema
 from chid.catalogue import load_catalogue
-from chid.maps import object_geometry, render_state_maps
 from chid.push import PushConfig, direction_angle, push_candidates
 from chid.scenes import DIFFICULTIES, SceneConfig, sample_scene
-from chid.separation import LabelConfig, nearest_clearance, push_label, separation_score
+from chid.observation import SceneObserver
+from chid.separation import LabelConfig, push_label
 from chid.sim import PhysicsConfig, Simulation
 from chid.workspace import Camera, Workspace
 
@@ -139,34 +139,6 @@ class ShardStats:
             setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
 
 
-class _Scene:
-    """A loaded scene's per-object data, padded to ``max_objects`` rows for storage."""
-
-    def __init__(self, sim: Simulation, spec, catalogue, config: GenerateConfig):
-        self.sim, self.config = sim, config
-        kinds = [catalogue.kinds[o.kind] for o in spec.objects]
-        self.geoms = [object_geometry(k.parts, k.planes, o.scale) for k, o in zip(kinds, spec.objects)]
-        self.colors = [o.color for o in spec.objects]
-        m = config.scene.objects_max
-        self.kinds = np.full(m, -1, np.int16)
-        self.kinds[:len(spec.objects)] = [o.kind for o in spec.objects]
-
-    def observe(self) -> dict:
-        cfg, n, m = self.config, len(self.geoms), self.config.scene.objects_max
-        poses = self.sim.poses()
-        distances = self.sim.distances(cfg.label.clearance_cap)
-        clearance = nearest_clearance(distances, cfg.label.clearance_cap)
-        maps = render_state_maps(self.geoms, self.colors, poses, cfg.workspace)
-        pose_pad = np.full((m, 7), np.nan, np.float32)
-        pose_pad[:n] = poses
-        clear_pad = np.full(m, np.nan, np.float32)
-        clear_pad[:n] = clearance
-        return {"maps": maps, "pose": pose_pad, "clearance": clear_pad,
-                "score": separation_score(clearance, cfg.label.clearance_cap),
-                "out": bool(self.sim.out_of_workspace().any()),
-                "overlap": self.sim.overlapping(distances)}
-
-
 def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty) -> dict:
     return {
         "before/depth": schema.depth_to_units(before["maps"].depth),
@@ -205,7 +177,8 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
         else:
             raise GenerateError(f"shard {index}: 1000 scenes in a row were invalid; check the catalogue")
         stats.scenes += 1
-        scene = _Scene(sim, spec, catalogue, config)
+        scene = SceneObserver(sim, spec, catalogue, config.workspace, config.label,
+                               config.scene.objects_max)
         before = scene.observe()
         stats.renders += 1
         for k in range(config.pushes_per_scene):
