@@ -263,7 +263,9 @@ def _shard_stats(path: Path) -> ShardStats:
 
 
 def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: ShardStats) -> None:
-    """Concatenate the shards into ``out`` (atomic); image chunks are copied still compressed."""
+    """Concatenate the shards into ``out`` (atomic); image chunks are copied still compressed.
+
+    The root attribute ``checksums`` (:func:`chid.schema.add_checksums`) is written last."""
     names = _catalogue(config.catalogue).names
     tmp = out.with_name(out.name + ".tmp")
     size, m = config.workspace.size, config.scene.objects_max
@@ -286,6 +288,9 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
                 offset += n
         if offset != config.pairs:
             raise GenerateError(f"shards hold {offset} pairs, expected {config.pairs}")
+    # Checksums as a separate step on the closed file, so that adding them to a file merged
+    # before they existed gives exactly this file.
+    schema.add_checksums(tmp)
     os.replace(tmp, out)
 
 

@@ -8,9 +8,11 @@ it (``python -m chid.schema``). Only this module, the writer in :mod:`chid.gener
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
+from typing import Iterator
 
 import h5py
 import hdf5plugin
@@ -88,6 +90,22 @@ FIELDS: tuple[Field, ...] = tuple(
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
 ROOT_ATTRS = ("format", "schema_version", "split", "config", "workspace", "kinds", "max_objects",
               "num_pairs")
+# Optional root attribute (additive, schema version 1 unchanged): JSON {field: SHA-256 hex} of each
+# dataset's stored chunks, written by the merge (chid.generate) and checked by chid-validate.
+CHECKSUMS_ATTR = "checksums"
+ROOT_ATTR_DOCS = {
+    "format": f"always {FORMAT!r}",
+    "schema_version": f"{SCHEMA_VERSION}; readers refuse other versions",
+    "split": "train or test: which object kinds the scenes draw from",
+    "config": "JSON of the generator config (chid.generate.GenerateConfig), enough to regenerate the file",
+    "workspace": "JSON of the workspace (bounds in m, map size, camera)",
+    "kinds": "JSON list of object-kind names, indexed by objects/kind",
+    "max_objects": "M, the padded object dimension",
+    "num_pairs": "N",
+    "stats": "JSON of the generator's counts: pairs, scenes, rejected scenes and pushes, blocked starts",
+    CHECKSUMS_ATTR: "optional (files merged before it existed lack it; chid.schema.add_checksums adds "
+                    "it): JSON {field: SHA-256 of the dataset's stored chunks, in chunk order}",
+}
 
 
 def validate_arrays(arrays: dict, size: int, max_objects: int, n: int | None = None) -> int:
@@ -181,6 +199,52 @@ def open_pairs(path: str | os.PathLike) -> h5py.File:
     return f
 
 
+def stored_chunks(ds: h5py.Dataset) -> Iterator[tuple[tuple[int, ...], int, bytes]]:
+    """(chunk offset, filter mask, stored bytes) of each allocated chunk of ``ds``, in chunk order.
+
+    The bytes are the chunk as stored (compressed): nothing is decompressed.
+    """
+    dsid = ds.id
+    offsets = sorted(dsid.get_chunk_info(i).chunk_offset for i in range(dsid.get_num_chunks()))
+    for offset in offsets:
+        mask, data = dsid.read_direct_chunk(offset)
+        yield offset, mask, data
+
+
+def dataset_checksum(ds: h5py.Dataset, chunk_digests: list[bytes] | None = None) -> str:
+    """SHA-256 hex digest of a dataset's stored chunks (offset, filter mask and bytes), in order.
+
+    With a list ``chunk_digests``, also appends a 16-byte digest of each chunk's bytes to it (one
+    per pair for the map fields: equal maps have equal stored chunks).
+    """
+    h = hashlib.sha256()
+    for offset, mask, data in stored_chunks(ds):
+        h.update(json.dumps([list(offset), mask]).encode())
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+        if chunk_digests is not None:
+            chunk_digests.append(hashlib.blake2b(data, digest_size=16).digest())
+    return h.hexdigest()
+
+
+def file_checksums(f: h5py.File) -> dict[str, str]:
+    """{field: :func:`dataset_checksum`} for every schema field of an open CHID file."""
+    return {fld.name: dataset_checksum(f[fld.name]) for fld in FIELDS}
+
+
+def add_checksums(path: str | os.PathLike) -> dict[str, str]:
+    """Store :func:`file_checksums` as the root attribute ``checksums`` of a complete CHID file.
+
+    This is the last step of every merge (:func:`chid.generate.merge_shards`); applied to a file
+    merged before checksums existed it gives the attribute a fresh merge would have given.
+    """
+    open_pairs(path).close()
+    with h5py.File(path, "r+") as f:
+        sums = file_checksums(f)
+        f.attrs[CHECKSUMS_ATTR] = json.dumps(sums, sort_keys=True)
+    return sums
+
+
 def schema_markdown() -> str:
     """The schema table as Markdown (written to docs/schema.md)."""
     rows = ["| field | dtype | shape | units | frame | meaning |", "|---|---|---|---|---|---|"]
@@ -190,5 +254,13 @@ def schema_markdown() -> str:
     return "\n".join(rows) + "\n"
 
 
+def root_attrs_markdown() -> str:
+    """The root attributes as a Markdown table (the second half of docs/schema.md)."""
+    rows = ["| attribute | meaning |", "|---|---|"]
+    rows += [f"| `{name}` | {doc} |" for name, doc in ROOT_ATTR_DOCS.items()]
+    return "\n".join(rows) + "\n"
+
+
 if __name__ == "__main__":
-    print(schema_markdown(), end="")
+    print(f"# CHID schema version {SCHEMA_VERSION}\n\n## Datasets\n\n{schema_markdown()}\n"
+          f"## Root attributes\n\n{root_attrs_markdown()}", end="")
