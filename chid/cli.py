@@ -1,4 +1,5 @@
-"""Command-line tools of the chid package (``[project.scripts]`` entry points)."""
+"""Command-line tools of the chid package (``[project.scripts]`` entry points): chid-generate,
+chid-info, chid-show, chid-validate and chid-card."""
 from __future__ import annotations
 
 import argparse
@@ -111,6 +112,125 @@ def generate_main(argv=None) -> int:
           f"time: {seconds:.1f} s this run ({stats.pairs / max(seconds, 1e-9):.1f} pairs/s with "
           f"{args.workers} worker{'s' if args.workers > 1 else ''}); "
           f"file: {size / 1e6:.1f} MB, {size / max(stats.pairs, 1) / 1e3:.1f} KB per pair")
+    return 0
+
+
+def _out_problem(out: Path, suffix: str) -> str | None:
+    if out.suffix.lower() != suffix:
+        return f"--out {out} must end in {suffix}"
+    return _check_output(out)
+
+
+def info_main(argv=None) -> int:
+    """chid-info: a one-screen summary of CHID files (``--json`` for machines)."""
+    prog = "chid-info"
+    p = OneLineParser(prog=prog, description="Summarise CHID files: pairs, scenes, label balance, "
+                      "objects, difficulty, kinds, size, generator config.")
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per file")
+    args = p.parse_args(argv)
+
+    import json
+
+    from chid.info import format_summary, summarize
+    from chid.schema import SchemaError
+
+    try:
+        summaries = [summarize(f) for f in args.files]
+    except SchemaError as e:
+        return _fail(prog, str(e))
+    print(json.dumps(summaries, indent=1) if args.json
+          else "\n\n".join(format_summary(s) for s in summaries))
+    return 0
+
+
+def show_main(argv=None) -> int:
+    """chid-show: a PNG grid of pairs, before | after with the push arrow and the label."""
+    prog = "chid-show"
+    p = OneLineParser(prog=prog, description="Draw CHID pairs (paper Fig. 7 style) into a PNG.")
+    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("--out", required=True, type=Path, help="output PNG")
+    p.add_argument("--n", type=int, default=16, help="number of pairs (default 16)")
+    p.add_argument("--label", type=int, choices=(0, 1), default=None,
+                   help="only pairs with this label (1 = separation, 0 = aggregation)")
+    p.add_argument("--seed", type=int, default=0, help="which pairs are drawn (default 0)")
+    p.add_argument("--color", action="store_true", help="add the color-state-maps under the depth")
+    args = p.parse_args(argv)
+    if not 1 <= args.n <= 64:
+        return _fail(prog, f"--n must lie in 1..64, got {args.n}")
+    if args.seed < 0:
+        return _fail(prog, f"--seed must be non-negative, got {args.seed}")
+    problem = _out_problem(args.out, ".png")
+    if problem:
+        return _fail(prog, problem)
+
+    from chid.schema import SchemaError
+    from chid.show import show_pairs
+
+    try:
+        chosen = show_pairs(args.file, args.out, args.n, args.label, args.seed, args.color)
+    except (SchemaError, ValueError) as e:
+        return _fail(prog, str(e))
+    print(f"wrote {args.out}: {len(chosen)} pairs of {args.file}")
+    return 0
+
+
+def validate_main(argv=None) -> int:
+    """chid-validate: every check of a CHID file; exit 1 listing every problem, 0 with one line."""
+    prog = "chid-validate"
+    p = OneLineParser(prog=prog, description="Check CHID files: schema, dtypes, shapes, value "
+                      "ranges, labels against scores, chains, duplicates, checksums.")
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE")
+    p.add_argument("--quick", action="store_true",
+                   help="skip the scan of the depth and segmentation maps")
+    args = p.parse_args(argv)
+
+    from chid.schema import SchemaError
+    from chid.validate import validate
+
+    failed = False
+    for path in args.files:
+        t0 = time.perf_counter()
+        try:
+            report = validate(path, quick=args.quick)
+        except SchemaError as e:
+            return _fail(prog, str(e))
+        seconds = time.perf_counter() - t0
+        if report.ok:
+            print(f"{path}: OK, {report.pairs} pairs, {report.checks} checks passed"
+                  f"{' (quick: maps not scanned)' if args.quick else ''} in {seconds:.1f} s")
+        else:
+            failed = True
+            print(f"{path}: {len(report.problems)} problem{'s' * (len(report.problems) > 1)} "
+                  f"in {report.checks} checks:")
+            print("\n".join(f"  - {problem}" for problem in report.problems))
+    return 1 if failed else 0
+
+
+def card_main(argv=None) -> int:
+    """chid-card: write the dataset card of CHID files (one per split)."""
+    prog = "chid-card"
+    p = OneLineParser(prog=prog, description="Write a Hugging Face style dataset card (Markdown "
+                      "with YAML front matter) computed from CHID files.")
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE",
+                   help="one file per split, e.g. chid-train.h5 chid-test.h5")
+    p.add_argument("--out", required=True, type=Path, help="output card, e.g. data_cards/NAME.md")
+    args = p.parse_args(argv)
+    problem = _out_problem(args.out, ".md")
+    if problem:
+        return _fail(prog, problem)
+
+    import shlex
+
+    from chid.card import write_card
+    from chid.schema import SchemaError
+
+    command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
+    try:
+        write_card([str(f) for f in args.files], args.out, command)
+    except (SchemaError, ValueError) as e:
+        return _fail(prog, str(e))
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -1,0 +1,136 @@
+import hashlib
+import json
+import re
+import subprocess
+import sys
+
+import h5py
+import hdf5plugin  # noqa: F401
+import numpy as np
+import pytest
+
+from chid import pair_metadata
+from chid.card import dataset_card, generate_command, to_yaml
+from chid.generate import GenerateConfig, generate
+
+
+@pytest.fixture(scope="module")
+def files(small_file, tmp_path_factory):
+    """The session's 24 train pairs and 6 test pairs, side by side in one folder."""
+    folder = tmp_path_factory.mktemp("card")
+    (folder / "train.h5").write_bytes(small_file.read_bytes())
+    generate(GenerateConfig.for_split("test", pairs=6, shard_size=6, seed=5), folder / "test.h5",
+             workers=1, progress=False)
+    return folder
+
+
+def _run(*args, cwd):
+    code = "import sys; from chid.cli import card_main; sys.exit(card_main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=cwd)
+
+
+def _section_table(card: str, heading: str) -> list[list[str]]:
+    """Rows (cells as strings) of the first table after ``heading``."""
+    rest = card[card.index(heading):]
+    block = []
+    for x in rest.splitlines()[1:]:
+        if x.startswith("|"):
+            block.append(x)
+        elif block:
+            break
+    return [[c.strip() for c in x.strip("|").split("|")] for x in block[2:]]
+
+
+def _count(cell: str) -> int:
+    return int(cell.split()[0])
+
+
+def test_every_number_of_the_card_comes_from_the_files(files):
+    card = _run("train.h5", "test.h5", "--out", "card.md", cwd=files)
+    assert card.returncode == 0, card.stderr
+    text = (files / "card.md").read_text()
+    truth = {}
+    for split in ("train", "test"):
+        path = files / f"{split}.h5"
+        with h5py.File(path) as f:
+            truth[split] = {"meta": pair_metadata(path), "stats": json.loads(f.attrs["stats"]),
+                            "kind": f["objects/kind"][...], "names": json.loads(f.attrs["kinds"]),
+                            "bytes": path.stat().st_size,
+                            "sha": hashlib.sha256(path.read_bytes()).hexdigest(),
+                            "seed": json.loads(f.attrs["config"])["seed"]}
+    # Front matter: split sizes.
+    for split, t in truth.items():
+        assert re.search(rf"- name: {split}\n    num_bytes: {t['bytes']}\n    num_examples: "
+                         rf"{len(t['meta'])}\n", text)
+    assert f"download_size: {sum(t['bytes'] for t in truth.values())}\n" in text
+    assert "annotations_creators:\n- machine-generated" in text
+    assert "  - split: train\n    path: train.h5\n  - split: test\n    path: test.h5" in text
+
+    rows = {r[0]: r for r in _section_table(text, "### Pairs per split")}
+    for split, t in truth.items():
+        m, r = t["meta"], rows[split]
+        assert _count(r[1]) == len(m) and _count(r[2]) == m["scene_id"].nunique()
+        assert _count(r[3]) == int(m["label"].sum()) and _count(r[4]) == int((m["label"] == 0).sum())
+        assert _count(r[5]) == int(m["separation_out_of_workspace"].sum())
+        assert f"({m['label'].mean():.1%})" in r[3]
+    for heading, column in (("### Pairs per number of objects", "scene_num_objects"),
+                            ("### Pairs per difficulty", "difficulty"),
+                            ("### Pairs per position in the push chain", "scene_push_index")):
+        table = _section_table(text, heading)
+        for j, (split, t) in enumerate(truth.items(), start=1):
+            counts = t["meta"][column].astype(str).value_counts()
+            assert {r[0]: _count(r[j]) for r in table if _count(r[j])} == counts.to_dict()
+    kinds = _section_table(text, "### Object kinds")
+    assert len(kinds) == sum(len(np.unique(t["kind"][t["kind"] >= 0])) for t in truth.values())
+    for name, split, pairs, objects in kinds:
+        t = truth[split]
+        k = t["names"].index(name)
+        assert _count(pairs) == int((t["kind"] == k).any(1).sum()) and int(objects) == int((t["kind"] == k).sum())
+    stats = {r[0]: r for r in _section_table(text, "## Collection process")}
+    for split, t in truth.items():
+        s, r = t["stats"], stats[split]
+        assert [int(x) for x in r[1:]] == [t["seed"], s["scenes"], s["rejected_scenes"],
+                                            s["rejected_pushes"], s["blocked_starts"],
+                                            s["physics_steps"], s["renders"]]
+    sums = {r[0].strip("`"): r for r in _section_table(text, "## Checksums")}
+    for split, t in truth.items():
+        r = sums[f"{split}.h5"]
+        assert int(r[1]) == t["bytes"] and r[2].strip("`") == t["sha"] and r[3] == "yes"
+    assert "S_after - S_before > 0.02" in text and "capped at 0.02 m" in text
+    assert "`chid-card train.h5 test.h5 --out card.md`" in text
+    assert "`chid-generate --split test --out test.h5 --pairs 6 --seed 5 --shard-size 6`" in text
+
+
+def test_the_same_command_writes_the_same_card(files):
+    for out in ("a.md", "b.md"):
+        assert _run("train.h5", "test.h5", "--out", "same.md", cwd=files).returncode == 0
+        (files / out).write_bytes((files / "same.md").read_bytes())
+    assert (files / "a.md").read_bytes() == (files / "b.md").read_bytes()
+    assert dataset_card([str(files / "train.h5")], "x") == dataset_card([str(files / "train.h5")], "x")
+
+
+def test_generate_command_round_trip():
+    config = GenerateConfig.for_split("train")
+    assert generate_command(config, "chid-train.h5") == (
+        "chid-generate --split train --out chid-train.h5", True)
+    odd = GenerateConfig.for_split("test", pairs=50, objects=(4, 5), difficulty="easy", seed=2)
+    cmd, exact = generate_command(odd, "t.h5")
+    assert exact and cmd == ("chid-generate --split test --out t.h5 --pairs 50 --seed 2 "
+                             "--difficulty easy --objects 4 5")
+
+
+def test_yaml_writer():
+    text = to_yaml({"a": "x: y", "b": [1, 2], "c": [{"name": "n", "v": {"0": "z"}}], "d": []})
+    assert text == 'a: "x: y"\nb: [1, 2]\nc:\n- name: n\n  v:\n    "0": z\nd: []'
+
+
+def test_bad_inputs_fail_in_one_line_and_write_nothing(files, tmp_path):
+    for args, message in ((["missing.h5", "--out", "c.md"], "no such file"),
+                          ([str(files / "train.h5"), "--out", "c.txt"], "must end in .md"),
+                          ([str(files / "train.h5"), str(files / "train.h5"), "--out", "c.md"],
+                           "one file per split"),
+                          ([str(files / "train.h5"), "--out", "no/such/c.md"], "does not exist")):
+        r = _run(*args, cwd=tmp_path)
+        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert message in r.stderr
+    assert list(tmp_path.iterdir()) == []
