@@ -1,0 +1,163 @@
+"""Policies behind one interface, and the reference rows a learned policy must beat.
+
+A policy answers ``select(observation, kind)`` with an :class:`policy.env.Action` of that type
+("push" or "grasp"), or None when it will not act so (e.g. it sees nothing left to separate).
+The evaluation asks for pushes, then grasps (:mod:`policy.evaluate`). :class:`QMapPolicy` is the
+paper's decision rule, masked Q maps with PolicyNMS (eqs. 1-2): the DQN's Action-PNet/GNet only
+have to supply ``q_maps``. The scripted baselines:
+
+* ``grasp-only``: never pushes; grasps at the best masked grasp point (PolicyNMS's pi over every
+  contour centre and all 16 jaw angles);
+* ``random``: pushes from a random pixel of the push mask in a random direction, then grasps so;
+* ``heuristic``: pushes the most crowded object away from the crowd's centre, then grasps so.
+  It reads the simulator's instance segmentation (privileged, as a scripted reference may be).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from chid.push import NUM_DIRECTIONS, direction_index, push_band_mask
+from policy.env import Action, Observation
+from policy.masks import (MaskConfig, contour_centres, grasp_mask, object_mask, principal_angle,
+                          push_mask)
+from policy.nms import GRASP, PUSH, NMSConfig, grasp_angle, nms_confidence, policy_nms
+from policy.rewards import angle_difference, ring_occupancy, scene_changed
+
+
+class Policy:
+    """The interface the evaluation calls; a DQN implements the same two methods."""
+
+    name = "policy"
+
+    def __init__(self, masks: MaskConfig = MaskConfig(), nms: NMSConfig = NMSConfig()):
+        self.masks, self.nms = masks, nms
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start an episode; every random choice of the policy draws from ``rng``."""
+        self.rng = rng
+        self._last, self.stuck = None, 0
+
+    def _seen(self, obs: Observation) -> int:
+        """How many times in a row the policy has been asked about a scene that its last action did
+        not change (the released change detection; 0 after a change): an action that changed
+        nothing should not simply be repeated."""
+        same = getattr(self, "_last", None) is not None and not scene_changed(self._last, obs.depth)
+        self.stuck, self._last = (self.stuck + 1 if same else 0), obs.depth
+        return self.stuck
+
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        raise NotImplementedError
+
+
+class QMapPolicy(Policy):
+    """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps."""
+
+    def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
+        """(16, S, S) Q values of ``kind`` for each direction, in the state map's frame."""
+        raise NotImplementedError
+
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        mask = (push_mask if kind == PUSH else grasp_mask)(obs.depth, self.masks)
+        if not mask.any():
+            return None
+        choice = policy_nms(kind, self.q_maps(obs, kind), mask, object_mask(obs.depth, self.masks),
+                            self.nms)
+        return Action(kind, choice.pixel, choice.direction)
+
+
+def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0) -> Action | None:
+    """The grasp with the most room for the fingers (largest pi_NMS) over every contour centre
+    (the grasp mask's points) and the 16 jaw angles, ties going to the jaw closest to the blob's
+    short axis (what eq. 9's angle term rewards); ``rank`` > 0 takes the next best ones
+    (cyclically); None on an empty table."""
+    centres = np.rint(contour_centres(obs.depth, masks)).astype(int)
+    if centres.size == 0:
+        return None
+    objects = object_mask(obs.depth, masks)
+    pi = nms_confidence(GRASP, objects, centres, nms)                              # (k, 16)
+    _, blobs = cv2.connectedComponents(objects.astype(np.uint8))
+    jaw = np.degrees(grasp_angle(np.arange(NUM_DIRECTIONS)))
+    dtheta = np.zeros_like(pi)
+    for i, (r, c) in enumerate(centres):
+        short = principal_angle(blobs == blobs[r, c]) if blobs[r, c] else None
+        if short is not None:
+            dtheta[i] = [angle_difference(a, short) for a in jaw]
+    order = np.lexsort((dtheta.ravel(), -pi.ravel()))
+    k, d = np.unravel_index(int(order[rank % order.size]), pi.shape)
+    return Action(GRASP, (int(centres[k, 0]), int(centres[k, 1])), int(d))
+
+
+class GraspOnly(Policy):
+    name = "grasp-only"
+
+    def select(self, obs, kind):
+        return None if kind == PUSH else best_grasp(obs, self.masks, self.nms, self._seen(obs))
+
+
+class RandomPusher(Policy):
+    name = "random"
+
+    def select(self, obs, kind):
+        if kind == GRASP:
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
+        rows, cols = np.nonzero(push_mask(obs.depth, self.masks))
+        if rows.size == 0:
+            return None
+        k = int(self.rng.integers(rows.size))
+        return Action(PUSH, (int(rows[k]), int(cols[k])), int(self.rng.integers(NUM_DIRECTIONS)))
+
+
+class SeparationHeuristic(Policy):
+    """Push the object with the most neighbours within ``ring_px`` away from the crowd's centre,
+    starting behind it in the push band; stop pushing when no object has a neighbour that close.
+
+    When the last push changed nothing (blocked start, or a miss), the next try takes the next
+    best start pixel, and after ``tries_per_target`` such tries the next most crowded object.
+    """
+
+    name = "heuristic"
+    ring_px = 6            # ~2 cm at 0.0035 m/px: chid's clearance cap, the room a finger needs
+    tries_per_target = 3
+    # Starts 5-9 px (1.8-3.2 cm) outside objects, wider than the 3-7 px push mask: the pusher's
+    # half-diagonal is 1.6 cm, so an inner-band start turned across the push is often blocked.
+    band_px = (11, 19)
+
+    def select(self, obs, kind):
+        if kind == GRASP:
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
+        stuck = self._seen(obs)
+        crowd = np.array([ring_occupancy(obs.seg, i, self.ring_px) for i in range(obs.num_objects)])
+        if crowd.size == 0 or crowd.max() <= 0:
+            return None
+        order = np.argsort(-crowd, kind="stable")[:int(np.count_nonzero(crowd > 0))]
+        target = int(order[(stuck // self.tries_per_target) % order.size])
+        own = obs.seg == target + 1
+        centre = np.argwhere(own).mean(axis=0)
+        others = np.argwhere((obs.seg > 0) & ~own)
+        away = centre - others.mean(axis=0) if others.size else np.array([0.0, 1.0])
+        if np.linalg.norm(away) < 1e-6:
+            away = np.array([0.0, 1.0])
+        u = away / np.linalg.norm(away)                     # (row, col) = (y, x) direction
+        band = (push_band_mask(own, *self.band_px)
+                & push_band_mask(object_mask(obs.depth, self.masks) | own, *self.band_px))
+        starts = np.argwhere(band)
+        if starts.size == 0:
+            return None
+        rel = starts - centre
+        behind = -(rel @ u) - 2.0 * np.abs(rel @ np.array([-u[1], u[0]]))
+        r, c = starts[np.argsort(-behind, kind="stable")[stuck % self.tries_per_target
+                                                         % len(starts)]]
+        aim = centre - (r, c)                               # through the object's centre
+        return Action(PUSH, (int(r), int(c)), int(direction_index(np.arctan2(aim[0], aim[1]))))
+
+
+POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}
+
+
+def make_policy(name: str, **kw) -> Policy:
+    """The registered policy called ``name``."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
+    return POLICIES[name](**kw)

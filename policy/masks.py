@@ -1,0 +1,77 @@
+"""Dynamic action masks M(s_t, type) from object contours (paper eq. 1, FACTS.md "Action masks").
+
+All functions take a depth-state-map ``depth``: (S, S) float heights in meters above the table,
+pixel (row, col) as :class:`chid.workspace.Workspace` (rows along +y, cols along +x). Masks are
+(S, S) bool arrays in the same frame. Pixel sizes are the released simulation's, at 0.0035 m/px.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from chid.push import push_band_mask
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    object_threshold: float = 0.013   # m above the table: the released sim's object threshold
+    open_px: int = 3                  # ellipse of the opening that removes specks (released: small)
+    band_inner_px: int = 7            # push mask = dilate(15x15) - dilate(7x7) of the object mask,
+    band_outer_px: int = 15           # as chid.push (the released push mask)
+    grasp_min_area_px: int = 10       # contours smaller than this get no grasp point
+    grasp_radius_px: int = 2          # grasp mask: filled circles at the contour centres
+
+    def __post_init__(self):
+        if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
+            raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
+        if not 0 < self.band_inner_px < self.band_outer_px:
+            raise ValueError("need 0 < band_inner_px < band_outer_px")
+
+
+def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
+    """Pixels higher than the object threshold, opened with a small ellipse."""
+    raw = (np.asarray(depth) > config.object_threshold).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
+    return cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel) > 0
+
+
+def push_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
+    """Where a push may start: the band around objects, about 1.2-2.5 cm outside them."""
+    return push_band_mask(object_mask(depth, config), config.band_inner_px, config.band_outer_px)
+
+
+def contour_centres(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
+    """(k, 2) float (row, col) pixel centres of the minAreaRect of each object contour with area
+    above ``grasp_min_area_px``; one per blob of the object mask (touching objects make one blob)."""
+    m = object_mask(depth, config).astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    centres = [cv2.minAreaRect(c)[0] for c in contours if cv2.contourArea(c) > config.grasp_min_area_px]
+    return np.array([(y, x) for x, y in centres], float).reshape(-1, 2)
+
+
+def grasp_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
+    """Filled circles of radius ``grasp_radius_px`` at the contour centres."""
+    out = np.zeros(np.shape(depth), np.uint8)
+    for r, c in contour_centres(depth, config):
+        cv2.circle(out, (int(round(c)), int(round(r))), config.grasp_radius_px, 1, thickness=-1)
+    return out > 0
+
+
+def principal_angle(mask: np.ndarray, round_ratio: float = 1.15) -> float | None:
+    """Heading in degrees, [0, 180), of the SHORT axis of a blob (the way a jaw closes on it),
+    robot frame (from +x towards +y), by PCA of its pixel coordinates.
+
+    None for a blob with fewer than 3 pixels or a nearly round one (long/short standard deviation
+    below ``round_ratio``): it has no principal angle and any jaw angle fits it.
+    """
+    rows, cols = np.nonzero(mask)
+    if rows.size < 3:
+        return None
+    pts = np.stack([cols, rows], axis=1).astype(float)     # (x, y) in the robot frame's axes
+    evals, evecs = np.linalg.eigh(np.cov(pts, rowvar=False))
+    if np.sqrt(max(evals[1], 0.0)) < round_ratio * np.sqrt(max(evals[0], 1e-12)):
+        return None
+    short = evecs[:, 0]                                     # eigh sorts ascending
+    return float(np.degrees(np.arctan2(short[1], short[0])) % 180.0)

@@ -1,0 +1,134 @@
+"""Rewards for pushing and grasping (paper section III-C) and the change detection they need.
+
+Push reward (FACTS.md): -0.1 when no change is detected, -5 (and the episode ends) when an object
+left the workspace, otherwise a judgement of separation (+0.5) or aggregation (-0.5) from one of
+the push-reward functions registered in :data:`PUSH_REWARDS`:
+
+* ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`;
+* ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
+* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object.
+
+Grasp reward, paper eq. (9): r_g = G - lambda * dTheta, G = 1.5 on success else 0.
+Depth-state-maps are (S, S) heights in meters above the table; seg maps as :mod:`chid.maps`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from chid.separation import LabelConfig, push_label
+from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD
+
+
+PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    push: str = "ground_truth"        # the paper uses "prnet"; it needs a checkpoint, and the
+                                      # evaluation protocol does not depend on the push reward
+    no_change: float = -0.1
+    push_out: float = -5.0
+    grasp_success: float = 1.5        # G of eq. (9)
+    angle_weight: float = 0.02        # lambda of eq. (9), per degree
+    change_pixels: int = 580          # released change detection: more than this many pixels ...
+    change_band: tuple[float, float] = (0.02, 0.3)   # ... whose height changed by this much (m)
+    label: LabelConfig = LabelConfig()               # ground_truth: chid's label margin
+    # local ([16]): ring between the object and its dilation by ring_px (~2 cm, chid's clearance
+    # cap); the push separates when the ring's occupancy by other objects falls by local_margin.
+    ring_px: int = 6
+    local_margin: float = 0.05
+
+    def __post_init__(self):
+        if self.push not in PUSH_REWARD_NAMES:
+            raise ValueError(f"unknown push reward {self.push!r}; choose from {PUSH_REWARD_NAMES}")
+        if self.change_pixels < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
+            raise ValueError("need change_pixels >= 0 and 0 <= change band low < high")
+        if self.ring_px < 1:
+            raise ValueError("ring_px must be at least 1")
+
+
+def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig()) -> bool:
+    """The released change detection on two depth-state-maps (m): more than ``change_pixels``
+    pixels whose height changed by ``change_band``."""
+    diff = np.abs(np.asarray(after, float) - np.asarray(before, float))
+    lo, hi = config.change_band
+    return int(np.count_nonzero((diff >= lo) & (diff <= hi))) > config.change_pixels
+
+
+def angle_difference(gripper_deg: float, object_deg: float) -> float:
+    """dTheta of eq. (9) in degrees, [0, 90]: headings that differ by 180 deg are the same jaw."""
+    d = abs(float(gripper_deg) - float(object_deg)) % 180.0
+    return min(d, 180.0 - d)
+
+
+def grasp_reward(success: bool, dtheta_deg: float, config: RewardConfig = RewardConfig()) -> float:
+    """Eq. (9): G - lambda * dTheta, G = ``grasp_success`` on success, else 0."""
+    return (config.grasp_success if success else 0.0) - config.angle_weight * float(dtheta_deg)
+
+
+# --- push reward functions: (before, after, pushed, config) -> +0.5 / -0.5 --------------------
+# before/after are :class:`policy.env.Observation`; pushed is the index of the object the push
+# started beside (None when the push met no object).
+
+def ground_truth_reward(before, after, pushed, config: RewardConfig) -> float:
+    """The simulator's judgement: chid's label rule on the separation scores S before and after."""
+    label = push_label(before.score, after.score, after.out, config.label.margin)
+    return SEPARATION_REWARD if label else AGGREGATION_REWARD
+
+
+def ring_occupancy(seg: np.ndarray, obj: int, ring_px: int) -> float:
+    """Fraction of the ring of width ``ring_px`` around object ``obj`` (0-based; seg id obj + 1)
+    covered by other objects; 0 for an object not on the map."""
+    own = (seg == obj + 1).astype(np.uint8)
+    if not own.any():
+        return 0.0
+    k = 2 * ring_px + 1
+    ring = (cv2.dilate(own, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0) & (own == 0)
+    return float(np.count_nonzero(ring & (seg > 0)) / max(1, np.count_nonzero(ring)))
+
+
+def local_reward(before, after, pushed, config: RewardConfig) -> float:
+    """The baseline [16]: +0.5 when the pushed object's neighbourhood got emptier, else -0.5."""
+    if pushed is None:
+        return AGGREGATION_REWARD
+    drop = ring_occupancy(before.seg, pushed, config.ring_px) - ring_occupancy(after.seg, pushed,
+                                                                               config.ring_px)
+    return SEPARATION_REWARD if drop > config.local_margin else AGGREGATION_REWARD
+
+
+class PRNetPushReward:
+    """PR-Net's judgement of the depth-state-maps (paper eq. 8), from a checkpoint."""
+
+    def __init__(self, checkpoint, device: str = "cpu"):
+        from prnet.reward import PushReward  # torch only when asked for
+
+        self.net = PushReward(checkpoint, device)
+
+    def __call__(self, before, after, pushed, config: RewardConfig) -> float:
+        return float(self.net(before.depth, after.depth).reward[0])
+
+
+PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward}
+
+
+def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
+    """The push-reward function called ``name``; ``prnet`` needs a ``checkpoint``."""
+    if name not in PUSH_REWARDS:
+        raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
+    if name == "prnet":
+        if checkpoint is None:
+            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--checkpoint PATH)")
+        return PRNetPushReward(checkpoint, device)
+    return PUSH_REWARDS[name]
+
+
+def push_reward(fn, before, after, changed: bool, pushed, config: RewardConfig) -> float:
+    """The full push reward: -5 on a push-out, -0.1 without change, else ``fn``'s +/-0.5."""
+    if after.out:
+        return config.push_out
+    if not changed:
+        return config.no_change
+    return fn(before, after, pushed, config)
