@@ -26,6 +26,13 @@ class SceneObserver:
         self.kinds = np.full(self.max_objects, -1, np.int16)
         self.kinds[:len(spec.objects)] = [o.kind for o in spec.objects]
 
+    def remove(self, index: int) -> None:
+        """Forget object ``index`` (0-based) as :meth:`chid.sim.Simulation.remove` does; later
+        objects shift down by one index, and segmentation ids follow."""
+        del self.geoms[index], self.colors[index]
+        self.kinds[index:-1] = self.kinds[index + 1:].copy()
+        self.kinds[-1] = -1
+
     def observe(self) -> dict:
         """maps (StateMaps), pose (M, 7) and clearance (M,) padded with NaN, score S, out, overlap."""
         n, m, cap = len(self.geoms), self.max_objects, self.label.clearance_cap

@@ -203,6 +203,11 @@ class Simulation:
             placed.append(body)
         return self.settle() and self.is_valid()
 
+    def remove(self, index: int) -> None:
+        """Take object ``index`` (0-based, order of :attr:`bodies`) out of the world, e.g. after
+        a grasp lifted it; later objects shift down by one index."""
+        pb.removeBody(self.bodies.pop(index), physicsClientId=self.client)
+
     # --- state ---------------------------------------------------------------------------------
     def position(self, body: int) -> np.ndarray:
         return np.array(pb.getBasePositionAndOrientation(body, physicsClientId=self.client)[0])

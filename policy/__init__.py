@@ -1,1 +1,2 @@
-"""The push-and-grasp decision layer (paper sections III-A to III-C). Built on chid and prnet."""
+"""The push-and-grasp decision layer (paper sections III-A to III-C) on chid scenes and PR-Net:
+environment, grasp primitive, action masks, PolicyNMS, rewards, baselines, the evaluation protocol."""

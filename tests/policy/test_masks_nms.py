@@ -1,0 +1,102 @@
+"""Masks and PolicyNMS on hand-made heightmaps with known answers."""
+import numpy as np
+import pytest
+
+from policy.masks import contour_centres, grasp_mask, object_mask, principal_angle, push_mask
+from policy.nms import GRASP, PUSH, NMSConfig, box_occupancy, nms_confidence, policy_nms
+
+S = 224
+
+
+def heightmap(*blocks, h=0.05):
+    """(S, S) heights with rectangular blocks (r0, r1, c0, c1), rows and cols exclusive at the end."""
+    d = np.zeros((S, S), np.float32)
+    for r0, r1, c0, c1 in blocks:
+        d[r0:r1, c0:c1] = h
+    return d
+
+
+def test_object_mask_threshold_and_opening():
+    d = heightmap((100, 120, 100, 120))
+    d[10, 10] = 0.05          # a one-pixel speck is opened away
+    d[50:60, 50:60] = 0.012   # below the 1.3 cm threshold
+    m = object_mask(d)
+    # the 3 x 3 ellipse (a cross) trims the four corner pixels only
+    assert m[100:120, 100:120].sum() == 396 and m.sum() == 396
+
+
+def test_push_mask_is_the_released_band():
+    m = push_mask(heightmap((100, 120, 100, 120)))
+    # dilate(15) - dilate(7): 4..7 px outside the block on each side
+    assert m[110, 100 - 4] and m[110, 100 - 7] and not m[110, 100 - 3] and not m[110, 100 - 8]
+    assert not m[100:120, 100:120].any()
+    assert m.sum() == 34 ** 2 - 26 ** 2
+
+
+def test_grasp_mask_circles_at_contour_centres():
+    d = heightmap((100, 120, 100, 130), (30, 32, 30, 34))   # the second blob is 8 px < 10: no point
+    centres = contour_centres(d)
+    np.testing.assert_allclose(centres, [[109.5, 114.5]], atol=0.5)
+    m = grasp_mask(d)
+    assert m.sum() == 13 and m[110, 114]     # a filled r = 2 circle
+
+
+def test_principal_angle_is_the_short_axis():
+    long_x = np.zeros((S, S), bool)
+    long_x[100:110, 80:140] = True           # long along +x (cols): the jaw closes along +y
+    assert principal_angle(long_x) == pytest.approx(90.0, abs=1)
+    assert principal_angle(long_x.T) == pytest.approx(0.0, abs=1) or \
+        principal_angle(long_x.T) == pytest.approx(180.0, abs=1)
+    disc = np.hypot(*np.mgrid[-50:50, -50:50]) < 20
+    assert principal_angle(disc) is None
+
+
+def test_push_box_meets_an_object_or_empty_space():
+    obj = object_mask(heightmap((100, 130, 130, 160)))
+    start = [(115, 115)]                     # 15 px left of the block, in its push band
+    occ = box_occupancy(obj, start, np.array([0.0, np.pi]), NMSConfig().push_box, [0.0])
+    assert occ[0, 0, 0] == pytest.approx(0.6)  # box v 11..20 = cols 126..135: 6 of 10 on the block
+    assert occ[0, 1, 0] == 0.0                      # pushing away from it: empty space
+    pi = nms_confidence(PUSH, obj, start)
+    assert pi.shape == (1, 16) and pi[0, 8] == 0.0 and pi[0, 0] > 0.5
+
+
+def test_policy_nms_push_prefers_the_push_that_meets_an_object():
+    d = heightmap((100, 130, 130, 160))
+    mask = push_mask(d)
+    q = np.zeros((16, S, S))
+    assert mask[115, 124]                    # 6 px left of the block: in its push band
+    q[:, 115, 124] = 1.0                     # the best Q in every direction at one start pixel
+    choice = policy_nms(PUSH, q, mask, object_mask(d))
+    assert choice.pixel == (115, 124) and choice.direction == 0 and not choice.fallback
+    assert choice.score == pytest.approx(1.1)   # (Q + 0.1) x pi_NMS with the box all on the block
+    assert choice.pi[8] == 0.0               # a push from there into empty space scores 0
+
+
+def test_policy_nms_falls_back_when_every_push_meets_nothing():
+    d = np.zeros((S, S), np.float32)
+    mask = np.zeros((S, S), bool)
+    mask[10, 10] = True
+    choice = policy_nms(PUSH, np.ones((16, S, S)), mask, object_mask(d))
+    assert choice.fallback and choice.score == 0.0 and choice.pixel == (10, 10)
+
+
+def test_grasp_with_a_finger_on_a_neighbour_is_suppressed():
+    # two touching 14 x 14 px blocks side by side along x; grasp the left one at its centre
+    d = heightmap((103, 117, 103, 117), (103, 117, 117, 131))
+    obj = object_mask(d)
+    pi = nms_confidence(GRASP, obj, [(110, 110)])[0]
+    assert pi[0] < 0.5                       # jaw along x: the right finger lands on the neighbour
+    alone = nms_confidence(GRASP, object_mask(heightmap((103, 117, 103, 117))), [(110, 110)])[0]
+    assert alone[0] == 1.0 and alone[8] == 1.0
+    q = np.zeros((16, S, S))
+    mask = np.zeros((S, S), bool)
+    mask[110, 110] = True
+    choice = policy_nms(GRASP, q, mask, obj)
+    assert choice.direction == 8 and choice.pi[8] == 1.0   # jaw along y: both fingers free
+
+
+def test_nms_config_validation():
+    with pytest.raises(ValueError):
+        NMSConfig(shifts=0)
+    assert np.allclose(NMSConfig().shift_offsets(), [-2, 0, 2])
