@@ -1,0 +1,87 @@
+"""The environment and the grasp primitive in PyBullet: small scenes, few steps."""
+import numpy as np
+import pytest
+
+from chid.catalogue import load_catalogue
+from chid.scenes import ObjectSpec, SceneSpec
+from chid.sim import Simulation
+from policy.env import Action, EnvConfig, PushGraspEnv
+from policy.masks import object_mask
+from policy.nms import GRASP, PUSH, nms_confidence
+
+
+@pytest.fixture(scope="module")
+def env():
+    sim = Simulation()
+    yield PushGraspEnv(sim, load_catalogue(None), EnvConfig(max_actions=3))
+    sim.close()
+
+
+def load(env, *objects):
+    """Load a hand-made scene of (kind name, xy offset from the centre (m), yaw) objects."""
+    cat, ws = env.catalogue, env.sim.workspace
+    spec = SceneSpec("easy", tuple(ws.center), tuple(
+        ObjectSpec(cat.index(name), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), yaw, 0.0, 0.0)
+        for name, _, yaw in objects))
+    env.sim.reset()
+    for o, (_, off, _) in zip(spec.objects, objects):
+        env.sim.spawn(cat.kinds[o.kind], o.scale, o.color, ws.center + np.asarray(off), o.yaw)
+    assert env.sim.settle()
+    from chid.observation import SceneObserver
+    from policy.grasp import ParallelJawGripper
+    env.spec, env.observer = spec, SceneObserver(env.sim, spec, cat, ws)
+    env.gripper = ParallelJawGripper(env.sim, env.config.grasp)
+    env.actions = env.no_change = 0
+    env.done = False
+    env.observation = env._observe()
+    return env.observation
+
+
+def centre_pixel(obs, i):
+    return tuple(int(v) for v in np.rint(np.argwhere(obs.seg == i + 1).mean(axis=0)))
+
+
+def test_reset_is_reproducible_from_seeds(env):
+    a = env.reset(7, 3, 1)
+    seed = env.seed
+    b = env.reset(7, 3, 1)
+    assert env.seed == seed and np.array_equal(a.depth, b.depth) and a.num_objects == 3
+    c = env.reset(7, 3, 2)
+    assert not np.array_equal(a.depth, c.depth)
+
+
+def test_grasp_of_an_isolated_object_succeeds_and_removes_it(env):
+    obs = load(env, ("juice_box", (0.0, 0.0), 0.0), ("tuna_can", (0.2, 0.0), 0.0))
+    # the juice box is 6.3 x 4 cm, long along x: the jaw closes along y (index 8 = 90 deg)
+    step = env.step(Action(GRASP, centre_pixel(obs, 0), 8))
+    assert step.info["success"] and step.info["lifted"] == (0,)
+    assert step.reward == pytest.approx(1.5 - 0.02 * step.info["dtheta"]) and step.info["dtheta"] < 5
+    assert step.observation.num_objects == 1 and len(env.sim.bodies) == 1
+    assert not (step.observation.seg == 2).any()     # the tuna can is object 0 now
+
+
+def test_grasp_between_two_touching_objects_fails(env):
+    obs = load(env, ("juice_box", (0.0, -0.02), 0.0), ("juice_box", (0.0, 0.02), 0.0))
+    # the jaw across both boxes (along y) at the first box's centre: one finger lands on the other
+    pixel = centre_pixel(obs, 0)
+    pi = nms_confidence(GRASP, object_mask(obs.depth), [pixel])[0]
+    assert pi[8] < 0.5 < pi[0]                       # PolicyNMS suppresses it ...
+    step = env.step(Action(GRASP, pixel, 8))
+    assert not step.info["success"] and not step.info["reached"] and step.reward <= 0
+    assert step.observation.num_objects == 2         # ... and executed, it fails
+
+
+def test_push_steps_and_the_action_budget(env):
+    obs = env.reset(0, 3, 0)
+    rows, cols = np.nonzero(obs.seg == 1)
+    left = (int(rows.mean()), int(cols.min()) - 6)      # in the push band, pushing along +x
+    step = env.step(Action(PUSH, left, 0))
+    assert step.info["outcome"] in ("done", "blocked", "moving") and not step.done
+    assert step.reward in (-0.1, 0.5, -0.5, -5.0)
+    env.step(Action(PUSH, (5, 5), 0))                    # far from everything: no change
+    last = env.step(Action(PUSH, (5, 5), 0))
+    assert last.reward == -0.1 and last.done and last.info["reason"] == "budget"
+    with pytest.raises(RuntimeError):
+        env.step(Action(PUSH, (5, 5), 0))
+    with pytest.raises(ValueError):
+        Action("poke", (0, 0), 0)
