@@ -29,14 +29,24 @@ def _mobilenet_v3_small() -> nn.Module:
     return models.mobilenet_v3_small(weights=None).features
 
 
-def _compact(in_channels: int = 3) -> nn.Module:
-    """Five stride-2 conv-BN-ReLU stages, 3 -> 128 channels (21 M multiply-adds at 128 px):
+def norm_layer(channels: int, norm: str) -> nn.Module:
+    """BatchNorm (the paper's) or GroupNorm (groups of at least 4 channels, at most 8 groups):
+    GroupNorm has no running statistics, so evaluation matches training at any learning rate."""
+    if norm == "batch":
+        return nn.BatchNorm2d(channels)
+    if norm == "group":
+        return nn.GroupNorm(min(8, channels // 4), channels)
+    raise ValueError(f"norm must be batch or group, got {norm!r}")
+
+
+def _compact(in_channels: int = 3, norm: str = "batch") -> nn.Module:
+    """Five stride-2 conv-norm-ReLU stages, 3 -> 128 channels (21 M multiply-adds at 128 px):
     a trunk of our own for laptop CPUs."""
     layers, c_in = [], in_channels
     for i, c_out in enumerate((16, 32, 64, 128, 128)):
         k = 5 if i == 0 else 3
         layers += [nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2, bias=False),
-                   nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+                   norm_layer(c_out, norm), nn.ReLU(inplace=True)]
         c_in = c_out
     return nn.Sequential(*layers)
 
@@ -44,7 +54,7 @@ def _compact(in_channels: int = 3) -> nn.Module:
 @dataclass(frozen=True)
 class Backbone:
     name: str
-    build: Callable[..., nn.Module]   # build(in_channels=3) where the trunk supports it
+    build: Callable[..., nn.Module]   # build(in_channels=3, norm="batch") where the trunk supports it
     channels: int                     # C of the output feature map
     weights: str | None               # torchvision weights enum name for ImageNet, if any
     load_into: Callable[[nn.Module, dict], None] | None = None

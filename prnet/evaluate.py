@@ -1,13 +1,15 @@
 """prnet-eval: a checkpoint's metrics on a CHID file, broken down, with plots.
 
 Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, confusion, and
-breakdowns by number of objects, difficulty and object kind), ``metrics.md``, and PNGs of the
-confusion matrix, the ROC curve and a reliability diagram.
+breakdowns by number of objects, difficulty and object kind), ``metrics.md``, PNGs of the
+confusion matrix, the ROC curve and a reliability diagram, and ``MODEL_CARD.md``
+(:mod:`prnet.card`).
 """
 from __future__ import annotations
 
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -49,8 +51,7 @@ def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
     from prnet.train import _Pairs, evaluate
 
     pairs = chid.PushPairs(path)
-    loader = DataLoader(_Pairs(pairs, flips=False, reverse_negatives=False),
-                        batch_size=batch_size, num_workers=workers)
+    loader = DataLoader(_Pairs(pairs), batch_size=batch_size, num_workers=workers)
     frame = pairs.frame.copy()
     frame["probability"] = evaluate(model, loader, device)["probability"]
     return frame
@@ -117,14 +118,22 @@ def _markdown(result: dict, checkpoint: str, data: str) -> str:
 
 
 def run(checkpoint: str, data: str, out: str, batch_size: int = 64, workers: int = 2,
-        device: torch.device | None = None) -> dict:
+        device: torch.device | None = None, data_card: str | None = None,
+        command: str | None = None) -> dict:
+    """Evaluate; write metrics.json, metrics.md, the plots and MODEL_CARD.md into ``out``.
+
+    ``data_card``: path or URL of the training data's card, linked from the model card.
+    """
+    from prnet.card import write_model_card
+
     device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model = load_model(checkpoint, device)
     frame = predict(model, data, batch_size, workers, device)
     result = classification_metrics(frame["probability"].to_numpy(), frame["label"].to_numpy())
     result["breakdown"] = breakdowns(frame)
     result["checkpoint"], result["data"] = str(checkpoint), str(data)
-    result["train_config"] = read_checkpoint(checkpoint).get("train_config")
+    state = read_checkpoint(checkpoint)
+    result["train_config"] = state.get("train_config")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "metrics.json.tmp"
@@ -132,6 +141,8 @@ def run(checkpoint: str, data: str, out: str, batch_size: int = 64, workers: int
     os.replace(tmp, out / "metrics.json")
     (out / "metrics.md").write_text(_markdown(result, checkpoint, data))
     _plots(frame, result, out)
+    write_model_card(out, result, state, sum(p.numel() for p in model.parameters()), data_card,
+                     command)
     return result
 
 
@@ -145,16 +156,21 @@ def cli(argv=None) -> int:
     p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md and PNGs")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--data-card", default=None,
+                   help="the training data's card (e.g. data_cards/chid-default.md), linked from "
+                        "MODEL_CARD.md")
     args = p.parse_args(argv)
+    command = shlex.join(["prnet-eval", *(sys.argv[1:] if argv is None else argv)])
     try:
         read_checkpoint(args.checkpoint)
         open_pairs(args.data).close()
-        result = run(args.checkpoint, args.data, args.out, args.batch_size, args.workers)
+        result = run(args.checkpoint, args.data, args.out, args.batch_size, args.workers,
+                     data_card=args.data_card, command=command)
     except (CheckpointError, SchemaError, ValueError) as e:
         print(f"prnet-eval: error: {e}", file=sys.stderr)
         return 1
     print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f} "
-          f"on {result['n']} pairs; wrote {args.out}/metrics.json")
+          f"on {result['n']} pairs; wrote {args.out}/metrics.json and MODEL_CARD.md")
     return 0
 
 

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from prnet.backbones import get_backbone
+from prnet.backbones import get_backbone, norm_layer
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -29,6 +29,8 @@ class PRNetConfig:
     # maps stacked as 6 channels, so fine changes between them are compared from the first
     # layer on; much cheaper, for the compact trunk only.
     fusion: str = "late"
+    # "batch" (the paper) or "group" normalisation in the compact trunk and the fusion head.
+    norm: str = "batch"
     input_size: int = 224
     head_channels: int = 512               # Conv1x1 2C -> 512, Conv3x3 512 -> 512
     fc: tuple[int, int] = (2048, 512)
@@ -45,6 +47,10 @@ class PRNetConfig:
             raise ValueError(f"fusion must be late or early, got {self.fusion!r}")
         if self.fusion == "early" and self.backbone != "compact":
             raise ValueError("early fusion needs the compact trunk")
+        if self.norm != "batch" and self.backbone != "compact":
+            raise ValueError("group normalisation needs the compact trunk (torchvision trunks "
+                             "come with BatchNorm)")
+        norm_layer(1 if self.norm == "batch" else 4, self.norm)   # validates the name
         if self.input_size % 32 or self.input_size < 96:
             raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
         if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
@@ -78,12 +84,15 @@ class PRNet(nn.Module):
         self.config = config
         backbone = get_backbone(config.backbone)
         early = config.fusion == "early"
-        self.trunk_before = backbone.build(6) if early else backbone.build()
-        self.trunk_after = self.trunk_before if config.shared_trunk or early else backbone.build()
+        kw = {} if config.norm == "batch" else {"norm": config.norm}
+        channels = (6,) if early else ()
+        self.trunk_before = backbone.build(*channels, **kw)
+        self.trunk_after = (self.trunk_before if config.shared_trunk or early
+                            else backbone.build(*channels, **kw))
         c, h = backbone.channels * (1 if early else 2), config.head_channels
         self.fuse = nn.Sequential(
-            nn.Conv2d(c, h, 1), nn.BatchNorm2d(h), nn.ReLU(inplace=True),
-            nn.Conv2d(h, h, 3), nn.BatchNorm2d(h), nn.ReLU(inplace=True))
+            nn.Conv2d(c, h, 1), norm_layer(h, config.norm), nn.ReLU(inplace=True),
+            nn.Conv2d(h, h, 3), norm_layer(h, config.norm), nn.ReLU(inplace=True))
         side = config.input_size // 32 - 2      # the 3x3 convolution has no padding
         fc1, fc2 = config.fc
         self.classifier = nn.Sequential(

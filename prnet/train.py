@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
@@ -48,6 +49,9 @@ class TrainConfig:
     max_pairs: int | None = None       # train on the first N pairs only (for smoke runs)
     seed: int = 0
     workers: int = 2
+    # Decode all depth pairs into memory once, at the input size, instead of streaming them
+    # from the file every epoch (see InMemoryBatches); for the CPU presets.
+    in_memory: bool = False
 
     def __post_init__(self):
         if self.optimizer not in ("sgd", "adam"):
@@ -65,18 +69,19 @@ class TrainConfig:
 
 # Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
 # to train on two CPU cores: a compact trunk of our own, smaller inputs and head, AdamW with
-# cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from ImageNet weights); "quick"
-# also fuses the two maps early (one trunk on 6 channels), about 1.6x cheaper than two trunks.
+# cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from ImageNet weights), and the
+# depth pairs decoded into memory once; "quick" also fuses the two maps early (one trunk on 6
+# channels), about 1.6x cheaper than two trunks.
 PRESETS = {
     "paper": {},
     "cpu": dict(model=PRNetConfig(backbone="compact", input_size=160, head_channels=192,
                                   fc=(512, 128)),
                 epochs=8, batch_size=64, optimizer="adam", lr=1e-3, weight_decay=1e-4,
-                schedule="cosine"),
+                schedule="cosine", in_memory=True),
     "quick": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=128,
                                     head_channels=128, fc=(256, 128)),
                   epochs=6, batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4,
-                  schedule="cosine"),
+                  schedule="cosine", in_memory=True),
 }
 
 
@@ -88,28 +93,84 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 class _Pairs(Dataset):
-    """(before, after, label) depth pairs in meters, with flips and optional reversed negatives.
+    """(before, after, label, reversed) depth pairs in meters; items from ``len(pairs)`` on are the
+    time-reversed copies when ``reverse_negatives`` is on. Flips, reversal and normalisation
+    happen on whole batches in the training process (:func:`augment`, :func:`forward`), where
+    they are cheaper than per pair in loader workers."""
 
-    Normalisation and resizing (:func:`prnet.model.prepare`) happen on whole batches in the
-    training process, where they are cheaper than per pair in the loader workers.
-    """
-
-    def __init__(self, pairs, flips: bool, reverse_negatives: bool):
-        self.pairs, self.flips, self.reverse = pairs, flips, reverse_negatives
+    def __init__(self, pairs, reverse_negatives: bool = False):
+        self.pairs, self.reverse = pairs, reverse_negatives
 
     def __len__(self):
         return len(self.pairs) * (2 if self.reverse else 1)
 
     def __getitem__(self, i):
         item = self.pairs[i % len(self.pairs)]
-        before, after, label = item["before"], item["after"], item["label"]
-        if i >= len(self.pairs):          # time-reversed: undoing a push is aggregation
-            before, after, label = after, before, torch.tensor(0)
-        if self.flips:
-            dims = [d for d, flip in ((-1, torch.rand(()) < 0.5), (-2, torch.rand(()) < 0.5)) if flip]
-            if dims:
-                before, after = before.flip(dims), after.flip(dims)
-        return before, after, label
+        return item["before"], item["after"], item["label"], torch.tensor(i >= len(self.pairs))
+
+
+def augment(before, after, label, reversed_, flips: bool, generator: torch.Generator):
+    """A batch's time-reversed pairs swapped and labelled 0 (undoing a push is aggregation), and
+    random horizontal and vertical flips per pair, the same for its two maps."""
+    r = reversed_.view(-1, 1, 1, 1)
+    before, after = torch.where(r, after, before), torch.where(r, before, after)
+    label = torch.where(reversed_, torch.zeros_like(label), label)
+    if flips:
+        for dim in (-1, -2):
+            flip = (torch.rand(len(label), generator=generator) < 0.5).view(-1, 1, 1, 1)
+            before = torch.where(flip, before.flip(dim), before)
+            after = torch.where(flip, after.flip(dim), after)
+    return before, after, label
+
+
+class InMemoryBatches:
+    """Batches of (before, after, label, reversed) from depth pairs decoded once into memory.
+
+    The maps are read through a DataLoader once, resized to the network's input size (area
+    averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
+    take 2 GB. Training then costs no decoding at all, which on a 2-core machine is the
+    difference between the loader competing with the model for the cores and not.
+    """
+
+    def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
+                 reverse_negatives: bool, generator: torch.Generator | None, workers: int,
+                 progress: bool = False, desc: str = "loading"):
+        from tqdm import tqdm
+
+        n = len(pairs)
+        self.before = torch.empty(n, 1, input_size, input_size, dtype=torch.float16)
+        self.after = torch.empty_like(self.before)
+        self.label = torch.empty(n, dtype=torch.int64)
+        loader = DataLoader(_Pairs(pairs), batch_size=256, num_workers=workers)
+        i = 0
+        for before, after, label, _ in tqdm(loader, desc=desc, unit="batch", disable=not progress,
+                                            leave=False):
+            k = len(label)
+            for src, dst in ((before, self.before), (after, self.after)):
+                if src.shape[-1] != input_size:
+                    src = F.interpolate(src, size=(input_size, input_size), mode="area")
+                dst[i:i + k] = src.half()
+            self.label[i:i + k] = label
+            i += k
+        self.batch_size, self.shuffle, self.drop_last = batch_size, shuffle, drop_last
+        self.reverse, self.generator = reverse_negatives, generator
+        self.dataset = _Pairs(pairs, reverse_negatives)   # what a DataLoader would serve
+
+    def _count(self) -> int:
+        return len(self.label) * (2 if self.reverse else 1)
+
+    def __len__(self) -> int:
+        n, b = self._count(), self.batch_size
+        return n // b if self.drop_last and n > b else -(-n // b)
+
+    def __iter__(self):
+        n = len(self.label)
+        order = (torch.randperm(self._count(), generator=self.generator) if self.shuffle
+                 else torch.arange(self._count()))
+        for k in range(len(self)):
+            chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
+            idx = chunk % n
+            yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n
 
 
 def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device) -> torch.Tensor:
@@ -128,8 +189,10 @@ def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarr
     return np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
 
 
-def load_data(cfg: TrainConfig, generator: torch.Generator):
-    """(train loader, val loader, description) from the CHID files of ``cfg``."""
+def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False):
+    """(train batches, val batches, description) from the CHID files of ``cfg``: DataLoaders
+    streaming from the file, or :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
+    (before, after, label, reversed) batches."""
     import chid
 
     train_pairs = chid.PushPairs(cfg.train)
@@ -144,18 +207,29 @@ def load_data(cfg: TrainConfig, generator: torch.Generator):
     else:
         train_idx, val_idx = scene_split(frame, cfg.val_fraction, cfg.seed)
         val_pairs = Subset(train_pairs, val_idx)
-    train_set = _Pairs(Subset(train_pairs, train_idx), cfg.flips, cfg.reverse_negatives)
-    val_set = _Pairs(val_pairs, flips=False, reverse_negatives=False)
+    train_subset = Subset(train_pairs, train_idx)
+    what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
+    if cfg.in_memory:
+        size, kw = cfg.model.input_size, dict(batch_size=cfg.batch_size, workers=cfg.workers,
+                                              progress=progress)
+        train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
+                                reverse_negatives=cfg.reverse_negatives, generator=generator,
+                                desc="loading train pairs", **kw)
+        val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
+                              reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
+        return train, val, what + " in memory"
+    train_set = _Pairs(train_subset, cfg.reverse_negatives)
+    val_set = _Pairs(val_pairs)
     kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
                               generator=generator, **kw)
     val_loader = DataLoader(val_set, shuffle=False, **kw)
-    return train_loader, val_loader, f"{len(train_set)} train / {len(val_set)} val pairs"
+    return train_loader, val_loader, what
 
 
 def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: int,
-                    progress: bool) -> dict:
+                    progress: bool, flips: bool, generator: torch.Generator) -> dict:
     from tqdm import tqdm
 
     model.train()
@@ -164,9 +238,10 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
     loss_sum = wait = 0.0
     t_start = t_end = time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", disable=not progress, leave=False)
-    for before, after, label in bar:
+    for before, after, label, reversed_ in bar:
         t_data = time.perf_counter()
         wait += t_data - t_end
+        before, after, label = augment(before, after, label, reversed_, flips, generator)
         label = label.to(device)
         with torch.autocast(device.type, enabled=scaler.is_enabled()):
             logits = forward(model, before, after, device)
@@ -196,7 +271,7 @@ def evaluate(model, loader, device) -> dict:
     model.eval()
     loss_fn = nn.CrossEntropyLoss(reduction="sum")
     probs, labels, loss_sum = [], [], 0.0
-    for before, after, label in loader:
+    for before, after, label, _ in loader:
         logits = forward(model, before, after, device).float()
         loss_sum += loss_fn(logits, label.to(device)).item()
         probs.append(torch.softmax(logits, 1)[:, 1].cpu())
@@ -273,7 +348,8 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         for trunk in model.trunks():
             load_pretrained(trunk, backbone, cfg.pretrained)
     model.to(device)
-    train_loader, val_loader, what = load_data(cfg, generator)
+    augment_rng = torch.Generator().manual_seed(cfg.seed + 1)   # flips, in this process
+    train_loader, val_loader, what = load_data(cfg, generator, progress)
     optimizer = make_optimizer(cfg, model)
     scheduler = make_scheduler(cfg, optimizer, len(train_loader))
     scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda")
@@ -290,6 +366,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         scaler.load_state_dict(state["scaler"])
         torch.set_rng_state(state["rng_cpu"])
         generator.set_state(state["rng_loader"])
+        augment_rng.set_state(state["rng_augment"])
         rows, best_acc, start = state["history"], state["best_acc"], state["epoch"] + 1
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     if progress:
@@ -298,7 +375,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     for epoch in range(start, cfg.epochs + 1):
         t0 = time.perf_counter()
         row = {"epoch": epoch, **train_one_epoch(model, train_loader, optimizer, scheduler, scaler,
-                                                 device, epoch, progress)}
+                                                 device, epoch, progress, cfg.flips, augment_rng)}
         val = evaluate(model, val_loader, device)
         row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
         rows.append(row)
@@ -310,6 +387,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         save_checkpoint(last, model, optimizer=optimizer.state_dict(),
                         scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
                         rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
+                        rng_augment=augment_rng.get_state(),
                         best_acc=best_acc, **extra)
         _write_metrics_csv(rows, out / "metrics.csv")
         _plot_curves(rows, out / "curves.png")
@@ -352,6 +430,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="same as --preset quick")
     p.add_argument("--max-pairs", type=int, default=None, help="use only the first N pairs")
     p.add_argument("--workers", type=int, default=2, help="data loading processes (default 2)")
+    p.add_argument("--in-memory", action=argparse.BooleanOptionalAction, default=None,
+                   help="decode all depth pairs into memory once at the input size (default: on "
+                        "for the cpu and quick presets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -369,7 +450,7 @@ def config_from_args(args) -> TrainConfig:
     over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
                               ("optimizer", args.optimizer), ("lr", args.lr),
                               ("momentum", args.momentum), ("weight_decay", args.weight_decay),
-                              ("schedule", args.schedule))
+                              ("schedule", args.schedule), ("in_memory", args.in_memory))
             if v is not None}
     return TrainConfig(train=args.train, val=args.val, val_fraction=args.val_fraction, out=args.out,
                        model=model, flips=not args.no_flips, reverse_negatives=args.reverse_negatives,

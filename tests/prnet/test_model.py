@@ -107,3 +107,17 @@ def test_early_fusion_stacks_both_maps_into_one_compact_trunk():
         assert not torch.equal(net(x, y), net(y, x))   # order matters: before, then after
     with pytest.raises(ValueError, match="early fusion needs the compact trunk"):
         PRNetConfig(backbone="vgg16", fusion="early")
+
+
+def test_group_norm_has_no_running_statistics_so_eval_matches_train():
+    cfg = PRNetConfig(backbone="compact", fusion="early", input_size=96, head_channels=32,
+                      fc=(32, 16), dropout=0.0, norm="group")
+    net = PRNet(cfg)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert sum(isinstance(m, torch.nn.GroupNorm) for m in net.modules()) == 5 + 2
+    x = torch.randn(4, 3, 96, 96)
+    torch.testing.assert_close(net.train()(x, x), net.eval()(x, x))
+    with pytest.raises(ValueError, match="compact"):
+        PRNetConfig(backbone="resnet18", norm="group")
+    with pytest.raises(ValueError, match="batch or group"):
+        PRNetConfig(backbone="compact", norm="layer")

@@ -60,14 +60,60 @@ def test_validation_split_is_by_scene(toy_file):
 
 
 def test_reversed_negatives_double_the_training_set(toy_file, tmp_path):
-    from prnet.train import load_data, seed_everything
+    from prnet.train import augment, load_data, seed_everything
     cfg = _cfg(toy_file, tmp_path, reverse_negatives=True)
     train, _, _ = load_data(cfg, seed_everything(0))
     plain, _, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
     assert len(train.dataset) == 2 * len(plain.dataset)
     ds = train.dataset
-    b, a, y = ds[len(ds) // 2]
-    assert y.item() == 0
+    b, a, y, rev = ds[len(ds) // 2]
+    assert rev.item() and not ds[0][3].item()
+    positive = next(i for i in range(len(ds) // 2, len(ds)) if ds[i][2].item() == 1)
+    b, a, y, rev = (t.unsqueeze(0) for t in ds[positive])
+    b2, a2, y2 = augment(b, a, y, rev, flips=False, generator=torch.Generator())
+    assert torch.equal(b2, a) and torch.equal(a2, b) and y2.item() == 0   # undoing a push
+
+
+def test_flips_move_both_maps_together():
+    from prnet.train import augment
+    before = torch.arange(2 * 16.0).view(2, 1, 4, 4)
+    after = before + 100
+    seen = set()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        b, a, y = augment(before, after, torch.tensor([1, 0]), torch.tensor([False, False]), True, g)
+        assert torch.equal(a, b + 100) and y.tolist() == [1, 0]
+        for i in range(2):
+            assert sorted(b[i].flatten().tolist()) == sorted(before[i].flatten().tolist())
+            seen.add(tuple(b[i, 0, 0].tolist()))
+    assert len(seen) == 8           # each pair's four flips occur
+
+
+def test_in_memory_batches_match_the_file(toy_file, tmp_path):
+    from prnet.train import load_data, seed_everything
+    streamed, val_s, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
+    cached, val_m, what = load_data(_cfg(toy_file, tmp_path, in_memory=True), seed_everything(0))
+    assert "in memory" in what and len(cached) == len(streamed) and len(val_m) == len(val_s)
+    for (b1, a1, y1, r1), (b2, a2, y2, r2) in zip(val_s, val_m):
+        size = TINY.input_size
+        ref = torch.nn.functional.interpolate(b1, size=(size, size), mode="area")
+        assert b2.shape == ref.shape and torch.allclose(b2, ref, atol=1e-4)
+        assert torch.equal(y1, y2) and not r2.any()
+    labels = torch.cat([y for _, _, y, _ in cached])
+    assert len(labels) == len(cached) * cached.batch_size    # full batches, shuffled
+    assert not torch.equal(labels, torch.cat([y for _, _, y, _ in cached]))  # a new order per epoch
+
+
+def test_in_memory_training_learns_and_resumes_exactly(toy_file, tmp_path):
+    kw = dict(schedule="constant", in_memory=True, reverse_negatives=True)
+    full = main(_cfg(toy_file, tmp_path / "full", epochs=3, **kw), progress=False)
+    main(_cfg(toy_file, tmp_path / "cut", epochs=2, **kw), progress=False)
+    resumed = main(_cfg(toy_file, tmp_path / "cut", epochs=3, **kw), resume=True, progress=False)
+    a = read_checkpoint(tmp_path / "full" / "last.pt")["model"]
+    b = read_checkpoint(tmp_path / "cut" / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed["history"][-1]["val_loss"] == pytest.approx(full["history"][-1]["val_loss"])
+    assert full["history"][-1]["train_loss"] < full["history"][0]["train_loss"]
 
 
 def test_quick_configuration_deviates_only_where_it_says():

@@ -1,0 +1,127 @@
+"""PR-Net model cards: Hugging Face model-card Markdown written next to ``metrics.json``.
+
+:func:`model_card` turns the result of :func:`prnet.evaluate.run` (``metrics.json``) and the
+checkpoint it evaluated into a card: YAML front matter with ``model-index`` metrics, then model
+details from the checkpoint's model config, the training data (with a link to its data card),
+the training config, the test results with their breakdowns, and the limits. Every number comes
+from ``metrics.json`` or the checkpoint; there are no timestamps.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+from chid.card import markdown_table, to_yaml
+
+METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc")
+
+
+def _num(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def _cell(v) -> str:
+    return json.dumps(v) if isinstance(v, (list, tuple, dict)) else str(v)
+
+
+def _split(path) -> str | None:
+    """The split attribute of the evaluated CHID file, if it is still there to read."""
+    from chid.schema import SchemaError, open_pairs
+
+    try:
+        with open_pairs(path) as f:
+            return str(f.attrs["split"])
+    except SchemaError:
+        return None
+
+
+def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str | None = None,
+               command: str | None = None) -> str:
+    """The Markdown model card of an evaluated checkpoint.
+
+    ``result``: the dict :func:`prnet.evaluate.run` writes to ``metrics.json``; ``checkpoint``: the
+    checkpoint dict (``model_config``, ``train_config``, ``epoch``, ``history`` ...);
+    ``parameters``: the model's parameter count; ``data_card``: path or URL of the training data's
+    card; ``command``: the command that made the card.
+    """
+    mc = checkpoint["model_config"]
+    tc = checkpoint.get("train_config") or {}
+    data = os.path.basename(str(result["data"]))
+    split = _split(result["data"]) or data
+    name = f"PR-Net ({mc.get('backbone')}, {mc.get('fusion')} fusion, {mc.get('input_size')} px)"
+    front = {
+        "library_name": "pytorch",
+        "license": "mit",
+        "pipeline_tag": "image-classification",
+        "tags": ["robotics", "pushing", "reward-model", "pr-net", "chid", "depth"],
+        "datasets": ["chid"],
+        "model-index": [{"name": name, "results": [{
+            "task": {"type": "image-classification",
+                     "name": "push outcome: separation (1) vs aggregation (0)"},
+            "dataset": {"type": "chid", "name": f"CHID {data}", "split": split},
+            "metrics": [{"type": m, "value": result[m], "name": m.replace("_", "-")}
+                        for m in METRICS if not math.isnan(result[m])],
+        }]}],
+    }
+    cm = result["confusion"]
+    L = ["---", to_yaml(front), "---", "", f"# {name}", "",
+         "The pushing reward network of Ni et al. (*Collaborative Pushing and Grasping of Tightly "
+         "Stacked Objects via Deep Reinforcement Learning*): given the depth-state-maps before and "
+         "after a push, P(separation). The push reward is +0.5 for separation, -0.5 otherwise "
+         "(`prnet.PushReward`).", "",
+         f"On `{data}` ({result['n']} pairs): accuracy {_num(result['accuracy'])}, F1 "
+         f"{_num(result['f1'])}, ROC-AUC {_num(result['roc_auc'])}.", "",
+         "## Model details", ""]
+    L += markdown_table(["setting", "value"],
+                        [[k, _cell(v)] for k, v in mc.items()] + [["parameters", parameters]])
+    L += ["", f"Input: heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in 3 channels, "
+          "standardised with the mean and std above (`prnet.prepare`). Output: 2 logits, class 1 "
+          "= separation."]
+    L += ["", "## Training data", "",
+          f"- training file: `{tc.get('train', 'unknown')}`"
+          + (f", validation file `{tc['val']}`" if tc.get("val") else
+             f", validation cut from it by scene ({tc.get('val_fraction')} of the scenes)"),
+          f"- data card: {f'[{data_card}]({data_card})' if data_card else 'not given (prnet-eval --data-card)'}",
+          "", "## Training", ""]
+    history = checkpoint.get("history") or []
+    rows = [[k, _cell(v)] for k, v in tc.items() if k != "model"]
+    L += markdown_table(["setting", "value"], rows) if rows else ["(the checkpoint holds no training config)"]
+    if history:
+        last = history[-1]
+        L += ["", f"Checkpoint after epoch {checkpoint.get('epoch')}: train loss "
+              f"{_num(last.get('train_loss'))}, train accuracy {_num(last.get('train_acc'))}, "
+              f"validation accuracy {_num(last.get('val_acc'))}."]
+    L += ["", "## Evaluation", "", f"`{data}`, {result['n']} pairs.", ""]
+    L += markdown_table(["metric", "value"], [[m, _num(result[m])] for m in METRICS])
+    L += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
+    L += markdown_table(["", "0", "1"], [["0", cm[0][0], cm[0][1]], ["1", cm[1][0], cm[1][1]]])
+    for key, table in result["breakdown"].items():
+        L += ["", f"### By {key.replace('_', ' ')}", ""]
+        L += markdown_table([key, "pairs", *METRICS],
+                    [[k, v["n"], *(_num(v[m]) for m in METRICS)] for k, v in table.items()])
+    L += ["", "## Limitations", "",
+          "- Simulation only: trained and tested on PyBullet renderings of collision geometry; "
+          "real depth cameras add noise, holes and calibration error that it has not seen.",
+          "- Procedural meshes: the objects are procedural stand-ins for household items; the "
+          "test split's kinds are unseen in training, but all come from the same generator.",
+          "- The label is CHID's: separation means the mean finger clearance between objects rose "
+          "by more than the margin without an object leaving the table (see the data card); it is "
+          "not a grasp-success predictor.",
+          "- Breakdown rows with few pairs have wide uncertainty; n is given per row.", ""]
+    L += ["## How this card was made", "",
+          f"Written by `prnet-eval` next to `metrics.json`"
+          + (f": `{command}`" if command else "") + ". Every number comes from `metrics.json` "
+          "and the checkpoint.", ""]
+    return "\n".join(L)
+
+
+def write_model_card(out_dir: str | os.PathLike, result: dict, checkpoint: dict, parameters: int,
+                     data_card: str | None = None, command: str | None = None) -> str:
+    """Write ``MODEL_CARD.md`` into ``out_dir`` atomically; return its path."""
+    path = os.path.join(os.fspath(out_dir), "MODEL_CARD.md")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(model_card(result, checkpoint, parameters, data_card, command))
+    os.replace(tmp, path)
+    return path
