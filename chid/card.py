@@ -127,7 +127,8 @@ def generate_command(config: GenerateConfig, out: str) -> tuple[str, bool]:
     return shlex.join(args), rebuilt.to_json() == config.to_json()
 
 
-def _table(header: list[str], rows: list[list]) -> list[str]:
+def markdown_table(header: list[str], rows: list[list]) -> list[str]:
+    """Lines of a Markdown table."""
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return out
@@ -159,7 +160,7 @@ def _breakdown(summaries: list[dict], key: str, title: str) -> list[str]:
     if key == "num_objects":
         values.sort(key=int)
     rows = [[v] + [_pct(s[key].get(v, 0), s["pairs"]) for s in summaries] for v in values]
-    return _table([title] + [s["split"] for s in summaries], rows)
+    return markdown_table([title] + [s["split"] for s in summaries], rows)
 
 
 def _disjoint_kinds(summaries: list[dict]) -> str:
@@ -234,7 +235,7 @@ def dataset_card(paths: list[str], command: str) -> str:
           "after, and the scene's seed. Pairs of one scene are consecutive: each pair's *after* is "
           "the next pair's *before*." + _disjoint_kinds(summaries), "",
           "### Pairs per split", ""]
-    L += _table(["split", "pairs", "scenes", "separation (1)", "aggregation (0)",
+    L += markdown_table(["split", "pairs", "scenes", "separation (1)", "aggregation (0)",
                  "object pushed off the table", "file size", "per pair"],
                 [[s["split"], s["pairs"], s["scenes"], _pct(s["labels"]["separation"], s["pairs"]),
                   _pct(s["labels"]["aggregation"], s["pairs"]), s["out_of_workspace"],
@@ -249,13 +250,13 @@ def dataset_card(paths: list[str], command: str) -> str:
     L += ["", "### Pairs per position in the push chain", ""]
     L += _breakdown(summaries, "push_index", "push")
     L += ["", "### Separation score", ""]
-    L += _table(["split", "mean S before", "mean S after", "mean rise"],
+    L += markdown_table(["split", "mean S before", "mean S after", "mean rise"],
                 [[s["split"], f"{s['score']['before_mean']:.3f}", f"{s['score']['after_mean']:.3f}",
                   f"{s['score']['rise_mean']:+.3f}"] for s in summaries])
     L += ["", "### Object kinds", "",
           "Pairs whose scene holds the kind (a pair counts once for each kind in it) and object "
           "instances over all pairs.", ""]
-    L += _table(["kind", "split", "pairs", "objects"],
+    L += markdown_table(["kind", "split", "pairs", "objects"],
                 [[k, s["split"], _pct(v["pairs"], s["pairs"]), v["objects"]]
                  for s in summaries for k, v in s["kinds"].items()])
 
@@ -275,7 +276,7 @@ def dataset_card(paths: list[str], command: str) -> str:
           "`SeedSequence(seed, spawn_key=(k, j, t))`; the seed is stored per pair "
           "(`scene/seed`) and rebuilds the scene and its pushes alone. A file depends on its "
           "config only, not on the number of workers.", ""]
-    L += _table(["split", "root seed", "scenes simulated", "rejected scenes", "rejected pushes",
+    L += markdown_table(["split", "root seed", "scenes simulated", "rejected scenes", "rejected pushes",
                  "blocked pusher starts", "physics steps", "renders"],
                 [[s["split"], s["config"]["seed"], s["stats"].get("scenes"),
                   s["stats"].get("rejected_scenes"), s["stats"].get("rejected_pushes"),
@@ -289,7 +290,7 @@ def dataset_card(paths: list[str], command: str) -> str:
     L += ["", "The generator configs stored in the files (`config` attribute, flattened):", ""]
     flat = [_flatten(s["config"]) for s in summaries]
     keys = [k for k in flat[0]] + sorted(set().union(*flat[1:]) - set(flat[0]))
-    L += _table(["config"] + splits, [[f"`{k}`"] + [_value(f.get(k, "-")) for f in flat] for k in keys])
+    L += markdown_table(["config"] + splits, [[f"`{k}`"] + [_value(f.get(k, "-")) for f in flat] for k in keys])
     L += [""]
 
     label = configs[0].label
@@ -360,7 +361,7 @@ def dataset_card(paths: list[str], command: str) -> str:
     L += ["## Checksums", "",
           "SHA-256 of each whole file. Each file also stores a SHA-256 of every dataset's stored "
           "chunks (root attribute `checksums`), which `chid-validate` checks.", ""]
-    L += _table(["file", "bytes", "sha256", "dataset checksums stored"],
+    L += markdown_table(["file", "bytes", "sha256", "dataset checksums stored"],
                 [[f"`{s['file']}`", s["bytes"], f"`{sha}`", "yes" if s["checksums"] else "no"]
                  for s, sha in zip(summaries, shas)])
     L += ["", "## How this card was made", "",

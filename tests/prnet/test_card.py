@@ -1,0 +1,78 @@
+import json
+import math
+import re
+
+import pytest
+
+from chid.schema import open_pairs
+from prnet.checkpoint import load_model, read_checkpoint
+from prnet.evaluate import cli
+from prnet.train import TrainConfig, main
+from tests.prnet.test_train import TOY_TRAINING
+
+
+@pytest.fixture(scope="module")
+def evaluated(toy_file, toy_test_file, tmp_path_factory):
+    """A one-epoch toy checkpoint evaluated by prnet-eval with a data card."""
+    run_dir = tmp_path_factory.mktemp("card-run")
+    main(TrainConfig(train=str(toy_file), out=str(run_dir), **{**TOY_TRAINING, "epochs": 1}),
+         progress=False)
+    out = run_dir / "eval"
+    argv = ["--checkpoint", str(run_dir / "last.pt"), "--data", str(toy_test_file), "--out", str(out),
+            "--workers", "0", "--data-card", "data_cards/chid-default.md"]
+    assert cli(argv) == 0
+    return run_dir / "last.pt", out
+
+
+def _rows(text: str, heading: str) -> list[list[str]]:
+    block, rest = [], text[text.index(heading):].splitlines()[1:]
+    for x in rest:
+        if x.startswith("|"):
+            block.append([c.strip() for c in x.strip("|").split("|")])
+        elif block:
+            break
+    return block[2:]
+
+
+def _same(cell: str, value: float) -> bool:
+    return cell == "n/a" if math.isnan(value) else cell == f"{value:.4f}"
+
+
+def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
+    checkpoint, out = evaluated
+    card = (out / "MODEL_CARD.md").read_text()
+    m = json.loads((out / "metrics.json").read_text())
+    state = read_checkpoint(checkpoint)
+    front = card.split("---\n")[1]
+    for name in ("accuracy", "precision", "recall", "f1", "roc_auc"):
+        if not math.isnan(m[name]):
+            assert f"- type: {name}\n      value: {m[name]!r}\n" in front
+    assert {r[0]: r[1] for r in _rows(card, "## Evaluation")} == {
+        k: ("n/a" if math.isnan(m[k]) else f"{m[k]:.4f}")
+        for k in ("accuracy", "precision", "recall", "f1", "roc_auc")}
+    confusion = _rows(card, "Confusion (rows true")
+    assert [[int(c) for c in r[1:]] for r in confusion] == m["confusion"]
+    for key, table in m["breakdown"].items():
+        rows = {r[0]: r for r in _rows(card, f"### By {key.replace('_', ' ')}")}
+        assert set(rows) == set(table)
+        for value, v in table.items():
+            r = rows[value]
+            assert int(r[1]) == v["n"]
+            assert all(_same(c, v[k]) for c, k in zip(r[2:], ("accuracy", "precision", "recall",
+                                                               "f1", "roc_auc")))
+    details = {r[0]: r[1] for r in _rows(card, "## Model details")}
+    model = load_model(checkpoint)
+    assert int(details["parameters"]) == sum(p.numel() for p in model.parameters())
+    assert details["backbone"] == state["model_config"]["backbone"]
+    assert details["fc"] == json.dumps(state["model_config"]["fc"])
+    with open_pairs(m["data"]) as f:
+        assert f"split: {f.attrs['split']}\n" in front
+    training = {r[0]: r[1] for r in _rows(card, "## Training\n")}
+    for k, v in state["train_config"].items():
+        if k != "model":
+            assert training[k] == (json.dumps(v) if isinstance(v, (list, dict)) else str(v)), k
+    assert f"after epoch {state['epoch']}" in card
+    assert "[data_cards/chid-default.md](data_cards/chid-default.md)" in card
+    assert re.search(r"`prnet-eval --checkpoint \S+last.pt --data \S+ --out \S+ --workers 0 "
+                     r"--data-card data_cards/chid-default.md`", card)
+    assert "## Limitations" in card and "Simulation only" in card
