@@ -51,8 +51,7 @@ def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
     from prnet.train import _Pairs, evaluate
 
     pairs = chid.PushPairs(path)
-    loader = DataLoader(_Pairs(pairs, flips=False, reverse_negatives=False),
-                        batch_size=batch_size, num_workers=workers)
+    loader = DataLoader(_Pairs(pairs), batch_size=batch_size, num_workers=workers)
     frame = pairs.frame.copy()
     frame["probability"] = evaluate(model, loader, device)["probability"]
     return frame
