@@ -10,7 +10,6 @@ import os
 
 from chid import schema
 from chid.dataset import pair_metadata
-from chid.generate import GenerateConfig
 
 
 def summarize(path: str | os.PathLike) -> dict:
@@ -29,7 +28,6 @@ def summarize(path: str | os.PathLike) -> dict:
     path = os.fspath(path)
     with schema.open_pairs(path) as f:
         attrs = {k: f.attrs[k] for k in f.attrs}
-    config = GenerateConfig.from_json(attrs["config"])
     meta = pair_metadata(path)
     n = len(meta)
     size = os.path.getsize(path)

@@ -205,8 +205,12 @@ def stored_chunks(ds: h5py.Dataset) -> Iterator[tuple[tuple[int, ...], int, byte
     The bytes are the chunk as stored (compressed): nothing is decompressed.
     """
     dsid = ds.id
-    offsets = sorted(dsid.get_chunk_info(i).chunk_offset for i in range(dsid.get_num_chunks()))
-    for offset in offsets:
+    offsets = []
+    if hasattr(dsid, "chunk_iter"):  # one pass over the chunk index (h5py 3.8+, HDF5 1.12.3+)
+        dsid.chunk_iter(lambda info: offsets.append(info.chunk_offset))
+    else:  # get_chunk_info(i) walks the index from the start: quadratic, for old libraries only
+        offsets = [dsid.get_chunk_info(i).chunk_offset for i in range(dsid.get_num_chunks())]
+    for offset in sorted(offsets):
         mask, data = dsid.read_direct_chunk(offset)
         yield offset, mask, data
 

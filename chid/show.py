@@ -88,8 +88,9 @@ def show_pairs(path: str | os.PathLike, out: str | os.PathLike, n: int = 16,
     with schema.open_pairs(path) as f:
         workspace = Workspace.from_json(f.attrs["workspace"])
         scale = float(f["before/depth"].attrs["scale_m"])
-        maps = {name: f[name][chosen] for name in ("before/depth", "after/depth")
-                + (("before/color", "after/color") if color else ())}
+        # One pair at a time: h5py's fancy indexing of chunked maps is ~20x slower here.
+        maps = {name: np.stack([f[name][i] for i in chosen]) for name in
+                ("before/depth", "after/depth") + (("before/color", "after/color") if color else ())}
         start, length = f["push/start"][chosen], f["push/length"][chosen]
     heights = {k: v * scale for k, v in maps.items() if k.endswith("depth")}
     top = max(0.05, float(max(h.max() for h in heights.values())))
