@@ -2,8 +2,9 @@
 
 1. For each backbone: training pairs/s (forward, backward, SGD step) on batches of real CHID
    pairs already in memory, at the given input size (default 224, the paper's) and batch size.
-2. For the quick preset: the share of a training step spent waiting for the DataLoader
-   (2 workers) when reading from the file, i.e. whether loading keeps up.
+2. For the quick preset: the share of a training step spent waiting for data, with the pairs
+   decoded into memory once (the preset's default) and streamed from the file by 2 DataLoader
+   workers, on 4,000 pairs of the file.
 3. Reward latency: ``prnet.PushReward`` scoring 16 candidate pairs in one batch, in ms (median
    of 20 calls), for a checkpoint of the quick and of the cpu preset architecture.
 
@@ -24,7 +25,7 @@ from prnet.backbones import BACKBONES
 from prnet.checkpoint import save_checkpoint
 from prnet.model import PRNet, PRNetConfig, prepare
 from prnet.reward import PushReward
-from prnet.train import PRESETS, TrainConfig, forward, load_data, seed_everything
+from prnet.train import PRESETS, TrainConfig, augment, forward, load_data, seed_everything
 
 
 def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int) -> float:
@@ -39,6 +40,30 @@ def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int) ->
         loss_fn(model(before, after), label).backward()
         opt.step()
     return steps * len(label) / (time.perf_counter() - t)
+
+
+def data_wait(cfg: TrainConfig, loader, batches: int = 60) -> tuple[float, float]:
+    """(share of the step time spent waiting for the next batch, ms per step) of ``loader``."""
+    model = PRNet(cfg.model).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    wait = compute = 0.0
+    timed = 0
+    t_end = time.perf_counter()
+    for i, (before, after, label, rev) in enumerate(loader):
+        t_data = time.perf_counter()
+        before, after, label = augment(before, after, label, rev, cfg.flips, g)
+        opt.zero_grad()
+        torch.nn.functional.cross_entropy(forward(model, before, after, "cpu"), label).backward()
+        opt.step()
+        if i >= 5:   # once the workers are running
+            wait += t_data - t_end
+            compute += time.perf_counter() - t_data
+            timed += 1
+        t_end = time.perf_counter()
+        if timed == batches:
+            break
+    return wait / (wait + compute), (wait + compute) / timed * 1e3
 
 
 def main():
@@ -63,28 +88,17 @@ def main():
         print(f"preset {preset:13s} {cfg.input_size} px, {cfg.fusion} fusion: "
               f"{train_rate(cfg, batch, args.steps * 4):7.1f} training pairs/s")
 
-    quick = TrainConfig(train=args.file, out="-", **PRESETS["quick"])
-    loader, _, _ = load_data(quick, seed_everything(0))
-    model = PRNet(quick.model).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    wait = compute = 0.0
-    timed = 0
-    t_end = time.perf_counter()
-    for i, (before, after, label) in enumerate(loader):
-        t_data = time.perf_counter()
-        opt.zero_grad()
-        torch.nn.functional.cross_entropy(forward(model, before, after, "cpu"), label).backward()
-        opt.step()
-        if i >= 5:   # once the workers are running
-            wait += t_data - t_end
-            compute += time.perf_counter() - t_data
-            timed += 1
-        t_end = time.perf_counter()
-        if timed == 60:
-            break
-    print(f"quick preset from the file, 2 loader workers: {wait / (wait + compute):.1%} of the "
-          f"step time waiting for data ({(wait + compute) / timed * 1e3:.0f} ms per batch of "
-          f"{quick.batch_size})")
+    for in_memory in (True, False):
+        quick = TrainConfig(train=args.file, out="-", max_pairs=4000,
+                            **{**PRESETS["quick"], "in_memory": in_memory})
+        t = time.perf_counter()
+        loader, _, _ = load_data(quick, seed_everything(0))
+        setup = time.perf_counter() - t
+        share, ms = data_wait(quick, loader)
+        how = (f"decoded into memory once ({setup / quick.max_pairs * 1e3:.2f} s per 1,000 pairs)" if in_memory
+               else f"streamed from the file by {quick.workers} loader workers")
+        print(f"quick preset, pairs {how}: {share:.1%} of the step time waiting for data "
+              f"({ms:.0f} ms per batch of {quick.batch_size}, {quick.batch_size / ms * 1e3:.0f} pairs/s)")
 
     sixteen = items[:16]
     b = torch.stack([it["before"] for it in sixteen])

@@ -45,6 +45,9 @@ class TrainConfig:
     schedule: str = "constant"         # the paper's fixed learning rate; or "cosine" decay to 0
     flips: bool = True
     reverse_negatives: bool = False    # add (after, before) pairs labelled 0 (released scheme)
+    # Training batches over which BatchNorm statistics are re-estimated before each validation
+    # (precise_batchnorm); 0 = keep the running averages, as the paper's training does.
+    precise_bn_batches: int = 0
     pretrained: str | None = None      # local torchvision state dict, or "imagenet"
     max_pairs: int | None = None       # train on the first N pairs only (for smoke runs)
     seed: int = 0
@@ -68,20 +71,21 @@ class TrainConfig:
 
 
 # Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
-# to train on two CPU cores: a compact trunk of our own, smaller inputs and head, AdamW with
-# cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from ImageNet weights), and the
-# depth pairs decoded into memory once; "quick" also fuses the two maps early (one trunk on 6
-# channels), about 1.6x cheaper than two trunks.
+# to train on two CPU cores: a compact trunk of our own that sees both maps stacked as 6
+# channels (early fusion, so fine changes between them are compared from the first layer on),
+# smaller inputs and head, AdamW with cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs
+# from ImageNet weights), BatchNorm statistics re-estimated before each validation (the running
+# averages lag at these learning rates: validation swung between 44% and 83% mid-run without),
+# and the depth pairs decoded into memory once. "quick" trades resolution (128 px) for time.
+_CPU = dict(batch_size=64, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
+            precise_bn_batches=50, in_memory=True)
 PRESETS = {
     "paper": {},
-    "cpu": dict(model=PRNetConfig(backbone="compact", input_size=160, head_channels=192,
-                                  fc=(512, 128)),
-                epochs=8, batch_size=64, optimizer="adam", lr=1e-3, weight_decay=1e-4,
-                schedule="cosine", in_memory=True),
+    "cpu": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=192,
+                                  head_channels=192, fc=(512, 128)), epochs=10, **_CPU),
     "quick": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=128,
-                                    head_channels=128, fc=(256, 128)),
-                  epochs=6, batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4,
-                  schedule="cosine", in_memory=True),
+                                    head_channels=128, fc=(256, 128)), epochs=8,
+                  **{**_CPU, "batch_size": 32}),
 }
 
 
@@ -265,6 +269,32 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
             "data_wait_share": wait / max(elapsed, 1e-9)}
 
 
+@torch.no_grad()
+def precise_batchnorm(model, loader, device, batches: int, flips: bool, generator) -> None:
+    """Re-estimate every BatchNorm's running statistics as the plain average over ``batches``
+    training batches with the current weights (PreciseBN, Wu & Johnson 2021).
+
+    The running averages that training keeps lag behind the weights at high learning rates, so
+    evaluation normalises with statistics of older weights; this pass makes validation (and so
+    ``best.pt``) measure the network as it is. Costs ``batches`` forward passes.
+    """
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not norms or batches < 1:
+        return
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None                 # a cumulative average over the pass
+    model.train()
+    for i, (before, after, label, reversed_) in enumerate(loader):
+        if i == batches:
+            break
+        before, after, _ = augment(before, after, label, reversed_, flips, generator)
+        forward(model, before, after, device)
+    for m, momentum in zip(norms, momenta):
+        m.momentum = momentum
+
+
 @torch.inference_mode()
 def evaluate(model, loader, device) -> dict:
     """Loss, accuracy and the per-pair P(separation) and labels over a loader."""
@@ -376,6 +406,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         t0 = time.perf_counter()
         row = {"epoch": epoch, **train_one_epoch(model, train_loader, optimizer, scheduler, scaler,
                                                  device, epoch, progress, cfg.flips, augment_rng)}
+        precise_batchnorm(model, train_loader, device, cfg.precise_bn_batches, cfg.flips, augment_rng)
         val = evaluate(model, val_loader, device)
         row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
         rows.append(row)

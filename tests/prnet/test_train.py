@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -137,3 +138,19 @@ def test_cli_smoke_and_errors(toy_file, tmp_path):
                         "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode == 1 and r.stderr.strip().count("\n") == 0 and "no such file" in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_precise_batchnorm_re_estimates_the_statistics_of_the_current_weights():
+    from prnet.model import PRNet, prepare
+    from prnet.train import precise_batchnorm
+    torch.manual_seed(0)
+    model = PRNet(dataclasses.replace(TINY, fusion="early"))
+    bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    bn.running_mean.fill_(100.0)             # stale statistics
+    before, after = torch.rand(8, 1, 96, 96) * 0.1, torch.rand(8, 1, 96, 96) * 0.1
+    batch = (before, after, torch.zeros(8, dtype=torch.int64), torch.zeros(8, dtype=torch.bool))
+    precise_batchnorm(model, [batch] * 3, "cpu", batches=2, flips=False, generator=torch.Generator())
+    x = torch.cat([prepare(before, TINY), prepare(after, TINY)], dim=1)
+    expected = model.trunk_before[0](x).mean(dim=(0, 2, 3))
+    torch.testing.assert_close(bn.running_mean, expected, rtol=1e-4, atol=1e-5)
+    assert bn.momentum == 0.1 and bn.num_batches_tracked.item() == 2
