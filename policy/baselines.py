@@ -19,8 +19,7 @@ import numpy as np
 
 from chid.push import NUM_DIRECTIONS, direction_index, push_band_mask
 from policy.env import Action, Observation
-from policy.masks import (MaskConfig, contour_centres, grasp_mask, object_mask, principal_angle,
-                          push_mask)
+from policy.masks import MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask
 from policy.nms import GRASP, PUSH, NMSConfig, grasp_angle, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, scene_changed
 
@@ -70,8 +69,8 @@ class QMapPolicy(Policy):
 def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0) -> Action | None:
     """The grasp with the most room for the fingers (largest pi_NMS) over every contour centre
     (the grasp mask's points) and the 16 jaw angles, ties going to the jaw closest to the blob's
-    short axis (what eq. 9's angle term rewards); ``rank`` > 0 takes the next best ones
-    (cyclically); None on an empty table."""
+    short axis (:func:`policy.masks.jaw_axis`; what eq. 9's angle term rewards); ``rank`` > 0
+    takes the next best ones (cyclically); None on an empty table."""
     centres = np.rint(contour_centres(obs.depth, masks)).astype(int)
     if centres.size == 0:
         return None
@@ -81,7 +80,7 @@ def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 
     jaw = np.degrees(grasp_angle(np.arange(NUM_DIRECTIONS)))
     dtheta = np.zeros_like(pi)
     for i, (r, c) in enumerate(centres):
-        short = principal_angle(blobs == blobs[r, c]) if blobs[r, c] else None
+        short = jaw_axis(blobs == blobs[r, c]) if blobs[r, c] else None
         if short is not None:
             dtheta[i] = [angle_difference(a, short) for a in jaw]
     order = np.lexsort((dtheta.ravel(), -pi.ravel()))

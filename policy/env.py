@@ -16,11 +16,11 @@ from chid.catalogue import Catalogue
 from chid.generate import scene_seed
 from chid.observation import SceneObserver
 from chid.push import NUM_DIRECTIONS, PushConfig, direction_angle
-from chid.scenes import SceneConfig, sample_scene
+from chid.scenes import SceneConfig, SceneSpec, sample_scene
 from chid.separation import LabelConfig
 from chid.sim import Simulation
-from policy.grasp import GraspConfig, ParallelJawGripper, grasp_heights
-from policy.masks import MaskConfig, principal_angle
+from policy.grasp import GraspConfig, ParallelJawGripper, plan_grasp
+from policy.masks import MaskConfig, object_mask, principal_angle
 from policy.nms import ACTION_TYPES, GRASP, PUSH, grasp_angle
 from policy.rewards import (RewardConfig, angle_difference, grasp_reward, make_push_reward,
                             push_reward, scene_changed)
@@ -108,6 +108,18 @@ class PushGraspEnv:
         else:
             raise RuntimeError(f"{cfg.scene_attempts} scenes in a row were invalid (seed {root_seed}, "
                                f"n {num_objects}, scene {scene}); check the catalogue")
+        return self._start(spec)
+
+    def reset_to(self, spec: SceneSpec) -> Observation:
+        """Start an episode on a given scene ``spec`` (e.g. one object alone); ValueError if the
+        simulator finds it invalid."""
+        if not self.sim.load_scene(spec, self.catalogue):
+            raise ValueError("the scene is invalid (moving, overlapping or off the table)")
+        self.seed = None
+        return self._start(spec)
+
+    def _start(self, spec: SceneSpec) -> Observation:
+        cfg, ws = self.config, self.sim.workspace
         self.spec = spec
         self.observer = SceneObserver(self.sim, spec, self.catalogue, ws, cfg.label)
         self.gripper = ParallelJawGripper(self.sim, cfg.grasp)
@@ -170,16 +182,17 @@ class PushGraspEnv:
     def _grasp(self, action: Action) -> dict:
         ws, g = self.sim.workspace, self.config.grasp
         angle = float(grasp_angle(action.direction))
-        half = g.open_half_width / ws.resolution
-        reach = (g.open_half_width + 2 * g.finger_half_extents[0]) / ws.resolution + 2
-        top, approach = grasp_heights(self.observation.depth, action.pixel, angle, half, reach)
-        target = self._nearest_object(action.pixel, half)
+        depth = self.observation.depth
+        plan = plan_grasp(depth, object_mask(depth, self.config.masks), action.pixel, angle,
+                          ws.resolution, g)
+        target = self._nearest_object(action.pixel, g.open_half_width / ws.resolution)
         obj_deg = None if target is None else principal_angle(self.observation.seg == target + 1)
         dtheta = 0.0 if obj_deg is None else angle_difference(np.degrees(angle), obj_deg)
-        outcome = self.gripper.grasp(ws.pixel_to_world(*action.pixel), angle, top, approach)
+        outcome = self.gripper.grasp(ws.pixel_to_world(*action.pixel), angle, plan)
         for i in reversed(outcome.lifted):
             self.observer.remove(i)
         self.observation = self._observe()
         return {"success": outcome.success, "lifted": outcome.lifted, "reached": outcome.reached,
+                "gripped": outcome.gripped,
                 "target": target, "object_angle": obj_deg, "dtheta": dtheta}
 

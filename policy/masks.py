@@ -17,6 +17,7 @@ from chid.push import push_band_mask
 @dataclass(frozen=True)
 class MaskConfig:
     object_threshold: float = 0.013   # m above the table: the released sim's object threshold
+    inside_threshold: float = 0.002   # m: a hole in the object mask higher than this is a vessel's inside
     open_px: int = 3                  # ellipse of the opening that removes specks (released: small)
     band_inner_px: int = 7            # push mask = dilate(15x15) - dilate(7x7) of the object mask,
     band_outer_px: int = 15           # as chid.push (the released push mask)
@@ -31,8 +32,17 @@ class MaskConfig:
 
 
 def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
-    """Pixels higher than the object threshold, opened with a small ellipse."""
-    raw = (np.asarray(depth) > config.object_threshold).astype(np.uint8)
+    """Pixels higher than the object threshold, the insides of vessels filled, opened with a
+    small ellipse."""
+    depth = np.asarray(depth)
+    raw = (depth > config.object_threshold).astype(np.uint8)
+    # A hole in the mask whose pixels are above the table is the inside of a cup, tumbler or
+    # bowl (its floor, 5-10 mm up): part of the object. Left open, the opening below erases a
+    # tumbler's 3 mm (1 px) wall and the object falls apart into arcs.
+    filled = raw.copy()
+    contours, _ = cv2.findContours(raw, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(filled, contours, -1, 1, thickness=-1)
+    raw |= (filled > 0) & (depth > config.inside_threshold)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
     return cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel) > 0
 
@@ -75,3 +85,17 @@ def principal_angle(mask: np.ndarray, round_ratio: float = 1.15) -> float | None
         return None
     short = evecs[:, 0]                                     # eigh sorts ascending
     return float(np.degrees(np.arctan2(short[1], short[0])) % 180.0)
+
+
+def jaw_axis(mask: np.ndarray, round_ratio: float = 1.15) -> float | None:
+    """Heading in degrees, [0, 180), along which a jaw should close on a blob: its short axis
+    (:func:`principal_angle`), or for a blob round by that measure, the direction of a side of its
+    minimum-area rectangle (a square box is grasped across its faces, not its 1.41x longer
+    diagonal; for a disc any heading does). None for a blob with fewer than 3 pixels."""
+    short = principal_angle(mask, round_ratio)
+    if short is not None or np.count_nonzero(mask) < 3:
+        return short
+    contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    (_, _), (w, h), deg = cv2.minAreaRect(max(contours, key=cv2.contourArea))
+    return float((deg + (90.0 if w > h else 0.0)) % 180.0)   # across the shorter side

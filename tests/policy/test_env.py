@@ -6,6 +6,8 @@ from chid.catalogue import load_catalogue
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
 from policy.env import Action, EnvConfig, PushGraspEnv
+from policy.grasp import GraspConfig, plan_grasp
+from policy.grasp_trials import run_trials
 from policy.masks import object_mask
 from policy.nms import GRASP, PUSH, nms_confidence
 
@@ -60,15 +62,34 @@ def test_grasp_of_an_isolated_object_succeeds_and_removes_it(env):
     assert not (step.observation.seg == 2).any()     # the tuna can is object 0 now
 
 
-def test_grasp_between_two_touching_objects_fails(env):
-    obs = load(env, ("juice_box", (0.0, -0.02), 0.0), ("juice_box", (0.0, 0.02), 0.0))
-    # the jaw across both boxes (along y) at the first box's centre: one finger lands on the other
+def test_grasp_with_a_neighbour_under_a_finger_fails(env):
+    obs = load(env, ("juice_box", (0.0, -0.03), 0.0), ("tissue_box", (0.0, 0.0575), 0.0))
+    # 1 cm apart along y; the jaw along y at the juice box's centre opens to its extent plus
+    # 1.5 cm, so one finger comes down on the 12.5 cm tissue box, 2 cm above the juice box
     pixel = centre_pixel(obs, 0)
     pi = nms_confidence(GRASP, object_mask(obs.depth), [pixel])[0]
     assert pi[8] < 0.5 < pi[0]                       # PolicyNMS suppresses it ...
     step = env.step(Action(GRASP, pixel, 8))
     assert not step.info["success"] and not step.info["reached"] and step.reward <= 0
     assert step.observation.num_objects == 2         # ... and executed, it fails
+
+
+@pytest.mark.parametrize("kind", [k.name for k in load_catalogue(None).in_split("test")] + ["sponge"])
+def test_isolated_objects_of_every_test_kind_are_lifted(env, kind):
+    """Two random yaws and sizes per kind, grasped at the mask centre across the short axis."""
+    assert [t.reason for t in run_trials(env, kind, trials=2)] == ["ok", "ok"]
+
+
+def test_grasp_plan_opens_to_the_object_and_reaches_below_its_top():
+    depth = np.zeros((60, 60), np.float32)
+    depth[20:40, 25:35] = 0.1                        # 10 px (3.5 cm) wide along cols, 10 cm tall
+    cfg = GraspConfig()
+    plan = plan_grasp(depth, depth > 0.013, (30, 30), 0.0, 0.0035, cfg)   # jaw along +x (cols)
+    assert plan.top == pytest.approx(0.1) and plan.approach_top == pytest.approx(0.1)
+    assert plan.open_half_width == pytest.approx(5.5 * 0.0035 + cfg.open_margin)
+    assert cfg.finger_reach == pytest.approx(0.09)   # the fingertips go to 1 cm above the table
+    wide = plan_grasp(depth, depth > 0.013, (30, 30), np.pi / 2, 0.0035, cfg)  # along the 7 cm side
+    assert wide.open_half_width == pytest.approx(10.5 * 0.0035 + cfg.open_margin)
 
 
 def test_push_steps_and_the_action_budget(env):
