@@ -9,7 +9,8 @@ have to supply ``q_maps``. The scripted baselines:
 * ``grasp-only``: never pushes; grasps at the best masked grasp point (PolicyNMS's pi over every
   contour centre and all 16 jaw angles);
 * ``random``: pushes from a random pixel of the push mask in a random direction, then grasps so;
-* ``heuristic``: pushes the most crowded object away from the crowd's centre, then grasps so.
+* ``heuristic``: pushes the most crowded object away from the crowd's centre (but not towards
+  the workspace's edge), then grasps so.
   It reads the simulator's instance segmentation (privileged, as a scripted reference may be).
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from chid.push import NUM_DIRECTIONS, direction_index, push_band_mask
+from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_band_mask
 from policy.env import Action, Observation
 from policy.masks import MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask
 from policy.nms import GRASP, PUSH, NMSConfig, grasp_angle, nms_confidence, policy_nms
@@ -109,8 +110,9 @@ class RandomPusher(Policy):
 
 
 class SeparationHeuristic(Policy):
-    """Push the object with the most neighbours within ``ring_px`` away from the crowd's centre,
-    starting behind it in the push band; stop pushing when no object has a neighbour that close.
+    """Push the object with the most neighbours within ``ring_px`` away from the crowd's centre
+    (the nearest of the 16 directions that keeps it well inside the workspace), starting behind
+    it in the push band; stop pushing when no object has a neighbour that close.
 
     When the last push changed nothing (blocked start, or a miss), the next try takes the next
     best start pixel, and after ``tries_per_target`` such tries the next most crowded object.
@@ -122,6 +124,26 @@ class SeparationHeuristic(Policy):
     # Starts 5-9 px (1.8-3.2 cm) outside objects, wider than the 3-7 px push mask: the pusher's
     # half-diagonal is 1.6 cm, so an inner-band start turned across the push is often blocked.
     band_px = (11, 19)
+    # A push carries its object up to the push length (0.15 m = 43 px) and a rolling one further:
+    # directions that would end the object's centre within edge_px (8 cm) of the map's edge are
+    # skipped, so that pushes out of the workspace (which end an episode) are rare.
+    travel_px = 43
+    edge_px = 23
+
+    def push_heading(self, centre, away, shape) -> np.ndarray:
+        """Unit (row, col) heading of the push: of the 16 push directions, the one closest to
+        ``away`` (unit, from the crowd's centre) whose ``travel_px`` path keeps the object's
+        ``centre`` (row, col) ``edge_px`` inside a map of ``shape``; towards the map's centre
+        when none does."""
+        angles = direction_angle(np.arange(NUM_DIRECTIONS))
+        dirs = np.stack([np.sin(angles), np.cos(angles)], axis=1)          # (16, 2) (row, col)
+        ends = np.asarray(centre) + self.travel_px * dirs
+        inside = np.all((ends >= self.edge_px) & (ends <= np.asarray(shape) - 1 - self.edge_px),
+                        axis=1)
+        if not inside.any():
+            home = (np.asarray(shape) - 1) / 2 - np.asarray(centre)
+            return home / max(np.linalg.norm(home), 1e-6)
+        return dirs[int(np.argmax(np.where(inside, dirs @ away, -np.inf)))]
 
     def select(self, obs, kind):
         if kind == GRASP:
@@ -138,7 +160,7 @@ class SeparationHeuristic(Policy):
         away = centre - others.mean(axis=0) if others.size else np.array([0.0, 1.0])
         if np.linalg.norm(away) < 1e-6:
             away = np.array([0.0, 1.0])
-        u = away / np.linalg.norm(away)                     # (row, col) = (y, x) direction
+        u = self.push_heading(centre, away / np.linalg.norm(away), obs.seg.shape)
         band = (push_band_mask(own, *self.band_px)
                 & push_band_mask(object_mask(obs.depth, self.masks) | own, *self.band_px))
         starts = np.argwhere(band)

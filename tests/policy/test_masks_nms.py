@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from policy.masks import contour_centres, grasp_mask, object_mask, principal_angle, push_mask
+from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
+                          push_mask)
 from policy.nms import GRASP, PUSH, NMSConfig, box_occupancy, nms_confidence, policy_nms
 
 S = 224
@@ -49,6 +50,36 @@ def test_principal_angle_is_the_short_axis():
         principal_angle(long_x.T) == pytest.approx(180.0, abs=1)
     disc = np.hypot(*np.mgrid[-50:50, -50:50]) < 20
     assert principal_angle(disc) is None
+
+
+def test_vessel_insides_are_part_of_the_object_mask():
+    depth = np.zeros((40, 40), np.float32)
+    rr, cc = np.ogrid[:40, :40]
+    r2 = (rr - 20) ** 2 + (cc - 20) ** 2
+    depth[r2 <= 100] = 0.005                         # a tumbler's floor, 5 mm up ...
+    depth[(r2 <= 100) & (r2 > 81)] = 0.1             # ... inside a 1 px wall, 10 cm tall
+    mask = object_mask(depth)
+    assert mask[20, 20] and mask.sum() == np.count_nonzero(r2 <= 100)
+    assert len(contour_centres(depth)) == 1 and np.allclose(contour_centres(depth)[0], 20, atol=0.5)
+
+
+def test_jaw_axis_crosses_a_square_at_its_faces():
+    square = np.zeros((60, 60), bool)
+    square[20:40, 20:40] = True                      # PCA finds no axis in a square
+    assert principal_angle(square) is None and jaw_axis(square) % 90 == pytest.approx(0)
+    bar = np.zeros((60, 60), bool)
+    bar[25:35, 10:50] = True                         # long along x: the jaw closes along y
+    assert jaw_axis(bar) == pytest.approx(principal_angle(bar)) == pytest.approx(90)
+
+
+def test_heuristic_pushes_away_from_the_crowd_but_not_off_the_table():
+    from policy.baselines import SeparationHeuristic
+
+    h = SeparationHeuristic()
+    away = np.array([0.0, 1.0])                      # +col, +x
+    assert np.allclose(h.push_heading((112, 112), away, (224, 224)), away)
+    near_edge = h.push_heading((112, 180), away, (224, 224))   # 43 px on would be 1 px from the edge
+    assert near_edge[1] < np.cos(np.radians(22.5)) + 1e-9 and 180 + 43 * near_edge[1] <= 223 - 23
 
 
 def test_push_box_meets_an_object_or_empty_space():
