@@ -23,13 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from chid.catalogue import Catalogue, load_catalogue
+from chid.push import NUM_DIRECTIONS
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
 from policy.env import Action, EnvConfig, PushGraspEnv
 from policy.grasp import GraspConfig
 from policy.masks import contour_centres, jaw_axis
 from policy.nms import GRASP
-from chid.push import NUM_DIRECTIONS
 
 REASONS = ("ok", "landed", "missed", "slipped")
 
@@ -94,6 +94,17 @@ def markdown(trials: list[Trial]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _override(item: str):
+    """``FIELD=VALUE`` -> (field, value of the field's type); tuples as comma-separated values."""
+    name, _, value = item.partition("=")
+    default = getattr(GraspConfig, name, None)
+    if default is None:
+        raise SystemExit(f"--set {item}: GraspConfig has no field {name!r}")
+    if isinstance(default, tuple):
+        return name, tuple(type(d)(float(v)) for d, v in zip(default, value.split(",")))
+    return name, type(default)(float(value))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=8, help="per kind")
@@ -103,9 +114,7 @@ def main(argv=None) -> int:
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override GraspConfig fields, e.g. grip_force=40")
     args = p.parse_args(argv)
-    grasp = GraspConfig(**{k: type(getattr(GraspConfig, k))(float(v)) if not isinstance(
-        getattr(GraspConfig, k), tuple) else tuple(map(float, v.split(","))) for k, v in
-        (kv.split("=", 1) for kv in args.set)})
+    grasp = GraspConfig(**dict(_override(kv) for kv in args.set))
     catalogue = load_catalogue(None)
     kinds = args.kinds or [k.name for k in catalogue.kinds if args.split in ("all", k.split)]
     sim = Simulation()
