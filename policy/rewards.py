@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from chid.separation import LabelConfig, push_label
-from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD
+from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
 
 
 PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
@@ -103,8 +103,6 @@ class PRNetPushReward:
     """PR-Net's judgement of the depth-state-maps (paper eq. 8), from a checkpoint."""
 
     def __init__(self, checkpoint, device: str = "cpu"):
-        from prnet.reward import PushReward  # torch only when asked for
-
         self.net = PushReward(checkpoint, device)
 
     def __call__(self, before, after, pushed, config: RewardConfig) -> float:
