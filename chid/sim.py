@@ -75,7 +75,7 @@ def convex_decomposition(src: Path, dst: Path, log: Path) -> None:
     pb.vhacd(str(src), str(dst), str(log))
 
 
-def _quat_yaw(yaw: float) -> list[float]:
+def quat_yaw(yaw: float) -> list[float]:
     return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
 
 
@@ -146,7 +146,7 @@ class Simulation:
         mass = kind.mass_kg * float(np.prod(scale))
         body = pb.createMultiBody(mass, col, vis, basePosition=[xy[0], xy[1], self.workspace.z_min
                                                                 + 5e-4],
-                                  baseOrientation=_quat_yaw(yaw), physicsClientId=c)
+                                  baseOrientation=quat_yaw(yaw), physicsClientId=c)
         pb.changeDynamics(body, -1, lateralFriction=kind.friction, rollingFriction=1e-4,
                           spinningFriction=1e-3, physicsClientId=c)
         self.bodies.append(body)
@@ -154,7 +154,7 @@ class Simulation:
 
     def _move(self, body: int, xy, yaw: float) -> None:
         pb.resetBasePositionAndOrientation(body, [xy[0], xy[1], self.workspace.z_min + 5e-4],
-                                           _quat_yaw(yaw), physicsClientId=self.client)
+                                           quat_yaw(yaw), physicsClientId=self.client)
 
     def _closer_than(self, body: int, others, gap: float) -> bool:
         for other in others:
@@ -275,7 +275,7 @@ class Simulation:
         return False
 
     def _place_pusher(self, xyz, yaw: float) -> None:
-        orn = _quat_yaw(yaw)
+        orn = quat_yaw(yaw)
         pb.resetBasePositionAndOrientation(self.pusher, xyz, orn, physicsClientId=self.client)
         pb.resetBaseVelocity(self.pusher, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         pb.changeConstraint(self._pusher_joint, list(xyz), orn, maxForce=self.physics.pusher_max_force,
@@ -299,7 +299,7 @@ class Simulation:
             return "blocked"
         heading = np.array([np.cos(angle), np.sin(angle)])
         n = max(1, int(round(length / ph.pusher_speed / ph.time_step)))
-        orn = _quat_yaw(angle)
+        orn = quat_yaw(angle)
         for k in range(1, n + 1):
             x, y = start + heading * (length * k / n)
             pb.changeConstraint(self._pusher_joint, [x, y, z], orn, maxForce=ph.pusher_max_force,

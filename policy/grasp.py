@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chid.sim import Simulation, _quat_yaw, pb
+from chid.sim import Simulation, quat_yaw, pb
 
 PARKED = (0.0, 1.0, 5.0)  # where the gripper waits: far above the table, apart from the pusher
 
@@ -216,7 +216,7 @@ class ParallelJawGripper:
                                      force=g.grip_force, physicsClientId=c)
 
     def _place(self, xyz, yaw: float, teleport: bool = False) -> None:
-        c, orn = self.sim.client, _quat_yaw(yaw)
+        c, orn = self.sim.client, quat_yaw(yaw)
         if teleport:
             pb.resetBasePositionAndOrientation(self.body, list(xyz), orn, physicsClientId=c)
             pb.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
