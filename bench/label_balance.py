@@ -1,7 +1,7 @@
 """Label balance of the default configuration, per split, difficulty and number of objects.
 
 Generates N pairs of each split (train and test, ``GenerateConfig.for_split`` defaults) with 2
-workers and prints, from ``chid.dataset.pair_metadata``: the share of label 1 (separation)
+workers and prints, from ``chid.metadata.pair_metadata``: the share of label 1 (separation)
 overall, per difficulty and per number of objects, and the share of pushes flagged
 out_of_workspace. ``--aim-share`` and ``--margin`` override ``config.push.aim_share`` and
 ``config.label.margin`` for tuning. The PushConfig comment's aim is that neither label falls
@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from chid.dataset import pair_metadata
+from chid.metadata import pair_metadata
 from chid.generate import GenerateConfig, generate
 
 AIM = 0.35  # neither label below this share

@@ -8,9 +8,12 @@ __all__ = ["PushPairs", "pair_metadata", "Workspace", "GenerateConfig"]
 
 
 def __getattr__(name):
-    if name in ("PushPairs", "pair_metadata"):
-        from chid import dataset
-        return getattr(dataset, name)
+    if name == "PushPairs":
+        from chid.dataset import PushPairs
+        return PushPairs
+    if name == "pair_metadata":
+        from chid.metadata import pair_metadata
+        return pair_metadata
     if name == "Workspace":
         from chid.workspace import Workspace
         return Workspace

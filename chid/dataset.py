@@ -1,4 +1,4 @@
-"""Serving CHID to PyTorch: :class:`PushPairs` and the per-pair metadata table.
+"""Serving CHID to PyTorch: :class:`PushPairs` (its metadata table is :mod:`chid.metadata`).
 
 The HDF5 handle is opened lazily, once per process, on first item access; a ``DataLoader`` with
 ``num_workers > 0`` therefore gives every worker its own handle. Reading an item reads only that
@@ -11,36 +11,12 @@ import os
 from typing import Callable, Iterable
 
 import numpy as np
-import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
 from chid import schema
-from chid.scenes import DIFFICULTIES
-
-_META_FIELDS = ("label", "scene/id", "scene/seed", "scene/push_index", "scene/num_objects",
-                "scene/difficulty", "push/direction", "push/length", "separation/before",
-                "separation/after", "separation/out_of_workspace")
-
-
-def pair_metadata(path: str | os.PathLike) -> pd.DataFrame:
-    """One row per pair: label, scene, push and separation fields, and the scene's object kinds.
-
-    Reads only the small per-pair arrays, never the maps. Columns use ``_`` for ``/``;
-    ``difficulty`` is "easy"/"difficult"; ``kinds`` is a tuple of object-kind names.
-    """
-    with schema.open_pairs(path) as f:
-        cols = {name.replace("/", "_"): f[name][...] for name in _META_FIELDS}
-        start = f["push/start"][...]
-        names = json.loads(f.attrs["kinds"])
-        kinds = f["objects/kind"][...]
-    df = pd.DataFrame(cols)
-    df.insert(0, "pair", np.arange(len(df)))
-    df["push_start_x"], df["push_start_y"] = start[:, 0], start[:, 1]
-    df["difficulty"] = pd.Categorical.from_codes(df.pop("scene_difficulty"), DIFFICULTIES)
-    df["kinds"] = [tuple(names[k] for k in row if k >= 0) for row in kinds]
-    return df
-
+from chid.metadata import pair_metadata
+from chid.schema import DIFFICULTIES
 
 class PushPairs(Dataset):
     """Before/after push pairs of a CHID file as a ``torch.utils.data.Dataset``.
@@ -48,8 +24,9 @@ class PushPairs(Dataset):
     Each item is a dict with ``before`` and ``after`` (1 x S x S float32 tensors, heights above
     the table in meters), ``label`` (int64 tensor, 1 = separation) and ``index`` (the pair's row
     in the file); with ``color=True`` also ``before_color``/``after_color`` (3 x S x S uint8),
-    with ``seg=True`` ``before_seg``/``after_seg`` (S x S int64), with ``metadata=True`` a
-    ``meta`` dict of the pair's scalar fields.
+    with ``seg=True`` ``before_seg``/``after_seg`` (S x S int64), with ``clearance=True``
+    ``before_clearance``/``after_clearance`` (M float32, meters, NaN = no object; object i is
+    ``seg`` value i + 1), with ``metadata=True`` a ``meta`` dict of the pair's scalar fields.
 
     Filters select pairs by ``num_objects`` (an int or iterable of ints), ``difficulty``
     ("easy"/"difficult" or an iterable) and ``kinds`` (pairs whose scene holds any of these
@@ -57,12 +34,13 @@ class PushPairs(Dataset):
     """
 
     def __init__(self, path: str | os.PathLike, *, color: bool = False, seg: bool = False,
-                 metadata: bool = False, transform: Callable[[dict], dict] | None = None,
+                 clearance: bool = False, metadata: bool = False, transform: Callable[[dict], dict] | None = None,
                  num_objects: int | Iterable[int] | None = None,
                  difficulty: str | Iterable[str] | None = None,
                  kinds: str | Iterable[str] | None = None):
         self.path = os.fspath(path)
-        self.color, self.seg, self.metadata, self.transform = color, seg, metadata, transform
+        self.color, self.seg, self.clearance = color, seg, clearance
+        self.metadata, self.transform = metadata, transform
         self.frame = pair_metadata(self.path)
         with schema.open_pairs(self.path) as f:
             self.scale_m = float(f["before/depth"].attrs["scale_m"])
@@ -121,6 +99,9 @@ class PushPairs(Dataset):
         if self.seg:
             for when in ("before", "after"):
                 item[f"{when}_seg"] = torch.from_numpy(self._read(f"{when}/seg", j).astype(np.int64))
+        if self.clearance:
+            for when in ("before", "after"):
+                item[f"{when}_clearance"] = torch.from_numpy(self._read(f"objects/clearance_{when}", j))
         if self.metadata:
             item["meta"] = self.frame.iloc[i].to_dict()
         return self.transform(item) if self.transform else item

@@ -21,13 +21,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from chid import schema
 from chid.catalogue import load_catalogue
 from chid.push import PushConfig, direction_angle, push_candidates
-from chid.scenes import DIFFICULTIES, SceneConfig, sample_scene
+from chid.scenes import SceneConfig, sample_scene
+from chid.schema import DIFFICULTIES
 from chid.observation import SceneObserver
 from chid.separation import LabelConfig, push_label
 from chid.sim import PhysicsConfig, Simulation

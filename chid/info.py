@@ -9,7 +9,7 @@ import json
 import os
 
 from chid import schema
-from chid.dataset import pair_metadata
+from chid.metadata import pair_metadata
 
 
 def summarize(path: str | os.PathLike) -> dict:

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from chid.catalogue import Catalogue
+from chid.schema import DIFFICULTIES
 
-DIFFICULTIES = ("easy", "difficult")
 SCENE_MODES = (*DIFFICULTIES, "mixed")
 
 

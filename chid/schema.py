@@ -3,8 +3,8 @@
 One file holds N pairs as stacked arrays with the pair index first. Image fields are chunked
 one pair per chunk and compressed losslessly (Blosc: Zstd with byte shuffle); per-pair scalars
 are chunked in blocks. The table :data:`FIELDS` is the schema; ``docs/schema.md`` is generated from
-it (``python -m chid.schema``). Only this module, the writer in :mod:`chid.generate` and
-:mod:`chid.dataset` open HDF5 files.
+it (``python -m chid.schema``). Only this module calls h5py to open files: every reader goes
+through :func:`open_pairs`, which refuses foreign formats and versions.
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ DEPTH_SCALE_M = 1e-4      # depth maps are uint16 in units of 0.1 mm
 COMPRESSION = dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE))
 BLOSC_FILTER_ID = hdf5plugin.BLOSC_ID
 SCALAR_CHUNK = 4096
+DIFFICULTIES = ("easy", "difficult")   # scene/difficulty codes 0 and 1
 
 
 class SchemaError(ValueError):

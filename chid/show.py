@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from chid import schema
-from chid.dataset import pair_metadata
+from chid.metadata import pair_metadata
 from chid.push import direction_angle
 from chid.workspace import Workspace
 

@@ -19,7 +19,7 @@ import numpy as np
 from chid import schema
 from chid.generate import GenerateConfig
 from chid.push import NUM_DIRECTIONS
-from chid.scenes import DIFFICULTIES
+from chid.schema import DIFFICULTIES
 from chid.separation import push_label
 
 MAP_BLOCK = 256        # pairs per read when scanning maps

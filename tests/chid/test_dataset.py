@@ -6,7 +6,7 @@ import torch
 from torch.utils.data import DataLoader
 
 import chid
-from chid.dataset import pair_metadata
+from chid.metadata import pair_metadata
 from chid.schema import DEPTH_SCALE_M, open_pairs
 
 
@@ -30,7 +30,8 @@ def test_optional_color_seg_metadata_and_transform(small_file):
         item["before"] = item["before"].flip(-1)
         return item
 
-    ds = chid.PushPairs(small_file, color=True, seg=True, metadata=True, transform=flip)
+    ds = chid.PushPairs(small_file, color=True, seg=True, clearance=True, metadata=True,
+                        transform=flip)
     item = ds[0]
     plain = chid.PushPairs(small_file)[0]
     assert torch.equal(item["before"], plain["before"].flip(-1))
@@ -38,6 +39,9 @@ def test_optional_color_seg_metadata_and_transform(small_file):
     assert item["after_seg"].shape == (224, 224)
     assert int(item["after_seg"].max()) <= item["meta"]["scene_num_objects"]
     assert set(item["meta"]) >= {"label", "scene_id", "difficulty", "kinds"}
+    n = item["meta"]["scene_num_objects"]
+    clearance = item["after_clearance"].numpy()
+    assert np.isfinite(clearance[:n]).all() and np.isnan(clearance[n:]).all()
 
 
 def test_dataloader_with_workers_sees_every_pair_once(small_file):
