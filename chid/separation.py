@@ -51,3 +51,16 @@ def push_label(s_before, s_after, out_of_workspace, margin: float):
     s_before, s_after = np.asarray(s_before, float), np.asarray(s_after, float)
     label = (s_after - s_before > margin) & ~np.asarray(out_of_workspace, bool)
     return label.astype(np.uint8)
+
+
+def clearance_map(seg: np.ndarray, clearances: np.ndarray, cap: float) -> np.ndarray:
+    """(2, H, W) float32 per-pixel view of a scene's separation, from a segmentation map.
+
+    Channel 0: 1 where an object is seen (``seg`` > 0), 0 on the table. Channel 1: the clearance of
+    the object seen at each pixel as min(c_i, cap) / cap in [0, 1], 0 on the table. ``seg`` holds
+    0 for the table and i + 1 for object i; ``clearances`` (m) is indexed by i (NaN = no object).
+    """
+    seg = np.asarray(seg)
+    c = np.nan_to_num(np.asarray(clearances, np.float32), nan=0.0)
+    lut = np.concatenate([[0.0], np.minimum(c, cap) / cap]).astype(np.float32)
+    return np.stack([(seg > 0).astype(np.float32), lut[seg]])

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from chid.separation import LabelConfig, nearest_clearance, push_label, separation_score
+from chid.separation import (LabelConfig, clearance_map, nearest_clearance, push_label,
+                             separation_score)
 
 
 def test_nearest_clearance_exact():
@@ -32,3 +33,13 @@ def test_label_rule():
 def test_label_config_validation():
     with pytest.raises(ValueError):
         LabelConfig(clearance_cap=0)
+
+
+def test_clearance_map_paints_each_objects_capped_clearance():
+    seg = np.array([[0, 1, 1],
+                    [2, 2, 0],
+                    [0, 3, 3]])
+    m = clearance_map(seg, np.array([0.01, 0.0, 0.05, np.nan]), cap=0.02)
+    assert m.shape == (2, 3, 3) and m.dtype == np.float32
+    np.testing.assert_array_equal(m[0], seg > 0)
+    np.testing.assert_allclose(m[1], [[0, 0.5, 0.5], [0, 0, 0], [0, 1, 1]])
