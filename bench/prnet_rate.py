@@ -6,7 +6,7 @@
    decoded into memory once (the preset's default) and streamed from the file by 2 DataLoader
    workers, on 4,000 pairs of the file.
 3. Reward latency: ``prnet.PushReward`` scoring 16 candidate pairs in one batch, in ms (median
-   of 20 calls), for a checkpoint of the quick and of the cpu preset architecture.
+   of 20 calls), for a checkpoint of the CPU presets' architecture (cpu and quick share it).
 
 Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5]
 """
@@ -23,21 +23,23 @@ import torch
 import chid
 from prnet.backbones import BACKBONES
 from prnet.checkpoint import save_checkpoint
-from prnet.model import PRNet, PRNetConfig, prepare
+from prnet.model import PRNet, PRNetConfig
 from prnet.reward import PushReward
-from prnet.train import PRESETS, TrainConfig, augment, forward, load_data, seed_everything
+from prnet.train import PRESETS, TrainConfig, augment, batch_loss, load_data, seed_everything
 
 
-def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int) -> float:
+def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int,
+               dense_weight: float = 0.0) -> float:
+    """Training pairs/s; with ``dense_weight``, the dense head's loss (on a zero target) too."""
     model = PRNet(model_cfg).train()
     opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.95)
-    before, after, label = (prepare(batch[0], model_cfg), prepare(batch[1], model_cfg), batch[2])
-    loss_fn = torch.nn.CrossEntropyLoss()
+    before, after, label = batch
+    target = torch.zeros(len(label), 4, before.shape[-1] // 4, before.shape[-1] // 4)
     for i in range(steps + 1):
         if i == 1:
             t = time.perf_counter()   # the first step warms up the allocator
         opt.zero_grad()
-        loss_fn(model(before, after), label).backward()
+        batch_loss(model, before, after, label, target, "cpu", dense_weight)[1].backward()
         opt.step()
     return steps * len(label) / (time.perf_counter() - t)
 
@@ -50,11 +52,11 @@ def data_wait(cfg: TrainConfig, loader, batches: int = 60) -> tuple[float, float
     wait = compute = 0.0
     timed = 0
     t_end = time.perf_counter()
-    for i, (before, after, label, rev) in enumerate(loader):
+    for i, (before, after, label, rev, target) in enumerate(loader):
         t_data = time.perf_counter()
-        before, after, label = augment(before, after, label, rev, cfg.flips, g)
+        before, after, label, target = augment(before, after, label, rev, target, cfg.flips, g)
         opt.zero_grad()
-        torch.nn.functional.cross_entropy(forward(model, before, after, "cpu"), label).backward()
+        batch_loss(model, before, after, label, target, "cpu", cfg.dense_weight)[1].backward()
         opt.step()
         if i >= 5:   # once the workers are running
             wait += t_data - t_end
@@ -83,10 +85,10 @@ def main():
         cfg = PRNetConfig(backbone=name, input_size=args.size)
         print(f"{name:20s} {args.size} px, two trunks: {train_rate(cfg, batch, args.steps):7.1f} "
               f"training pairs/s")
-    for preset in ("cpu", "quick"):
-        cfg = PRESETS[preset]["model"]
-        print(f"preset {preset:13s} {cfg.input_size} px, {cfg.fusion} fusion: "
-              f"{train_rate(cfg, batch, args.steps * 4):7.1f} training pairs/s")
+    cpu = PRESETS["cpu"]
+    cfg = cpu["model"]
+    print(f"CPU presets' model   {cfg.input_size} px, {cfg.fusion} fusion, with the dense loss: "
+          f"{train_rate(cfg, batch, args.steps * 4, cpu['dense_weight']):7.1f} training pairs/s")
 
     for in_memory in (True, False):
         quick = TrainConfig(train=args.file, out="-", max_pairs=4000,
@@ -104,18 +106,17 @@ def main():
     b = torch.stack([it["before"] for it in sixteen])
     a = torch.stack([it["after"] for it in sixteen])
     with tempfile.TemporaryDirectory() as tmp:
-        for preset in ("quick", "cpu"):
-            path = Path(tmp) / f"{preset}.pt"
-            save_checkpoint(path, PRNet(PRESETS[preset]["model"]))
-            reward = PushReward(path, device="cpu")
+        path = Path(tmp) / "cpu.pt"
+        save_checkpoint(path, PRNet(cfg))
+        reward = PushReward(path, device="cpu")
+        reward(b, a)
+        times = []
+        for _ in range(20):
+            t = time.perf_counter()
             reward(b, a)
-            times = []
-            for _ in range(20):
-                t = time.perf_counter()
-                reward(b, a)
-                times.append(time.perf_counter() - t)
-            print(f"reward latency, {preset} model, 16 pairs in one batch: "
-                  f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
+            times.append(time.perf_counter() - t)
+        print(f"reward latency, the CPU presets' model, 16 pairs in one batch: "
+              f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
 
 
 if __name__ == "__main__":

@@ -75,9 +75,15 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
          "## Model details", ""]
     L += markdown_table(["setting", "value"],
                         [[k, _cell(v)] for k, v in mc.items()] + [["parameters", parameters]])
-    L += ["", f"Input: heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in 3 channels, "
-          "standardised with the mean and std above (`prnet.prepare`). Output: 2 logits, class 1 "
-          "= separation."]
+    channels = mc.get("input_channels", 3)
+    L += ["", f"Input: heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in {channels} "
+          f"channel{'s' if channels != 1 else ''} per map, standardised with the mean and std "
+          f"above (`prnet.prepare`). Output: 2 logits, class 1 = separation."]
+    if mc.get("dense_head"):
+        L += ["", "Trained with a dense head: during training, a small head on the trunk's "
+              "stride-4 features also regressed each map's object occupancy and per-object "
+              "clearance (from CHID's segmentation maps and clearances; `dense_weight` below). "
+              "The logits, and so the reward, do not use it."]
     L += ["", "## Training data", "",
           f"- training file: `{tc.get('train', 'unknown')}`"
           + (f", validation file `{tc['val']}`" if tc.get("val") else

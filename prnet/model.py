@@ -1,6 +1,7 @@
 """PR-Net (paper section III-C): two trunks, fusion convolutions, three fully connected layers.
 
-``PRNet(config)(before, after)`` takes two normalised (B, 3, S, S) images and returns (B, 2)
+``PRNet(config)(before, after)`` takes two normalised (B, C, S, S) images (C = 3, or 1 for a
+compact trunk with ``input_channels=1``) and returns (B, 2)
 logits, class 1 = separation. :func:`prepare` turns depth-state-maps in meters into those
 images with the fixed normalisation stored in every checkpoint.
 """
@@ -37,9 +38,17 @@ class PRNetConfig:
     dropout: float = 0.5
     # Normalisation: x = clip(h / height_range_m, 0, 1) replicated to 3 channels, then
     # (x - mean) / std per channel. Lossless meters in, no 8-bit wrap-around (FACTS.md).
+    # input_channels = 1 (compact trunk only) keeps one channel, standardised with mean[0] and
+    # std[0]: our trunk has no ImageNet weights to match, and the two copies cost 11% of a step.
+    input_channels: int = 3
     height_range_m: float = 0.25
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
+    # Not in the paper (CPU presets): a head on the early-fused compact trunk's stride-4 features
+    # that predicts each map's object occupancy and per-object clearance per pixel
+    # (chid.separation.clearance_map), trained alongside the classifier (TrainConfig.dense_weight).
+    # It only shapes the training; the logits, and so the reward, do not use it.
+    dense_head: bool = False
 
     def __post_init__(self):
         get_backbone(self.backbone)
@@ -50,6 +59,11 @@ class PRNetConfig:
         if self.norm != "batch" and self.backbone != "compact":
             raise ValueError("group normalisation needs the compact trunk (torchvision trunks "
                              "come with BatchNorm)")
+        if self.input_channels not in (1, 3) or (self.input_channels == 1 and
+                                                  self.backbone != "compact"):
+            raise ValueError("input_channels is 3, or 1 with the compact trunk")
+        if self.dense_head and self.fusion != "early":
+            raise ValueError("the dense head needs the compact trunk with early fusion")
         norm_layer(1 if self.norm == "batch" else 4, self.norm)   # validates the name
         if self.input_size % 32 or self.input_size < 96:
             raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
@@ -69,13 +83,19 @@ class PRNetConfig:
 
 
 def prepare(depth: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
-    """(B, 1, H, W) heights above the table in meters -> (B, 3, S, S) normalised network input."""
+    """(B, 1, H, W) heights above the table in meters -> (B, C, S, S) normalised network input,
+    C = ``config.input_channels``."""
     x = (depth / config.height_range_m).clamp(0.0, 1.0)
     if x.shape[-1] != config.input_size or x.shape[-2] != config.input_size:
         x = F.interpolate(x, size=(config.input_size, config.input_size), mode="area")
-    mean = x.new_tensor(config.mean).view(1, 3, 1, 1)
-    std = x.new_tensor(config.std).view(1, 3, 1, 1)
-    return (x.expand(-1, 3, -1, -1) - mean) / std
+    c = config.input_channels
+    mean = x.new_tensor(config.mean[:c]).view(1, c, 1, 1)
+    std = x.new_tensor(config.std[:c]).view(1, c, 1, 1)
+    return (x.expand(-1, c, -1, -1) - mean) / std
+
+
+DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages
+DENSE_CHANNELS = 4     # occupancy and clearance, before then after (chid.separation.clearance_map)
 
 
 class PRNet(nn.Module):
@@ -85,7 +105,8 @@ class PRNet(nn.Module):
         backbone = get_backbone(config.backbone)
         early = config.fusion == "early"
         kw = {} if config.norm == "batch" else {"norm": config.norm}
-        channels = (6,) if early else ()
+        c_in = config.input_channels
+        channels = (2 * c_in,) if early else (c_in,) if c_in != 3 else ()
         self.trunk_before = backbone.build(*channels, **kw)
         self.trunk_after = (self.trunk_before if config.shared_trunk or early
                             else backbone.build(*channels, **kw))
@@ -100,6 +121,10 @@ class PRNet(nn.Module):
             nn.Linear(h * side * side, fc1), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
             nn.Linear(fc1, fc2), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
             nn.Linear(fc2, 2))
+        if config.dense_head:
+            tap = [m for m in self.trunk_before[:DENSE_TAP] if isinstance(m, nn.Conv2d)][-1]
+            self.dense = nn.Sequential(nn.Conv2d(tap.out_channels, 16, 3, padding=1),
+                                       nn.ReLU(inplace=True), nn.Conv2d(16, DENSE_CHANNELS, 1))
 
     def trunks(self) -> list[nn.Module]:
         one = self.trunk_after is self.trunk_before
@@ -111,3 +136,12 @@ class PRNet(nn.Module):
         else:
             fused = torch.cat([self.trunk_before(before), self.trunk_after(after)], dim=1)
         return self.classifier(self.fuse(fused))
+
+    def forward_dense(self, before: torch.Tensor, after: torch.Tensor):
+        """(logits (B, 2), dense (B, 4, S/4, S/4)): the dense head's occupancy and clearance
+        predictions for before (channels 0, 1) and after (2, 3)."""
+        if not self.config.dense_head:
+            raise ValueError("this PR-Net has no dense head (PRNetConfig.dense_head)")
+        features = self.trunk_before[:DENSE_TAP](torch.cat([before, after], dim=1))
+        logits = self.classifier(self.fuse(self.trunk_before[DENSE_TAP:](features)))
+        return logits, self.dense(features)

@@ -55,6 +55,10 @@ class TrainConfig:
     # Decode all depth pairs into memory once, at the input size, instead of streaming them
     # from the file every epoch (see InMemoryBatches); for the CPU presets.
     in_memory: bool = False
+    # Weight of the dense head's loss (mean squared error against each map's occupancy and
+    # clearance, chid.separation.clearance_map) added to the cross-entropy; 0 = the paper's loss.
+    # Needs model.dense_head.
+    dense_weight: float = 0.0
 
     def __post_init__(self):
         if self.optimizer not in ("sgd", "adam"):
@@ -65,27 +69,32 @@ class TrainConfig:
             raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
         if self.val is None and not 0 < self.val_fraction < 1:
             raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
+        if self.dense_weight < 0 or (self.dense_weight > 0) != self.model.dense_head:
+            raise ValueError("dense_weight > 0 goes with a model with a dense head, and only then")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 # Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
-# to train on two CPU cores: a compact trunk of our own that sees both maps stacked as 6
-# channels (early fusion, so fine changes between them are compared from the first layer on),
-# smaller inputs and head, AdamW with cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs
-# from ImageNet weights), BatchNorm statistics re-estimated before each validation (the running
+# to train on two CPU cores: a compact trunk of our own that sees both maps stacked (early
+# fusion, so fine changes between them are compared from the first layer on), 128 px inputs
+# and a smaller head, AdamW with cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from
+# ImageNet weights), BatchNorm statistics re-estimated before each validation (the running
 # averages lag at these learning rates: validation swung between 44% and 83% mid-run without),
-# and the depth pairs decoded into memory once. "quick" trades resolution (128 px) for time.
-_CPU = dict(batch_size=64, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
-            precise_bn_batches=50, in_memory=True)
+# the depth pairs decoded into memory once, and the dense head (PRNetConfig.dense_head) with one
+# input channel per map: on 12,000 pairs the dense supervision gave +2.5 points of validation
+# accuracy after 5 epochs, and the single channel pays for the head's 10% of a step. "quick"
+# is 7 epochs (under 20 minutes on 2 cores); "cpu" the same model trained for 20. (A 192 px
+# model with a wider head, 10 epochs, was no better than 128 px: README.)
+_CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
+            precise_bn_batches=50, in_memory=True, dense_weight=10.0,
+            model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
+                              fc=(256, 128), input_channels=1, dense_head=True))
 PRESETS = {
     "paper": {},
-    "cpu": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=192,
-                                  head_channels=192, fc=(512, 128)), epochs=10, **_CPU),
-    "quick": dict(model=PRNetConfig(backbone="compact", fusion="early", input_size=128,
-                                    head_channels=128, fc=(256, 128)), epochs=8,
-                  **{**_CPU, "batch_size": 32}),
+    "cpu": dict(epochs=20, **_CPU),
+    "quick": dict(epochs=7, **_CPU),
 }
 
 
@@ -96,60 +105,87 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-class _Pairs(Dataset):
-    """(before, after, label, reversed) depth pairs in meters; items from ``len(pairs)`` on are the
-    time-reversed copies when ``reverse_negatives`` is on. Flips, reversal and normalisation
-    happen on whole batches in the training process (:func:`augment`, :func:`forward`), where
-    they are cheaper than per pair in loader workers."""
+NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no dense head
+TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
 
-    def __init__(self, pairs, reverse_negatives: bool = False):
-        self.pairs, self.reverse = pairs, reverse_negatives
+
+class _Pairs(Dataset):
+    """(before, after, label, reversed, target) depth pairs in meters; items from ``len(pairs)`` on
+    are the time-reversed copies when ``reverse_negatives`` is on. ``target`` is the pair's dense
+    target (4, S/4, S/4), the before then after clearance maps (chid.separation.clearance_map) at
+    1/4 resolution, when ``clearance_cap`` is given (``pairs`` then need ``seg`` and
+    ``clearance``), else :data:`NO_TARGET`. Flips, reversal and normalisation happen on whole
+    batches in the training process (:func:`augment`, :func:`forward`), where they are cheaper
+    than per pair in loader workers."""
+
+    def __init__(self, pairs, reverse_negatives: bool = False, clearance_cap: float | None = None):
+        self.pairs, self.reverse, self.cap = pairs, reverse_negatives, clearance_cap
 
     def __len__(self):
         return len(self.pairs) * (2 if self.reverse else 1)
 
     def __getitem__(self, i):
+        from chid.separation import clearance_map
+
         item = self.pairs[i % len(self.pairs)]
-        return item["before"], item["after"], item["label"], torch.tensor(i >= len(self.pairs))
+        target = NO_TARGET
+        if self.cap is not None:
+            maps = [clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(), self.cap)
+                    for w in ("before", "after")]
+            target = F.avg_pool2d(torch.from_numpy(np.concatenate(maps)), TARGET_POOL)
+        return item["before"], item["after"], item["label"], torch.tensor(i >= len(self.pairs)), target
 
 
-def augment(before, after, label, reversed_, flips: bool, generator: torch.Generator):
+def augment(before, after, label, reversed_, target, flips: bool, generator: torch.Generator):
     """A batch's time-reversed pairs swapped and labelled 0 (undoing a push is aggregation), and
-    random horizontal and vertical flips per pair, the same for its two maps."""
+    random horizontal and vertical flips per pair, the same for its two maps and its dense target
+    (channels 0-1 before, 2-3 after; empty when there is none)."""
     r = reversed_.view(-1, 1, 1, 1)
     before, after = torch.where(r, after, before), torch.where(r, before, after)
     label = torch.where(reversed_, torch.zeros_like(label), label)
+    dense = target.numel() > 0
+    if dense:
+        target = torch.where(r, target.roll(2, dims=1), target)
     if flips:
         for dim in (-1, -2):
             flip = (torch.rand(len(label), generator=generator) < 0.5).view(-1, 1, 1, 1)
             before = torch.where(flip, before.flip(dim), before)
             after = torch.where(flip, after.flip(dim), after)
-    return before, after, label
+            if dense:
+                target = torch.where(flip, target.flip(dim), target)
+    return before, after, label, target
 
 
 class InMemoryBatches:
-    """Batches of (before, after, label, reversed) from depth pairs decoded once into memory.
+    """Batches of (before, after, label, reversed, target) from pairs decoded once into memory.
 
     The maps are read through a DataLoader once, resized to the network's input size (area
     averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
-    take 2 GB. Training then costs no decoding at all, which on a 2-core machine is the
-    difference between the loader competing with the model for the cores and not.
+    take 2 GB; dense targets (``clearance_cap``, see :class:`_Pairs`) another 0.8 GB at 224 px
+    maps. Training then costs no decoding at all, which on a 2-core machine is the difference
+    between the loader competing with the model for the cores and not.
     """
 
     def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
-                 progress: bool = False, desc: str = "loading"):
+                 progress: bool = False, desc: str = "loading", clearance_cap: float | None = None):
         from tqdm import tqdm
 
         n = len(pairs)
         self.before = torch.empty(n, 1, input_size, input_size, dtype=torch.float16)
         self.after = torch.empty_like(self.before)
         self.label = torch.empty(n, dtype=torch.int64)
-        loader = DataLoader(_Pairs(pairs), batch_size=256, num_workers=workers)
+        self.target = None
+        loader = DataLoader(_Pairs(pairs, clearance_cap=clearance_cap), batch_size=256,
+                            num_workers=workers)
         i = 0
-        for before, after, label, _ in tqdm(loader, desc=desc, unit="batch", disable=not progress,
-                                            leave=False):
+        for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
+                                                    disable=not progress, leave=False):
             k = len(label)
+            if target.numel():
+                if self.target is None:
+                    self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)
+                self.target[i:i + k] = target.half()
             for src, dst in ((before, self.before), (after, self.after)):
                 if src.shape[-1] != input_size:
                     src = F.interpolate(src, size=(input_size, input_size), mode="area")
@@ -158,7 +194,7 @@ class InMemoryBatches:
             i += k
         self.batch_size, self.shuffle, self.drop_last = batch_size, shuffle, drop_last
         self.reverse, self.generator = reverse_negatives, generator
-        self.dataset = _Pairs(pairs, reverse_negatives)   # what a DataLoader would serve
+        self.dataset = _Pairs(pairs, reverse_negatives, clearance_cap)   # what a DataLoader serves
 
     def _count(self) -> int:
         return len(self.label) * (2 if self.reverse else 1)
@@ -174,14 +210,17 @@ class InMemoryBatches:
         for k in range(len(self)):
             chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
             idx = chunk % n
-            yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n
+            target = NO_TARGET.expand(len(idx), 0) if self.target is None else self.target[idx].float()
+            yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n, target
 
 
-def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device) -> torch.Tensor:
-    """Logits of a batch of (B, 1, H, W) depth pairs in meters."""
+def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
+    """Logits of a batch of (B, 1, H, W) depth pairs in meters; with ``dense``, (logits, the
+    dense head's maps)."""
     cfg = model.config
-    return model(prepare(before.to(device, non_blocking=True), cfg),
-                 prepare(after.to(device, non_blocking=True), cfg))
+    b = prepare(before.to(device, non_blocking=True), cfg)
+    a = prepare(after.to(device, non_blocking=True), cfg)
+    return model.forward_dense(b, a) if dense else model(b, a)
 
 
 def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -196,10 +235,13 @@ def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarr
 def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False):
     """(train batches, val batches, description) from the CHID files of ``cfg``: DataLoaders
     streaming from the file, or :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
-    (before, after, label, reversed) batches."""
+    (before, after, label, reversed, target) batches; targets only for training, and only with a
+    dense head."""
     import chid
 
-    train_pairs = chid.PushPairs(cfg.train)
+    dense = cfg.dense_weight > 0
+    train_pairs = chid.PushPairs(cfg.train, seg=dense, clearance=dense)
+    cap = clearance_cap(train_pairs.path) if dense else None
     if cfg.max_pairs:
         train_pairs = Subset(train_pairs, range(min(cfg.max_pairs, len(train_pairs))))
         frame = train_pairs.dataset.frame.iloc[list(train_pairs.indices)]
@@ -218,11 +260,11 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
                                               progress=progress)
         train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
-                                desc="loading train pairs", **kw)
+                                desc="loading train pairs", clearance_cap=cap, **kw)
         val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
                               reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
         return train, val, what + " in memory"
-    train_set = _Pairs(train_subset, cfg.reverse_negatives)
+    train_set = _Pairs(train_subset, cfg.reverse_negatives, cap)
     val_set = _Pairs(val_pairs)
     kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
@@ -232,24 +274,43 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     return train_loader, val_loader, what
 
 
+def clearance_cap(path) -> float:
+    """The clearance cap (m) a CHID file's labels were computed with (its generator config)."""
+    from chid.schema import open_pairs
+
+    with open_pairs(path) as f:
+        return float(json.loads(f.attrs["config"])["label"]["clearance_cap"])
+
+
+def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
+    """(logits, loss) of an augmented training batch: the cross-entropy, plus ``dense_weight``
+    times the dense head's mean squared error against ``target`` pooled to the head's size."""
+    if dense_weight > 0:
+        logits, dense = forward(model, before, after, device, dense=True)
+        target = F.adaptive_avg_pool2d(target.to(device), dense.shape[-2:])
+        return logits, F.cross_entropy(logits, label) + dense_weight * F.mse_loss(dense.float(), target)
+    logits = forward(model, before, after, device)
+    return logits, F.cross_entropy(logits, label)
+
+
 def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: int,
-                    progress: bool, flips: bool, generator: torch.Generator) -> dict:
+                    progress: bool, flips: bool, generator: torch.Generator,
+                    dense_weight: float = 0.0) -> dict:
     from tqdm import tqdm
 
     model.train()
-    loss_fn = nn.CrossEntropyLoss()
     total = correct = 0
     loss_sum = wait = 0.0
     t_start = t_end = time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", disable=not progress, leave=False)
-    for before, after, label, reversed_ in bar:
+    for before, after, label, reversed_, target in bar:
         t_data = time.perf_counter()
         wait += t_data - t_end
-        before, after, label = augment(before, after, label, reversed_, flips, generator)
+        before, after, label, target = augment(before, after, label, reversed_, target, flips,
+                                               generator)
         label = label.to(device)
         with torch.autocast(device.type, enabled=scaler.is_enabled()):
-            logits = forward(model, before, after, device)
-            loss = loss_fn(logits, label)
+            logits, loss = batch_loss(model, before, after, label, target, device, dense_weight)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(optimizer)
@@ -286,10 +347,10 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
         m.reset_running_stats()
         m.momentum = None                 # a cumulative average over the pass
     model.train()
-    for i, (before, after, label, reversed_) in enumerate(loader):
+    for i, (before, after, label, reversed_, target) in enumerate(loader):
         if i == batches:
             break
-        before, after, _ = augment(before, after, label, reversed_, flips, generator)
+        before, after, _, _ = augment(before, after, label, reversed_, target, flips, generator)
         forward(model, before, after, device)
     for m, momentum in zip(norms, momenta):
         m.momentum = momentum
@@ -301,7 +362,7 @@ def evaluate(model, loader, device) -> dict:
     model.eval()
     loss_fn = nn.CrossEntropyLoss(reduction="sum")
     probs, labels, loss_sum = [], [], 0.0
-    for before, after, label, _ in loader:
+    for before, after, label, *_ in loader:
         logits = forward(model, before, after, device).float()
         loss_sum += loss_fn(logits, label.to(device)).item()
         probs.append(torch.softmax(logits, 1)[:, 1].cpu())
@@ -405,7 +466,8 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     for epoch in range(start, cfg.epochs + 1):
         t0 = time.perf_counter()
         row = {"epoch": epoch, **train_one_epoch(model, train_loader, optimizer, scheduler, scaler,
-                                                 device, epoch, progress, cfg.flips, augment_rng)}
+                                                 device, epoch, progress, cfg.flips, augment_rng,
+                                                 cfg.dense_weight)}
         precise_batchnorm(model, train_loader, device, cfg.precise_bn_batches, cfg.flips, augment_rng)
         val = evaluate(model, val_loader, device)
         row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)

@@ -121,3 +121,21 @@ def test_group_norm_has_no_running_statistics_so_eval_matches_train():
         PRNetConfig(backbone="resnet18", norm="group")
     with pytest.raises(ValueError, match="batch or group"):
         PRNetConfig(backbone="compact", norm="layer")
+
+
+def test_dense_head_sees_the_stride_4_features_and_leaves_the_logits_alone():
+    cfg = PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=32,
+                      fc=(64, 32), dense_head=True)
+    model = PRNet(cfg).eval()
+    before, after = torch.randn(2, 3, 128, 128), torch.randn(2, 3, 128, 128)
+    logits, dense = model.forward_dense(before, after)
+    assert logits.shape == (2, 2) and dense.shape == (2, 4, 32, 32)
+    torch.testing.assert_close(model(before, after), logits)
+    plain = PRNet(PRNetConfig(backbone="compact", fusion="early", input_size=128,
+                              head_channels=32, fc=(64, 32)))
+    assert set(model.state_dict()) - set(plain.state_dict()) == {
+        k for k in model.state_dict() if k.startswith("dense.")}
+    with pytest.raises(ValueError, match="early fusion"):
+        PRNetConfig(backbone="compact", dense_head=True)
+    with pytest.raises(ValueError, match="no dense head"):
+        plain.forward_dense(before, after)

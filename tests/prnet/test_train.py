@@ -67,11 +67,11 @@ def test_reversed_negatives_double_the_training_set(toy_file, tmp_path):
     plain, _, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
     assert len(train.dataset) == 2 * len(plain.dataset)
     ds = train.dataset
-    b, a, y, rev = ds[len(ds) // 2]
-    assert rev.item() and not ds[0][3].item()
+    b, a, y, rev, target = ds[len(ds) // 2]
+    assert rev.item() and not ds[0][3].item() and target.numel() == 0
     positive = next(i for i in range(len(ds) // 2, len(ds)) if ds[i][2].item() == 1)
-    b, a, y, rev = (t.unsqueeze(0) for t in ds[positive])
-    b2, a2, y2 = augment(b, a, y, rev, flips=False, generator=torch.Generator())
+    b, a, y, rev, target = (t.unsqueeze(0) for t in ds[positive])
+    b2, a2, y2, _ = augment(b, a, y, rev, target, flips=False, generator=torch.Generator())
     assert torch.equal(b2, a) and torch.equal(a2, b) and y2.item() == 0   # undoing a push
 
 
@@ -82,8 +82,10 @@ def test_flips_move_both_maps_together():
     seen = set()
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
-        b, a, y = augment(before, after, torch.tensor([1, 0]), torch.tensor([False, False]), True, g)
+        b, a, y, t = augment(before, after, torch.tensor([1, 0]), torch.tensor([False, False]),
+                             before.expand(-1, 4, -1, -1) + 1000, True, g)
         assert torch.equal(a, b + 100) and y.tolist() == [1, 0]
+        assert torch.equal(t, b.expand(-1, 4, -1, -1) + 1000)   # the dense target flips along
         for i in range(2):
             assert sorted(b[i].flatten().tolist()) == sorted(before[i].flatten().tolist())
             seen.add(tuple(b[i, 0, 0].tolist()))
@@ -95,14 +97,14 @@ def test_in_memory_batches_match_the_file(toy_file, tmp_path):
     streamed, val_s, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
     cached, val_m, what = load_data(_cfg(toy_file, tmp_path, in_memory=True), seed_everything(0))
     assert "in memory" in what and len(cached) == len(streamed) and len(val_m) == len(val_s)
-    for (b1, a1, y1, r1), (b2, a2, y2, r2) in zip(val_s, val_m):
+    for (b1, a1, y1, r1, _), (b2, a2, y2, r2, _) in zip(val_s, val_m):
         size = TINY.input_size
         ref = torch.nn.functional.interpolate(b1, size=(size, size), mode="area")
         assert b2.shape == ref.shape and torch.allclose(b2, ref, atol=1e-4)
         assert torch.equal(y1, y2) and not r2.any()
-    labels = torch.cat([y for _, _, y, _ in cached])
+    labels = torch.cat([y for _, _, y, *_ in cached])
     assert len(labels) == len(cached) * cached.batch_size    # full batches, shuffled
-    assert not torch.equal(labels, torch.cat([y for _, _, y, _ in cached]))  # a new order per epoch
+    assert not torch.equal(labels, torch.cat([y for _, _, y, *_ in cached]))  # a new order per epoch
 
 
 def test_in_memory_training_learns_and_resumes_exactly(toy_file, tmp_path):
@@ -121,6 +123,8 @@ def test_quick_configuration_deviates_only_where_it_says():
     cfg = TrainConfig(train="x", out="y", **PRESETS["quick"])
     assert cfg.model.backbone == "compact" and cfg.model.input_size == 128
     assert cfg.model.fusion == "early" and TrainConfig(train="x", out="y").model.fusion == "late"
+    assert PRESETS["cpu"]["model"] == cfg.model and PRESETS["cpu"]["epochs"] > cfg.epochs
+    assert cfg.model.dense_head and cfg.dense_weight > 0 and cfg.model.input_channels == 1
     assert TrainConfig(train="x", out="y").model == PRNetConfig()   # paper defaults
     d = TrainConfig(train="x", out="y")
     assert (d.epochs, d.batch_size, d.optimizer, d.lr, d.momentum, d.weight_decay, d.flips) == \
@@ -148,9 +152,33 @@ def test_precise_batchnorm_re_estimates_the_statistics_of_the_current_weights():
     bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
     bn.running_mean.fill_(100.0)             # stale statistics
     before, after = torch.rand(8, 1, 96, 96) * 0.1, torch.rand(8, 1, 96, 96) * 0.1
-    batch = (before, after, torch.zeros(8, dtype=torch.int64), torch.zeros(8, dtype=torch.bool))
+    batch = (before, after, torch.zeros(8, dtype=torch.int64), torch.zeros(8, dtype=torch.bool),
+             torch.zeros(8, 0))
     precise_batchnorm(model, [batch] * 3, "cpu", batches=2, flips=False, generator=torch.Generator())
     x = torch.cat([prepare(before, TINY), prepare(after, TINY)], dim=1)
     expected = model.trunk_before[0](x).mean(dim=(0, 2, 3))
     torch.testing.assert_close(bn.running_mean, expected, rtol=1e-4, atol=1e-5)
     assert bn.momentum == 0.1 and bn.num_batches_tracked.item() == 2
+
+
+def test_dense_targets_are_the_pooled_clearance_maps_and_training_uses_them(toy_file, tmp_path):
+    import chid
+    from chid.separation import clearance_map
+    from prnet.train import clearance_cap, load_data, seed_everything
+    model = dataclasses.replace(TINY, fusion="early", dense_head=True)
+    cfg = _cfg(toy_file, tmp_path / "dense", model=model, dense_weight=10.0, epochs=3)
+    for in_memory in (False, True):
+        train, val, _ = load_data(dataclasses.replace(cfg, in_memory=in_memory), seed_everything(0))
+        b, a, y, rev, target = next(iter(train))
+        assert target.shape == (len(y), 4, 56, 56)
+        assert next(iter(val))[4].numel() == 0           # validation needs no targets
+    item = chid.PushPairs(toy_file, seg=True, clearance=True)[int(train.dataset.pairs.indices[0])]
+    maps = np.concatenate([clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(),
+                                         clearance_cap(toy_file)) for w in ("before", "after")])
+    expected = maps.reshape(4, 56, 4, 56, 4).mean(axis=(2, 4))
+    np.testing.assert_allclose(train.dataset[0][4].numpy(), expected, atol=1e-6)
+    result = main(cfg, progress=False)
+    rows = result["history"]
+    assert rows[-1]["train_loss"] < rows[0]["train_loss"]
+    with pytest.raises(ValueError, match="dense head"):
+        _cfg(toy_file, tmp_path, dense_weight=1.0)
