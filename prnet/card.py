@@ -78,7 +78,8 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
     channels = mc.get("input_channels", 3)
     L += ["", f"Input: heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in {channels} "
           f"channel{'s' if channels != 1 else ''} per map, standardised with the mean and std "
-          f"above (`prnet.prepare`). Output: 2 logits, class 1 = separation."]
+          f"above{' (their first values)' if channels == 1 else ''} (`prnet.prepare`). Output: "
+          f"2 logits, class 1 = separation."]
     if mc.get("dense_head"):
         L += ["", "Trained with a dense head: during training, a small head on the trunk's "
               "stride-4 features also regressed each map's object occupancy and per-object "

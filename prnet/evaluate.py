@@ -1,7 +1,8 @@
 """prnet-eval: a checkpoint's metrics on a CHID file, broken down, with plots.
 
 Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, confusion, and
-breakdowns by number of objects, difficulty and object kind), ``metrics.md``, PNGs of the
+breakdowns by number of objects, difficulty, object kind and change of the separation score),
+``metrics.md``, PNGs of the
 confusion matrix, the ROC curve and a reliability diagram, and ``MODEL_CARD.md``
 (:mod:`prnet.card`).
 """
@@ -32,12 +33,24 @@ def classification_metrics(probability: np.ndarray, label: np.ndarray) -> dict:
             "confusion": skm.confusion_matrix(label, pred, labels=[0, 1]).tolist()}
 
 
+# Bins of the true change of the separation score, S after - S before: the label is 1 when it
+# exceeds the margin (0.02 by default), so the bins next to it hold the hardest pairs.
+CHANGE_BINS = (-1.0, -0.2, -0.06, -0.02, 0.01, 0.06, 0.2, 1.0)
+
+
 def breakdowns(frame: pd.DataFrame) -> dict:
-    """Metrics per number of objects, difficulty and object kind (a pair counts for each kind in it)."""
+    """Metrics per number of objects, difficulty, object kind (a pair counts for each kind in
+    it) and bin of the separation score's change (:data:`CHANGE_BINS`)."""
+    change = frame["separation_after"] - frame["separation_before"]
+    edges = list(CHANGE_BINS)
+    names = [f"[{lo:+.2f}, {hi:+.2f})" for lo, hi in zip(edges[:-1], edges[1:])]
+    frame = frame.assign(separation_change=pd.cut(change, edges, right=False, labels=names,
+                                                  include_lowest=True))
     out = {}
     for name, column, df in (("num_objects", "scene_num_objects", frame),
                              ("difficulty", "difficulty", frame),
-                             ("kind", "kinds", frame.explode("kinds"))):
+                             ("kind", "kinds", frame.explode("kinds")),
+                             ("separation_change", "separation_change", frame)):
         out[name] = {str(k): {m: v for m, v in classification_metrics(g["probability"].to_numpy(),
                                                                        g["label"].to_numpy()).items()
                               if m != "confusion"}
@@ -100,6 +113,15 @@ def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
     plt.close(fig)
 
 
+def _strict_json(value):
+    """``value`` with NaN (a metric undefined for one class, e.g. ROC-AUC) as None: JSON null."""
+    if isinstance(value, dict):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_strict_json(v) for v in value]
+    return None if isinstance(value, float) and np.isnan(value) else value
+
+
 def _markdown(result: dict, checkpoint: str, data: str) -> str:
     lines = [f"# PR-Net evaluation", "", f"- checkpoint: `{checkpoint}`", f"- data: `{data}`",
              f"- pairs: {result['n']}", "",
@@ -137,7 +159,7 @@ def run(checkpoint: str, data: str, out: str, batch_size: int = 64, workers: int
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2))
+    tmp.write_text(json.dumps(_strict_json(result), indent=2))
     os.replace(tmp, out / "metrics.json")
     (out / "metrics.md").write_text(_markdown(result, checkpoint, data))
     _plots(frame, result, out)

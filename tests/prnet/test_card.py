@@ -34,8 +34,13 @@ def _rows(text: str, heading: str) -> list[list[str]]:
     return block[2:]
 
 
-def _same(cell: str, value: float) -> bool:
-    return cell == "n/a" if math.isnan(value) else cell == f"{value:.4f}"
+def _undefined(value) -> bool:
+    """metrics.json writes an undefined metric (NaN, e.g. a one-class ROC-AUC) as null."""
+    return value is None or math.isnan(value)
+
+
+def _same(cell: str, value: float | None) -> bool:
+    return cell == "n/a" if _undefined(value) else cell == f"{value:.4f}"
 
 
 def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
@@ -45,10 +50,10 @@ def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
     state = read_checkpoint(checkpoint)
     front = card.split("---\n")[1]
     for name in ("accuracy", "precision", "recall", "f1", "roc_auc"):
-        if not math.isnan(m[name]):
+        if not _undefined(m[name]):
             assert f"- type: {name}\n      value: {m[name]!r}\n" in front
     assert {r[0]: r[1] for r in _rows(card, "## Evaluation")} == {
-        k: ("n/a" if math.isnan(m[k]) else f"{m[k]:.4f}")
+        k: ("n/a" if _undefined(m[k]) else f"{m[k]:.4f}")
         for k in ("accuracy", "precision", "recall", "f1", "roc_auc")}
     confusion = _rows(card, "Confusion (rows true")
     assert [[int(c) for c in r[1:]] for r in confusion] == m["confusion"]

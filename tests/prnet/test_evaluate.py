@@ -33,7 +33,10 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
     assert result["accuracy"] >= 0.9
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert {"accuracy", "precision", "recall", "f1", "roc_auc", "confusion", "breakdown"} <= set(saved)
-    assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind"}
+    assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change"}
+    change = saved["breakdown"]["separation_change"]   # the toy file: dS = 0.1 (label 0) or 0.6
+    assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00)"]["n"] == 32
+    assert change["[+0.06, +0.20)"]["roc_auc"] is None    # one class: NaN is written as null
     assert sum(v["n"] for v in saved["breakdown"]["num_objects"].values()) == 64
     for png in ("confusion.png", "roc.png", "reliability.png"):
         assert (tmp_path / png).stat().st_size > 1000
