@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from chid.separation import clearance_map
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from prnet.model import PRNet, PRNetConfig, prepare
@@ -125,8 +126,6 @@ class _Pairs(Dataset):
         return len(self.pairs) * (2 if self.reverse else 1)
 
     def __getitem__(self, i):
-        from chid.separation import clearance_map
-
         item = self.pairs[i % len(self.pairs)]
         target = NO_TARGET
         if self.cap is not None:
