@@ -41,11 +41,12 @@ CHANGE_BINS = (-1.0, -0.2, -0.06, -0.02, 0.01, 0.06, 0.2, 1.0)
 def breakdowns(frame: pd.DataFrame) -> dict:
     """Metrics per number of objects, difficulty, object kind (a pair counts for each kind in
     it) and bin of the separation score's change (:data:`CHANGE_BINS`)."""
-    change = frame["separation_after"] - frame["separation_before"]
-    edges = list(CHANGE_BINS)
-    names = [f"[{lo:+.2f}, {hi:+.2f})" for lo, hi in zip(edges[:-1], edges[1:])]
-    frame = frame.assign(separation_change=pd.cut(change, edges, right=False, labels=names,
-                                                  include_lowest=True))
+    change = (frame["separation_after"] - frame["separation_before"]).to_numpy()
+    edges = CHANGE_BINS
+    names = [f"[{lo:+.2f}, {hi:+.2f}{']' if hi == edges[-1] else ')'}"
+             for lo, hi in zip(edges[:-1], edges[1:])]
+    codes = np.searchsorted(edges[1:-1], change, side="right")   # dS = +1 falls in the last bin
+    frame = frame.assign(separation_change=pd.Categorical.from_codes(codes, names))
     out = {}
     for name, column, df in (("num_objects", "scene_num_objects", frame),
                              ("difficulty", "difficulty", frame),

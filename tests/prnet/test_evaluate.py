@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from prnet.evaluate import classification_metrics, run
@@ -35,7 +36,7 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
     assert {"accuracy", "precision", "recall", "f1", "roc_auc", "confusion", "breakdown"} <= set(saved)
     assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change"}
     change = saved["breakdown"]["separation_change"]   # the toy file: dS = 0.1 (label 0) or 0.6
-    assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00)"]["n"] == 32
+    assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00]"]["n"] == 32
     assert change["[+0.06, +0.20)"]["roc_auc"] is None    # one class: NaN is written as null
     assert sum(v["n"] for v in saved["breakdown"]["num_objects"].values()) == 64
     for png in ("confusion.png", "roc.png", "reliability.png"):
@@ -64,3 +65,14 @@ def test_eval_cli_errors(tmp_path, toy_test_file):
                         "--data", str(toy_test_file), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True)
     assert r.returncode == 1 and "no such checkpoint" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_separation_change_bins_cover_the_whole_range():
+    from prnet.evaluate import breakdowns
+    change = np.array([-1.0, -0.2, -0.05, 0.0, 0.02, 0.1, 0.5, 1.0])
+    frame = pd.DataFrame({"separation_before": np.where(change < 0, -change, 0.0),
+                          "separation_after": np.where(change > 0, change, 0.0),
+                          "label": (change > 0.02).astype(int), "probability": 0.5,
+                          "scene_num_objects": 3, "difficulty": "easy", "kinds": [("a",)] * 8})
+    bins = breakdowns(frame)["separation_change"]
+    assert [v["n"] for v in bins.values()] == [1, 1, 1, 1, 1, 1, 2]   # -1 and +1 included
