@@ -23,6 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from chid import schema
+from chid.separation import separation_score
 from chid.workspace import Workspace
 
 OBJECT_HEIGHT_M = 0.003   # depth rule: a pixel higher than this above the table is an object
@@ -38,9 +39,8 @@ def pixel_score(instances: np.ndarray, cap_px: float) -> tuple[float, int]:
             clearances.append(cap_px)
             continue
         distance = ndimage.distance_transform_edt(~others)
-        clearances.append(min(distance[instances == k].min() - 1.0, cap_px))   # adjacent = 0
-    c = np.clip(np.asarray(clearances, float), 0.0, cap_px)
-    return (float(np.mean(c / cap_px)) if ids else 1.0), len(ids)
+        clearances.append(distance[instances == k].min() - 1.0)   # adjacent pixels = 0
+    return separation_score(clearances, cap_px), len(ids)
 
 
 def main():

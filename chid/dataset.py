@@ -18,6 +18,7 @@ from chid import schema
 from chid.metadata import pair_metadata
 from chid.schema import DIFFICULTIES
 
+
 class PushPairs(Dataset):
     """Before/after push pairs of a CHID file as a ``torch.utils.data.Dataset``.
 
@@ -34,7 +35,8 @@ class PushPairs(Dataset):
     """
 
     def __init__(self, path: str | os.PathLike, *, color: bool = False, seg: bool = False,
-                 clearance: bool = False, metadata: bool = False, transform: Callable[[dict], dict] | None = None,
+                 clearance: bool = False, metadata: bool = False,
+                 transform: Callable[[dict], dict] | None = None,
                  num_objects: int | Iterable[int] | None = None,
                  difficulty: str | Iterable[str] | None = None,
                  kinds: str | Iterable[str] | None = None):
