@@ -364,6 +364,11 @@ def dataset_card(paths: list[str], command: str) -> str:
     L += markdown_table(["file", "bytes", "sha256", "dataset checksums stored"],
                 [[f"`{s['file']}`", s["bytes"], f"`{sha}`", "yes" if s["checksums"] else "no"]
                  for s, sha in zip(summaries, shas)])
+    L += ["", "Software that simulated and wrote the pairs (root attribute `software`); a scene "
+          "rebuilt from its seed matches the file only with the same physics engine:", ""]
+    L += markdown_table(["file", "software"],
+                [[f"`{s['file']}`", ", ".join(f"{k} {v}" for k, v in s["software"].items())
+                  if s.get("software") else "not recorded"] for s in summaries])
     L += ["", "## How this card was made", "",
           f"`{command}`", "",
           "It reads only the files named there (file names as given, relative to where it ran) and "

@@ -240,7 +240,8 @@ def run_shard(config: GenerateConfig, index: int, directory: str | os.PathLike,
             sim.close()
     names = _catalogue(config.catalogue).names
     _write(shard_path(directory, index), arrays, config, names,
-           {"shard_index": index, "stats": json.dumps(dataclasses.asdict(stats))})
+           {"shard_index": index, "stats": json.dumps(dataclasses.asdict(stats)),
+            schema.SOFTWARE_ATTR: json.dumps(schema.software_versions())})
     return stats
 
 
@@ -269,9 +270,17 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
     names = _catalogue(config.catalogue).names
     tmp = out.with_name(out.name + ".tmp")
     size, m = config.workspace.size, config.scene.objects_max
+    software = []
+    for k in range(config.num_shards):
+        with schema.open_pairs(shard_path(directory, k)) as s:
+            if schema.SOFTWARE_ATTR in s.attrs:
+                software.append(json.loads(s.attrs[schema.SOFTWARE_ATTR]))
+    attrs = {"stats": json.dumps(dataclasses.asdict(stats))}
+    if software:
+        attrs[schema.SOFTWARE_ATTR] = json.dumps(schema.merge_software(software))
     with schema.create_file(tmp, n=config.pairs, size=size, max_objects=m, split=config.split,
                             config_json=config.to_json(), workspace_json=config.workspace.to_json(),
-                            kinds=names, extra_attrs={"stats": json.dumps(dataclasses.asdict(stats))}) as f:
+                            kinds=names, extra_attrs=attrs) as f:
         offset = 0
         for k in range(config.num_shards):
             with schema.open_pairs(shard_path(directory, k)) as s:

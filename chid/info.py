@@ -22,8 +22,9 @@ def summarize(path: str | os.PathLike) -> dict:
     kind, "objects": object instances over those pairs}}, the kinds that occur, in the file's
     kind order), ``catalogue_kinds`` (how many kinds the file's
     catalogue has, in both splits), ``score`` (mean separation score before and after, mean rise), ``config`` (the
-    generator config, a dict), ``stats`` (the generator's counts) and ``checksums`` (the stored
-    per-dataset checksums, ``None`` when the file has none).
+    generator config, a dict), ``stats`` (the generator's counts), ``software`` ({package:
+    version} that made the pairs) and ``checksums`` (the stored per-dataset checksums); the last
+    two are ``None`` when the file has none.
     """
     path = os.fspath(path)
     with schema.open_pairs(path) as f:
@@ -61,6 +62,8 @@ def summarize(path: str | os.PathLike) -> dict:
                   "rise_mean": float(rise.mean())},
         "config": json.loads(attrs["config"]),
         "stats": json.loads(attrs.get("stats", "{}")),
+        "software": (json.loads(attrs[schema.SOFTWARE_ATTR])
+                     if schema.SOFTWARE_ATTR in attrs else None),
         "checksums": (json.loads(attrs[schema.CHECKSUMS_ATTR])
                       if schema.CHECKSUMS_ATTR in attrs else None),
     }
@@ -102,6 +105,8 @@ def format_summary(s: dict) -> str:
         f"{cfg['catalogue'] or 'built-in'}",
         f"rejected    {st.get('rejected_scenes', '?')} scenes, {st.get('rejected_pushes', '?')} "
         f"pushes, {st.get('blocked_starts', '?')} blocked pusher starts (all resampled)",
+        "software    " + (", ".join(f"{k} {v}" for k, v in s["software"].items())
+                          if s["software"] else "not recorded (made before chid recorded it)"),
         "checksums   " + (f"stored for {len(s['checksums'])} datasets" if s["checksums"]
                           else "none stored (chid.schema.add_checksums adds them)"),
     ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import platform
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -94,6 +95,10 @@ ROOT_ATTRS = ("format", "schema_version", "split", "config", "workspace", "kinds
 # Optional root attribute (additive, schema version 1 unchanged): JSON {field: SHA-256 hex} of each
 # dataset's stored chunks, written by the merge (chid.generate) and checked by chid-validate.
 CHECKSUMS_ATTR = "checksums"
+# Optional root attribute (additive): JSON {package: version} of the software that simulated the
+# pairs. A scene rebuilt from its seed matches the file only with the same physics engine.
+SOFTWARE_ATTR = "software"
+SOFTWARE = ("chid-toolkit", "numpy", "pybullet", "trimesh", "h5py", "hdf5plugin")
 ROOT_ATTR_DOCS = {
     "format": f"always {FORMAT!r}",
     "schema_version": f"{SCHEMA_VERSION}; readers refuse other versions",
@@ -104,6 +109,9 @@ ROOT_ATTR_DOCS = {
     "max_objects": "M, the padded object dimension",
     "num_pairs": "N",
     "stats": "JSON of the generator's counts: pairs, scenes, rejected scenes and pushes, blocked starts",
+    SOFTWARE_ATTR: "optional (files made before it existed lack it): JSON {package: version} of "
+                   "Python and the packages that simulated and wrote the pairs; where shards of "
+                   "one file were made with different versions, the versions joined by ', '",
     CHECKSUMS_ATTR: "optional (files merged before it existed lack it; chid.schema.add_checksums adds "
                     "it): JSON {field: SHA-256 of the dataset's stored chunks, in chunk order}",
 }
@@ -149,6 +157,26 @@ def create_file(path, *, n: int, size: int, max_objects: int, split: str, config
                     "kinds": json.dumps(kinds), "max_objects": max_objects, "num_pairs": n,
                     **(extra_attrs or {})})
     return f
+
+
+def software_versions() -> dict[str, str]:
+    """{package: version} of Python and :data:`SOFTWARE` as installed ("not installed" if not)."""
+    from importlib import metadata
+
+    versions = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def merge_software(records: list[dict]) -> dict[str, str]:
+    """One {package: version} for a file from its shards' records: each package's distinct
+    versions, sorted and joined by ', ' (one version when the shards agree)."""
+    names = list(dict.fromkeys(k for r in records for k in r))
+    return {k: ", ".join(sorted({r[k] for r in records if k in r})) for k in names}
 
 
 def depth_to_units(depth_m: np.ndarray) -> np.ndarray:

@@ -37,6 +37,9 @@ def test_json_summary_matches_the_file(small_file, small_config):
     assert s["bytes"] == small_file.stat().st_size and s["bytes_per_pair"] == s["bytes"] / 24
     assert s["config"] == json.loads(small_config.to_json()) and s["stats"] == stats
     assert set(s["checksums"]) == {f.name for f in schema.FIELDS}
+    from importlib.metadata import version
+    assert s["software"]["pybullet"] == version("pybullet") and s["software"]["numpy"] == np.__version__
+    assert set(s["software"]) == {"python", *schema.SOFTWARE}
 
 
 def test_text_summary_fits_a_screen(small_file):
@@ -44,6 +47,7 @@ def test_text_summary_fits_a_screen(small_file):
     lines = text.splitlines()
     assert len(lines) <= 24 and "train split" in lines[0]
     assert "separation (1) 10 (41.7%)" in text and "seed 3" in text
+    assert f"pybullet {summarize(small_file)['software']['pybullet']}" in text
 
 
 def test_bad_inputs_fail_in_one_line(tmp_path):

@@ -95,3 +95,11 @@ def test_foreign_truncated_and_other_versions_are_refused(tmp_path, small_file):
 def test_schema_markdown_lists_every_field():
     md = schema.schema_markdown()
     assert all(f"`{f.name}`" in md for f in FIELDS)
+
+
+def test_software_of_shards_made_with_different_versions_is_kept_whole():
+    one = {"python": "3.11.7", "pybullet": "3.2.6"}
+    assert schema.merge_software([one, dict(one)]) == one
+    merged = schema.merge_software([one, {"python": "3.11.7", "pybullet": "3.2.7", "numpy": "2.1"}])
+    assert merged == {"python": "3.11.7", "pybullet": "3.2.6, 3.2.7", "numpy": "2.1"}
+    assert schema.software_versions()["python"].count(".") == 2
