@@ -76,13 +76,9 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
     L += markdown_table(["setting", "value"],
                         [[k, _cell(v)] for k, v in mc.items()] + [["parameters", parameters]])
     channels = mc.get("input_channels", 3)
-    window = (f"the {mc['crop']} x {mc['crop']} px window of the pair centred on the objects seen "
-              f"in either map (heights above {mc.get('crop_height_m')} m), resized to "
-              f"{mc.get('input_size')} px" if mc.get("crop") else
-              f"the whole map resized to {mc.get('input_size')} px")
-    L += ["", f"Input: {window}; heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in {channels} "
+    L += ["", f"Input: heights in m, clip(h / {mc.get('height_range_m')} m, 0, 1) in {channels} "
           f"channel{'s' if channels != 1 else ''} per map, standardised with the mean and std "
-          f"above{' (their first values)' if channels == 1 else ''} (`prnet.prepare_pair`). Output: "
+          f"above{' (their first values)' if channels == 1 else ''} (`prnet.prepare`). Output: "
           f"2 logits, class 1 = separation."]
     if mc.get("dense_head"):
         L += ["", "Trained with a dense head: during training, a small head on the trunk's "

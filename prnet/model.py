@@ -2,8 +2,8 @@
 
 ``PRNet(config)(before, after)`` takes two normalised (B, C, S, S) images (C = 3, or 1 for a
 compact trunk with ``input_channels=1``) and returns (B, 2)
-logits, class 1 = separation. :func:`prepare_pair` turns a pair of depth-state-maps in meters
-into those images with the fixed crop and normalisation stored in every checkpoint.
+logits, class 1 = separation. :func:`prepare` turns depth-state-maps in meters into those
+images with the fixed normalisation stored in every checkpoint.
 """
 from __future__ import annotations
 
@@ -49,13 +49,6 @@ class PRNetConfig:
     # (chid.separation.clearance_map), trained alongside the classifier (TrainConfig.dense_weight).
     # It only shapes the training; the logits, and so the reward, do not use it.
     dense_head: bool = False
-    # Not in the paper (CPU presets): 0 = the whole map, resized to input_size (the paper). k > 0 =
-    # a k x k px window of each pair's maps, the same for both, centred on the objects seen in
-    # either map (heights above crop_height_m), then resized to input_size. The objects of most
-    # scenes span far less than the map (median 118 of 224 px on CHID test), so a small network
-    # input keeps more of the map's resolution, which is what a few mm of clearance need.
-    crop: int = 0
-    crop_height_m: float = 0.003
 
     def __post_init__(self):
         get_backbone(self.backbone)
@@ -74,10 +67,7 @@ class PRNetConfig:
         norm_layer(1 if self.norm == "batch" else 4, self.norm)   # validates the name
         if self.input_size % 32 or self.input_size < 96:
             raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
-        if self.crop and self.crop < self.input_size:
-            raise ValueError(f"crop must be 0 or at least input_size ({self.input_size}), got "
-                             f"{self.crop}: a smaller window would be upsampled")
-        if not 0 <= self.dropout < 1 or self.height_range_m <= 0 or self.crop_height_m <= 0:
+        if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
 
     def to_dict(self) -> dict:
@@ -102,57 +92,6 @@ def prepare(depth: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
     mean = x.new_tensor(config.mean[:c]).view(1, c, 1, 1)
     std = x.new_tensor(config.std[:c]).view(1, c, 1, 1)
     return (x.expand(-1, c, -1, -1) - mean) / std
-
-
-CROP_STEP = 4          # crop offsets are multiples of this (px), so 1/4-resolution maps crop exactly
-
-
-def crop_offsets(before: torch.Tensor, after: torch.Tensor, size: int, height_m: float) -> torch.Tensor:
-    """(B, 2) row and column (px) of the ``size`` x ``size`` window of each (B, 1, H, W) pair.
-
-    The window is centred on the bounding box of the pixels higher than ``height_m`` (m) in
-    either map (the map's centre when there are none), kept inside the map and snapped to
-    multiples of :data:`CROP_STEP`.
-    """
-    occupied = ((before > height_m) | (after > height_m))[:, 0]
-    centres = []
-    for axis, extent in ((2, occupied.shape[1]), (1, occupied.shape[2])):
-        seen = occupied.any(dim=axis)                                       # (B, extent)
-        idx = torch.arange(extent, device=seen.device).expand_as(seen)
-        lo = torch.where(seen, idx, extent).min(dim=1).values
-        hi = torch.where(seen, idx, -1).max(dim=1).values
-        centre = torch.where(hi >= 0, (lo + hi).float() / 2, (extent - 1) / 2)
-        steps = ((centre - (size - 1) / 2) / CROP_STEP).round()
-        centres.append(steps.clamp(0, (extent - size) // CROP_STEP).long() * CROP_STEP)
-    return torch.stack(centres, dim=1)
-
-
-def crop(x: torch.Tensor, offsets: torch.Tensor, size: int) -> torch.Tensor:
-    """(B, C, size, size) windows of (B, C, H, W) ``x`` at ``offsets`` (B, 2) (row, column)."""
-    r = torch.arange(size, device=x.device)
-    rows = (offsets[:, 0, None] + r)[:, None, :, None]                       # (B, 1, size, 1)
-    cols = (offsets[:, 1, None] + r)[:, None, None, :]                       # (B, 1, 1, size)
-    b = torch.arange(len(x), device=x.device)[:, None, None, None]
-    ch = torch.arange(x.shape[1], device=x.device)[None, :, None, None]
-    return x[b, ch, rows, cols]
-
-
-def crop_pair(before: torch.Tensor, after: torch.Tensor, config: PRNetConfig):
-    """(before, after, offsets) of a (B, 1, H, W) pair in meters with ``config.crop`` applied:
-    maps larger than the crop window are cropped to it (:func:`crop_offsets`), smaller ones are
-    taken as cropped already (offsets None), as are all maps when ``config.crop`` is 0."""
-    k = config.crop
-    if not k or before.shape[-1] <= k and before.shape[-2] <= k:
-        return before, after, None
-    offsets = crop_offsets(before, after, k, config.crop_height_m)
-    return crop(before, offsets, k), crop(after, offsets, k), offsets
-
-
-def prepare_pair(before: torch.Tensor, after: torch.Tensor, config: PRNetConfig):
-    """A (B, 1, H, W) pair of heights above the table in meters -> the two network inputs:
-    :func:`crop_pair`, then :func:`prepare` of each map."""
-    before, after, _ = crop_pair(before, after, config)
-    return prepare(before, config), prepare(after, config)
 
 
 DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages

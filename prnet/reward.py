@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from prnet.checkpoint import load_model
-from prnet.model import prepare_pair
+from prnet.model import prepare
 
 SEPARATION_REWARD = 0.5
 AGGREGATION_REWARD = -0.5
@@ -48,7 +48,8 @@ class PushReward:
         b, a = self._batch(before).to(self.device), self._batch(after).to(self.device)
         if b.shape != a.shape:
             raise ValueError(f"before {tuple(b.shape)} and after {tuple(a.shape)} differ")
-        logits = self.model(*prepare_pair(b, a, self.model.config))
+        cfg = self.model.config
+        logits = self.model(prepare(b, cfg), prepare(a, cfg))
         return torch.softmax(logits.float(), dim=1)[:, 1].cpu().numpy()
 
     def __call__(self, before, after) -> Reward:

@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from chid.separation import clearance_map
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
-from prnet.model import CROP_STEP, PRNet, PRNetConfig, crop, crop_pair, prepare_pair
+from prnet.model import PRNet, PRNetConfig, prepare
 
 
 @dataclass(frozen=True)
@@ -85,16 +85,13 @@ class TrainConfig:
 # averages lag at these learning rates: validation swung between 44% and 83% mid-run without),
 # the depth pairs decoded into memory once, and the dense head (PRNetConfig.dense_head) with one
 # input channel per map: on 12,000 pairs the dense supervision gave +2.5 points of validation
-# accuracy after 5 epochs, and the single channel pays for the head's 10% of a step. Each pair is
-# cropped to the 160 px window around its objects before the resize to 128 px (PRNetConfig.crop),
-# 4.4 mm per input pixel instead of 6.1 at the same cost: +0.9 points of validation and +0.5 of
-# test accuracy for the quick preset (README). "quick" is 7 epochs (under 20 minutes on 2 cores);
-# "cpu" the same model trained for 20. (A 192 px model with a wider head, 10 epochs, was no
-# better than 128 px: README.)
+# accuracy after 5 epochs, and the single channel pays for the head's 10% of a step. "quick"
+# is 7 epochs (under 20 minutes on 2 cores); "cpu" the same model trained for 20. (A 192 px
+# model with a wider head, 10 epochs, was no better than 128 px: README.)
 _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
             precise_bn_batches=50, in_memory=True, dense_weight=10.0,
             model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
-                              fc=(256, 128), input_channels=1, dense_head=True, crop=160))
+                              fc=(256, 128), input_channels=1, dense_head=True))
 PRESETS = {
     "paper": {},
     "cpu": dict(epochs=20, **_CPU),
@@ -110,7 +107,7 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no dense head
-TARGET_POOL = CROP_STEP      # dense targets are kept at 1/4 of the map size, so they crop exactly
+TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
 
 
 class _Pairs(Dataset):
@@ -161,19 +158,19 @@ def augment(before, after, label, reversed_, target, flips: bool, generator: tor
 class InMemoryBatches:
     """Batches of (before, after, label, reversed, target) from pairs decoded once into memory.
 
-    The maps are read through a DataLoader once, cropped (:func:`crop_batch`) and resized to the
-    network's input size (area averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
+    The maps are read through a DataLoader once, resized to the network's input size (area
+    averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
     take 2 GB; dense targets (``clearance_cap``, see :class:`_Pairs`) another 0.8 GB at 224 px
     maps. Training then costs no decoding at all, which on a 2-core machine is the difference
     between the loader competing with the model for the cores and not.
     """
 
-    def __init__(self, pairs, config: PRNetConfig, batch_size: int, shuffle: bool, drop_last: bool,
+    def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
                  progress: bool = False, desc: str = "loading", clearance_cap: float | None = None):
         from tqdm import tqdm
 
-        n, input_size = len(pairs), config.input_size
+        n = len(pairs)
         self.before = torch.empty(n, 1, input_size, input_size, dtype=torch.float16)
         self.after = torch.empty_like(self.before)
         self.label = torch.empty(n, dtype=torch.int64)
@@ -184,7 +181,6 @@ class InMemoryBatches:
         for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
                                                     disable=not progress, leave=False):
             k = len(label)
-            before, after, target = crop_batch(before, after, target, config)
             if target.numel():
                 if self.target is None:
                     self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)
@@ -217,20 +213,12 @@ class InMemoryBatches:
             yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n, target
 
 
-def crop_batch(before, after, target, config: PRNetConfig):
-    """A batch's maps cropped by :func:`prnet.model.crop_pair` and its dense targets (1/4
-    resolution; empty when there are none) cropped to the same windows."""
-    before, after, offsets = crop_pair(before, after, config)
-    if offsets is not None and target.numel():
-        target = crop(target, offsets // TARGET_POOL, config.crop // TARGET_POOL)
-    return before, after, target
-
-
 def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
     """Logits of a batch of (B, 1, H, W) depth pairs in meters; with ``dense``, (logits, the
     dense head's maps)."""
-    b, a = prepare_pair(before.to(device, non_blocking=True), after.to(device, non_blocking=True),
-                        model.config)
+    cfg = model.config
+    b = prepare(before.to(device, non_blocking=True), cfg)
+    a = prepare(after.to(device, non_blocking=True), cfg)
     return model.forward_dense(b, a) if dense else model(b, a)
 
 
@@ -268,11 +256,12 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     train_subset = Subset(train_pairs, train_idx)
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
     if cfg.in_memory:
-        kw = dict(batch_size=cfg.batch_size, workers=cfg.workers, progress=progress)
-        train = InMemoryBatches(train_subset, cfg.model, shuffle=True, drop_last=True,
+        size, kw = cfg.model.input_size, dict(batch_size=cfg.batch_size, workers=cfg.workers,
+                                              progress=progress)
+        train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
                                 desc="loading train pairs", clearance_cap=cap, **kw)
-        val = InMemoryBatches(val_pairs, cfg.model, shuffle=False, drop_last=False,
+        val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
                               reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
         return train, val, what + " in memory"
     train_set = _Pairs(train_subset, cfg.reverse_negatives, cap)
@@ -295,9 +284,7 @@ def clearance_cap(path) -> float:
 
 def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
     """(logits, loss) of an augmented training batch: the cross-entropy, plus ``dense_weight``
-    times the dense head's mean squared error against ``target`` pooled to the head's size. Maps
-    and targets are cropped first (:func:`crop_batch`) where the model crops."""
-    before, after, target = crop_batch(before, after, target, model.config)
+    times the dense head's mean squared error against ``target`` pooled to the head's size."""
     if dense_weight > 0:
         logits, dense = forward(model, before, after, device, dense=True)
         target = F.adaptive_avg_pool2d(target.to(device), dense.shape[-2:])
@@ -517,9 +504,6 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", choices=sorted(BACKBONES), default=None, help="trunk (default vgg16)")
     p.add_argument("--shared-trunk", action="store_true", help="one trunk for before and after")
     p.add_argument("--input-size", type=int, default=None, help="network input side (default 224)")
-    p.add_argument("--crop", type=int, default=None, metavar="PX",
-                   help="crop each pair to a PX-side window centred on its objects before resizing "
-                        "to the input size; 0 = the whole map (default: the preset's, paper 0)")
     p.add_argument("--epochs", type=int, default=None, help="default 60")
     p.add_argument("--batch-size", type=int, default=None, help="default 32")
     p.add_argument("--optimizer", choices=("sgd", "adam"), default=None, help="default sgd")
@@ -551,8 +535,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 def config_from_args(args) -> TrainConfig:
     base = dict(PRESETS["quick" if args.quick else args.preset])
     model = base.pop("model", PRNetConfig())
-    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
-                                    ("crop", args.crop)) if v is not None}
+    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size))
+                  if v is not None}
     if args.shared_trunk:
         model_over["shared_trunk"] = True
     model = dataclasses.replace(model, **model_over)

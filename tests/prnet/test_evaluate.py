@@ -60,26 +60,6 @@ def test_push_reward_for_one_pair_and_a_batch(trained, toy_test_file):
         reward(np.zeros((2, 2, 3, 4, 5)), np.zeros((2, 2, 3, 4, 5)))
 
 
-def test_push_reward_of_a_cropping_model_ignores_where_the_objects_stand(toy_test_file, tmp_path):
-    import chid
-    import torch
-    from prnet.checkpoint import save_checkpoint
-    from prnet.model import PRNet, PRNetConfig
-    torch.manual_seed(0)
-    cfg = PRNetConfig(backbone="compact", fusion="early", input_size=96, head_channels=32,
-                      fc=(64, 32), input_channels=1, crop=160)
-    save_checkpoint(tmp_path / "crop.pt", PRNet(cfg))
-    reward = PushReward(tmp_path / "crop.pt", device="cpu")
-    item = chid.PushPairs(toy_test_file)[0]
-    before, after = item["before"][0], item["after"][0]
-    rows, cols = torch.nonzero((before > 0.003) | (after > 0.003), as_tuple=True)
-    assert rows.min() >= 40 and cols.min() >= 40 and max(rows.max(), cols.max()) < 224 - 40
-    p = reward.probability(before, after)
-    for dy, dx in ((8, -12), (-20, 32)):       # the whole scene moved by multiples of 4 px
-        moved = [torch.roll(m, (dy, dx), dims=(0, 1)) for m in (before, after)]
-        assert reward.probability(*moved) == pytest.approx(p, abs=1e-6)
-
-
 def test_eval_cli_errors(tmp_path, toy_test_file):
     r = subprocess.run([sys.executable, "-m", "prnet.evaluate", "--checkpoint", str(tmp_path / "x.pt"),
                         "--data", str(toy_test_file), "--out", str(tmp_path / "o")],

@@ -2,8 +2,7 @@ import pytest
 import torch
 from torchvision import models
 
-from prnet import PRNet, PRNetConfig, prepare, prepare_pair
-from prnet.model import crop, crop_offsets
+from prnet import PRNet, PRNetConfig, prepare
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 
 
@@ -72,38 +71,6 @@ def test_prepare_normalises_heights_in_meters():
     assert torch.allclose(x[0, :, 100, 0], (0.0 - mean) / std)
     small = prepare(depth, PRNetConfig(input_size=128))
     assert small.shape == (2, 3, 128, 128)
-
-
-def test_crop_window_is_centred_on_the_objects_of_both_maps_and_stays_inside():
-    before, after = torch.zeros(3, 1, 224, 224), torch.zeros(3, 1, 224, 224)
-    before[0, 0, 100:120, 60:80] = 0.05          # an object before, and where it went after
-    after[0, 0, 100:120, 120:140] = 0.05         # bounding box rows 100-119, columns 60-139
-    before[1, 0, 0:10, 210:224] = 0.05           # at the map's corner: the window is clamped
-    after[2, 0, 50:60, 50:60] = 0.002            # below the height threshold: no objects
-    offsets = crop_offsets(before, after, 128, 0.003)
-    assert offsets[0].tolist() == [48, 36]       # centre (109.5, 99.5) - 63.5, snapped to 4 px
-    assert offsets[1].tolist() == [0, 96]
-    assert offsets[2].tolist() == [48, 48]       # the map's centre
-    assert (offsets % 4 == 0).all()
-    windows = crop(before, offsets, 128)
-    assert windows.shape == (3, 1, 128, 128)
-    assert torch.equal(windows[0], before[0, :, 48:176, 36:164])
-    assert windows[0].sum() == before[0].sum() and windows[1].sum() == before[1].sum()
-
-
-def test_prepare_pair_crops_full_maps_only():
-    cfg = PRNetConfig(backbone="compact", input_size=128, crop=160, input_channels=1)
-    before, after = torch.zeros(2, 1, 224, 224), torch.zeros(2, 1, 224, 224)
-    before[:, :, 20:40, 30:50] = 0.1
-    b, a = prepare_pair(before, after, cfg)
-    assert b.shape == a.shape == (2, 1, 128, 128)
-    whole = prepare_pair(before, after, PRNetConfig(backbone="compact", input_size=128,
-                                                    input_channels=1))[0]
-    assert (b > whole.min()).sum() > (whole > whole.min()).sum()   # the object keeps more pixels
-    already = before[:, :, :160, :160]           # a map no larger than the window is not re-cropped
-    assert torch.equal(prepare_pair(already, already, cfg)[0], prepare(already, cfg))
-    with pytest.raises(ValueError, match="crop must be 0 or at least input_size"):
-        PRNetConfig(input_size=224, crop=128)
 
 
 def test_pretrained_from_a_local_state_dict(tmp_path):

@@ -125,7 +125,6 @@ def test_quick_configuration_deviates_only_where_it_says():
     assert cfg.model.fusion == "early" and TrainConfig(train="x", out="y").model.fusion == "late"
     assert PRESETS["cpu"]["model"] == cfg.model and PRESETS["cpu"]["epochs"] > cfg.epochs
     assert cfg.model.dense_head and cfg.dense_weight > 0 and cfg.model.input_channels == 1
-    assert cfg.model.crop == 160 and PRNetConfig().crop == 0
     assert TrainConfig(train="x", out="y").model == PRNetConfig()   # paper defaults
     d = TrainConfig(train="x", out="y")
     assert (d.epochs, d.batch_size, d.optimizer, d.lr, d.momentum, d.weight_decay, d.flips) == \
@@ -183,23 +182,3 @@ def test_dense_targets_are_the_pooled_clearance_maps_and_training_uses_them(toy_
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
     with pytest.raises(ValueError, match="dense head"):
         _cfg(toy_file, tmp_path, dense_weight=1.0)
-
-
-def test_cropped_maps_and_targets_share_one_window_streamed_or_in_memory(toy_file, tmp_path):
-    from prnet.model import crop, crop_offsets
-    from prnet.train import load_data, seed_everything
-    model = dataclasses.replace(TINY, fusion="early", dense_head=True, crop=160)
-    cfg = _cfg(toy_file, tmp_path / "crop", model=model, dense_weight=10.0, epochs=2,
-               flips=False, schedule="constant")
-    streamed = load_data(cfg, seed_everything(0))[0].dataset
-    cached = load_data(dataclasses.replace(cfg, in_memory=True), seed_everything(0))[0]
-    before, after, _, _, target = streamed[0]
-    offsets = crop_offsets(before[None], after[None], 160, model.crop_height_m)
-    window = crop(before[None], offsets, 160)
-    ref = torch.nn.functional.interpolate(window, size=(96, 96), mode="area")
-    assert torch.allclose(cached.before[0:1].float(), ref, atol=1e-3)
-    assert cached.target.shape[-2:] == (40, 40)
-    assert torch.allclose(cached.target[0].float(), crop(target[None], offsets // 4, 40)[0], atol=1e-3)
-    result = main(cfg, progress=False)              # the streamed path crops per batch
-    assert np.isfinite(result["history"][-1]["train_loss"])
-    assert read_checkpoint(tmp_path / "crop" / "best.pt")["model_config"]["crop"] == 160
