@@ -271,20 +271,15 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
     tmp = out.with_name(out.name + ".tmp")
     size, m = config.workspace.size, config.scene.objects_max
     software = []
-    for k in range(config.num_shards):
-        with schema.open_pairs(shard_path(directory, k)) as s:
-            if schema.SOFTWARE_ATTR in s.attrs:
-                software.append(json.loads(s.attrs[schema.SOFTWARE_ATTR]))
-    attrs = {"stats": json.dumps(dataclasses.asdict(stats))}
-    if software:
-        attrs[schema.SOFTWARE_ATTR] = json.dumps(schema.merge_software(software))
     with schema.create_file(tmp, n=config.pairs, size=size, max_objects=m, split=config.split,
                             config_json=config.to_json(), workspace_json=config.workspace.to_json(),
-                            kinds=names, extra_attrs=attrs) as f:
+                            kinds=names, extra_attrs={"stats": json.dumps(dataclasses.asdict(stats))}) as f:
         offset = 0
         for k in range(config.num_shards):
             with schema.open_pairs(shard_path(directory, k)) as s:
                 n = int(s.attrs["num_pairs"])
+                if schema.SOFTWARE_ATTR in s.attrs:
+                    software.append(json.loads(s.attrs[schema.SOFTWARE_ATTR]))
                 for fld in schema.FIELDS:
                     src, dst = s[fld.name], f[fld.name]
                     if fld.image:
@@ -297,6 +292,8 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
                 offset += n
         if offset != config.pairs:
             raise GenerateError(f"shards hold {offset} pairs, expected {config.pairs}")
+        if software:
+            f.attrs[schema.SOFTWARE_ATTR] = json.dumps(schema.merge_software(software))
     # Checksums as a separate step on the closed file, so that adding them to a file merged
     # before they existed gives exactly this file.
     schema.add_checksums(tmp)

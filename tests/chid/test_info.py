@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from importlib.metadata import version
 
 import h5py
 import hdf5plugin  # noqa: F401
@@ -37,7 +38,6 @@ def test_json_summary_matches_the_file(small_file, small_config):
     assert s["bytes"] == small_file.stat().st_size and s["bytes_per_pair"] == s["bytes"] / 24
     assert s["config"] == json.loads(small_config.to_json()) and s["stats"] == stats
     assert set(s["checksums"]) == {f.name for f in schema.FIELDS}
-    from importlib.metadata import version
     assert s["software"]["pybullet"] == version("pybullet") and s["software"]["numpy"] == np.__version__
     assert set(s["software"]) == {"python", *schema.SOFTWARE}
 
