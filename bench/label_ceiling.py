@@ -57,11 +57,12 @@ def main():
         cap_px = config["label"]["clearance_cap"] / workspace.resolution
         margin = config["label"]["margin"]
         label = f["label"][...][rows]
+        scale = {w: f[f"{w}/depth"].attrs["scale_m"] for w in ("before", "after")}
         right = {"segmentation": 0, "depth components": 0}
         for i, j in enumerate(rows):   # one pair at a time: fancy indexing of chunked maps is slow
             maps = {w: {"segmentation": f[f"{w}/seg"][j],
                         "depth components": ndimage.label(
-                            f[f"{w}/depth"][j] * f[f"{w}/depth"].attrs["scale_m"] > OBJECT_HEIGHT_M)[0]}
+                            f[f"{w}/depth"][j] * scale[w] > OBJECT_HEIGHT_M)[0]}
                     for w in ("before", "after")}
             for rule in right:
                 (s_b, n_b), (s_a, n_a) = (pixel_score(maps[w][rule], cap_px) for w in ("before", "after"))
