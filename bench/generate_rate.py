@@ -26,13 +26,14 @@ from pathlib import Path
 import numpy as np
 
 import chid.generate as gen
+from chid.config import PAPER_PAIRS, GenerateConfig
 from chid.catalogue import load_catalogue
 from chid.maps import object_geometry, render_state_maps
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
 from chid.sim import Simulation
 
-FULL_CHID = gen.PAPER_PAIRS["train"] + gen.PAPER_PAIRS["test"]
+FULL_CHID = PAPER_PAIRS["train"] + PAPER_PAIRS["test"]
 
 
 def timed_generate(config, out: Path, workers: int):
@@ -108,7 +109,7 @@ def main():
     p.add_argument("--out", type=Path, default=None, help="folder for the files (default: temp)")
     args = p.parse_args()
 
-    config = gen.GenerateConfig.for_split("train", pairs=args.pairs)
+    config = GenerateConfig.for_split("train", pairs=args.pairs)
     if args.shard_size:
         config = dataclasses.replace(config, shard_size=args.shard_size)
     print(f"config: {config.pairs} train pairs, {config.num_shards} shards of {config.shard_size}, "

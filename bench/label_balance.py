@@ -18,8 +18,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from chid.config import GenerateConfig
+from chid.generate import generate
 from chid.metadata import pair_metadata
-from chid.generate import GenerateConfig, generate
 
 AIM = 0.35  # neither label below this share
 

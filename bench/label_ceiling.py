@@ -23,6 +23,7 @@ import numpy as np
 from scipy import ndimage
 
 from chid import schema
+from chid.config import from_dict
 from chid.separation import separation_score
 from chid.workspace import Workspace
 
@@ -51,7 +52,7 @@ def main():
     args = p.parse_args()
     with schema.open_pairs(args.file) as f:
         config = json.loads(f.attrs["config"])
-        workspace = Workspace.from_json(f.attrs["workspace"])
+        workspace = from_dict(Workspace, json.loads(f.attrs["workspace"]))
         n = len(f["label"])
         rows = np.sort(np.random.default_rng(args.seed).choice(n, min(args.pairs, n), replace=False))
         cap_px = config["label"]["clearance_cap"] / workspace.resolution

@@ -20,7 +20,8 @@ import torch
 from torch.utils.data import DataLoader
 
 import chid
-from chid.generate import GenerateConfig, generate
+from chid.config import GenerateConfig
+from chid.generate import generate
 
 TARGET = 2000  # pairs/s with 2 workers
 

@@ -22,11 +22,12 @@ import time
 import numpy as np
 
 from chid.catalogue import load_catalogue
+from chid.config import LabelConfig, PhysicsConfig, PushConfig, SceneConfig
 from chid.maps import object_geometry, render_state_maps
-from chid.push import PushConfig, direction_angle, push_candidates
-from chid.scenes import SceneConfig, sample_scene
-from chid.separation import LabelConfig, nearest_clearance, push_label, separation_score
-from chid.sim import PhysicsConfig, Simulation
+from chid.push import direction_angle, push_candidates
+from chid.scenes import sample_scene
+from chid.separation import nearest_clearance, push_label, separation_score
+from chid.sim import Simulation
 from chid.workspace import Workspace
 
 CONFIGS = {"ref 1/240 s, 50 it, cone": PhysicsConfig(time_step=1 / 240, solver_iterations=50,

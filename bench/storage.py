@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from chid import schema
-from chid.generate import GenerateConfig, generate
+from chid.config import GenerateConfig
+from chid.generate import generate
 
 GROUPS = ["before/depth", "after/depth", "before/color", "after/color", "before/seg", "after/seg"]
 

@@ -18,6 +18,6 @@ def __getattr__(name):
         from chid.workspace import Workspace
         return Workspace
     if name == "GenerateConfig":
-        from chid.generate import GenerateConfig
+        from chid.config import GenerateConfig
         return GenerateConfig
     raise AttributeError(f"module 'chid' has no attribute {name!r}")

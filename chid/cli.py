@@ -9,20 +9,33 @@ import time
 from pathlib import Path
 
 
+# Exit statuses of every command-line tool of the toolkit: 0 done; USAGE_ERROR for arguments
+# that make no sense (argparse's own convention, so a bad value and a bad flag read alike);
+# FAILURE when valid arguments meet a file or a run that cannot be read, written or continued.
+USAGE_ERROR = 2
+FAILURE = 1
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a bad argument in one line (and exit status 2)."""
+    """argparse that reports a bad argument in one line (and exit status :data:`USAGE_ERROR`)."""
 
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(USAGE_ERROR, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _fail(prog: str, message: str) -> int:
+def fail(prog: str, message: str, status: int = FAILURE) -> int:
+    """Print ``prog: error: message`` on stderr, one line, and return ``status`` for ``sys.exit``."""
     print(f"{prog}: error: {message}", file=sys.stderr)
-    return 1
+    return status
+
+
+def usage_error(prog: str, message: str) -> int:
+    """:func:`fail` for an argument value that the parser accepted but that makes no sense."""
+    return fail(prog, message, USAGE_ERROR)
 
 
 def generate_parser() -> argparse.ArgumentParser:
-    from chid.scenes import SCENE_MODES
+    from chid.config import SCENE_MODES
 
     p = OneLineParser(prog="chid-generate", description="Generate CHID push pairs into an HDF5 file.")
     p.add_argument("--split", required=True, choices=("train", "test"),
@@ -66,18 +79,19 @@ def generate_main(argv=None) -> int:
     prog = "chid-generate"
     args = generate_parser().parse_args(argv)
     if args.pairs is not None and args.pairs < 1:
-        return _fail(prog, f"--pairs must be at least 1, got {args.pairs}")
+        return fail(prog, f"--pairs must be at least 1, got {args.pairs}")
     if args.workers < 1:
-        return _fail(prog, f"--workers must be at least 1, got {args.workers}")
+        return fail(prog, f"--workers must be at least 1, got {args.workers}")
     if args.objects is not None and not 1 <= args.objects[0] <= args.objects[1]:
-        return _fail(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
+        return fail(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
                            f"{args.objects[1]}")
     problem = _check_output(args.out)
     if problem:
-        return _fail(prog, problem)
+        return fail(prog, problem)
 
     from chid.catalogue import ManifestError, load_catalogue
-    from chid.generate import GenerateConfig, GenerateError, generate
+    from chid.config import GenerateConfig
+    from chid.generate import GenerateError, generate
 
     try:
         config = GenerateConfig.for_split(
@@ -89,13 +103,13 @@ def generate_main(argv=None) -> int:
         if not catalogue.in_split(config.split):
             raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
     except (ValueError, ManifestError) as e:
-        return _fail(prog, str(e))
+        return fail(prog, str(e))
     t0 = time.perf_counter()
     try:
         stats = generate(config, args.out, workers=args.workers, resume=args.resume,
                          progress=not args.quiet)
     except GenerateError as e:
-        return _fail(prog, str(e))
+        return fail(prog, str(e))
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; finished shards are kept, rerun with --resume", file=sys.stderr)
         return 130
@@ -138,7 +152,7 @@ def info_main(argv=None) -> int:
     try:
         summaries = [summarize(f) for f in args.files]
     except SchemaError as e:
-        return _fail(prog, str(e))
+        return fail(prog, str(e))
     print(json.dumps(summaries, indent=1) if args.json
           else "\n\n".join(format_summary(s) for s in summaries))
     return 0
@@ -157,12 +171,12 @@ def show_main(argv=None) -> int:
     p.add_argument("--color", action="store_true", help="add the color-state-maps under the depth")
     args = p.parse_args(argv)
     if not 1 <= args.n <= 64:
-        return _fail(prog, f"--n must lie in 1..64, got {args.n}")
+        return fail(prog, f"--n must lie in 1..64, got {args.n}")
     if args.seed < 0:
-        return _fail(prog, f"--seed must be non-negative, got {args.seed}")
+        return fail(prog, f"--seed must be non-negative, got {args.seed}")
     problem = _out_problem(args.out, ".png")
     if problem:
-        return _fail(prog, problem)
+        return fail(prog, problem)
 
     from chid.schema import SchemaError
     from chid.show import show_pairs
@@ -170,7 +184,7 @@ def show_main(argv=None) -> int:
     try:
         chosen = show_pairs(args.file, args.out, args.n, args.label, args.seed, args.color)
     except (SchemaError, ValueError) as e:
-        return _fail(prog, str(e))
+        return fail(prog, str(e))
     print(f"wrote {args.out}: {len(chosen)} pairs of {args.file}")
     return 0
 
@@ -194,7 +208,7 @@ def validate_main(argv=None) -> int:
         try:
             report = validate(path, quick=args.quick)
         except SchemaError as e:
-            return _fail(prog, str(e))
+            return fail(prog, str(e))
         seconds = time.perf_counter() - t0
         if report.ok:
             print(f"{path}: OK, {report.pairs} pairs, {report.checks} checks passed"
@@ -218,7 +232,7 @@ def card_main(argv=None) -> int:
     args = p.parse_args(argv)
     problem = _out_problem(args.out, ".md")
     if problem:
-        return _fail(prog, problem)
+        return fail(prog, problem)
 
     import shlex
 
@@ -229,7 +243,7 @@ def card_main(argv=None) -> int:
     try:
         write_card([str(f) for f in args.files], args.out, command)
     except (SchemaError, ValueError) as e:
-        return _fail(prog, str(e))
+        return fail(prog, str(e))
     print(f"wrote {args.out}")
     return 0
 

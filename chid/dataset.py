@@ -15,8 +15,8 @@ import torch
 from torch.utils.data import Dataset
 
 from chid import schema
+from chid.config import DIFFICULTIES
 from chid.metadata import pair_metadata
-from chid.schema import DIFFICULTIES
 
 
 class PushPairs(Dataset):

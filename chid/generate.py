@@ -13,97 +13,27 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import multiprocessing
 import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from chid import schema
 from chid.catalogue import load_catalogue
-from chid.push import PushConfig, direction_angle, push_candidates
-from chid.scenes import SceneConfig, sample_scene
-from chid.schema import DIFFICULTIES
+from chid.config import DIFFICULTIES, GenerateConfig
 from chid.observation import SceneObserver
-from chid.separation import LabelConfig, push_label
-from chid.sim import PhysicsConfig, Simulation
-from chid.workspace import Camera, Workspace
-
-PAPER_PAIRS = {"train": 31628, "test": 7907}           # the paper's CHID sizes
-PAPER_OBJECTS = {"train": (3, 6), "test": (3, 8)}      # n objects per scene
+from chid.push import direction_angle, push_candidates
+from chid.scenes import sample_scene
+from chid.separation import push_label
+from chid.sim import Simulation
 
 
 class GenerateError(RuntimeError):
     """The job cannot start or continue as asked (existing output, changed config ...)."""
-
-
-@dataclass(frozen=True)
-class GenerateConfig:
-    """Everything that determines a generated file. Stored as JSON in the file's ``config``."""
-
-    split: str = "train"
-    pairs: int = PAPER_PAIRS["train"]
-    seed: int = 0
-    pushes_per_scene: int = 5       # pushes chained in one scene; each after is the next before
-    shard_size: int = 100           # pairs per shard (part of the output's definition)
-    catalogue: str | None = None    # manifest path, None = the built-in 30 kinds
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    push: PushConfig = field(default_factory=PushConfig)
-    label: LabelConfig = field(default_factory=LabelConfig)
-    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
-    workspace: Workspace = field(default_factory=Workspace)
-
-    def __post_init__(self):
-        if self.split not in PAPER_PAIRS:
-            raise ValueError(f"unknown split {self.split!r}; choose from {tuple(PAPER_PAIRS)}")
-        if self.pairs < 1:
-            raise ValueError(f"pairs must be at least 1, got {self.pairs}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be non-negative, got {self.seed}")
-        if self.pushes_per_scene < 1 or self.shard_size < 1:
-            raise ValueError("pushes_per_scene and shard_size must be at least 1")
-        if self.scene.objects_max > 255:
-            raise ValueError("at most 255 objects per scene")
-
-    @classmethod
-    def for_split(cls, split: str, pairs: int | None = None, objects: tuple[int, int] | None = None,
-                  difficulty: str = "mixed", easy_share: float = 0.5, **kw) -> "GenerateConfig":
-        """The paper's defaults for ``split`` with the given overrides."""
-        if split not in PAPER_PAIRS:
-            raise ValueError(f"unknown split {split!r}; choose from {tuple(PAPER_PAIRS)}")
-        lo, hi = objects or PAPER_OBJECTS[split]
-        scene = SceneConfig(objects_min=lo, objects_max=hi, difficulty=difficulty,
-                            easy_share=easy_share)
-        return cls(split=split, pairs=PAPER_PAIRS[split] if pairs is None else pairs, scene=scene, **kw)
-
-    @property
-    def num_shards(self) -> int:
-        return math.ceil(self.pairs / self.shard_size)
-
-    def shard_pairs(self, index: int) -> int:
-        return min(self.shard_size, self.pairs - index * self.shard_size)
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> "GenerateConfig":
-        d = _tuples(json.loads(text))
-        ws = d.pop("workspace")
-        ws = Workspace(**{**ws, "camera": Camera(**ws["camera"])})
-        return cls(scene=SceneConfig(**d.pop("scene")), push=PushConfig(**d.pop("push")),
-                   label=LabelConfig(**d.pop("label")), physics=PhysicsConfig(**d.pop("physics")),
-                   workspace=ws, **d)
-
-
-def _tuples(x):
-    if isinstance(x, dict):
-        return {k: _tuples(v) for k, v in x.items()}
-    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
 
 
 def scene_seed(root_seed: int, shard: int, scene: int, attempt: int) -> int:
@@ -141,18 +71,18 @@ class ShardStats:
 
 def _pair_record(config, scene, before, after, push, seed, sid, k, n, difficulty) -> dict:
     return {
-        "before/depth": schema.depth_to_units(before["maps"].depth),
-        "before/color": before["maps"].color, "before/seg": before["maps"].seg,
-        "after/depth": schema.depth_to_units(after["maps"].depth),
-        "after/color": after["maps"].color, "after/seg": after["maps"].seg,
-        "label": push_label(before["score"], after["score"], after["out"], config.label.margin),
+        "before/depth": schema.depth_to_units(before.maps.depth),
+        "before/color": before.maps.color, "before/seg": before.maps.seg,
+        "after/depth": schema.depth_to_units(after.maps.depth),
+        "after/color": after.maps.color, "after/seg": after.maps.seg,
+        "label": push_label(before.score, after.score, after.out, config.label.margin),
         "push/start": np.asarray(push.start, np.float32), "push/direction": np.uint8(push.direction),
         "push/length": np.float32(push.length), "push/target": np.uint8(push.target),
-        "separation/before": np.float32(before["score"]), "separation/after": np.float32(after["score"]),
-        "separation/out_of_workspace": np.uint8(after["out"]),
-        "objects/kind": scene.kinds, "objects/pose_before": before["pose"],
-        "objects/pose_after": after["pose"], "objects/clearance_before": before["clearance"],
-        "objects/clearance_after": after["clearance"],
+        "separation/before": np.float32(before.score), "separation/after": np.float32(after.score),
+        "separation/out_of_workspace": np.uint8(after.out),
+        "objects/kind": scene.kinds, "objects/pose_before": before.pose,
+        "objects/pose_after": after.pose, "objects/clearance_before": before.clearance,
+        "objects/clearance_after": after.clearance,
         "scene/id": np.int64(sid), "scene/seed": np.uint64(seed), "scene/push_index": np.uint8(k),
         "scene/num_objects": np.uint8(n), "scene/difficulty": np.uint8(DIFFICULTIES.index(difficulty)),
     }
@@ -185,7 +115,7 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
             if len(records) >= want:
                 break
             outcome = None
-            for push in push_candidates(rng, before["maps"].seg, config.workspace, config.push):
+            for push in push_candidates(rng, before.maps.seg, config.workspace, config.push):
                 outcome = sim.push(push.start, float(direction_angle(push.direction)), push.length)
                 if outcome != "blocked":
                     break
@@ -196,12 +126,12 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
                 break
             after = scene.observe()
             stats.renders += 1
-            if after["overlap"]:
+            if after.overlap:
                 stats.rejected_pushes += 1  # objects left interpenetrating: not a valid state
                 break
             records.append(_pair_record(config, scene, before, after, push, seed,
                                         scene_id(index, local), k, len(spec.objects), spec.difficulty))
-            if after["out"]:
+            if after.out:
                 break  # an object is gone from the table; start a new scene
             before = after
         local += 1

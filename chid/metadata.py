@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from chid import schema
-from chid.schema import DIFFICULTIES
+from chid.config import DIFFICULTIES
 
 _META_FIELDS = ("label", "scene/id", "scene/seed", "scene/push_index", "scene/num_objects",
                 "scene/difficulty", "push/direction", "push/length", "separation/before",

@@ -5,12 +5,28 @@ after every action. Both use :class:`SceneObserver`, so maps and scores are made
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from chid.maps import object_geometry, render_state_maps
-from chid.separation import LabelConfig, nearest_clearance, separation_score
+from chid.config import LabelConfig
+from chid.maps import StateMaps, object_geometry, render_state_maps
+from chid.separation import nearest_clearance, separation_score
 from chid.sim import Simulation
 from chid.workspace import Workspace
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """What :meth:`SceneObserver.observe` sees. Per-object rows are padded to ``max_objects``
+    with NaN; object i is segmentation id i + 1."""
+
+    maps: StateMaps               # color, depth (m above the table) and segmentation state maps
+    pose: np.ndarray              # (M, 7) float32: x, y, z (m, robot frame), quaternion x, y, z, w
+    clearance: np.ndarray         # (M,) float32 m, capped at LabelConfig.clearance_cap
+    score: float                  # separation score S in [0, 1]
+    out: bool                     # an object's centre left the mapped table
+    overlap: bool                 # two objects interpenetrate deeper than PhysicsConfig allows
 
 
 class SceneObserver:
@@ -33,8 +49,8 @@ class SceneObserver:
         self.kinds[index:-1] = self.kinds[index + 1:].copy()
         self.kinds[-1] = -1
 
-    def observe(self) -> dict:
-        """maps (StateMaps), pose (M, 7) and clearance (M,) padded with NaN, score S, out, overlap."""
+    def observe(self) -> SceneState:
+        """The scene as it is now in ``sim``."""
         n, m, cap = len(self.geoms), self.max_objects, self.label.clearance_cap
         poses = self.sim.poses()
         distances = self.sim.distances(cap)
@@ -44,7 +60,5 @@ class SceneObserver:
         pose_pad[:n] = poses
         clear_pad = np.full(m, np.nan, np.float32)
         clear_pad[:n] = clearance
-        return {"maps": maps, "pose": pose_pad, "clearance": clear_pad,
-                "score": separation_score(clearance, cap),
-                "out": bool(self.sim.out_of_workspace().any()),
-                "overlap": self.sim.overlapping(distances)}
+        return SceneState(maps, pose_pad, clear_pad, separation_score(clearance, cap),
+                          bool(self.sim.out_of_workspace().any()), self.sim.overlapping(distances))

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from chid.config import PushConfig
 from chid.workspace import Workspace
 
 NUM_DIRECTIONS = 16
@@ -23,24 +24,6 @@ def direction_angle(index) -> np.ndarray:
 def direction_index(angle) -> np.ndarray:
     """Nearest direction index 0..15 of a heading in radians."""
     return np.round(np.asarray(angle) / (2 * np.pi / NUM_DIRECTIONS)).astype(int) % NUM_DIRECTIONS
-
-
-@dataclass(frozen=True)
-class PushConfig:
-    length: float = 0.15          # m, the released simulation's push length
-    band_inner_px: int = 7        # push band = dilate(outer) - dilate(inner) of the object mask,
-    band_outer_px: int = 15       # the released push mask: about 3-7 px outside each object
-    # Share of pushes aimed at the target object (the 3 directions nearest the bearing to its
-    # closest pixel); the rest take any of the 16 directions and mostly touch nothing. All
-    # aimed gives 41% separation labels on the default configuration (bench/label_balance.py).
-    aim_share: float = 1.0
-    start_tries: int = 20         # band pixels tried before a scene's push is given up
-
-    def __post_init__(self):
-        if self.length <= 0 or not 0 < self.band_inner_px < self.band_outer_px:
-            raise ValueError("need length > 0 and 0 < band_inner_px < band_outer_px")
-        if not 0 <= self.aim_share <= 1 or self.start_tries < 1:
-            raise ValueError("need 0 <= aim_share <= 1 and start_tries >= 1")
 
 
 @dataclass(frozen=True)

@@ -10,37 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from chid.catalogue import Catalogue
-from chid.schema import DIFFICULTIES
-
-SCENE_MODES = (*DIFFICULTIES, "mixed")
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    """How scenes are drawn. Distances in meters.
-
-    The paper's curriculum has easy scenes "with clear gaps between objects" and difficult ones
-    "packed tightly"; the gaps below are our reading of that.
-    """
-
-    objects_min: int = 3
-    objects_max: int = 6                    # paper: n in [3, 6] train, [3, 8] test
-    difficulty: str = "mixed"               # "easy", "difficult" or "mixed"
-    easy_share: float = 0.5                 # share of easy scenes in "mixed"
-    easy_gap: tuple[float, float] = (0.005, 0.03)      # clear gaps, 1.5-9 px, up to 1.5 finger widths
-    difficult_gap: tuple[float, float] = (0.0, 0.002)  # touching or nearly
-    center_jitter: float = 0.08             # cluster centre within +-this of the workspace centre
-
-    def __post_init__(self):
-        if not 1 <= self.objects_min <= self.objects_max:
-            raise ValueError(f"need 1 <= objects min <= max, got {self.objects_min}, {self.objects_max}")
-        if self.difficulty not in SCENE_MODES:
-            raise ValueError(f"unknown difficulty {self.difficulty!r}; choose from {SCENE_MODES}")
-        if not 0.0 <= self.easy_share <= 1.0:
-            raise ValueError(f"easy_share must lie in [0, 1], got {self.easy_share}")
-        for lo, hi in (self.easy_gap, self.difficult_gap):
-            if not 0.0 <= lo <= hi:
-                raise ValueError("gap ranges need 0 <= low <= high")
+from chid.config import SceneConfig
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,6 @@ DEPTH_SCALE_M = 1e-4      # depth maps are uint16 in units of 0.1 mm
 COMPRESSION = dict(hdf5plugin.Blosc(cname="zstd", clevel=3, shuffle=hdf5plugin.Blosc.SHUFFLE))
 BLOSC_FILTER_ID = hdf5plugin.BLOSC_ID
 SCALAR_CHUNK = 4096
-DIFFICULTIES = ("easy", "difficult")   # scene/difficulty codes 0 and 1
 
 
 class SchemaError(ValueError):

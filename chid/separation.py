@@ -11,22 +11,7 @@ Definitions (all distances in meters, between objects' collision geometry in the
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-
-
-@dataclass(frozen=True)
-class LabelConfig:
-    # A parallel-jaw finger needs about 2 cm beside an object to close around it
-    # (the released grasp boxes put the fingers 10-16 px = 3.5-5.6 cm from the grasp centre).
-    clearance_cap: float = 0.02
-    # S must rise by more than this: one object of a 5-object scene gaining 2 mm of room.
-    margin: float = 0.02
-
-    def __post_init__(self):
-        if self.clearance_cap <= 0 or not 0 <= self.margin < 1:
-            raise ValueError("need clearance_cap > 0 and 0 <= margin < 1")
 
 
 def nearest_clearance(distances: np.ndarray, cap: float) -> np.ndarray:

@@ -8,11 +8,13 @@ columns along +x.
 """
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
 
 from chid import schema
+from chid.config import from_dict
 from chid.metadata import pair_metadata
 from chid.push import direction_angle
 from chid.workspace import Workspace
@@ -86,7 +88,7 @@ def show_pairs(path: str | os.PathLike, out: str | os.PathLike, n: int = 16,
     meta = pair_metadata(path)
     chosen = choose_pairs(meta["label"].to_numpy(), n, label, seed)
     with schema.open_pairs(path) as f:
-        workspace = Workspace.from_json(f.attrs["workspace"])
+        workspace = from_dict(Workspace, json.loads(f.attrs["workspace"]))
         scale = float(f["before/depth"].attrs["scale_m"])
         # One pair at a time: h5py's fancy indexing of chunked maps is ~20x slower here.
         maps = {name: np.stack([f[name][i] for i in chosen]) for name in

@@ -5,8 +5,6 @@ of its own :class:`Simulation`, so several simulations can live in one process.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import os
 from pathlib import Path
 
@@ -31,6 +29,7 @@ def _import_pybullet():
 
 pb = _import_pybullet()
 
+from chid.config import PhysicsConfig
 from chid.maps import TABLE_COLOR
 from chid.scenes import SceneSpec
 from chid.workspace import Camera, Workspace
@@ -39,35 +38,6 @@ PARKED = (0.0, 0.0, 5.0)  # where the pusher waits, far above the table and out 
 # PyBullet wraps every convex mesh part in a 1 mm collision margin: bodies touch when their
 # margins meet, and distances are measured between the margin surfaces.
 COLLISION_MARGIN = 0.001
-
-
-@dataclass(frozen=True)
-class PhysicsConfig:
-    """Simulation constants. Units: seconds, meters, newtons."""
-
-    # PyBullet's defaults are 1/240 s, 50 solver iterations and cone friction; this setting runs
-    # 3.4x faster, and the same pushes got the same label in 94% of 99 scenes
-    # (bench/physics_fidelity.py --scenes 100).
-    time_step: float = 1 / 120
-    solver_iterations: int = 10
-    gravity: float = 9.81
-    cone_friction: bool = False         # PyBullet's default is the cone; Bullet's classic pyramid
-                                        # approximation is ~20% faster and pushes alike
-    static_linear: float = 0.005        # m/s: below this every object counts as at rest
-    static_angular: float = 0.1         # rad/s
-    settle_max_s: float = 2.0           # a scene still moving after this is invalid
-    settle_check_every: int = 4         # steps between rest checks
-    max_penetration: float = 0.002      # m: deeper overlap of two objects is invalid
-    # The pusher is a closed two-finger gripper tip (Robotiq-85 sized): 2 cm along the push,
-    # 2.5 cm across, 6 cm tall, its bottom 5 mm above the table.
-    pusher_half_extents: tuple[float, float, float] = (0.01, 0.0125, 0.03)
-    pusher_clearance: float = 0.005
-    pusher_speed: float = 0.3           # m/s; slower pushes cost proportionally more steps
-    pusher_max_force: float = 200.0
-
-    def __post_init__(self):
-        if self.time_step <= 0 or self.solver_iterations < 1 or self.pusher_speed <= 0:
-            raise ValueError("time_step, solver_iterations and pusher_speed must be positive")
 
 
 def convex_decomposition(src: Path, dst: Path, log: Path) -> None:

@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chid import schema
-from chid.generate import GenerateConfig
+from chid.config import DIFFICULTIES, GenerateConfig
 from chid.push import NUM_DIRECTIONS
-from chid.schema import DIFFICULTIES
 from chid.separation import push_label
 
 MAP_BLOCK = 256        # pairs per read when scanning maps

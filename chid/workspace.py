@@ -119,11 +119,5 @@ class Workspace:
                 & (xy[..., 1] >= self.y_min) & (xy[..., 1] < self.y_max))
 
     def to_json(self) -> str:
+        """JSON of the fields; read back with ``chid.config.from_dict(Workspace, json.loads(text))``."""
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> "Workspace":
-        d = json.loads(text)
-        d["camera"] = Camera(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in d["camera"].items()})
-        return cls(**d)

@@ -13,15 +13,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from chid.catalogue import Catalogue
+from chid.config import LabelConfig, PushConfig, SceneConfig
 from chid.generate import scene_seed
 from chid.observation import SceneObserver
-from chid.push import NUM_DIRECTIONS, PushConfig, direction_angle
-from chid.scenes import SceneConfig, SceneSpec, sample_scene
-from chid.separation import LabelConfig
+from chid.push import NUM_DIRECTIONS, direction_angle
+from chid.scenes import SceneSpec, sample_scene
 from chid.sim import Simulation
 from policy.grasp import GraspConfig, ParallelJawGripper, plan_grasp
 from policy.masks import MaskConfig, object_mask, principal_angle
-from policy.nms import ACTION_TYPES, GRASP, PUSH, grasp_angle
+from policy.nms import ACTION_TYPES, PUSH, grasp_angle
 from policy.rewards import (RewardConfig, angle_difference, grasp_reward, make_push_reward,
                             push_reward, scene_changed)
 
@@ -131,8 +131,7 @@ class PushGraspEnv:
     def _observe(self) -> Observation:
         o = self.observer.observe()
         n = len(self.sim.bodies)
-        return Observation(o["maps"].color, o["maps"].depth, o["maps"].seg, o["clearance"][:n],
-                           float(o["score"]), bool(o["out"]), n)
+        return Observation(o.maps.color, o.maps.depth, o.maps.seg, o.clearance[:n], o.score, o.out, n)
 
     def separated(self, obs: Observation | None = None) -> bool:
         """All objects separated: S reaches ``separated_score`` (chid's separation score)."""

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from chid.separation import LabelConfig, push_label
+from chid.config import LabelConfig
+from chid.separation import push_label
 from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
-
 
 PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
 

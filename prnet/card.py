@@ -12,7 +12,8 @@ import json
 import math
 import os
 
-from chid.card import markdown_table, to_yaml
+from chid.card import to_yaml
+from chid.files import markdown_table
 
 METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc")
 

@@ -12,7 +12,7 @@ def _mesh_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def small_config():
-    from chid.generate import GenerateConfig
+    from chid.config import GenerateConfig
 
     return GenerateConfig.for_split("train", pairs=24, shard_size=8, seed=3)
 

@@ -11,7 +11,8 @@ import pytest
 
 from chid import pair_metadata
 from chid.card import dataset_card, generate_command, to_yaml
-from chid.generate import GenerateConfig, generate
+from chid.config import GenerateConfig
+from chid.generate import generate
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-from chid.generate import (GenerateConfig, GenerateError, generate, parts_dir, run_shard,
-                           scene_seed, shard_path)
+from chid.config import GenerateConfig
+from chid.generate import GenerateError, generate, parts_dir, run_shard, scene_seed, shard_path
 from chid.schema import FIELDS, open_pairs
 
 

@@ -74,7 +74,8 @@ def test_heightmap_from_rgbd_of_a_synthetic_plane():
 @pytest.fixture(scope="module")
 def pile():
     """A settled 5-object test scene in a simulation with visual shapes."""
-    from chid.scenes import SceneConfig, sample_scene
+    from chid.config import SceneConfig
+    from chid.scenes import sample_scene
 
     cat = builtin_catalogue()
     ws = Workspace()

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from chid.push import (PushConfig, direction_angle, direction_index, push_band_mask,
-                       push_candidates)
+from chid.config import PushConfig
+from chid.push import direction_angle, direction_index, push_band_mask, push_candidates
 from chid.workspace import Workspace
 
 

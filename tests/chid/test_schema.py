@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from chid import schema
-from chid.generate import GenerateConfig, _write
+from chid.config import GenerateConfig
+from chid.generate import _write
 from chid.schema import FIELDS, SchemaError, open_pairs, validate_arrays
 
 

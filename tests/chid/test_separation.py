@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from chid.separation import (LabelConfig, clearance_map, nearest_clearance, push_label,
-                             separation_score)
+from chid.config import LabelConfig
+from chid.separation import clearance_map, nearest_clearance, push_label, separation_score
 
 
 def test_nearest_clearance_exact():

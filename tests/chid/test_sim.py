@@ -5,8 +5,9 @@ import pytest
 import trimesh
 
 from chid.catalogue import builtin_catalogue, load_manifest
+from chid.config import SceneConfig
 from chid.maps import object_geometry, render_state_maps
-from chid.scenes import SceneConfig, sample_scene
+from chid.scenes import sample_scene
 from chid.separation import nearest_clearance, separation_score
 from chid.sim import COLLISION_MARGIN, Simulation
 from chid.workspace import Workspace

@@ -1,6 +1,9 @@
+import json
+
 import numpy as np
 import pytest
 
+from chid.config import from_dict
 from chid.workspace import Camera, Workspace
 
 
@@ -41,7 +44,7 @@ def test_invalid_workspaces_are_refused():
 
 def test_json_round_trip():
     ws = Workspace(size=112, camera=Camera(width=320, height=240))
-    assert Workspace.from_json(ws.to_json()) == ws
+    assert from_dict(Workspace, json.loads(ws.to_json())) == ws
 
 
 def test_camera_pose_is_a_right_handed_opencv_frame():

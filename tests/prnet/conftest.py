@@ -4,7 +4,8 @@ import pytest
 
 from chid import schema
 from chid.catalogue import builtin_catalogue
-from chid.generate import GenerateConfig, _write
+from chid.config import GenerateConfig
+from chid.generate import _write
 from chid.schema import FIELDS
 
 

@@ -1,6 +1,5 @@
 import csv
 import dataclasses
-import json
 import subprocess
 import sys
 

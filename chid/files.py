@@ -1,0 +1,67 @@
+"""Writing output files so that a reader never sees half of one, and the tables they hold.
+
+Every tool of the toolkit writes through :func:`atomic_path`: the content goes to a temporary
+file beside the target (``NAME.PID.tmp``), which is renamed onto the target only once it is
+complete, and removed if writing fails. An interrupted job therefore leaves either the old file
+or the new one, never a truncated one. Standard library only.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+
+def temporary_path(path: str | os.PathLike) -> Path:
+    """The temporary name :func:`atomic_path` writes ``path`` under (ends in ``.tmp``)."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.{os.getpid()}.tmp")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` when the block succeeds,
+    remove it when the block raises. A writer that infers a format from the file name (matplotlib)
+    must be told the format."""
+    path = Path(path)
+    tmp = temporary_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def write_json(path: str | os.PathLike, data) -> None:
+    """Write ``data`` as indented JSON with sorted keys, atomically."""
+    write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def write_csv(path: str | os.PathLike, rows: Iterable[dict], fields: Sequence[str] | None = None) -> None:
+    """Write dict rows as CSV with a header (``fields``, default the first row's keys), atomically."""
+    rows = list(rows)
+    if fields is None:
+        if not rows:
+            raise ValueError("write_csv needs fields when there are no rows")
+        fields = list(rows[0])
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(fields))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def markdown_table(header: Sequence, rows: Iterable[Sequence]) -> list[str]:
+    """Lines of a Markdown table: ``header`` cells, then one line per row (cells as ``str``)."""
+    out = ["| " + " | ".join(str(c) for c in header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return out
