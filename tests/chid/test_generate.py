@@ -1,3 +1,4 @@
+import hashlib
 import os
 import signal
 import subprocess
@@ -20,6 +21,31 @@ def _same_arrays(a, b):
             assert np.array_equal(x, y, equal_nan=np.issubdtype(x.dtype, np.floating)), f.name
         assert fa.attrs["config"] == fb.attrs["config"]
         assert fa.attrs["stats"] == fb.attrs["stats"]
+
+
+# The content digest of ``small_file`` (train, 24 pairs, shards of 8, seed 3), recorded before the
+# code was restructured (commit 0b00e11, pybullet 3.2.7, numpy 2.4.6): any change of a stored
+# value, dtype or root attribute changes it. The ``software`` record is left out (it names the
+# versions, not the data) and so are the ``checksums``, which hash the compressed bytes.
+SMALL_FILE_DIGEST = "502c857973d34f6b881cdc9cd33ea9c363bced0cbfbc6730d9d2170231a8882e"
+
+
+def content_digest(path) -> str:
+    h = hashlib.sha256()
+    with open_pairs(path) as f:
+        for key in sorted(set(f.attrs) - {"software", "checksums"}):
+            h.update(key.encode())
+            h.update(repr(f.attrs[key]).encode())
+        for fld in FIELDS:
+            a = f[fld.name][...]
+            h.update(fld.name.encode())
+            h.update(str(a.dtype).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_small_file_is_unchanged_by_refactoring(small_file):
+    assert content_digest(small_file) == SMALL_FILE_DIGEST
 
 
 def test_small_file_content(small_file, small_config):
