@@ -1,13 +1,20 @@
 """Shared fixtures: a private mesh cache and small generated CHID files."""
 import os
+import shutil
+import tempfile
 
 import pytest
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _mesh_cache(tmp_path_factory):
-    # Keep derived meshes of the test run out of the user's ~/.cache.
-    os.environ["CHID_CACHE_DIR"] = str(tmp_path_factory.mktemp("chid-cache"))
+def pytest_configure(config):
+    # Derived meshes of the test run stay out of the user's ~/.cache, from before collection on
+    # (some test modules build the catalogue at import), and are removed at the end.
+    config._chid_cache = tempfile.mkdtemp(prefix="chid-test-cache-")
+    os.environ["CHID_CACHE_DIR"] = config._chid_cache
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(getattr(config, "_chid_cache", ""), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
