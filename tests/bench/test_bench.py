@@ -1,0 +1,48 @@
+"""Every bench/ script runs to the end on a tiny input and prints its measurements.
+
+The scripts are imported by nothing else, so without this they would break silently. Each one
+runs as a script (``python bench/NAME.py``), as its users run it; its numbers are not asserted
+(timings are noise here), only that it finishes and reports what its docstring promises.
+"""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPTS = sorted(p.name for p in (ROOT / "bench").glob("*.py"))
+
+
+def run_bench(name: str, *args, timeout: float = 300) -> str:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / name), *map(str, args)], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, f"{name} exited {done.returncode}:\n{done.stderr[-3000:]}"
+    return done.stdout
+
+
+# Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file.
+CASES = {
+    "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
+    "label_balance.py": (["--pairs", 16, "--workers", 1], "separation"),
+    "label_ceiling.py": (["--file", "{file}", "--pairs", 12], "right"),
+    "loading.py": (["--file", "{file}", "--workers", 0, "--epochs", 1, "--batch-size", 8], "pairs/s"),
+    "physics_fidelity.py": (["--scenes", 2], "agree"),
+    "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
+    "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1], "reward latency"),
+    "storage.py": (["--file", "{file}"], "identical"),
+}
+
+
+def test_every_script_has_a_case():
+    assert sorted(CASES) == SCRIPTS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_bench_script_runs(name, small_file):
+    args, phrase = CASES[name]
+    out = run_bench(name, *(str(small_file) if a == "{file}" else a for a in args))
+    assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"
