@@ -20,7 +20,9 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from chid.maps import hull_planes
+from chid.files import atomic_path, write_text
+from chid.geometry import hull_planes
+from chid.meshes import BUILTIN_KINDS, convex_decomposition
 
 SPLITS = ("train", "test")
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
@@ -40,7 +42,7 @@ class ObjectKind:
     name: str
     split: str
     parts: tuple[np.ndarray, ...]  # vertices (V, 3) of each convex collision part
-    planes: tuple[np.ndarray, ...] # face planes (F, 4) of each part, see chid.maps.hull_planes
+    planes: tuple[np.ndarray, ...] # face planes (F, 4) of each part, see chid.geometry.hull_planes
     visual_vertices: np.ndarray    # (V, 3) float
     visual_faces: np.ndarray       # (F, 3) int
     collision_file: str            # multi-object OBJ of the parts (PyBullet makes a compound)
@@ -96,14 +98,6 @@ def cache_dir() -> Path:
     return Path(os.environ.get("CHID_CACHE_DIR", Path.home() / ".cache" / "chid"))
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def _parts_obj_text(parts) -> str:
     """A multi-object OBJ with one convex hull per ``o`` block."""
     lines, offset = [], 1
@@ -121,11 +115,14 @@ def _cached_collision_file(parts, tag: str) -> str:
                                    for p in parts)).hexdigest()[:16]
     path = cache_dir() / "collision" / f"{tag}-{digest}.obj"
     if not path.exists():
-        _atomic_write_text(path, _parts_obj_text(parts))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_text(path, _parts_obj_text(parts))
     return str(path)
 
 
-MAX_PART_VERTICES = 128  # collision cost grows with hull size; 64 keeps smooth shapes within ~1 mm
+# Collision cost grows with hull size. With 128 vertices the simplified hull of every built-in
+# part lies within 2.8 mm of its full hull (95% of parts within 1.3 mm; 64 vertices: 4.8 mm).
+MAX_PART_VERTICES = 128
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -171,8 +168,6 @@ def _kind(name, split, parts, visual: trimesh.Trimesh, mass_kg, friction, colors
 @functools.lru_cache(maxsize=None)
 def builtin_catalogue() -> Catalogue:
     """The 30 procedural household kinds of :mod:`chid.meshes` (15 train, 15 test)."""
-    from chid.meshes import BUILTIN_KINDS
-
     kinds = []
     for spec in BUILTIN_KINDS.values():
         mesh = spec.build()
@@ -202,20 +197,17 @@ def convex_parts(mesh: trimesh.Trimesh, tag: str) -> list[np.ndarray]:
     """Convex collision parts of a mesh: the mesh itself if convex, else a cached V-HACD."""
     if mesh.is_convex:
         return [np.asarray(mesh.vertices)]
-    from chid.sim import convex_decomposition
-
     key = hashlib.sha1(np.ascontiguousarray(mesh.vertices).tobytes()
                        + np.ascontiguousarray(mesh.faces).tobytes()).hexdigest()[:16]
     out = cache_dir() / "vhacd" / f"{tag}-{key}.obj"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory() as tmp:
-            src, dst = Path(tmp) / "in.obj", Path(tmp) / "out.obj"
+        with tempfile.TemporaryDirectory() as tmp, atomic_path(out) as dst:
+            src = Path(tmp) / "in.obj"
             mesh.export(src)
             convex_decomposition(src, dst, Path(tmp) / "log.txt")
             if not dst.exists():
                 raise ManifestError(f"V-HACD failed on mesh {tag!r}")
-            os.replace(dst, out)
     pieces = trimesh.load(out, force="mesh", process=False).split(only_watertight=False)
     return [np.asarray(p.vertices) for p in pieces if len(p.vertices) >= 4]
 

@@ -19,11 +19,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import ConvexHull
 
+from chid.geometry import TABLE_COLOR, quaternion_matrix
 from chid.workspace import Workspace
 
-TABLE_COLOR = (0.45, 0.43, 0.40)     # RGB in [0, 1]
 LIGHT = np.array([-0.3, -0.4, 1.0]) / np.linalg.norm([-0.3, -0.4, 1.0])  # towards the light
 AMBIENT, DIFFUSE = 0.45, 0.55
 
@@ -43,12 +42,6 @@ class ObjectGeometry:
     planes: tuple[np.ndarray, ...]    # (F, 4) per part: outward normal n and offset o, n.p + o <= 0 inside
 
 
-def hull_planes(vertices) -> np.ndarray:
-    """(F, 4) face planes of the convex hull of (V, 3) points: unit outward n and offset o,
-    with n.p + o <= 0 inside. Coplanar triangles are merged."""
-    return np.unique(np.round(ConvexHull(np.asarray(vertices, float)).equations, 6), axis=0)
-
-
 def object_geometry(parts, planes, scale) -> ObjectGeometry:
     """Scale a kind's convex parts (vertices (V, 3), meters) and their planes (F, 4) per axis."""
     scale = np.asarray(scale, float)
@@ -59,14 +52,6 @@ def object_geometry(parts, planes, scale) -> ObjectGeometry:
         verts.append(np.asarray(v, float) * scale)
         scaled.append(np.column_stack([n / norm, p[:, 3:] / norm]))
     return ObjectGeometry(tuple(verts), tuple(scaled))
-
-
-def quaternion_matrix(q) -> np.ndarray:
-    """3x3 rotation of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _raster_part(planes: np.ndarray, verts: np.ndarray, ws: Workspace):

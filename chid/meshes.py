@@ -8,18 +8,23 @@ Every kind is composed from a handful of small, pure, deterministic primitives:
 * :func:`rounded_box`, :func:`ellipsoid` - single convex solids;
 * :func:`tube` - a swept circular tube along a planar path (bananas, tools, cup handles).
 
+:func:`convex_decomposition` splits a user's non-convex mesh into convex parts (V-HACD).
+
 All lengths are meters, masses kilograms. Each builder returns a :class:`KindMesh` in the
 canonical frame: z up, resting on the plane z = 0, footprint bounding box centred on x = y = 0.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
+
+from chid.bullet import import_pybullet
 
 _EPS = 1e-12
 
@@ -519,6 +524,15 @@ def rubber_duck() -> KindMesh:
 def computer_mouse() -> KindMesh:
     """Computer mouse: 11.5 x 6.2 cm, 3.8 cm tall dome."""
     return placed(ellipsoid((0.0575, 0.031, 0.038), z_cut=0.0, rings=12))
+
+
+# --- collision decomposition of user meshes -----------------------------------------------------
+
+def convex_decomposition(src: str | os.PathLike, dst: str | os.PathLike,
+                         log: str | os.PathLike) -> None:
+    """PyBullet's V-HACD: split the mesh in OBJ ``src`` into convex parts, written as one OBJ
+    to ``dst`` (its log to ``log``). Loads PyBullet on first use only."""
+    import_pybullet().vhacd(os.fspath(src), os.fspath(dst), os.fspath(log))
 
 
 # --- the catalogue -------------------------------------------------------------------------------

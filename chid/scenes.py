@@ -6,11 +6,14 @@ from its seed; :meth:`chid.sim.Simulation.load_scene` turns it into a settled Py
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from chid.catalogue import Catalogue
 from chid.config import SceneConfig
+
+if TYPE_CHECKING:
+    from chid.catalogue import Catalogue
 
 
 @dataclass(frozen=True)

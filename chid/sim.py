@@ -1,52 +1,29 @@
 """A PyBullet client's life: connect, build a scene, push, settle, read poses and distances.
 
-This is the only module of :mod:`chid` that talks to PyBullet. Every call passes the client id
-of its own :class:`Simulation`, so several simulations can live in one process.
+This is the only module of :mod:`chid` that simulates with PyBullet (mesh processing borrows its
+V-HACD: :func:`chid.meshes.convex_decomposition`). Every call passes the client id of its own
+:class:`Simulation`, so several simulations can live in one process.
 """
 from __future__ import annotations
 
-import os
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-
-def _import_pybullet():
-    """Import pybullet without the build-time banner its C module prints on import."""
-    saved = [os.dup(1), os.dup(2)]
-    null = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(null, 1)
-        os.dup2(null, 2)
-        import pybullet
-    finally:
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        for fd in (*saved, null):
-            os.close(fd)
-    return pybullet
-
-
-pb = _import_pybullet()
-
+from chid.bullet import import_pybullet
 from chid.config import PhysicsConfig
-from chid.maps import TABLE_COLOR
-from chid.scenes import SceneSpec
+from chid.geometry import TABLE_COLOR, quat_yaw
 from chid.workspace import Camera, Workspace
+
+if TYPE_CHECKING:
+    from chid.scenes import SceneSpec
+
+pb = import_pybullet()
 
 PARKED = (0.0, 0.0, 5.0)  # where the pusher waits, far above the table and out of every view
 # PyBullet wraps every convex mesh part in a 1 mm collision margin: bodies touch when their
 # margins meet, and distances are measured between the margin surfaces.
 COLLISION_MARGIN = 0.001
-
-
-def convex_decomposition(src: Path, dst: Path, log: Path) -> None:
-    """PyBullet's V-HACD: split the mesh in OBJ ``src`` into convex parts, written to OBJ ``dst``."""
-    pb.vhacd(str(src), str(dst), str(log))
-
-
-def quat_yaw(yaw: float) -> list[float]:
-    return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
 
 
 class Simulation:

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chid.sim import Simulation, pb, quat_yaw
+from chid.geometry import quat_yaw
+from chid.sim import Simulation, pb
 
 PARKED = (0.0, 1.0, 5.0)  # where the gripper waits: far above the table, apart from the pusher
 

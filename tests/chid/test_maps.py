@@ -3,8 +3,8 @@ import pytest
 import trimesh
 
 from chid.catalogue import builtin_catalogue
-from chid.maps import (heightmap_from_rgbd, hull_planes, object_geometry, quaternion_matrix,
-                       render_state_maps)
+from chid.geometry import hull_planes
+from chid.maps import heightmap_from_rgbd, object_geometry, render_state_maps
 from chid.sim import Simulation
 from chid.workspace import Camera, Workspace
 
@@ -48,11 +48,6 @@ def test_scaling_and_rotation_of_planes():
     # Turned by 90 degrees, the 4 cm side lies along y (rows).
     assert (rows.max() - rows.min() + 1) * ws.resolution == pytest.approx(0.04, abs=ws.resolution)
     assert (cols.max() - cols.min() + 1) * ws.resolution == pytest.approx(0.02, abs=ws.resolution)
-
-
-def test_quaternion_matrix():
-    q = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
-    assert np.allclose(quaternion_matrix(q), [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
 
 
 def test_heightmap_from_rgbd_of_a_synthetic_plane():
