@@ -8,6 +8,9 @@ import sys
 import time
 from pathlib import Path
 
+from chid.config import (PAPER_OBJECTS, PAPER_PAIRS, SCENE_MODES, GenerateConfig, SceneConfig,
+                         field_default)
+
 
 # Exit statuses of every command-line tool of the toolkit: 0 done; USAGE_ERROR for arguments
 # that make no sense (argparse's own convention, so a bad value and a bad flag read alike);
@@ -34,27 +37,32 @@ def usage_error(prog: str, message: str) -> int:
     return fail(prog, message, USAGE_ERROR)
 
 
-def generate_parser() -> argparse.ArgumentParser:
-    from chid.config import SCENE_MODES
+def _per_split(values: dict) -> str:
+    return ", ".join(f"{v if isinstance(v, int) else ' '.join(map(str, v))} {split}"
+                     for split, v in values.items())
 
+
+def generate_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="chid-generate", description="Generate CHID push pairs into an HDF5 file.")
-    p.add_argument("--split", required=True, choices=("train", "test"),
+    p.add_argument("--split", required=True, choices=tuple(PAPER_PAIRS),
                    help="object kinds and defaults of this split")
     p.add_argument("--pairs", type=int, default=None,
-                   help="number of pairs (default: the paper's 31628 train / 7907 test)")
+                   help=f"number of pairs (default: the paper's {_per_split(PAPER_PAIRS)})")
     p.add_argument("--out", required=True, type=Path, help="output HDF5 file")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
-    p.add_argument("--difficulty", choices=SCENE_MODES, default="mixed",
-                   help="easy (clear gaps), difficult (tightly packed) or mixed (default)")
-    p.add_argument("--easy-share", type=float, default=0.5,
-                   help="share of easy scenes in mixed mode (default 0.5)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default %(default)s)")
+    p.add_argument("--seed", type=int, default=field_default(GenerateConfig, "seed"),
+                   help="root seed (default %(default)s)")
+    p.add_argument("--difficulty", choices=SCENE_MODES, default=field_default(SceneConfig, "difficulty"),
+                   help="easy (clear gaps), difficult (tightly packed) or mixed (default %(default)s)")
+    p.add_argument("--easy-share", type=float, default=field_default(SceneConfig, "easy_share"),
+                   help="share of easy scenes in mixed mode (default %(default)s)")
     p.add_argument("--objects", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="objects per scene (default 3 6 train, 3 8 test)")
-    p.add_argument("--pushes-per-scene", type=int, default=5,
-                   help="pushes chained in one scene (default 5)")
-    p.add_argument("--shard-size", type=int, default=100,
-                   help="pairs per shard, the unit of work and of resuming (default 100)")
+                   help=f"objects per scene (default: the paper's {_per_split(PAPER_OBJECTS)})")
+    p.add_argument("--pushes-per-scene", type=int,
+                   default=field_default(GenerateConfig, "pushes_per_scene"),
+                   help="pushes chained in one scene (default %(default)s)")
+    p.add_argument("--shard-size", type=int, default=field_default(GenerateConfig, "shard_size"),
+                   help="pairs per shard, the unit of work and of resuming (default %(default)s)")
     p.add_argument("--catalogue", type=Path, default=None,
                    help="JSON manifest of your own meshes instead of the built-in 30 kinds")
     p.add_argument("--resume", action="store_true",
@@ -79,30 +87,32 @@ def generate_main(argv=None) -> int:
     prog = "chid-generate"
     args = generate_parser().parse_args(argv)
     if args.pairs is not None and args.pairs < 1:
-        return fail(prog, f"--pairs must be at least 1, got {args.pairs}")
+        return usage_error(prog, f"--pairs must be at least 1, got {args.pairs}")
     if args.workers < 1:
-        return fail(prog, f"--workers must be at least 1, got {args.workers}")
+        return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
     if args.objects is not None and not 1 <= args.objects[0] <= args.objects[1]:
-        return fail(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
-                           f"{args.objects[1]}")
-    problem = _check_output(args.out)
-    if problem:
-        return fail(prog, problem)
-
-    from chid.catalogue import ManifestError, load_catalogue
-    from chid.config import GenerateConfig
-    from chid.generate import GenerateError, generate
-
+        return usage_error(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
+                                 f"{args.objects[1]}")
     try:
         config = GenerateConfig.for_split(
             args.split, pairs=args.pairs, objects=tuple(args.objects) if args.objects else None,
             difficulty=args.difficulty, easy_share=args.easy_share, seed=args.seed,
             pushes_per_scene=args.pushes_per_scene, shard_size=args.shard_size,
             catalogue=str(args.catalogue.resolve()) if args.catalogue else None)
+    except ValueError as e:
+        return usage_error(prog, str(e))
+    problem = _check_output(args.out)
+    if problem:
+        return fail(prog, problem)
+
+    from chid.catalogue import ManifestError, load_catalogue
+    from chid.generate import GenerateError, generate
+
+    try:
         catalogue = load_catalogue(config.catalogue)
         if not catalogue.in_split(config.split):
             raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
-    except (ValueError, ManifestError) as e:
+    except ManifestError as e:
         return fail(prog, str(e))
     t0 = time.perf_counter()
     try:
@@ -129,10 +139,10 @@ def generate_main(argv=None) -> int:
     return 0
 
 
-def _out_problem(out: Path, suffix: str) -> str | None:
+def _check_suffix(out: Path, suffix: str) -> str | None:
     if out.suffix.lower() != suffix:
         return f"--out {out} must end in {suffix}"
-    return _check_output(out)
+    return None
 
 
 def info_main(argv=None) -> int:
@@ -164,17 +174,20 @@ def show_main(argv=None) -> int:
     p = OneLineParser(prog=prog, description="Draw CHID pairs (paper Fig. 7 style) into a PNG.")
     p.add_argument("file", type=Path, metavar="FILE")
     p.add_argument("--out", required=True, type=Path, help="output PNG")
-    p.add_argument("--n", type=int, default=16, help="number of pairs (default 16)")
+    p.add_argument("--n", type=int, default=16, help="number of pairs, 1..64 (default %(default)s)")
     p.add_argument("--label", type=int, choices=(0, 1), default=None,
                    help="only pairs with this label (1 = separation, 0 = aggregation)")
-    p.add_argument("--seed", type=int, default=0, help="which pairs are drawn (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="which pairs are drawn (default %(default)s)")
     p.add_argument("--color", action="store_true", help="add the color-state-maps under the depth")
     args = p.parse_args(argv)
     if not 1 <= args.n <= 64:
-        return fail(prog, f"--n must lie in 1..64, got {args.n}")
+        return usage_error(prog, f"--n must lie in 1..64, got {args.n}")
     if args.seed < 0:
-        return fail(prog, f"--seed must be non-negative, got {args.seed}")
-    problem = _out_problem(args.out, ".png")
+        return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
+    problem = _check_suffix(args.out, ".png")
+    if problem:
+        return usage_error(prog, problem)
+    problem = _check_output(args.out)
     if problem:
         return fail(prog, problem)
 
@@ -230,7 +243,10 @@ def card_main(argv=None) -> int:
                    help="one file per split, e.g. chid-train.h5 chid-test.h5")
     p.add_argument("--out", required=True, type=Path, help="output card, e.g. data_cards/NAME.md")
     args = p.parse_args(argv)
-    problem = _out_problem(args.out, ".md")
+    problem = _check_suffix(args.out, ".md")
+    if problem:
+        return usage_error(prog, problem)
+    problem = _check_output(args.out)
     if problem:
         return fail(prog, problem)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import glob
 import json
 import multiprocessing
 import os
@@ -25,6 +26,7 @@ import numpy as np
 from chid import schema
 from chid.catalogue import load_catalogue
 from chid.config import DIFFICULTIES, GenerateConfig
+from chid.files import atomic_path, write_text
 from chid.observation import SceneObserver
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
@@ -144,14 +146,13 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
 
 def _write(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
     n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    with schema.create_file(tmp, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
-                            split=config.split, config_json=config.to_json(),
-                            workspace_json=config.workspace.to_json(), kinds=catalogue_names,
-                            extra_attrs=attrs) as f:
+    with atomic_path(path) as tmp, schema.create_file(
+            tmp, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
+            split=config.split, config_json=config.to_json(),
+            workspace_json=config.workspace.to_json(), kinds=catalogue_names,
+            extra_attrs=attrs) as f:
         for name, a in arrays.items():
             f[name][...] = a
-    os.replace(tmp, path)
 
 
 def shard_path(directory: Path, index: int) -> Path:
@@ -198,7 +199,14 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
 
     The root attribute ``checksums`` (:func:`chid.schema.add_checksums`) is written last."""
     names = _catalogue(config.catalogue).names
-    tmp = out.with_name(out.name + ".tmp")
+    with atomic_path(out) as tmp:
+        _merge_into(tmp, config, directory, names, stats)
+        # Checksums as a separate step on the closed file, so that adding them to a file merged
+        # before they existed gives exactly this file.
+        schema.add_checksums(tmp)
+
+
+def _merge_into(tmp: Path, config: GenerateConfig, directory: Path, names, stats: ShardStats) -> None:
     size, m = config.workspace.size, config.scene.objects_max
     software = []
     with schema.create_file(tmp, n=config.pairs, size=size, max_objects=m, split=config.split,
@@ -224,10 +232,6 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
             raise GenerateError(f"shards hold {offset} pairs, expected {config.pairs}")
         if software:
             f.attrs[schema.SOFTWARE_ATTR] = json.dumps(schema.merge_software(software))
-    # Checksums as a separate step on the closed file, so that adding them to a file merged
-    # before they existed gives exactly this file.
-    schema.add_checksums(tmp)
-    os.replace(tmp, out)
 
 
 def parts_dir(out: Path) -> Path:
@@ -261,10 +265,10 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
                                 f"the same arguments or remove it")
     else:
         parts.mkdir(parents=True)
-        tmp = parts / "plan.json.tmp"
-        tmp.write_text(config.to_json())
-        os.replace(tmp, plan)
-    for stale in parts.glob("*.tmp"):
+        write_text(plan, config.to_json())
+    # What a killed run left half-written (chid.files.atomic_path's temporaries): shards, the
+    # plan, the merged file.
+    for stale in [*parts.glob("*.tmp"), *out.parent.glob(glob.escape(out.name) + ".*.tmp")]:
         stale.unlink()
     _catalogue(config.catalogue)  # build mesh caches once, before the workers need them
     todo = [k for k in range(config.num_shards) if not shard_path(parts, k).exists()]

@@ -15,6 +15,7 @@ import numpy as np
 
 from chid import schema
 from chid.config import from_dict
+from chid.files import atomic_path
 from chid.metadata import pair_metadata
 from chid.push import direction_angle
 from chid.workspace import Workspace
@@ -153,13 +154,9 @@ def show_pairs(path: str | os.PathLike, out: str | os.PathLike, n: int = 16,
     bar = fig.colorbar(image, cax=cax, orientation="horizontal")
     bar.ax.tick_params(labelsize=7)
     bar.set_label("height (m)", fontsize=7, labelpad=1)
-    out = os.fspath(out)
-    tmp = out + ".tmp.png"
     try:
-        fig.savefig(tmp, dpi=DPI)
-        os.replace(tmp, out)
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=DPI, format="png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return chosen

@@ -64,7 +64,7 @@ class Workspace:
     """Table bounds (robot frame, meters), state-map size and the RGB-D camera.
 
     Defaults follow the authors' released simulation: a 224 x 224 map at 0.0035 m/px, i.e. a
-    0.784 m square (FACTS.md). Where that square sits in front of the robot is not released;
+    0.784 m square (docs/paper-notes.md, "State maps"). Where that square sits in front of the robot is not released;
     we centre it at x = 0.5 m, y = 0.
     """
 

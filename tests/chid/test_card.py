@@ -1,8 +1,6 @@
 import hashlib
 import json
 import re
-import subprocess
-import sys
 
 import h5py
 import hdf5plugin  # noqa: F401
@@ -11,6 +9,7 @@ import pytest
 
 from chid import pair_metadata
 from chid.card import dataset_card, generate_command, to_yaml
+from chid.cli import FAILURE, USAGE_ERROR, card_main
 from chid.config import GenerateConfig
 from chid.generate import generate
 
@@ -23,11 +22,6 @@ def files(small_file, tmp_path_factory):
     generate(GenerateConfig.for_split("test", pairs=6, shard_size=6, seed=5), folder / "test.h5",
              workers=1, progress=False)
     return folder
-
-
-def _run(*args, cwd):
-    code = "import sys; from chid.cli import card_main; sys.exit(card_main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=cwd)
 
 
 def _section_table(card: str, heading: str) -> list[list[str]]:
@@ -46,9 +40,10 @@ def _count(cell: str) -> int:
     return int(cell.split()[0])
 
 
-def test_every_number_of_the_card_comes_from_the_files(files):
-    card = _run("train.h5", "test.h5", "--out", "card.md", cwd=files)
-    assert card.returncode == 0, card.stderr
+def test_every_number_of_the_card_comes_from_the_files(files, monkeypatch, run_cli):
+    monkeypatch.chdir(files)
+    card = run_cli(card_main, "train.h5", "test.h5", "--out", "card.md")
+    assert card.returncode == 0 and card.stdout == "wrote card.md\n", card.stderr
     text = (files / "card.md").read_text()
     truth = {}
     for split in ("train", "test"):
@@ -102,9 +97,24 @@ def test_every_number_of_the_card_comes_from_the_files(files):
     assert "`chid-generate --split test --out test.h5 --pairs 6 --seed 5 --shard-size 6`" in text
 
 
-def test_the_same_command_writes_the_same_card(files):
+def test_the_card_says_which_files_record_their_software(files, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    old = tmp_path / "old.h5"
+    old.write_bytes((files / "test.h5").read_bytes())
+    with h5py.File(old, "r+") as f:
+        del f.attrs["software"]  # as in files made before the attribute existed
+    recorded = dataset_card([str(files / "train.h5")], "x")
+    assert "are listed under *Checksums* (root attribute `software`)." in recorded
+    assert "not recorded" not in recorded and "predate" not in recorded
+    mixed = dataset_card([str(files / "train.h5"), "old.h5"], "x")
+    assert "(root attribute `software`); `old.h5` predates that attribute and does not record them." in mixed
+    assert "| `old.h5` | not recorded |" in mixed and mixed.count("not recorded") == 1
+
+
+def test_the_same_command_writes_the_same_card(files, monkeypatch, run_cli):
+    monkeypatch.chdir(files)
     for out in ("a.md", "b.md"):
-        assert _run("train.h5", "test.h5", "--out", "same.md", cwd=files).returncode == 0
+        assert run_cli(card_main, "train.h5", "test.h5", "--out", "same.md").returncode == 0
         (files / out).write_bytes((files / "same.md").read_bytes())
     assert (files / "a.md").read_bytes() == (files / "b.md").read_bytes()
     assert dataset_card([str(files / "train.h5")], "x") == dataset_card([str(files / "train.h5")], "x")
@@ -125,13 +135,14 @@ def test_yaml_writer():
     assert text == 'a: "x: y"\nb: [1, 2]\nc:\n- name: n\n  v:\n    "0": z\nd: []'
 
 
-def test_bad_inputs_fail_in_one_line_and_write_nothing(files, tmp_path):
-    for args, message in ((["missing.h5", "--out", "c.md"], "no such file"),
-                          ([str(files / "train.h5"), "--out", "c.txt"], "must end in .md"),
-                          ([str(files / "train.h5"), str(files / "train.h5"), "--out", "c.md"],
-                           "one file per split"),
-                          ([str(files / "train.h5"), "--out", "no/such/c.md"], "does not exist")):
-        r = _run(*args, cwd=tmp_path)
-        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+def test_bad_inputs_fail_in_one_line_and_write_nothing(files, tmp_path, monkeypatch, run_cli):
+    monkeypatch.chdir(tmp_path)
+    train = files / "train.h5"
+    for args, message, status in ((["missing.h5", "--out", "c.md"], "no such file", FAILURE),
+                                  ([train, "--out", "c.txt"], "must end in .md", USAGE_ERROR),
+                                  ([train, train, "--out", "c.md"], "one file per split", FAILURE),
+                                  ([train, "--out", "no/such/c.md"], "does not exist", FAILURE)):
+        r = run_cli(card_main, *args)
+        assert r.returncode == status and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert message in r.stderr
     assert list(tmp_path.iterdir()) == []

@@ -39,6 +39,7 @@ def _manifest(folder, objects):
     return path
 
 
+@pytest.mark.slow
 def test_manifest_turns_meshes_into_a_catalogue(tmp_path):
     _write_meshes(tmp_path)
     path = _manifest(tmp_path, [

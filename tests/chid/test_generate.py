@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
+from chid.cli import FAILURE
 from chid.config import GenerateConfig
 from chid.generate import GenerateError, generate, parts_dir, run_shard, scene_seed, shard_path
 from chid.schema import FIELDS, open_pairs
@@ -75,6 +76,7 @@ def test_small_file_content(small_file, small_config):
         assert {names[i] for i in kinds[kinds >= 0]} <= train
 
 
+@pytest.mark.slow
 def test_output_does_not_depend_on_the_number_of_workers(tmp_path, small_file, small_config):
     two = tmp_path / "two.h5"
     generate(small_config, two, workers=2, progress=False)
@@ -126,6 +128,22 @@ def test_unfinished_run_needs_resume_and_the_same_config(tmp_path, small_config)
         generate(other, out, resume=True, progress=False)
 
 
+def test_resume_removes_what_a_killed_run_left_half_written(tmp_path):
+    config = GenerateConfig.for_split("train", pairs=2, shard_size=2, seed=1)
+    out = tmp_path / "z.h5"
+    parts = parts_dir(out)
+    parts.mkdir()
+    (parts / "plan.json").write_text(config.to_json())
+    stale = [parts / "shard-00000.h5.123.tmp", parts / "plan.json.123.tmp", tmp_path / "z.h5.123.tmp"]
+    for path in stale:
+        path.write_text("half")
+    other = tmp_path / "other.h5.123.tmp"
+    other.write_text("another file's")
+    generate(config, out, resume=True, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.h5.123.tmp", "z.h5"]
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("wait_for", ["shard-00000.h5", "shard-00001.h5"])
 def test_resume_after_kill_9_gives_the_uninterrupted_result(tmp_path, small_file, wait_for):
     out = tmp_path / "killed.h5"
@@ -142,7 +160,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_result(tmp_path, small_file
     assert not out.exists(), "the run finished before it could be killed"
     assert target.exists()
     refused = subprocess.run(cmd, capture_output=True, text=True)
-    assert refused.returncode != 0 and "--resume" in refused.stderr
+    assert refused.returncode == FAILURE and "--resume" in refused.stderr
     done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     _same_arrays(small_file, out)

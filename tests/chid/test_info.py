@@ -1,6 +1,4 @@
 import json
-import subprocess
-import sys
 from importlib.metadata import version
 
 import h5py
@@ -8,16 +6,12 @@ import hdf5plugin  # noqa: F401
 import numpy as np
 
 from chid import pair_metadata, schema
+from chid.cli import FAILURE, USAGE_ERROR, info_main
 from chid.info import format_summary, summarize
 
 
-def _cli(main, *args, cwd=None):
-    code = f"import sys; from chid.cli import {main}; sys.exit({main}(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=cwd)
-
-
-def test_json_summary_matches_the_file(small_file, small_config):
-    r = _cli("info_main", str(small_file), "--json")
+def test_json_summary_matches_the_file(small_file, small_config, run_cli):
+    r = run_cli(info_main, small_file, "--json")
     assert r.returncode == 0, r.stderr
     (s,) = json.loads(r.stdout)
     meta = pair_metadata(small_file)
@@ -50,8 +44,10 @@ def test_text_summary_fits_a_screen(small_file):
     assert f"pybullet {summarize(small_file)['software']['pybullet']}" in text
 
 
-def test_bad_inputs_fail_in_one_line(tmp_path):
-    for args, message in ((["missing.h5"], "no such file"), ([], "the following arguments")):
-        r = _cli("info_main", *args, cwd=tmp_path)
-        assert r.returncode != 0 and r.stdout == ""
+def test_bad_inputs_fail_in_one_line(tmp_path, monkeypatch, run_cli):
+    monkeypatch.chdir(tmp_path)
+    for args, message, status in ((["missing.h5"], "no such file", FAILURE),
+                                  ([], "the following arguments", USAGE_ERROR)):
+        r = run_cli(info_main, *args)
+        assert r.returncode == status and r.stdout == ""
         assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr

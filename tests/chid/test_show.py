@@ -1,14 +1,13 @@
-import subprocess
-import sys
-
 import matplotlib.image
 import numpy as np
 import pytest
 
+from chid.cli import FAILURE, USAGE_ERROR, show_main
 from chid.show import DPI, choose_pairs, figure_size, push_arrow_px, show_pairs
 from chid.workspace import Workspace
 
 
+@pytest.mark.slow
 def test_grid_png_has_the_expected_size(small_file, tmp_path):
     out = tmp_path / "pairs.png"
     chosen = show_pairs(small_file, out, n=6, seed=1)
@@ -41,17 +40,22 @@ def test_push_arrow_in_pixels():
     assert dc == pytest.approx(10) and dr == pytest.approx(0, abs=1e-9)
 
 
-def test_cli_writes_the_png_and_refuses_bad_input(small_file, tmp_path):
-    code = "import sys; from chid.cli import show_main; sys.exit(show_main(sys.argv[1:]))"
-    run = lambda *a: subprocess.run([sys.executable, "-c", code, *a], capture_output=True,
-                                    text=True, cwd=tmp_path)
-    r = run(str(small_file), "--out", "s.png", "--n", "4", "--label", "1")
+def test_cli_writes_the_png_and_refuses_bad_input(small_file, tmp_path, monkeypatch, run_cli):
+    monkeypatch.chdir(tmp_path)
+    r = run_cli(show_main, small_file, "--out", "s.png", "--n", "4", "--label", "1")
     assert r.returncode == 0 and (tmp_path / "s.png").stat().st_size > 10_000, r.stderr
-    for args, message in (([str(small_file), "--out", "x.jpg"], "must end in .png"),
-                          ([str(small_file), "--out", "y.png", "--n", "0"], "--n must lie"),
-                          ([str(small_file), "--out", "y.png", "--label", "2"], "invalid choice"),
-                          (["missing.h5", "--out", "y.png"], "no such file")):
-        r = run(*args)
-        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stdout == f"wrote s.png: 4 pairs of {small_file}\n"
+    for args, message, status in (([small_file, "--out", "x.jpg"], "must end in .png", USAGE_ERROR),
+                                  ([small_file, "--out", "y.png", "--n", "0"], "--n must lie",
+                                   USAGE_ERROR),
+                                  ([small_file, "--out", "y.png", "--n", "99"], "--n must lie",
+                                   USAGE_ERROR),
+                                  ([small_file, "--out", "y.png", "--label", "2"],
+                                   "invalid choice", USAGE_ERROR),
+                                  (["missing.h5", "--out", "y.png"], "no such file", FAILURE),
+                                  ([small_file, "--out", "no/such/y.png"], "does not exist",
+                                   FAILURE)):
+        r = run_cli(show_main, *args)
+        assert r.returncode == status and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert message in r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.png"]

@@ -1,7 +1,5 @@
 import json
 import shutil
-import subprocess
-import sys
 
 import h5py
 import hdf5plugin  # noqa: F401  (the Blosc filter)
@@ -9,12 +7,8 @@ import numpy as np
 import pytest
 
 from chid import schema
+from chid.cli import FAILURE, validate_main
 from chid.validate import validate
-
-
-def _cli(*args, cwd=None):
-    code = "import sys; from chid.cli import validate_main; sys.exit(validate_main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=cwd)
 
 
 @pytest.fixture
@@ -41,6 +35,7 @@ def test_the_merge_stores_checksums_of_the_stored_chunks(small_file):
         assert [c[0] for c in chunks] == [(i, 0, 0) for i in range(24)]
 
 
+@pytest.mark.slow
 def test_adding_checksums_later_gives_the_merged_file_byte_for_byte(small_file, small_config,
                                                                     tmp_path, monkeypatch):
     from chid import generate as gen
@@ -55,11 +50,11 @@ def test_adding_checksums_later_gives_the_merged_file_byte_for_byte(small_file, 
     assert old.read_bytes() == small_file.read_bytes()
 
 
-def test_the_clean_file_passes_every_check(small_file):
+def test_the_clean_file_passes_every_check(small_file, run_cli):
     report = validate(small_file)
     assert report.ok, report.problems
     assert report.pairs == 24 and report.checks > 50
-    r = _cli(str(small_file))
+    r = run_cli(validate_main, small_file)
     assert r.returncode == 0 and r.stdout.count("\n") == 1 and ": OK, 24 pairs" in r.stdout
 
 
@@ -112,11 +107,11 @@ def test_a_tampered_chunk_fails_its_checksum_only(copy):
     assert len(report.problems) == 1
 
 
-def test_every_problem_is_listed_and_the_exit_status_is_1(copy):
+def test_every_problem_is_listed_and_the_exit_status_is_1(copy, run_cli):
     _rewrite(copy, "label", lambda a: a.__setitem__(0, 1 - a[0]))
     _rewrite(copy, "push/direction", lambda a: a.__setitem__(1, 200))
-    r = _cli(str(copy))
-    assert r.returncode == 1
+    r = run_cli(validate_main, copy)
+    assert r.returncode == FAILURE == 1
     lines = r.stdout.splitlines()
     assert "problems" in lines[0]
     assert sum("label disagrees" in x for x in lines) == 1
@@ -136,8 +131,8 @@ def test_a_file_without_checksums_is_one_problem(copy):
     (lambda d: (d / "text.h5").write_text("hello") and d / "text.h5", "not a readable HDF5"),
     (lambda d: (h5py.File(d / "foreign.h5", "w").close(), d / "foreign.h5")[1], "not a CHID"),
 ])
-def test_bad_files_fail_in_one_line(tmp_path, make, message):
-    r = _cli(str(make(tmp_path)))
-    assert r.returncode == 1 and r.stdout == ""
+def test_bad_files_fail_in_one_line(tmp_path, make, message, run_cli):
+    r = run_cli(validate_main, make(tmp_path))
+    assert r.returncode == FAILURE and r.stdout == ""
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], r.stderr
