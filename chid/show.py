@@ -103,7 +103,7 @@ def show_pairs(path: str | os.PathLike, out: str | os.PathLike, n: int = 16,
     n = len(chosen)
     width, height = figure_size(n, color)
     fig = plt.figure(figsize=(width, height), dpi=DPI)
-    cols, panel_rows = min(n, PAIRS_PER_ROW), 2 if color else 1
+    panel_rows = 2 if color else 1
     cell_h = panel_rows * PANEL_IN + TEXT_IN
     image = None
     for j, i in enumerate(chosen):
