@@ -1,6 +1,6 @@
 """Policies behind one interface, and the reference rows a learned policy must beat.
 
-A policy answers ``select(observation, kind)`` with an :class:`policy.env.Action` of that type
+A policy answers ``select(observation, kind)`` with an :class:`policy.actions.Action` of that type
 ("push" or "grasp"), or None when it will not act so (e.g. it sees nothing left to separate).
 The evaluation asks for pushes, then grasps (:mod:`policy.evaluate`). :class:`QMapPolicy` is the
 paper's decision rule, masked Q maps with PolicyNMS (eqs. 1-2): the DQN's Action-PNet/GNet only
@@ -19,9 +19,10 @@ import cv2
 import numpy as np
 
 from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_band_mask
-from policy.env import Action, Observation
+from policy.actions import GRASP, PUSH, Action, grasp_angle
+from policy.env import Observation
 from policy.masks import MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask
-from policy.nms import GRASP, PUSH, NMSConfig, grasp_angle, nms_confidence, policy_nms
+from policy.nms import NMSConfig, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, scene_changed
 
 

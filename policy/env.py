@@ -16,12 +16,12 @@ from chid.catalogue import Catalogue
 from chid.config import LabelConfig, PushConfig, SceneConfig
 from chid.generate import scene_seed
 from chid.observation import SceneObserver
-from chid.push import NUM_DIRECTIONS, direction_angle
+from chid.push import direction_angle
 from chid.scenes import SceneSpec, sample_scene
 from chid.sim import Simulation
+from policy.actions import PUSH, Action, grasp_angle
 from policy.grasp import GraspConfig, ParallelJawGripper, plan_grasp
 from policy.masks import MaskConfig, object_mask, principal_angle
-from policy.nms import ACTION_TYPES, PUSH, grasp_angle
 from policy.rewards import (RewardConfig, angle_difference, grasp_reward, make_push_reward,
                             push_reward, scene_changed)
 
@@ -51,19 +51,6 @@ class EnvConfig:
 
     def scene_config(self, n: int) -> SceneConfig:
         return SceneConfig(objects_min=n, objects_max=n, difficulty=self.difficulty)
-
-
-@dataclass(frozen=True)
-class Action:
-    kind: str                     # "push" or "grasp"
-    pixel: tuple[int, int]        # (row, col) of the state maps: push start / grasp centre
-    direction: int                # push: k x 22.5 deg; grasp: jaw heading k x 11.25 deg
-
-    def __post_init__(self):
-        if self.kind not in ACTION_TYPES:
-            raise ValueError(f"unknown action type {self.kind!r}; choose from {ACTION_TYPES}")
-        if not 0 <= self.direction < NUM_DIRECTIONS:
-            raise ValueError(f"direction must be 0..15, got {self.direction}")
 
 
 @dataclass(frozen=True)

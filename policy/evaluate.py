@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
-from policy.nms import GRASP, PUSH
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
 PAPER_OBJECTS = (3, 8)

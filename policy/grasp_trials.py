@@ -26,10 +26,10 @@ from chid.catalogue import Catalogue, load_catalogue
 from chid.push import NUM_DIRECTIONS
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
-from policy.env import Action, EnvConfig, PushGraspEnv
+from policy.actions import GRASP, Action
+from policy.env import EnvConfig, PushGraspEnv
 from policy.grasp import GraspConfig
 from policy.masks import contour_centres, jaw_axis
-from policy.nms import GRASP
 
 REASONS = ("ok", "landed", "missed", "slipped")
 

@@ -14,23 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chid.push import NUM_DIRECTIONS, direction_angle
+from chid.push import NUM_DIRECTIONS
+from policy.actions import PUSH, action_angle
 
-PUSH, GRASP = "push", "grasp"
-ACTION_TYPES = (PUSH, GRASP)
 Box = tuple[tuple[int, int], tuple[int, int]]  # ((u_min, u_max), (v_min, v_max)), pixels
-
-
-def grasp_angle(index) -> np.ndarray:
-    """Jaw heading in radians of grasp index 0..15: 16 orientations over 180 deg (11.25 deg)."""
-    return np.asarray(index) * (np.pi / NUM_DIRECTIONS)
-
-
-def action_angle(kind: str, index) -> np.ndarray:
-    """Heading in radians of direction ``index`` for a push (22.5 deg steps) or grasp (11.25 deg)."""
-    if kind not in ACTION_TYPES:
-        raise ValueError(f"unknown action type {kind!r}; choose from {ACTION_TYPES}")
-    return direction_angle(index) if kind == PUSH else grasp_angle(index)
 
 
 @dataclass(frozen=True)

@@ -5,11 +5,12 @@ import pytest
 from chid.catalogue import load_catalogue
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
-from policy.env import Action, EnvConfig, PushGraspEnv
+from policy.actions import GRASP, PUSH, Action
+from policy.env import EnvConfig, PushGraspEnv
 from policy.grasp import GraspConfig, plan_grasp
 from policy.grasp_trials import run_trials
 from policy.masks import object_mask
-from policy.nms import GRASP, PUSH, nms_confidence
+from policy.nms import nms_confidence
 
 
 @pytest.fixture(scope="module")

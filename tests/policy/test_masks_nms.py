@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
+from policy.actions import GRASP, PUSH
 from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
                           push_mask)
-from policy.nms import GRASP, PUSH, NMSConfig, box_occupancy, nms_confidence, policy_nms
+from policy.nms import NMSConfig, box_occupancy, nms_confidence, policy_nms
 
 S = 224
 
