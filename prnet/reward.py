@@ -9,9 +9,7 @@ import torch
 
 from prnet.checkpoint import load_model
 from prnet.model import prepare
-
-SEPARATION_REWARD = 0.5
-AGGREGATION_REWARD = -0.5
+from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
 
 @dataclass(frozen=True)
