@@ -19,20 +19,27 @@ import cv2
 import numpy as np
 
 from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_band_mask
+from chid.workspace import Workspace
 from policy.actions import GRASP, PUSH, Action, grasp_angle
-from policy.env import Observation
-from policy.masks import MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask
+from policy.env import EnvConfig, Observation
+from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
+                          to_pixels)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
-from policy.rewards import angle_difference, ring_occupancy, scene_changed
+from policy.rewards import angle_difference, ring_occupancy, ring_px, scene_changed
 
 
 class Policy:
-    """The interface the evaluation calls; a DQN implements the same two methods."""
+    """The interface the evaluation calls; a DQN implements the same two methods.
+
+    ``env`` and ``workspace`` are the environment's config and its simulation's workspace: the
+    policy's masks, push band, change detection and pixel distances come from them."""
 
     name = "policy"
 
-    def __init__(self, masks: MaskConfig = MaskConfig(), nms: NMSConfig = NMSConfig()):
-        self.masks, self.nms = masks, nms
+    def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
+                 nms: NMSConfig = NMSConfig()):
+        self.env, self.workspace, self.nms = env, workspace, nms
+        self.masks = env.masks
         self.rng = np.random.default_rng(0)
 
     def reset(self, rng: np.random.Generator) -> None:
@@ -44,7 +51,8 @@ class Policy:
         """How many times in a row the policy has been asked about a scene that its last action did
         not change (the released change detection; 0 after a change): an action that changed
         nothing should not simply be repeated."""
-        same = getattr(self, "_last", None) is not None and not scene_changed(self._last, obs.depth)
+        same = (getattr(self, "_last", None) is not None
+                and not scene_changed(self._last, obs.depth, self.env.rewards))
         self.stuck, self._last = (self.stuck + 1 if same else 0), obs.depth
         return self.stuck
 
@@ -60,7 +68,8 @@ class QMapPolicy(Policy):
         raise NotImplementedError
 
     def select(self, obs: Observation, kind: str) -> Action | None:
-        mask = (push_mask if kind == PUSH else grasp_mask)(obs.depth, self.masks)
+        mask = (push_mask(obs.depth, self.masks, self.env.push) if kind == PUSH
+                else grasp_mask(obs.depth, self.masks))
         if not mask.any():
             return None
         choice = policy_nms(kind, self.q_maps(obs, kind), mask, object_mask(obs.depth, self.masks),
@@ -103,7 +112,7 @@ class RandomPusher(Policy):
     def select(self, obs, kind):
         if kind == GRASP:
             return best_grasp(obs, self.masks, self.nms, self._seen(obs))
-        rows, cols = np.nonzero(push_mask(obs.depth, self.masks))
+        rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push))
         if rows.size == 0:
             return None
         k = int(self.rng.integers(rows.size))
@@ -120,16 +129,22 @@ class SeparationHeuristic(Policy):
     """
 
     name = "heuristic"
-    ring_px = 6            # ~2 cm at 0.0035 m/px: chid's clearance cap, the room a finger needs
     tries_per_target = 3
     # Starts 5-9 px (1.8-3.2 cm) outside objects, wider than the 3-7 px push mask: the pusher's
     # half-diagonal is 1.6 cm, so an inner-band start turned across the push is often blocked.
     band_px = (11, 19)
-    # A push carries its object up to the push length (0.15 m = 43 px) and a rolling one further:
-    # directions that would end the object's centre within edge_px (8 cm) of the map's edge are
-    # skipped, so that pushes out of the workspace (which end an episode) are rare.
-    travel_px = 43
-    edge_px = 23
+    # A push carries its object up to the push length (travel_px: 0.15 m = 43 px) and a rolling
+    # one further: directions that would end the object's centre within edge_margin (8 cm = 23 px)
+    # of the map's edge are skipped, so that pushes out of the workspace (which end an episode)
+    # are rare.
+    edge_margin = 0.08
+
+    def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
+                 nms: NMSConfig = NMSConfig()):
+        super().__init__(env, workspace, nms)
+        self.ring_px = ring_px(env.label, workspace)     # crowding: chid's clearance cap, 6 px
+        self.travel_px = to_pixels(env.push.length, workspace)
+        self.edge_px = to_pixels(self.edge_margin, workspace)
 
     def push_heading(self, centre, away, shape) -> np.ndarray:
         """Unit (row, col) heading of the push: of the 16 push directions, the one closest to

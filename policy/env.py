@@ -30,17 +30,20 @@ from policy.rewards import (RewardConfig, angle_difference, grasp_reward, make_p
 class EnvConfig:
     split: str = "test"                # the paper's evaluation scenes: test kinds ...
     difficulty: str = "difficult"      # ... tightly stacked
-    max_actions: int = 25              # FACTS.md episode ends: 25 actions, an empty table,
-    no_change_limit: int = 15          # more than 15 actions in a row without change, a push-out
+    # Episode ends (docs/paper-notes.md "Episode ends"): 25 actions, an empty table, more than
+    # 15 actions in a row without change, a push-out.
+    max_actions: int = 25
+    no_change_limit: int = 15
     # Separated: every object's clearance reaches chid's 2 cm cap, i.e. separation score S = 1
     # (a gripper finger fits beside every object).
     separated_score: float = 1.0
     scene_attempts: int = 100          # invalid scenes are resampled (next attempt's seed)
     catalogue: str | None = None       # manifest path; None = chid's built-in kinds
-    push: PushConfig = field(default_factory=PushConfig)
+    push: PushConfig = field(default_factory=PushConfig)     # length and band of every push
     masks: MaskConfig = field(default_factory=MaskConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
+    # Clearance cap and margin of the observations' separation scores and of the push rewards.
     label: LabelConfig = field(default_factory=LabelConfig)
 
     def __post_init__(self):
@@ -97,10 +100,30 @@ class PushGraspEnv:
                                f"n {num_objects}, scene {scene}); check the catalogue")
         return self._start(spec)
 
-    def reset_to(self, spec: SceneSpec) -> Observation:
-        """Start an episode on a given scene ``spec`` (e.g. one object alone); ValueError if the
-        simulator finds it invalid."""
-        if not self.sim.load_scene(spec, self.catalogue):
+    def reset_to(self, spec: SceneSpec, poses=None) -> Observation:
+        """Start an episode on a given scene ``spec``: packed as chid packs it
+        (:meth:`chid.sim.Simulation.load_scene`), or with ``poses``, an (n, 3) array-like of
+        (x (m), y (m), yaw (rad)) in the robot frame, object i of ``spec`` placed at row i on the
+        table; then settled. ValueError for poses of the wrong shape, not finite, off the table
+        or with objects overlapping, and for a scene the simulator finds invalid after settling
+        (moving, overlapping or off the table)."""
+        if poses is None:
+            valid = self.sim.load_scene(spec, self.catalogue)
+        else:
+            poses = np.asarray(poses, float)
+            if poses.shape != (len(spec.objects), 3) or not np.isfinite(poses).all():
+                raise ValueError(f"poses must be {len(spec.objects)} finite (x, y, yaw) rows, one per "
+                                 f"object of the scene; got shape {poses.shape}")
+            if not self.sim.workspace.contains(poses[:, :2]).all():
+                raise ValueError("every pose's (x, y) must lie on the mapped table "
+                                 "(chid.workspace.Workspace bounds)")
+            self.sim.reset()
+            for o, (x, y, yaw) in zip(spec.objects, poses):
+                self.sim.spawn(self.catalogue.kinds[o.kind], o.scale, o.color, (x, y), yaw)
+            if self.sim.overlapping():
+                raise ValueError("objects overlap at the given poses")
+            valid = self.sim.settle() and self.sim.is_valid()
+        if not valid:
             raise ValueError("the scene is invalid (moving, overlapping or off the table)")
         self.seed = None
         return self._start(spec)
@@ -135,7 +158,7 @@ class PushGraspEnv:
         info["changed"] = changed
         if action.kind == PUSH:
             reward = push_reward(self.push_reward_fn, before, after, changed, info["pushed"],
-                                 self.config.rewards)
+                                 self.config.rewards, self.config.label, self.sim.workspace)
         else:
             reward = grasp_reward(info["success"], info["dtheta"], self.config.rewards)
         self.actions += 1
@@ -159,7 +182,7 @@ class PushGraspEnv:
 
     def _push(self, action: Action) -> dict:
         ws = self.sim.workspace
-        pushed = self._nearest_object(action.pixel, self.config.masks.band_outer_px)
+        pushed = self._nearest_object(action.pixel, self.config.push.band_outer_px)
         start = ws.pixel_to_world(*action.pixel)
         outcome = self.sim.push(start, float(direction_angle(action.direction)), self.config.push.length)
         self.observation = self._observe()

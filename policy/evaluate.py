@@ -1,4 +1,5 @@
-"""The paper's evaluation protocol (section IV, Tables I-II) for any policy, and ``policy-eval``.
+"""The paper's evaluation protocol (section IV, Tables I-II; docs/paper-notes.md "Evaluation
+protocol") for any policy, and ``policy-eval``.
 
 For each n in [3, 8], ``scenes_per_n`` seeded scenes of n tightly stacked test objects. An
 episode has two phases in one environment:
@@ -17,7 +18,6 @@ the seed alone, never on the number of workers.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import multiprocessing
 import os
@@ -30,21 +30,22 @@ from pathlib import Path
 
 import numpy as np
 
+from chid.config import PAPER_OBJECTS, to_dict
+from chid.files import markdown_table, write_csv, write_json, write_text
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
-PAPER_OBJECTS = (3, 8)
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     policy: str = "heuristic"
-    objects: tuple[int, int] = PAPER_OBJECTS
+    objects: tuple[int, int] = PAPER_OBJECTS["test"]
     scenes_per_n: int = 25                 # the paper: 25 tests per n
     seed: int = 0
     success_pushes_per_object: int = 2     # separated within 2n pushes
-    max_pushes: int = 25                   # the environment's action budget (FACTS.md)
+    max_pushes: int = 25                   # the action budget (docs/paper-notes.md "Episode ends")
     # The paper gives no grasp budget; two attempts per object lets each object fail once.
     grasps_per_object: int = 2
     reward: str = "ground_truth"           # push reward summed per episode (reported only)
@@ -129,18 +130,16 @@ def summarize(rows: list[dict]) -> list[dict]:
     return out
 
 
-def markdown_table(summary: list[dict]) -> str:
-    """The summary laid out like the paper's Tables I-II: one column per n."""
-    head = "| " + " | ".join(["metric"] + [f"n = {s['n']}" for s in summary]) + " |"
-    rule = "|---" * (len(summary) + 1) + "|"
+def results_table(summary: list[dict]) -> str:
+    """The summary laid out like the paper's Tables I-II in Markdown: one column per n."""
     rows = [("success of separation, <= 2n pushes (%)", lambda s: f"{s['separation_success_pct']:.0f}"),
             ("pushes, mean +- std", lambda s: f"{s['pushes_mean']:.2f} +- {s['pushes_std']:.2f}"),
             ("grasp success (%)", lambda s: "-" if np.isnan(s["grasp_success_pct"])
              else f"{s['grasp_success_pct']:.2f}"),
             ("grasped / attempts", lambda s: f"{s['grasped']} / {s['grasp_attempts']}"),
             ("episodes ended by a push-out", lambda s: str(s["push_outs"]))]
-    lines = [head, rule] + ["| " + " | ".join([name] + [f(s) for s in summary]) + " |"
-                            for name, f in rows]
+    lines = markdown_table(["metric"] + [f"n = {s['n']}" for s in summary],
+                           [[name] + [f(s) for s in summary] for name, f in rows])
     return "\n".join(lines) + "\n"
 
 
@@ -163,13 +162,6 @@ def plot_pushes(summary: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def _write_csv(path: Path, rows: list[dict], fields) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(fields))
-        w.writeheader()
-        w.writerows(rows)
-
-
 # --- running episodes, in this process or a pool ------------------------------------------------
 
 _worker: tuple | None = None
@@ -185,7 +177,7 @@ def _make_runner(config: EvalConfig):
     sim = Simulation()
     env = PushGraspEnv(sim, load_catalogue(env_cfg.catalogue), env_cfg,
                        make_push_reward(config.reward, config.checkpoint))
-    return env, make_policy(config.policy)
+    return env, make_policy(config.policy, env=env_cfg, workspace=sim.workspace)
 
 
 def _pool_episode(config: EvalConfig, n: int, scene: int) -> dict:
@@ -231,17 +223,18 @@ def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True) -> lis
     return rows
 
 
-def write_results(rows: list[dict], out: Path) -> list[dict]:
-    """results.csv, table.md, pushes.png and episodes.csv into a new directory ``out``, atomically
-    (written beside it, then renamed)."""
+def write_results(rows: list[dict], out: Path, config: EvalConfig, argv: list[str]) -> list[dict]:
+    """results.csv, table.md, pushes.png, episodes.csv and config.json (``config`` and the command
+    line ``argv``) into a new directory ``out``, atomically (written beside it, then renamed)."""
     summary = summarize(rows)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        _write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
-        _write_csv(tmp / "results.csv", summary, summary[0].keys())
-        (tmp / "table.md").write_text(f"Policy `{summary[0]['policy']}`\n\n" + markdown_table(summary))
+        write_json(tmp / "config.json", {"argv": list(argv), "config": to_dict(config)})
+        write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
+        write_csv(tmp / "results.csv", summary)
+        write_text(tmp / "table.md", f"Policy `{summary[0]['policy']}`\n\n" + results_table(summary))
         plot_pushes(summary, tmp / "pushes.png")
         if out.exists():
             out.rmdir()                              # empty: checked by the caller
@@ -256,49 +249,64 @@ def write_results(rows: list[dict], out: Path) -> list[dict]:
 
 def get_args_parser():
     from chid.cli import OneLineParser
+    from chid.config import field_default
     from policy.baselines import POLICIES
     from policy.rewards import PUSH_REWARD_NAMES
+
+    def default(name):
+        return field_default(EvalConfig, name)
 
     p = OneLineParser(prog="policy-eval", description="Score a policy with the paper's protocol "
                       "(Tables I-II): separation success, pushes, grasp success per n.")
     p.add_argument("--policy", required=True, choices=sorted(POLICIES))
-    p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=list(PAPER_OBJECTS))
-    p.add_argument("--scenes-per-n", type=int, default=EvalConfig.scenes_per_n)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-pushes", type=int, default=EvalConfig.max_pushes)
-    p.add_argument("--grasps-per-object", type=int, default=EvalConfig.grasps_per_object)
-    p.add_argument("--reward", choices=PUSH_REWARD_NAMES, default=EvalConfig.reward,
-                   help="push reward summed per episode (reported; the metrics do not use it)")
+    p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
+                   default=list(default("objects")), help="n from MIN to MAX (default %(default)s)")
+    p.add_argument("--scenes-per-n", type=int, default=default("scenes_per_n"),
+                   help="seeded scenes per n (default %(default)s)")
+    p.add_argument("--seed", type=int, default=default("seed"), help="root seed (default %(default)s)")
+    p.add_argument("--max-pushes", type=int, default=default("max_pushes"),
+                   help="pushes per scene at most (default %(default)s)")
+    p.add_argument("--grasps-per-object", type=int, default=default("grasps_per_object"),
+                   help="grasp attempts per object at most (default %(default)s)")
+    p.add_argument("--reward", choices=PUSH_REWARD_NAMES, default=default("reward"),
+                   help="push reward summed per episode (reported; the metrics do not use it; "
+                        "default %(default)s)")
     p.add_argument("--checkpoint", help="PR-Net checkpoint for --reward prnet")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
     p.add_argument("--out", required=True, type=Path, help="new directory for the results")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def cli(argv=None) -> int:
-    parser = get_args_parser()
-    args = parser.parse_args(argv)
+    from chid.cli import fail, usage_error
+
+    prog = "policy-eval"
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = get_args_parser().parse_args(argv)
     if args.workers < 1:
-        parser.error(f"--workers must be at least 1, got {args.workers}")
+        return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
     if args.seed < 0:
-        parser.error(f"--seed must be non-negative, got {args.seed}")
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        parser.error(f"--checkpoint {args.checkpoint}: no such file")
-    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
-        parser.error(f"--out {args.out} exists and is not an empty directory; choose a new one")
+        return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
     try:
         config = EvalConfig(policy=args.policy, objects=tuple(args.objects),
                             scenes_per_n=args.scenes_per_n, seed=args.seed,
                             max_pushes=args.max_pushes, grasps_per_object=args.grasps_per_object,
                             reward=args.reward, checkpoint=args.checkpoint)
     except ValueError as e:
-        parser.error(str(e))
+        return usage_error(prog, str(e))
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        return fail(prog, f"--checkpoint {args.checkpoint}: no such file")
+    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+        return fail(prog, f"--out {args.out} exists and is not an empty directory; choose a new one")
     t0 = time.perf_counter()
     rows = evaluate(config, args.workers, progress=not args.no_progress)
-    summary = write_results(rows, args.out)
+    try:
+        summary = write_results(rows, args.out, config, argv)
+    except OSError as e:
+        return fail(prog, f"cannot write the results to {args.out}: {e}")
     wall = time.perf_counter() - t0
-    print(markdown_table(summary), end="")
+    print(results_table(summary), end="")
     print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "
           f"{args.workers} workers) -> {args.out}", file=sys.stderr)
     return 0

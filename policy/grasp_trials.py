@@ -15,7 +15,6 @@ a random index for a disc). Each failure gets a reason:
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from dataclasses import dataclass
@@ -95,27 +94,45 @@ def markdown(trials: list[Trial]) -> str:
 
 
 def _override(item: str):
-    """``FIELD=VALUE`` -> (field, value of the field's type); tuples as comma-separated values."""
+    """``FIELD=VALUE`` -> (field, value of the field's type); tuples as comma-separated values.
+    ValueError for an unknown field or a value that is not a number."""
     name, _, value = item.partition("=")
     default = getattr(GraspConfig, name, None)
     if default is None:
-        raise SystemExit(f"--set {item}: GraspConfig has no field {name!r}")
-    if isinstance(default, tuple):
-        return name, tuple(type(d)(float(v)) for d, v in zip(default, value.split(",")))
-    return name, type(default)(float(value))
+        raise ValueError(f"--set {item}: GraspConfig has no field {name!r}")
+    try:
+        if isinstance(default, tuple):
+            return name, tuple(type(d)(float(v)) for d, v in zip(default, value.split(",")))
+        return name, type(default)(float(value))
+    except ValueError:
+        raise ValueError(f"--set {item}: {value!r} is not a value of {name}") from None
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=8, help="per kind")
+    from chid.cli import OneLineParser, usage_error
+
+    prog = "python -m policy.grasp_trials"
+    p = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=8, help="per kind (default %(default)s)")
     p.add_argument("--split", choices=("train", "test", "all"), default="all")
     p.add_argument("--kinds", nargs="*", help="only these kinds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="override GraspConfig fields, e.g. grip_force=40")
     args = p.parse_args(argv)
-    grasp = GraspConfig(**dict(_override(kv) for kv in args.set))
+    if args.trials < 1:
+        return usage_error(prog, f"--trials must be at least 1, got {args.trials}")
+    if args.seed < 0:
+        return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
+    try:
+        grasp = GraspConfig(**dict(_override(kv) for kv in args.set))
+    except ValueError as e:
+        return usage_error(prog, str(e))
     catalogue = load_catalogue(None)
+    names = [k.name for k in catalogue.kinds]
+    unknown = sorted(set(args.kinds or ()) - set(names))
+    if unknown:
+        return usage_error(prog, f"unknown kinds {unknown}; choose from {names}")
     kinds = args.kinds or [k.name for k in catalogue.kinds if args.split in ("all", k.split)]
     sim = Simulation()
     env = PushGraspEnv(sim, catalogue, EnvConfig(max_actions=1, grasp=grasp))

@@ -1,8 +1,10 @@
-"""Dynamic action masks M(s_t, type) from object contours (paper eq. 1, FACTS.md "Action masks").
+"""Dynamic action masks M(s_t, type) from object contours (paper eq. 1; docs/paper-notes.md
+"Action masks").
 
 All functions take a depth-state-map ``depth``: (S, S) float heights in meters above the table,
 pixel (row, col) as :class:`chid.workspace.Workspace` (rows along +y, cols along +x). Masks are
-(S, S) bool arrays in the same frame. Pixel sizes are the released simulation's, at 0.0035 m/px.
+(S, S) bool arrays in the same frame. Pixel sizes are the released simulation's, at 0.0035 m/px;
+the push band is chid's (:class:`chid.config.PushConfig`), the one the dataset's pushes start in.
 """
 from __future__ import annotations
 
@@ -11,7 +13,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from chid.config import PushConfig
 from chid.push import push_band_mask
+from chid.workspace import Workspace
 
 
 @dataclass(frozen=True)
@@ -19,16 +23,16 @@ class MaskConfig:
     object_threshold: float = 0.013   # m above the table: the released sim's object threshold
     inside_threshold: float = 0.002   # m: a hole in the object mask higher than this is a vessel's inside
     open_px: int = 3                  # ellipse of the opening that removes specks (released: small)
-    band_inner_px: int = 7            # push mask = dilate(15x15) - dilate(7x7) of the object mask,
-    band_outer_px: int = 15           # as chid.push (the released push mask)
     grasp_min_area_px: int = 10       # contours smaller than this get no grasp point
     grasp_radius_px: int = 2          # grasp mask: filled circles at the contour centres
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
             raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
-        if not 0 < self.band_inner_px < self.band_outer_px:
-            raise ValueError("need 0 < band_inner_px < band_outer_px")
+
+def to_pixels(meters: float, workspace: Workspace) -> int:
+    """The nearest whole number of pixels of a distance in meters at ``workspace``'s resolution."""
+    return int(round(meters / workspace.resolution))
 
 
 def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
@@ -47,9 +51,11 @@ def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndar
     return cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel) > 0
 
 
-def push_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
-    """Where a push may start: the band around objects, about 1.2-2.5 cm outside them."""
-    return push_band_mask(object_mask(depth, config), config.band_inner_px, config.band_outer_px)
+def push_mask(depth: np.ndarray, config: MaskConfig = MaskConfig(),
+              push: PushConfig = PushConfig()) -> np.ndarray:
+    """Where a push may start: chid's push band around objects (the released one: dilate(15 x 15)
+    minus dilate(7 x 7) of the object mask, 4-7 px, about 1.2-2.5 cm, outside them)."""
+    return push_band_mask(object_mask(depth, config), push.band_inner_px, push.band_outer_px)
 
 
 def contour_centres(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:

@@ -6,7 +6,8 @@ cols along +x). An action at pixel p with heading theta (rad, from +x towards +y
 frame: ``v`` along the action axis (the push direction; the jaw's closing axis for a grasp) and
 ``u`` across it, both in pixels: a box offset (u, v) lies at
 ``col = p_col + v cos(theta) - u sin(theta)``, ``row = p_row + v sin(theta) + u cos(theta)``.
-Boxes are the released ones (FACTS.md "PolicyNMS"), given as inclusive (u, v) pixel ranges.
+Boxes are the released ones (docs/paper-notes.md "PolicyNMS"), given as inclusive (u, v) pixel
+ranges.
 """
 from __future__ import annotations
 

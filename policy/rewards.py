@@ -1,15 +1,18 @@
 """Rewards for pushing and grasping (paper section III-C) and the change detection they need.
 
-Push reward (FACTS.md): -0.1 when no change is detected, -5 (and the episode ends) when an object
-left the workspace, otherwise a judgement of separation (+0.5) or aggregation (-0.5) from one of
-the push-reward functions registered in :data:`PUSH_REWARDS`:
+Push reward (docs/paper-notes.md "Rewards and DQN"): -0.1 when no change is detected, -5 (and
+the episode ends) when an object left the workspace, otherwise a judgement of separation (+0.5)
+or aggregation (-0.5) from one of the push-reward functions registered in :data:`PUSH_REWARDS`:
 
-* ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`;
+* ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`
+  (torch is imported only when this one is made);
 * ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
 * ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object.
 
 Grasp reward, paper eq. (9): r_g = G - lambda * dTheta, G = 1.5 on success else 0.
 Depth-state-maps are (S, S) heights in meters above the table; seg maps as :mod:`chid.maps`.
+The ground-truth and local rewards read the environment's :class:`chid.config.LabelConfig` (its
+margin; its clearance cap, in pixels of the environment's workspace, is the local ring's width).
 """
 from __future__ import annotations
 
@@ -20,7 +23,9 @@ import numpy as np
 
 from chid.config import LabelConfig
 from chid.separation import push_label
-from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
+from chid.workspace import Workspace
+from policy.masks import to_pixels
+from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
 PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
 
@@ -35,10 +40,8 @@ class RewardConfig:
     angle_weight: float = 0.02        # lambda of eq. (9), per degree
     change_pixels: int = 580          # released change detection: more than this many pixels ...
     change_band: tuple[float, float] = (0.02, 0.3)   # ... whose height changed by this much (m)
-    label: LabelConfig = LabelConfig()               # ground_truth: chid's label margin
-    # local ([16]): ring between the object and its dilation by ring_px (~2 cm, chid's clearance
-    # cap); the push separates when the ring's occupancy by other objects falls by local_margin.
-    ring_px: int = 6
+    # local ([16]): ring between the object and its dilation by ring_px() (chid's clearance cap,
+    # 2 cm = 6 px); the push separates when the ring's occupancy by other objects falls by this.
     local_margin: float = 0.05
 
     def __post_init__(self):
@@ -46,9 +49,6 @@ class RewardConfig:
             raise ValueError(f"unknown push reward {self.push!r}; choose from {PUSH_REWARD_NAMES}")
         if self.change_pixels < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
             raise ValueError("need change_pixels >= 0 and 0 <= change band low < high")
-        if self.ring_px < 1:
-            raise ValueError("ring_px must be at least 1")
-
 
 def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig()) -> bool:
     """The released change detection on two depth-state-maps (m): more than ``change_pixels``
@@ -69,14 +69,21 @@ def grasp_reward(success: bool, dtheta_deg: float, config: RewardConfig = Reward
     return (config.grasp_success if success else 0.0) - config.angle_weight * float(dtheta_deg)
 
 
-# --- push reward functions: (before, after, pushed, config) -> +0.5 / -0.5 --------------------
+# --- push reward functions: (before, after, pushed, config, label, workspace) -> +0.5 / -0.5 ---
 # before/after are :class:`policy.env.Observation`; pushed is the index of the object the push
-# started beside (None when the push met no object).
+# started beside (None when the push met no object); label and workspace are the environment's.
 
-def ground_truth_reward(before, after, pushed, config: RewardConfig) -> float:
+def ground_truth_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+                        workspace: Workspace) -> float:
     """The simulator's judgement: chid's label rule on the separation scores S before and after."""
-    label = push_label(before.score, after.score, after.out, config.label.margin)
-    return SEPARATION_REWARD if label else AGGREGATION_REWARD
+    separated = push_label(before.score, after.score, after.out, label.margin)
+    return SEPARATION_REWARD if separated else AGGREGATION_REWARD
+
+
+def ring_px(label: LabelConfig, workspace: Workspace) -> int:
+    """Width in pixels of the ring around an object in which neighbours crowd it: chid's clearance
+    cap, the room a finger needs (2 cm = 6 px at the defaults)."""
+    return to_pixels(label.clearance_cap, workspace)
 
 
 def ring_occupancy(seg: np.ndarray, obj: int, ring_px: int) -> float:
@@ -90,12 +97,13 @@ def ring_occupancy(seg: np.ndarray, obj: int, ring_px: int) -> float:
     return float(np.count_nonzero(ring & (seg > 0)) / max(1, np.count_nonzero(ring)))
 
 
-def local_reward(before, after, pushed, config: RewardConfig) -> float:
+def local_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+                 workspace: Workspace) -> float:
     """The baseline [16]: +0.5 when the pushed object's neighbourhood got emptier, else -0.5."""
     if pushed is None:
         return AGGREGATION_REWARD
-    drop = ring_occupancy(before.seg, pushed, config.ring_px) - ring_occupancy(after.seg, pushed,
-                                                                               config.ring_px)
+    ring = ring_px(label, workspace)
+    drop = ring_occupancy(before.seg, pushed, ring) - ring_occupancy(after.seg, pushed, ring)
     return SEPARATION_REWARD if drop > config.local_margin else AGGREGATION_REWARD
 
 
@@ -103,9 +111,12 @@ class PRNetPushReward:
     """PR-Net's judgement of the depth-state-maps (paper eq. 8), from a checkpoint."""
 
     def __init__(self, checkpoint, device: str = "cpu"):
+        from prnet.reward import PushReward     # torch: only for this push reward
+
         self.net = PushReward(checkpoint, device)
 
-    def __call__(self, before, after, pushed, config: RewardConfig) -> float:
+    def __call__(self, before, after, pushed, config: RewardConfig, label: LabelConfig,
+                 workspace: Workspace) -> float:
         return float(self.net(before.depth, after.depth).reward[0])
 
 
@@ -123,10 +134,11 @@ def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
     return PUSH_REWARDS[name]
 
 
-def push_reward(fn, before, after, changed: bool, pushed, config: RewardConfig) -> float:
+def push_reward(fn, before, after, changed: bool, pushed, config: RewardConfig,
+                label: LabelConfig, workspace: Workspace) -> float:
     """The full push reward: -5 on a push-out, -0.1 without change, else ``fn``'s +/-0.5."""
     if after.out:
         return config.push_out
     if not changed:
         return config.no_change
-    return fn(before, after, pushed, config)
+    return fn(before, after, pushed, config, label, workspace)

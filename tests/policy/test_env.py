@@ -8,6 +8,7 @@ from chid.sim import Simulation
 from policy.actions import GRASP, PUSH, Action
 from policy.env import EnvConfig, PushGraspEnv
 from policy.grasp import GraspConfig, plan_grasp
+from policy.grasp_trials import main as grasp_trials_main
 from policy.grasp_trials import run_trials
 from policy.masks import object_mask
 from policy.nms import nms_confidence
@@ -20,24 +21,19 @@ def env():
     sim.close()
 
 
-def load(env, *objects):
-    """Load a hand-made scene of (kind name, xy offset from the centre (m), yaw) objects."""
+def scene(env, *objects):
+    """A hand-made scene of (kind name, xy offset from the centre (m), yaw) objects: its spec and
+    the (x, y, yaw) poses for ``env.reset_to``."""
     cat, ws = env.catalogue, env.sim.workspace
     spec = SceneSpec("easy", tuple(ws.center), tuple(
         ObjectSpec(cat.index(name), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), yaw, 0.0, 0.0)
         for name, _, yaw in objects))
-    env.sim.reset()
-    for o, (_, off, _) in zip(spec.objects, objects):
-        env.sim.spawn(cat.kinds[o.kind], o.scale, o.color, ws.center + np.asarray(off), o.yaw)
-    assert env.sim.settle()
-    from chid.observation import SceneObserver
-    from policy.grasp import ParallelJawGripper
-    env.spec, env.observer = spec, SceneObserver(env.sim, spec, cat, ws)
-    env.gripper = ParallelJawGripper(env.sim, env.config.grasp)
-    env.actions = env.no_change = 0
-    env.done = False
-    env.observation = env._observe()
-    return env.observation
+    return spec, [(*(ws.center + np.asarray(off)), yaw) for _, off, yaw in objects]
+
+
+def load(env, *objects):
+    """Start an episode on a hand-made scene (see :func:`scene`)."""
+    return env.reset_to(*scene(env, *objects))
 
 
 def centre_pixel(obs, i):
@@ -75,6 +71,7 @@ def test_grasp_with_a_neighbour_under_a_finger_fails(env):
     assert step.observation.num_objects == 2         # ... and executed, it fails
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", [k.name for k in load_catalogue(None).in_split("test")] + ["sponge"])
 def test_isolated_objects_of_every_test_kind_are_lifted(env, kind):
     """Two random yaws and sizes per kind, grasped at the mask centre across the short axis."""
@@ -93,17 +90,83 @@ def test_grasp_plan_opens_to_the_object_and_reaches_below_its_top():
     assert wide.open_half_width == pytest.approx(10.5 * 0.0035 + cfg.open_margin)
 
 
-def test_push_steps_and_the_action_budget(env):
-    obs = env.reset(0, 3, 0)
+def test_reset_to_places_objects_at_given_poses(env):
+    obs = load(env, ("juice_box", (0.1, -0.05), 0.0), ("tuna_can", (-0.1, 0.0), 0.0))
+    poses = env.sim.poses()
+    centre = env.sim.workspace.center
+    np.testing.assert_allclose(poses[:, :2], [centre + (0.1, -0.05), centre + (-0.1, 0.0)], atol=1e-3)
+    assert obs.num_objects == 2 and obs.score == 1.0 and env.seed is None and not env.done
+    spec, _ = scene(env, ("juice_box", (0.0, 0.0), 0.0))
+    with pytest.raises(ValueError, match="poses must be 1"):
+        env.reset_to(spec, [(0.5, 0.0, 0.0), (0.6, 0.0, 0.0)])
+    with pytest.raises(ValueError, match="mapped table"):
+        env.reset_to(spec, [(2.0, 0.0, 0.0)])
+    two, _ = scene(env, ("juice_box", (0.0, 0.0), 0.0), ("juice_box", (0.0, 0.0), 0.0))
+    with pytest.raises(ValueError, match="overlap"):           # one inside the other
+        env.reset_to(two, [(*centre, 0.0), (*centre, 0.0)])
+
+
+def test_a_push_from_a_free_start_moves_the_object(env):
+    obs = load(env, ("tissue_box", (0.0, 0.0), 0.0))
     rows, cols = np.nonzero(obs.seg == 1)
-    left = (int(rows.mean()), int(cols.min()) - 6)      # in the push band, pushing along +x
-    step = env.step(Action(PUSH, left, 0))
-    assert step.info["outcome"] in ("done", "blocked", "moving") and not step.done
-    assert step.reward in (-0.1, 0.5, -0.5, -5.0)
-    env.step(Action(PUSH, (5, 5), 0))                    # far from everything: no change
+    left = (int(rows.mean()), int(cols.min()) - 6)   # 6 px (2.1 cm) left of the box, in the band
+    x0 = env.sim.poses()[0, 0]
+    step = env.step(Action(PUSH, left, 0))           # along +x, into the box
+    assert step.info["outcome"] == "done" and step.info["pushed"] == 0 and step.info["changed"]
+    # the pusher's front starts 1.1 cm from the box and travels 15 cm; the box slides on a little
+    assert 0.10 < env.sim.poses()[0, 0] - x0 < 0.17
+    assert step.reward == -0.5      # changed, but a lone object's S is 1 already: it cannot rise
+    assert not step.done and step.info["reason"] == ""
+
+
+def test_a_small_object_pushed_away_is_no_change(env):
+    """The released change detection needs more than 580 changed pixels: a juice box (18 x 12 px)
+    moved by 14 cm changes about 430."""
+    obs = load(env, ("juice_box", (0.0, 0.0), 0.0))
+    rows, cols = np.nonzero(obs.seg == 1)
+    x0 = env.sim.poses()[0, 0]
+    step = env.step(Action(PUSH, (int(rows.mean()), int(cols.min()) - 6), 0))
+    assert step.info["outcome"] == "done" and 0.10 < env.sim.poses()[0, 0] - x0 < 0.17
+    assert not step.info["changed"] and step.reward == -0.1
+
+
+def test_a_push_starting_inside_an_object_is_blocked(env):
+    obs = load(env, ("juice_box", (0.0, 0.0), 0.0))
+    before = env.sim.poses()
+    step = env.step(Action(PUSH, centre_pixel(obs, 0), 0))
+    assert step.info["outcome"] == "blocked" and step.info["pushed"] == 0
+    assert not step.info["changed"] and step.reward == -0.1
+    np.testing.assert_allclose(env.sim.poses(), before, atol=1e-6)
+
+
+def test_push_steps_and_the_action_budget(env):
+    env.reset(0, 3, 0)
+    for _ in range(2):
+        step = env.step(Action(PUSH, (5, 5), 0))     # far from everything: no change
+        assert step.info["outcome"] == "done" and step.info["pushed"] is None
+        assert step.reward == -0.1 and not step.done
     last = env.step(Action(PUSH, (5, 5), 0))
     assert last.reward == -0.1 and last.done and last.info["reason"] == "budget"
     with pytest.raises(RuntimeError):
         env.step(Action(PUSH, (5, 5), 0))
     with pytest.raises(ValueError):
         Action("poke", (0, 0), 0)
+
+
+def test_grasp_trials_cli(capsys):
+    assert grasp_trials_main(["--trials", "1", "--kinds", "orange"]) == 0
+    out = capsys.readouterr().out
+    assert "| orange | 1 / 1 |" in out and "| all | 1 / 1 (100.0%) |" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--trials", "0"], "--trials"),
+    (["--seed", "-1"], "--seed"),
+    (["--kinds", "anvil"], "unknown kinds ['anvil']"),
+    (["--set", "grip_strength=40"], "no field 'grip_strength'"),
+    (["--set", "grip_force=strong"], "not a value of grip_force"),
+])
+def test_grasp_trials_bad_arguments_exit_2(capsys, argv, message):
+    assert grasp_trials_main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1

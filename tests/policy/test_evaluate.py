@@ -1,19 +1,26 @@
 """policy-eval on a tiny budget: the files, the table, determinism across workers, bad arguments."""
 import csv
+import json
 
 import pytest
 
+from chid.config import from_dict
 from policy.baselines import POLICIES, make_policy
 from policy.evaluate import EvalConfig, cli, evaluate, summarize
 
 
+@pytest.mark.slow
 def test_policy_eval_smoke(tmp_path, capsys):
     out = tmp_path / "eval"
-    assert cli(["--policy", "heuristic", "--objects", "3", "3", "--scenes-per-n", "2",
-                "--max-pushes", "2", "--grasps-per-object", "1", "--no-progress",
-                "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["episodes.csv", "pushes.png", "results.csv",
-                                                     "table.md"]
+    argv = ["--policy", "heuristic", "--objects", "3", "3", "--scenes-per-n", "2",
+            "--max-pushes", "2", "--grasps-per-object", "1", "--no-progress", "--out", str(out)]
+    assert cli(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "episodes.csv", "pushes.png",
+                                                     "results.csv", "table.md"]
+    written = json.loads((out / "config.json").read_text())
+    assert written["argv"] == argv
+    assert from_dict(EvalConfig, written["config"]) == EvalConfig(
+        policy="heuristic", objects=(3, 3), scenes_per_n=2, max_pushes=2, grasps_per_object=1)
     rows = list(csv.DictReader(open(out / "episodes.csv")))
     assert len(rows) == 2 and {r["n"] for r in rows} == {"3"}
     assert all(int(r["pushes"]) <= 2 and int(r["grasp_attempts"]) <= 3 for r in rows)
@@ -23,6 +30,7 @@ def test_policy_eval_smoke(tmp_path, capsys):
     assert "| n = 3 |" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_workers():
     config = EvalConfig(policy="random", objects=(3, 3), scenes_per_n=2, max_pushes=2,
                         grasps_per_object=1)
@@ -35,26 +43,35 @@ def test_results_do_not_depend_on_workers():
     assert s["n"] == 3 and s["scenes"] == 2 and 0 <= s["separation_success_pct"] <= 100
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--policy", "dqn"], "invalid choice"),
-    (["--policy", "random", "--workers", "0"], "--workers"),
-    (["--policy", "random", "--objects", "5", "3"], "objects"),
-    (["--policy", "random", "--reward", "prnet"], "checkpoint"),
-])
-def test_bad_arguments_give_one_line_and_exit_2(tmp_path, capsys, argv, message):
+def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
-        cli(argv + ["--out", str(tmp_path / "x")])
+        cli(["--policy", "dqn", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
-    assert e.value.code == 2 and message in err and err.count("\n") == 1
+    assert e.value.code == 2 and "invalid choice" in err and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("argv, status, message", [
+    (["--policy", "random", "--workers", "0"], 2, "--workers"),
+    (["--policy", "random", "--seed", "-1"], 2, "--seed"),
+    (["--policy", "random", "--objects", "5", "3"], 2, "objects"),
+    (["--policy", "random", "--scenes-per-n", "0"], 2, "scenes_per_n"),
+    (["--policy", "random", "--reward", "prnet"], 2, "checkpoint"),
+    (["--policy", "random", "--reward", "prnet", "--checkpoint", "missing.pt"], 1, "no such file"),
+])
+def test_bad_arguments_give_one_line_and_their_status(tmp_path, capsys, argv, status, message):
+    assert cli(argv + ["--out", str(tmp_path / "x")]) == status
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("policy-eval: error:")
     assert not (tmp_path / "x").exists()
 
 
 def test_an_existing_output_is_refused(tmp_path, capsys):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
-    with pytest.raises(SystemExit) as e:
-        cli(["--policy", "random", "--out", str(tmp_path / "full")])
-    assert e.value.code == 2 and (tmp_path / "full" / "keep.txt").read_text() == "mine"
+    assert cli(["--policy", "random", "--out", str(tmp_path / "full")]) == 1
+    assert "choose a new one" in capsys.readouterr().err
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
 
 
 def test_policy_registry():

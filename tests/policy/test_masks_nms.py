@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+from chid.config import LabelConfig, PushConfig
+from chid.workspace import Workspace
 from policy.actions import GRASP, PUSH
 from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
                           push_mask)
@@ -33,6 +35,10 @@ def test_push_mask_is_the_released_band():
     assert m[110, 100 - 4] and m[110, 100 - 7] and not m[110, 100 - 3] and not m[110, 100 - 8]
     assert not m[100:120, 100:120].any()
     assert m.sum() == 34 ** 2 - 26 ** 2
+    # the band is chid's push config's: dilate(11) - dilate(5) is 3..5 px outside
+    narrow = push_mask(heightmap((100, 120, 100, 120)), push=PushConfig(band_inner_px=5,
+                                                                        band_outer_px=11))
+    assert narrow.sum() == 30 ** 2 - 24 ** 2
 
 
 def test_grasp_mask_circles_at_contour_centres():
@@ -71,6 +77,19 @@ def test_jaw_axis_crosses_a_square_at_its_faces():
     bar = np.zeros((60, 60), bool)
     bar[25:35, 10:50] = True                         # long along x: the jaw closes along y
     assert jaw_axis(bar) == pytest.approx(principal_angle(bar)) == pytest.approx(90)
+
+
+def test_heuristic_distances_come_from_the_configs():
+    from policy.baselines import SeparationHeuristic
+    from policy.env import EnvConfig
+
+    h = SeparationHeuristic()
+    # chid's clearance cap 0.02 m, the push length 0.15 m and the 8 cm edge margin at 0.0035 m/px
+    assert (h.ring_px, h.travel_px, h.edge_px) == (6, 43, 23)
+    wide = SeparationHeuristic(EnvConfig(push=PushConfig(length=0.1),
+                                         label=LabelConfig(clearance_cap=0.035)),
+                               Workspace(x_min=0.1, x_max=0.9, y_min=-0.4, y_max=0.4, size=400))
+    assert (wide.ring_px, wide.travel_px, wide.edge_px) == (18, 50, 40)   # 2 mm per pixel
 
 
 def test_heuristic_pushes_away_from_the_crowd_but_not_off_the_table():

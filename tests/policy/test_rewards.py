@@ -2,10 +2,14 @@
 import numpy as np
 import pytest
 
+from chid.config import LabelConfig
+from chid.workspace import Workspace
 from policy.env import Observation
 from policy.rewards import (RewardConfig, angle_difference, grasp_reward, ground_truth_reward,
-                            local_reward, make_push_reward, push_reward, ring_occupancy,
+                            local_reward, make_push_reward, push_reward, ring_occupancy, ring_px,
                             scene_changed)
+
+LABEL, WS = LabelConfig(), Workspace()
 
 S = 224
 
@@ -42,10 +46,17 @@ def test_grasp_reward_is_equation_9():
 
 def test_push_reward_cases():
     cfg, gt = RewardConfig(), ground_truth_reward
-    assert push_reward(gt, obs(0.2), obs(0.9, out=True), True, 0, cfg) == -5.0
-    assert push_reward(gt, obs(0.2), obs(0.9), False, 0, cfg) == -0.1
-    assert push_reward(gt, obs(0.2), obs(0.5), True, 0, cfg) == 0.5
-    assert push_reward(gt, obs(0.5), obs(0.51), True, 0, cfg) == -0.5   # within chid's 0.02 margin
+    assert push_reward(gt, obs(0.2), obs(0.9, out=True), True, 0, cfg, LABEL, WS) == -5.0
+    assert push_reward(gt, obs(0.2), obs(0.9), False, 0, cfg, LABEL, WS) == -0.1
+    assert push_reward(gt, obs(0.2), obs(0.5), True, 0, cfg, LABEL, WS) == 0.5
+    assert push_reward(gt, obs(0.5), obs(0.51), True, 0, cfg, LABEL, WS) == -0.5  # within 0.02
+    # the margin is the environment's label config's
+    assert push_reward(gt, obs(0.5), obs(0.51), True, 0, cfg, LabelConfig(margin=0.005), WS) == 0.5
+
+
+def test_ring_width_is_the_clearance_cap_in_pixels():
+    assert ring_px(LABEL, WS) == 6                   # 0.02 m / 0.0035 m/px = 5.7
+    assert ring_px(LabelConfig(clearance_cap=0.035), WS) == 10
 
 
 def test_local_reward_rings():
@@ -55,13 +66,21 @@ def test_local_reward_rings():
     apart = np.zeros((S, S), np.uint8)
     apart[100:120, 60:80] = 1
     apart[100:120, 120:140] = 2
-    assert ring_occupancy(seg, 0, 6) > 0.2 and ring_occupancy(apart, 0, 6) == 0.0
+    # the 6 px ring around the 20 x 20 px block has 576 px; the neighbour covers its 6 x 20 px
+    # right side
+    assert ring_occupancy(seg, 0, 6) == pytest.approx(120 / 576)
+    assert ring_occupancy(apart, 0, 6) == 0.0
+    surrounded = np.full((S, S), 2, np.uint8)
+    surrounded[100:120, 100:120] = 1
+    assert ring_occupancy(surrounded, 0, 6) == 1.0
+    assert ring_occupancy(seg, 2, 6) == 0.0          # no object 2 on the map
     cfg = RewardConfig(push="local")
-    assert local_reward(obs(seg=seg), obs(seg=apart), 0, cfg) == 0.5
-    assert local_reward(obs(seg=apart), obs(seg=seg), 0, cfg) == -0.5
-    assert local_reward(obs(seg=seg), obs(seg=apart), None, cfg) == -0.5
+    assert local_reward(obs(seg=seg), obs(seg=apart), 0, cfg, LABEL, WS) == 0.5
+    assert local_reward(obs(seg=apart), obs(seg=seg), 0, cfg, LABEL, WS) == -0.5
+    assert local_reward(obs(seg=seg), obs(seg=apart), None, cfg, LABEL, WS) == -0.5
 
 
+@pytest.mark.slow          # imports torch
 def test_prnet_push_reward_from_a_tiny_checkpoint(tmp_path):
     from prnet.checkpoint import save_checkpoint
     from prnet.model import PRNet, PRNetConfig
@@ -69,10 +88,42 @@ def test_prnet_push_reward_from_a_tiny_checkpoint(tmp_path):
     path = tmp_path / "tiny.pt"
     save_checkpoint(path, PRNet(PRNetConfig(backbone="compact", input_size=128, head_channels=32,
                                             fc=(64, 32))))
+    from prnet.reward import PushReward
+
     fn = make_push_reward("prnet", path)
-    r = fn(obs(), obs(), 0, RewardConfig(push="prnet"))
-    assert r in (0.5, -0.5)
+    before = np.zeros((S, S), np.float32)
+    after = before.copy()
+    after[100:120, 100:120] = 0.05
+    r = fn(obs(depth=before), obs(depth=after), 0, RewardConfig(push="prnet"), LABEL, WS)
+    p = float(PushReward(path, "cpu").probability(before, after)[0])
+    assert r == (0.5 if p >= 0.5 else -0.5)          # the network's judgement of these maps
     with pytest.raises(ValueError, match="checkpoint"):
         make_push_reward("prnet")
     with pytest.raises(ValueError, match="choose from"):
         RewardConfig(push="nope")
+
+
+@pytest.mark.slow
+def test_an_episode_with_the_ground_truth_reward_does_not_import_torch():
+    """PR-Net (torch) is imported only when the prnet push reward is asked for."""
+    import subprocess
+    import sys
+
+    code = """
+import sys
+import policy.baselines, policy.env, policy.evaluate
+from chid.catalogue import load_catalogue
+from chid.sim import Simulation
+from policy.rewards import make_push_reward
+config = policy.evaluate.EvalConfig(policy="heuristic", objects=(3, 3), scenes_per_n=1,
+                                    max_pushes=2, grasps_per_object=1)
+sim = Simulation()
+env = policy.env.PushGraspEnv(sim, load_catalogue(None), config.env_config(),
+                              make_push_reward("ground_truth"))
+row = policy.evaluate.run_episode(env, policy.baselines.make_policy("heuristic"), config, 3, 0)
+assert row["pushes"] + row["grasp_attempts"] > 0, row
+print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision")))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
