@@ -1,0 +1,162 @@
+"""The deep Q-learning configs: Action-PNet / Action-GNet, prioritized replay, the DQN update.
+
+Defaults are the paper's values (sections III-A and IV-A); where the paper is silent the value
+follows the method it cites (DQN [33], prioritized replay [42]) or VPG (Zeng et al. 2018, the
+FCN-over-rotations design the nets follow), and each such line says so. :data:`PRESETS` holds
+the paper's setting and a CPU one. Serialise with :func:`chid.config.to_dict` /
+:func:`chid.config.from_dict`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from chid.push import NUM_DIRECTIONS
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+TRUNKS = ("densenet121", "compact")
+TRUNK_STRIDE = {"densenet121": 32, "compact": 8}    # input pixels per output cell
+
+
+@dataclass(frozen=True)
+class QNetConfig:
+    """Action-PNet / Action-GNet: the trunks, the head and the input normalisation."""
+
+    # "densenet121" (the paper): one DenseNet-121 trunk on the color-state-map and one on the
+    # depth-state-map, features concatenated (2 x 1024 = 2048 channels).
+    # "compact" (not in the paper; CPU preset): one small FCN on color and depth stacked as
+    # 4 channels, three stride-2 stages to 64 channels.
+    trunk: str = "densenet121"
+    input_size: int = 224                  # maps are resized to this before the net (224: paper)
+    rotations: int = NUM_DIRECTIONS        # 16 pushing / 16 grasping directions (section III-A)
+    head_channels: int = 64                # two BN-ReLU-Conv1x1 blocks: 2048 -> 64 -> 1
+    compact_channels: tuple[int, int, int] = (16, 32, 64)   # compact trunk's stage widths
+    # Rotated copies are padded to cover the map's diagonal so no pixel leaves the frame
+    # (VPG pads its 224 px heightmap to 320 the same way); the padding is the table (depth 0)
+    # and black color.
+    pad_to_diagonal: bool = True
+    # Input normalisation, defined here once and stored with the weights:
+    # color: c / 255, then (c - color_mean) / color_std per channel (ImageNet statistics,
+    # which the pretrained DenseNet expects).
+    color_mean: tuple[float, float, float] = IMAGENET_MEAN
+    color_std: tuple[float, float, float] = IMAGENET_STD
+    # depth: d = clip(h / depth_range_m, 0, 1) for heights h in m above the table, then
+    # (d - depth_mean) / depth_std. The DenseNet trunk sees d replicated to 3 channels,
+    # standardised with the ImageNet statistics (like PR-Net, prnet.model.prepare); the compact
+    # trunk sees one channel standardised with their first entries. 0.25 m is PR-Net's range.
+    depth_range_m: float = 0.25
+    depth_mean: tuple[float, float, float] = IMAGENET_MEAN
+    depth_std: tuple[float, float, float] = IMAGENET_STD
+
+    def __post_init__(self):
+        if self.trunk not in TRUNKS:
+            raise ValueError(f"unknown trunk {self.trunk!r}; choose from {TRUNKS}")
+        if self.input_size < 16 or self.input_size % 8:
+            raise ValueError(f"input_size must be a multiple of 8 and >= 16, got {self.input_size}")
+        if self.rotations < 1 or self.head_channels < 1 or min(self.compact_channels) < 1:
+            raise ValueError("rotations, head_channels and compact_channels must be positive")
+        if self.depth_range_m <= 0 or min(self.color_std) <= 0 or min(self.depth_std) <= 0:
+            raise ValueError("depth_range_m and the standard deviations must be positive")
+
+    @property
+    def depth_channels(self) -> int:
+        """Channels of the normalised depth input: 3 for a DenseNet trunk, 1 for the compact."""
+        return 3 if self.trunk == "densenet121" else 1
+
+    @property
+    def padded_size(self) -> int:
+        """Side of the rotated inputs: the map's diagonal rounded up to the trunk's stride."""
+        stride = TRUNK_STRIDE[self.trunk]
+        side = math.ceil(self.input_size * math.sqrt(2)) if self.pad_to_diagonal else self.input_size
+        return stride * math.ceil(side / stride)
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Proportional prioritized experience replay [42] (Schaul et al. 2016).
+
+    The paper uses prioritized replay without giving its constants; alpha, beta and eps are
+    [42]'s proportional-variant values.
+    """
+
+    # Not in the paper. A transition holds two states: 2 x (3 + 2) bytes per pixel, 490 KiB at
+    # 224 px, so 10,000 transitions take 4.7 GiB (half the paper's 20,000 push steps).
+    capacity: int = 10_000
+    size: int = 224                        # stored maps' side: the nets' input_size
+    alpha: float = 0.6                     # P(i) = p_i^alpha / sum_k p_k^alpha
+    beta_start: float = 0.4                # importance-sampling exponent, annealed linearly ...
+    beta_end: float = 1.0                  # ... to 1 (full correction) ...
+    beta_steps: int = 20_000               # ... over the paper's 20,000 push steps
+    eps: float = 1e-6                      # p_i = |delta_i| + eps: no transition is never drawn
+
+    def __post_init__(self):
+        if self.capacity < 1 or self.size < 1 or self.beta_steps < 1:
+            raise ValueError("capacity, size and beta_steps must be positive")
+        if self.alpha < 0 or not 0 <= self.beta_start <= self.beta_end <= 1 or self.eps <= 0:
+            raise ValueError("need alpha >= 0, 0 <= beta_start <= beta_end <= 1 and eps > 0")
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """The DQN update [33] and exploration (section IV-A)."""
+
+    gamma: float = 0.5                     # future discount factor
+    target_update: int = 200               # gradient steps between target-network syncs
+    # Not in the paper: DQN [33] clips the TD error to [-1, 1], i.e. a Huber loss with delta 1;
+    # VPG uses the same loss.
+    huber_delta: float = 1.0
+    lr: float = 1e-4                       # SGD, fixed learning rate
+    momentum: float = 0.95
+    weight_decay: float = 2e-5
+    epsilon_start: float = 0.4             # epsilon-greedy [31]: 0.4 annealed to 0.1 ...
+    epsilon_end: float = 0.1
+    # ... "during training"; the paper gives no shape: linear over the push phase.
+    epsilon_steps: int = 20_000
+    push_steps: int = 20_000               # Action-PNet training steps
+    grasp_steps: int = 8_000               # Action-GNet training steps
+    batch_size: int = 8                    # not in the paper (its PR-Net batch is 32); one step
+                                           # is 8 states x 16 rotations through the target net
+    learning_starts: int = 8               # not in the paper: first update once a batch is stored
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.gamma < 1:
+            raise ValueError(f"gamma must lie in [0, 1), got {self.gamma}")
+        if min(self.target_update, self.epsilon_steps, self.batch_size) < 1:
+            raise ValueError("target_update, epsilon_steps and batch_size must be positive")
+        if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
+            raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
+        if self.lr <= 0 or self.huber_delta <= 0 or self.push_steps < 0 or self.grasp_steps < 0:
+            raise ValueError("need lr > 0, huber_delta > 0 and non-negative step counts")
+
+
+@dataclass(frozen=True)
+class DQNPreset:
+    """One named setting of the nets, the replay and the update."""
+
+    qnet: QNetConfig = field(default_factory=QNetConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+
+    def __post_init__(self):
+        if self.replay.size != self.qnet.input_size:
+            raise ValueError(f"the replay stores {self.replay.size} px maps but the nets take "
+                             f"{self.qnet.input_size} px: set both to the same size")
+
+
+PRESETS: dict[str, DQNPreset] = {
+    "paper": DQNPreset(),
+    # A laptop CPU: the compact FCN at half resolution (112 px, 0.007 m/px), all 16 rotations in
+    # one batch; the replay holds 2,000 transitions (240 MiB at 112 px).
+    "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=112),
+                     replay=ReplayConfig(capacity=2_000, size=112),
+                     dqn=DQNConfig()),
+}
+
+
+def get_preset(name: str) -> DQNPreset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown DQN preset {name!r}; choose from {', '.join(PRESETS)}") from None
