@@ -1,0 +1,134 @@
+"""Deep Q-learning for Action-PNet and Action-GNet (paper section IV-A: DQN [33] with
+prioritized experience replay [42], a target network synced every 200 steps, epsilon-greedy
+exploration annealed from 0.4 to 0.1, gamma = 0.5, SGD).
+
+Read top to bottom, as cleanrl's ``dqn.py``: seeding in one place, the exploration schedule, the
+TD target, the loss on the executed pixel, one gradient step, the target sync. A training loop
+does, per environment step t::
+
+    rng = seed_everything(config.seed)                    # once
+    act epsilon-greedily with epsilon(t, config) on eq. (2)'s masked, suppressed Q
+    replay.add(...)
+    batch = replay.sample(config.batch_size, rng, t)
+    out = update(online, target, optimizer, to_tensors(batch, device), config, angles)
+    replay.update_priorities(batch["index"], out["td_error"].cpu().numpy())
+    sync_target(online, target, updates_done, config)
+
+Shapes: B samples, R headings, (S, S) stored maps; an action is (rotation index k, row, col).
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from policy.dqn_config import DQNConfig
+from policy.qnet import QNet
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed torch (every device) and return the numpy Generator for exploration and replay
+    draws: the one place a DQN run is seeded."""
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def epsilon(step: int, config: DQNConfig) -> float:
+    """The epsilon-greedy exploration rate at ``step``: linear from epsilon_start (0.4) to
+    epsilon_end (0.1) over epsilon_steps, then constant."""
+    frac = min(max(step, 0) / config.epsilon_steps, 1.0)
+    return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
+
+
+def td_target(reward: torch.Tensor, done: torch.Tensor, next_q_max: torch.Tensor,
+              gamma: float) -> torch.Tensor:
+    """The Bellman target of DQN [33]: y = r + gamma (1 - done) max_a' Q_target(s', a'); (B,)."""
+    return reward + gamma * (1.0 - done.float()) * next_q_max
+
+
+@torch.no_grad()
+def next_q_max(target: QNet, next_color: torch.Tensor, next_depth: torch.Tensor, angles,
+               next_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) max over headings and pixels of the target net's Q(s', .); with ``next_mask``
+    ((B, S, S) bool, e.g. eq. (1)'s action mask M(s', kind)) only over its pixels, and 0 where a
+    mask is empty."""
+    q = target(next_color, next_depth, angles)                               # (B, R, S, S)
+    if next_mask is None:
+        return q.flatten(1).amax(dim=1)
+    q = q.masked_fill(~next_mask[:, None], float("-inf")).flatten(1).amax(dim=1)
+    return torch.where(torch.isfinite(q), q, torch.zeros_like(q))
+
+
+def dqn_loss(q_maps: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor,
+             weights: torch.Tensor, huber_delta: float = 1.0):
+    """Importance-weighted Huber loss on the executed pixel only.
+
+    q_maps: (B, R, S, S) online Q; actions: (B, 3) long (k, row, col); targets, weights: (B,).
+    Returns (scalar loss, (B,) TD errors y - Q(s, a), detached, for the replay priorities).
+    Every other pixel and heading gets no gradient: only the executed action was observed.
+    """
+    q = q_maps[torch.arange(len(actions), device=q_maps.device),
+               actions[:, 0], actions[:, 1], actions[:, 2]]
+    per_sample = F.huber_loss(q, targets, reduction="none", delta=huber_delta)
+    return (weights * per_sample).mean(), (targets - q).detach()
+
+
+def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: dict,
+           config: DQNConfig, angles) -> dict:
+    """One gradient step on a replay batch (:func:`to_tensors` of
+    :meth:`policy.replay.PrioritizedReplay.sample`, optionally with a ``next_mask``).
+
+    ``angles``: the (R,) headings of the net's action kind in rad (push: ``direction_angle``,
+    grasp: the jaw headings). Returns ``loss`` (float) and ``td_error`` ((B,) tensor).
+    """
+    angles = torch.as_tensor(angles, dtype=torch.float32, device=batch["depth"].device)
+    y = td_target(batch["reward"], batch["done"],
+                  next_q_max(target, batch["next_color"], batch["next_depth"], angles,
+                             batch.get("next_mask")), config.gamma)
+    # The loss reads one heading per sample, so only that rotation goes through the online net
+    # (as VPG does): R times less work than the full stack, the same gradient.
+    k = batch["action"][:, 0]
+    q = online(batch["color"], batch["depth"], angles[k][:, None])           # (B, 1, S, S)
+    executed = torch.stack([torch.zeros_like(k), batch["action"][:, 1], batch["action"][:, 2]], 1)
+    loss, td_error = dqn_loss(q, executed, y, batch["weight"], config.huber_delta)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return {"loss": loss.item(), "td_error": td_error}
+
+
+def sync_target(online: QNet, target: QNet, step: int, config: DQNConfig) -> bool:
+    """Copy the online weights into the target net once every ``config.target_update`` gradient
+    steps; ``step`` counts the updates done so far (1 after the first). True when it copied."""
+    if step <= 0 or step % config.target_update:
+        return False
+    target.load_state_dict(online.state_dict())
+    return True
+
+
+def make_target(online: QNet) -> QNet:
+    """The target network: a frozen copy of ``online`` in eval mode (BatchNorm's running
+    statistics), never given to an optimizer."""
+    target = copy.deepcopy(online).eval()
+    target.requires_grad_(False)
+    return target
+
+
+def make_optimizer(net: QNet, config: DQNConfig) -> torch.optim.SGD:
+    """SGD with the paper's fixed learning rate 1e-4, momentum 0.95, weight decay 2e-5."""
+    return torch.optim.SGD(net.parameters(), lr=config.lr, momentum=config.momentum,
+                           weight_decay=config.weight_decay)
+
+
+def to_tensors(sample: dict, device: torch.device | str) -> dict:
+    """A replay sample (numpy) as tensors on ``device``: actions long, done bool, maps as
+    stored (color uint8, depth float m), the rest float32; ``index`` stays with the sample."""
+    out = {}
+    for name, value in sample.items():
+        if name == "index":
+            continue
+        tensor = torch.as_tensor(value, device=device)
+        out[name] = tensor.long() if name == "action" else tensor
+    return out

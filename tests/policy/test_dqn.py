@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+import torch
+
+from chid.push import direction_angle
+from policy.dqn import (dqn_loss, epsilon, make_optimizer, make_target, next_q_max, seed_everything,
+                        sync_target, td_target, to_tensors, update)
+from policy.dqn_config import PRESETS, DQNConfig, QNetConfig, ReplayConfig
+from policy.qnet import QNet
+from policy.replay import PrioritizedReplay
+
+
+def test_epsilon_anneals_from_0_4_to_0_1():
+    config = DQNConfig()
+    assert epsilon(0, config) == pytest.approx(0.4)
+    assert epsilon(config.epsilon_steps // 2, config) == pytest.approx(0.25)
+    assert epsilon(config.epsilon_steps, config) == pytest.approx(0.1)
+    assert epsilon(10 * config.epsilon_steps, config) == pytest.approx(0.1)
+
+
+def test_td_target_bootstraps_unless_done():
+    y = td_target(torch.tensor([1.0, 0.0, 0.5]), torch.tensor([True, False, False]),
+                  torch.tensor([3.0, 2.0, -1.0]), gamma=0.5)
+    assert torch.allclose(y, torch.tensor([1.0, 1.0, 0.0]))
+
+
+def test_next_q_max_respects_a_mask():
+    class Fixed(torch.nn.Module):
+        def forward(self, color, depth, angles):
+            return torch.arange(2 * 2 * 4 * 4, dtype=torch.float32).view(2, 2, 4, 4)
+    mask = torch.zeros(2, 4, 4, dtype=torch.bool)
+    mask[0, 1, 2] = True
+    q = next_q_max(Fixed(), None, None, None, mask)
+    assert q.tolist() == [float(16 + 4 + 2), 0.0]            # heading 1 wins; an empty mask gives 0
+    assert next_q_max(Fixed(), None, None, None).tolist() == [31.0, 63.0]
+
+
+def test_loss_gradient_reaches_only_the_executed_pixel():
+    torch.manual_seed(0)
+    q = torch.randn(3, 16, 8, 8, requires_grad=True)
+    actions = torch.tensor([[5, 2, 7], [0, 0, 0], [15, 7, 3]])
+    targets = torch.tensor([0.3, 5.0, -0.2])                   # sample 1 beyond the Huber delta
+    weights = torch.tensor([1.0, 0.5, 0.25])
+    loss, td = dqn_loss(q, actions, targets, weights)
+    loss.backward()
+    executed = torch.zeros_like(q, dtype=torch.bool)
+    executed[torch.arange(3), actions[:, 0], actions[:, 1], actions[:, 2]] = True
+    assert (q.grad[~executed] == 0).all()
+    picked = q.detach()[executed]
+    assert torch.allclose(td, targets - picked)
+    # d/dq of w * huber(q - y) / B: w (q - y) / B inside the delta, w sign(q - y) / B outside
+    want = weights * torch.clamp(picked - targets, -1.0, 1.0) / 3
+    assert torch.allclose(q.grad[executed], want)
+
+
+def test_target_syncs_exactly_every_200_updates():
+    torch.manual_seed(0)
+    online = QNet(QNetConfig(trunk="compact", input_size=16, compact_channels=(4, 4, 4),
+                             head_channels=4))
+    target = make_target(online)
+    assert not any(p.requires_grad for p in target.parameters())
+    config = DQNConfig()
+    synced = []
+    for step in range(1, 1001):
+        with torch.no_grad():
+            online.fcn.head[-1].bias += 1.0                    # stands in for a gradient step
+        if sync_target(online, target, step, config):
+            synced.append(step)
+            assert torch.equal(target.fcn.head[-1].bias, online.fcn.head[-1].bias)
+        else:
+            assert not torch.equal(target.fcn.head[-1].bias, online.fcn.head[-1].bias)
+    assert synced == [200, 400, 600, 800, 1000]
+    assert not sync_target(online, target, 0, config)
+
+
+def test_optimizer_has_the_papers_constants():
+    opt = make_optimizer(QNet(QNetConfig(trunk="compact", input_size=16)), PRESETS["paper"].dqn)
+    group = opt.param_groups[0]
+    assert (group["lr"], group["momentum"], group["weight_decay"]) == (1e-4, 0.95, 2e-5)
+
+
+def toy_transitions(size):
+    """One state: a 5 cm block 8 px to the +x side of pixel (16, 14). Pushing at that pixel
+    with heading 0 (towards the block) pays 1 and ends the episode; every other recorded
+    action pays 0 and leads back to the same state. Q*: 1 for the rewarded action, gamma * 1 =
+    0.5 for the others when the next state's max runs over the recorded actions' pixels (eq. (1)'s
+    mask M(s'); over every pixel, unvisited pixels' noise would feed the max)."""
+    depth = np.zeros((size, size), np.float32)
+    r, c = np.mgrid[:size, :size]
+    depth[(r - 16) ** 2 + (c - 22) ** 2 <= 9] = 0.05
+    color = np.zeros((size, size, 3), np.uint8)
+    color[depth > 0] = (200, 60, 40)
+    rewarded = (0, 16, 14)
+    others = [(1, 16, 14), (0, 16, 28), (1, 16, 28), (0, 4, 4), (1, 26, 8), (0, 28, 20), (1, 8, 24)]
+    return color, depth, [(rewarded, 1.0, True)] + [(a, 0.0, False) for a in others]
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny convolutions run fastest on one thread, and far slower on a busy shared machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.slow
+def test_a_tiny_run_learns_which_pixel_pays(one_thread):
+    size = 32
+    rng = seed_everything(0)
+    qnet = QNetConfig(trunk="compact", input_size=size, rotations=2)
+    angles = direction_angle(np.array([0, 8]))                 # two actions: +x and -x
+    config = DQNConfig(lr=0.01, target_update=10, batch_size=8)    # 100x the paper's lr: a fast toy
+    replay = PrioritizedReplay(ReplayConfig(capacity=8, size=size, beta_steps=100))
+    color, depth, transitions = toy_transitions(size)
+    for action, reward, done in transitions:
+        replay.add(color, depth, action, reward, done, color, depth)
+    mask = torch.zeros(1, size, size, dtype=torch.bool)
+    for (_, row, col), _, _ in transitions:
+        mask[0, row, col] = True
+    online = QNet(qnet).train()
+    target = make_target(online)
+    optimizer = make_optimizer(online, config)
+    td = []
+    for step in range(1, 101):
+        sample = replay.sample(config.batch_size, rng, step)
+        batch = {**to_tensors(sample, "cpu"), "next_mask": mask.expand(config.batch_size, -1, -1)}
+        out = update(online, target, optimizer, batch, config, angles)
+        replay.update_priorities(sample["index"], out["td_error"].numpy())
+        td.append(float(out["td_error"].abs().mean()))
+        sync_target(online, target, step, config)
+    assert np.mean(td[-10:]) < 0.5 * np.mean(td[:10])
+    online.eval()
+    with torch.no_grad():
+        q = online(torch.as_tensor(color)[None], torch.as_tensor(depth)[None], angles)[0]
+    values = [float(q[a]) for a, _, _ in transitions]
+    assert values[0] > max(values[1:]) + 0.2, values
+    assert abs(values[0] - 1.0) < 0.25 and abs(np.mean(values[1:]) - 0.5) < 0.25, values
