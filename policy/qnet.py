@@ -136,7 +136,7 @@ def normalise(color: torch.Tensor, depth: torch.Tensor, config: QNetConfig):
 class QNet(nn.Module):
     """Action-PNet or Action-GNet: ``forward(color, depth, angles)`` -> (B, R, H, W) Q maps."""
 
-    def __init__(self, config: QNetConfig = QNetConfig()):
+    def __init__(self, config: QNetConfig):
         super().__init__()
         self.config = config
         self.fcn = FCN(config)

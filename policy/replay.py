@@ -110,7 +110,7 @@ class SumTree:
 class PrioritizedReplay:
     """A ring buffer of :data:`FIELDS` with proportional priorities."""
 
-    def __init__(self, config: ReplayConfig = ReplayConfig()):
+    def __init__(self, config: ReplayConfig):
         self.config = config
         self.data = {f.name: np.zeros((config.capacity, *f.concrete_shape(config.size)), f.dtype)
                      for f in FIELDS}

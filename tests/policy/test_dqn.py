@@ -3,8 +3,18 @@ import pytest
 import torch
 
 from chid.push import direction_angle
-from policy.dqn import (dqn_loss, epsilon, make_optimizer, make_target, next_q_max, seed_everything,
-                        sync_target, td_target, to_tensors, update)
+from policy.dqn import (
+    dqn_loss,
+    epsilon,
+    make_optimizer,
+    make_target,
+    next_q_max,
+    seed_everything,
+    sync_target,
+    td_target,
+    to_tensors,
+    update,
+)
 from policy.dqn_config import PRESETS, DQNConfig, QNetConfig, ReplayConfig
 from policy.qnet import QNet
 from policy.replay import PrioritizedReplay

@@ -8,7 +8,14 @@ from torchvision import models
 
 from chid.push import NUM_DIRECTIONS, direction_angle
 from policy.dqn_config import PRESETS, QNetConfig
-from policy.qnet import QNet, load_pretrained, parameter_count, q_maps, rotate_from_axis, rotate_to_axis
+from policy.qnet import (
+    QNet,
+    load_pretrained,
+    parameter_count,
+    q_maps,
+    rotate_from_axis,
+    rotate_to_axis,
+)
 
 HEADINGS = torch.as_tensor(direction_angle(np.arange(NUM_DIRECTIONS)), dtype=torch.float32)
 
