@@ -13,7 +13,7 @@ import math
 import os
 
 from chid.card import to_yaml
-from chid.files import markdown_table
+from chid.files import markdown_table, write_text
 
 METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc")
 
@@ -128,8 +128,5 @@ def write_model_card(out_dir: str | os.PathLike, result: dict, checkpoint: dict,
                      data_card: str | None = None, command: str | None = None) -> str:
     """Write ``MODEL_CARD.md`` into ``out_dir`` atomically; return its path."""
     path = os.path.join(os.fspath(out_dir), "MODEL_CARD.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(model_card(result, checkpoint, parameters, data_card, command))
-    os.replace(tmp, path)
+    write_text(path, model_card(result, checkpoint, parameters, data_card, command))
     return path

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import os
 import pickle
-from pathlib import Path
 
 import torch
 
+from chid.config import from_dict, to_dict
+from chid.files import atomic_path
 from prnet.model import PRNet, PRNetConfig
 
 FORMAT = "prnet-checkpoint"
@@ -26,12 +27,10 @@ def save_checkpoint(path: str | os.PathLike, model: PRNet, **extra) -> None:
 
     ``extra`` values must be tensors, state dicts or JSON-like (numbers, strings, lists, dicts).
     """
-    path = Path(path)
-    state = {"format": FORMAT, "version": VERSION, "model_config": model.config.to_dict(),
+    state = {"format": FORMAT, "version": VERSION, "model_config": to_dict(model.config),
              "model": model.state_dict(), **extra}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
@@ -54,11 +53,16 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     return state
 
 
+def default_device() -> torch.device:
+    """The device PR-Net runs on unless told otherwise: the GPU when there is one."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> PRNet:
     """Rebuild the model of a checkpoint, in eval mode on ``device``."""
     state = read_checkpoint(path)
     try:
-        model = PRNet(PRNetConfig.from_dict(state["model_config"]))
+        model = PRNet(from_dict(PRNetConfig, state["model_config"]))
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: damaged PR-Net checkpoint ({str(e).splitlines()[0]})") from None

@@ -7,7 +7,6 @@ images with the fixed normalisation stored in every checkpoint.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -18,6 +17,9 @@ from prnet.backbones import get_backbone, norm_layer
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# P(separation) at or above this is class 1 (separation): the predicted class of every metric
+# and the sign of the push reward (paper eq. 8).
+DECISION_THRESHOLD = 0.5
 
 
 @dataclass(frozen=True)
@@ -37,7 +39,8 @@ class PRNetConfig:
     fc: tuple[int, int] = (2048, 512)
     dropout: float = 0.5
     # Normalisation: x = clip(h / height_range_m, 0, 1) replicated to 3 channels, then
-    # (x - mean) / std per channel. Lossless meters in, no 8-bit wrap-around (FACTS.md).
+    # (x - mean) / std per channel. Lossless meters in, no 8-bit wrap-around
+    # (docs/paper-notes.md).
     # input_channels = 1 (compact trunk only) keeps one channel, standardised with mean[0] and
     # std[0]: our trunk has no ImageNet weights to match, and the two copies cost 11% of a step.
     input_channels: int = 3
@@ -69,17 +72,6 @@ class PRNetConfig:
             raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
         if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PRNetConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown PR-Net config fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def prepare(depth: torch.Tensor, config: PRNetConfig) -> torch.Tensor:

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from prnet.checkpoint import load_model
-from prnet.model import prepare
+from prnet.checkpoint import default_device, load_model
+from prnet.model import DECISION_THRESHOLD, prepare
 
 SEPARATION_REWARD = 0.5
 AGGREGATION_REWARD = -0.5
@@ -28,7 +28,7 @@ class PushReward:
     """
 
     def __init__(self, checkpoint: str | os.PathLike, device: str | torch.device | None = None):
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = torch.device(device or default_device())
         self.model = load_model(checkpoint, self.device)
 
     @staticmethod
@@ -54,4 +54,4 @@ class PushReward:
 
     def __call__(self, before, after) -> Reward:
         p = self.probability(before, after)
-        return Reward(np.where(p >= 0.5, SEPARATION_REWARD, AGGREGATION_REWARD), p)
+        return Reward(np.where(p >= DECISION_THRESHOLD, SEPARATION_REWARD, AGGREGATION_REWARD), p)
