@@ -2,16 +2,15 @@
 
 Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, confusion, and
 breakdowns by number of objects, difficulty, object kind and change of the separation score),
-``metrics.md``, PNGs of the
-confusion matrix, the ROC curve and a reliability diagram, and ``MODEL_CARD.md``
-(:mod:`prnet.card`).
+``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
+``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the :class:`EvalConfig` and the
+command line).
 """
 from __future__ import annotations
 
-import json
-import os
 import shlex
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +19,34 @@ import torch
 from sklearn import metrics as skm
 from torch.utils.data import DataLoader
 
-from prnet.checkpoint import CheckpointError, load_model, read_checkpoint
+from chid.config import field_default, to_dict
+from chid.files import atomic_path, markdown_table, write_json, write_text
+from prnet.checkpoint import default_device, load_model, read_checkpoint
+from prnet.data import PairDataset
+from prnet.model import DECISION_THRESHOLD
+from prnet.train import evaluate
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What prnet-eval evaluates, and how; written to the output folder's config.json."""
+
+    checkpoint: str
+    data: str                      # a CHID file, e.g. the test split
+    out: str                       # folder for the results
+    batch_size: int = 64
+    workers: int = 2               # data loading processes
+    data_card: str | None = None   # path or URL of the training data's card, for MODEL_CARD.md
+
+    def __post_init__(self):
+        if self.batch_size < 1 or self.workers < 0:
+            raise ValueError(f"need batch size >= 1 and workers >= 0, got {self.batch_size} "
+                             f"and {self.workers}")
 
 
 def classification_metrics(probability: np.ndarray, label: np.ndarray) -> dict:
     """Accuracy, precision, recall, F1 (class 1 = separation), ROC-AUC and the confusion matrix."""
-    pred = (probability >= 0.5).astype(int)
+    pred = (probability >= DECISION_THRESHOLD).astype(int)
     p, r, f1, _ = skm.precision_recall_fscore_support(label, pred, average="binary", zero_division=0)
     auc = skm.roc_auc_score(label, probability) if len(np.unique(label)) == 2 else float("nan")
     return {"n": int(len(label)), "accuracy": float((pred == label).mean()), "precision": float(p),
@@ -62,13 +83,21 @@ def breakdowns(frame: pd.DataFrame) -> dict:
 def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
     """The pair metadata of a CHID file with the model's P(separation) per pair."""
     import chid
-    from prnet.train import _Pairs, evaluate
 
     pairs = chid.PushPairs(path)
-    loader = DataLoader(_Pairs(pairs), batch_size=batch_size, num_workers=workers)
+    loader = DataLoader(PairDataset(pairs), batch_size=batch_size, num_workers=workers)
     frame = pairs.frame.copy()
     frame["probability"] = evaluate(model, loader, device)["probability"]
     return frame
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
 
 
 def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
@@ -87,9 +116,7 @@ def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
     ax.set(xticks=[0, 1], yticks=[0, 1], xticklabels=["aggregation", "separation"],
            yticklabels=["aggregation", "separation"], xlabel="predicted", ylabel="true",
            title=f"accuracy {result['accuracy']:.1%}")
-    fig.tight_layout()
-    fig.savefig(out / "confusion.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "confusion.png")
 
     fig, ax = plt.subplots(figsize=(4.2, 4))
     if len(np.unique(y)) == 2:
@@ -98,9 +125,7 @@ def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
     ax.plot([0, 1], [0, 1], "k--", lw=0.8)
     ax.set(xlabel="false positive rate", ylabel="true positive rate", title="ROC")
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(out / "roc.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "roc.png")
 
     fig, ax = plt.subplots(figsize=(4.2, 4))
     frac, mean_p = calibration_curve(y, p, n_bins=10, strategy="uniform")
@@ -109,9 +134,7 @@ def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
     ax.set(xlabel="predicted P(separation)", ylabel="observed share of separation",
            title="reliability", xlim=(0, 1), ylim=(0, 1))
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(out / "reliability.png", dpi=110)
-    plt.close(fig)
+    _save(fig, out / "reliability.png")
 
 
 def _strict_json(value):
@@ -124,76 +147,82 @@ def _strict_json(value):
 
 
 def _markdown(result: dict, checkpoint: str, data: str) -> str:
-    lines = [f"# PR-Net evaluation", "", f"- checkpoint: `{checkpoint}`", f"- data: `{data}`",
-             f"- pairs: {result['n']}", "",
-             "| metric | value |", "|---|---|"]
-    lines += [f"| {k} | {result[k]:.4f} |" for k in ("accuracy", "precision", "recall", "f1", "roc_auc")]
+    lines = ["# PR-Net evaluation", "", f"- checkpoint: `{checkpoint}`", f"- data: `{data}`",
+             f"- pairs: {result['n']}", ""]
+    lines += markdown_table(["metric", "value"], [[k, f"{result[k]:.4f}"] for k in
+                                                  ("accuracy", "precision", "recall", "f1", "roc_auc")])
     cm = result["confusion"]
-    lines += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", "",
-              "| | 0 | 1 |", "|---|---|---|", f"| 0 | {cm[0][0]} | {cm[0][1]} |",
-              f"| 1 | {cm[1][0]} | {cm[1][1]} |"]
+    lines += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
+    lines += markdown_table(["", 0, 1], [[0, *cm[0]], [1, *cm[1]]])
     for name, table in result["breakdown"].items():
-        lines += ["", f"## By {name.replace('_', ' ')}", "",
-                  f"| {name} | pairs | accuracy | f1 | roc_auc |", "|---|---|---|---|---|"]
-        lines += [f"| {k} | {v['n']} | {v['accuracy']:.3f} | {v['f1']:.3f} | {v['roc_auc']:.3f} |"
-                  for k, v in table.items()]
+        lines += ["", f"## By {name.replace('_', ' ')}", ""]
+        lines += markdown_table([name, "pairs", "accuracy", "f1", "roc_auc"],
+                                [[k, v["n"], f"{v['accuracy']:.3f}", f"{v['f1']:.3f}",
+                                  f"{v['roc_auc']:.3f}"] for k, v in table.items()])
     return "\n".join(lines) + "\n"
 
 
-def run(checkpoint: str, data: str, out: str, batch_size: int = 64, workers: int = 2,
-        device: torch.device | None = None, data_card: str | None = None,
-        command: str | None = None) -> dict:
-    """Evaluate; write metrics.json, metrics.md, the plots and MODEL_CARD.md into ``out``.
-
-    ``data_card``: path or URL of the training data's card, linked from the model card.
-    """
+def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None = None) -> dict:
+    """Evaluate; write metrics.json, metrics.md, the plots, MODEL_CARD.md and config.json (``cfg``
+    and the ``command`` line) into ``cfg.out``."""
     from prnet.card import write_model_card
 
-    device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    model = load_model(checkpoint, device)
-    frame = predict(model, data, batch_size, workers, device)
+    device = device or default_device()
+    model = load_model(cfg.checkpoint, device)
+    frame = predict(model, cfg.data, cfg.batch_size, cfg.workers, device)
     result = classification_metrics(frame["probability"].to_numpy(), frame["label"].to_numpy())
     result["breakdown"] = breakdowns(frame)
-    result["checkpoint"], result["data"] = str(checkpoint), str(data)
-    state = read_checkpoint(checkpoint)
+    result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
+    state = read_checkpoint(cfg.checkpoint)
     result["train_config"] = state.get("train_config")
-    out = Path(out)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(_strict_json(result), indent=2))
-    os.replace(tmp, out / "metrics.json")
-    (out / "metrics.md").write_text(_markdown(result, checkpoint, data))
+    write_json(out / "config.json", {"command": command, "config": to_dict(cfg)})
+    write_json(out / "metrics.json", _strict_json(result))
+    write_text(out / "metrics.md", _markdown(result, cfg.checkpoint, cfg.data))
     _plots(frame, result, out)
-    write_model_card(out, result, state, sum(p.numel() for p in model.parameters()), data_card,
+    write_model_card(out, result, state, sum(p.numel() for p in model.parameters()), cfg.data_card,
                      command)
     return result
 
 
 def cli(argv=None) -> int:
-    from chid.cli import OneLineParser
-    from chid.schema import SchemaError, open_pairs
+    """prnet-eval. Exit status 2 for option values that make no sense, 1 for a checkpoint or data
+    file that cannot be read (chid.cli's rule)."""
+    from chid.cli import OneLineParser, fail, usage_error
+    from chid.schema import open_pairs
 
-    p = OneLineParser(prog="prnet-eval", description="Evaluate a PR-Net checkpoint on a CHID file.")
+    def default(name):
+        return field_default(EvalConfig, name)
+
+    prog = "prnet-eval"
+    p = OneLineParser(prog=prog, description="Evaluate a PR-Net checkpoint on a CHID file.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True, help="CHID file, e.g. the test split")
-    p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md and PNGs")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--data-card", default=None,
+    p.add_argument("--out", required=True,
+                   help="folder for metrics.json, metrics.md, PNGs, MODEL_CARD.md and config.json")
+    p.add_argument("--batch-size", type=int, default=default("batch_size"),
+                   help="default %(default)s")
+    p.add_argument("--workers", type=int, default=default("workers"),
+                   help="data loading processes (default %(default)s)")
+    p.add_argument("--data-card", default=default("data_card"),
                    help="the training data's card (e.g. data_cards/chid-default.md), linked from "
                         "MODEL_CARD.md")
     args = p.parse_args(argv)
-    command = shlex.join(["prnet-eval", *(sys.argv[1:] if argv is None else argv)])
     try:
-        read_checkpoint(args.checkpoint)
-        open_pairs(args.data).close()
-        result = run(args.checkpoint, args.data, args.out, args.batch_size, args.workers,
-                     data_card=args.data_card, command=command)
-    except (CheckpointError, SchemaError, ValueError) as e:
-        print(f"prnet-eval: error: {e}", file=sys.stderr)
-        return 1
+        cfg = EvalConfig(args.checkpoint, args.data, args.out, args.batch_size, args.workers,
+                         args.data_card)
+    except ValueError as e:
+        return usage_error(prog, str(e))
+    command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
+    try:
+        read_checkpoint(cfg.checkpoint)
+        open_pairs(cfg.data).close()
+        result = run(cfg, command=command)
+    except (OSError, ValueError) as e:   # CheckpointError and SchemaError are ValueErrors
+        return fail(prog, str(e))
     print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f} "
-          f"on {result['n']} pairs; wrote {args.out}/metrics.json and MODEL_CARD.md")
+          f"on {result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
     return 0
 
 

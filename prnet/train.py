@@ -1,18 +1,17 @@
 """prnet-train: PR-Net as a standalone classifier on CHID pairs.
 
 Flat functions in order: ``load_data``, ``train_one_epoch``, ``evaluate``, ``main``,
-``get_args_parser``. Defaults are the paper's (VGG-16 trunks, SGD lr 1e-4, momentum 0.95,
+``get_args_parser``; the datasets, in-memory batches and augmentation they use are
+:mod:`prnet.data`. Defaults are the paper's (VGG-16 trunks, SGD lr 1e-4, momentum 0.95,
 weight decay 2e-5, batch 32, 60 epochs, random horizontal and vertical flips); ``--quick`` is a
 configuration that trains on a laptop CPU in minutes.
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
-import json
-import os
 import random
+import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -22,12 +21,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import DataLoader, Subset
 
-from chid.separation import clearance_map
+from chid.config import field_default, from_dict, to_dict
+from chid.files import atomic_path, write_csv, write_json
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
-from prnet.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
-from prnet.model import PRNet, PRNetConfig, prepare
+from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
+from prnet.data import InMemoryBatches, PairDataset, augment, clearance_cap, scene_split
+from prnet.model import DECISION_THRESHOLD, PRNet, PRNetConfig, prepare
+
+OPTIMIZERS = ("sgd", "adam")            # adam: AdamW
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -62,19 +66,16 @@ class TrainConfig:
     dense_weight: float = 0.0
 
     def __post_init__(self):
-        if self.optimizer not in ("sgd", "adam"):
-            raise ValueError(f"optimizer must be sgd or adam, got {self.optimizer!r}")
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"schedule must be constant or cosine, got {self.schedule!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
             raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
         if self.val is None and not 0 < self.val_fraction < 1:
             raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
         if self.dense_weight < 0 or (self.dense_weight > 0) != self.model.dense_head:
             raise ValueError("dense_weight > 0 goes with a model with a dense head, and only then")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 # Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
@@ -104,131 +105,6 @@ def seed_everything(seed: int) -> torch.Generator:
     np.random.seed(seed)
     torch.manual_seed(seed)
     return torch.Generator().manual_seed(seed)
-
-
-NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no dense head
-TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
-
-
-class _Pairs(Dataset):
-    """(before, after, label, reversed, target) depth pairs in meters; items from ``len(pairs)`` on
-    are the time-reversed copies when ``reverse_negatives`` is on. ``target`` is the pair's dense
-    target (4, S/4, S/4), the before then after clearance maps (chid.separation.clearance_map) at
-    1/4 resolution, when ``clearance_cap`` is given (``pairs`` then need ``seg`` and
-    ``clearance``), else :data:`NO_TARGET`. Flips, reversal and normalisation happen on whole
-    batches in the training process (:func:`augment`, :func:`forward`), where they are cheaper
-    than per pair in loader workers."""
-
-    def __init__(self, pairs, reverse_negatives: bool = False, clearance_cap: float | None = None):
-        self.pairs, self.reverse, self.cap = pairs, reverse_negatives, clearance_cap
-
-    def __len__(self):
-        return len(self.pairs) * (2 if self.reverse else 1)
-
-    def __getitem__(self, i):
-        item = self.pairs[i % len(self.pairs)]
-        target = NO_TARGET
-        if self.cap is not None:
-            maps = [clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(), self.cap)
-                    for w in ("before", "after")]
-            target = F.avg_pool2d(torch.from_numpy(np.concatenate(maps)), TARGET_POOL)
-        return item["before"], item["after"], item["label"], torch.tensor(i >= len(self.pairs)), target
-
-
-def augment(before, after, label, reversed_, target, flips: bool, generator: torch.Generator):
-    """A batch's time-reversed pairs swapped and labelled 0 (undoing a push is aggregation), and
-    random horizontal and vertical flips per pair, the same for its two maps and its dense target
-    (channels 0-1 before, 2-3 after; empty when there is none)."""
-    r = reversed_.view(-1, 1, 1, 1)
-    before, after = torch.where(r, after, before), torch.where(r, before, after)
-    label = torch.where(reversed_, torch.zeros_like(label), label)
-    dense = target.numel() > 0
-    if dense:
-        target = torch.where(r, target.roll(2, dims=1), target)
-    if flips:
-        for dim in (-1, -2):
-            flip = (torch.rand(len(label), generator=generator) < 0.5).view(-1, 1, 1, 1)
-            before = torch.where(flip, before.flip(dim), before)
-            after = torch.where(flip, after.flip(dim), after)
-            if dense:
-                target = torch.where(flip, target.flip(dim), target)
-    return before, after, label, target
-
-
-class InMemoryBatches:
-    """Batches of (before, after, label, reversed, target) from pairs decoded once into memory.
-
-    The maps are read through a DataLoader once, resized to the network's input size (area
-    averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
-    take 2 GB; dense targets (``clearance_cap``, see :class:`_Pairs`) another 0.8 GB at 224 px
-    maps. Training then costs no decoding at all, which on a 2-core machine is the difference
-    between the loader competing with the model for the cores and not.
-    """
-
-    def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
-                 reverse_negatives: bool, generator: torch.Generator | None, workers: int,
-                 progress: bool = False, desc: str = "loading", clearance_cap: float | None = None):
-        from tqdm import tqdm
-
-        n = len(pairs)
-        self.before = torch.empty(n, 1, input_size, input_size, dtype=torch.float16)
-        self.after = torch.empty_like(self.before)
-        self.label = torch.empty(n, dtype=torch.int64)
-        self.target = None
-        loader = DataLoader(_Pairs(pairs, clearance_cap=clearance_cap), batch_size=256,
-                            num_workers=workers)
-        i = 0
-        for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
-                                                    disable=not progress, leave=False):
-            k = len(label)
-            if target.numel():
-                if self.target is None:
-                    self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)
-                self.target[i:i + k] = target.half()
-            for src, dst in ((before, self.before), (after, self.after)):
-                if src.shape[-1] != input_size:
-                    src = F.interpolate(src, size=(input_size, input_size), mode="area")
-                dst[i:i + k] = src.half()
-            self.label[i:i + k] = label
-            i += k
-        self.batch_size, self.shuffle, self.drop_last = batch_size, shuffle, drop_last
-        self.reverse, self.generator = reverse_negatives, generator
-        self.dataset = _Pairs(pairs, reverse_negatives, clearance_cap)   # what a DataLoader serves
-
-    def _count(self) -> int:
-        return len(self.label) * (2 if self.reverse else 1)
-
-    def __len__(self) -> int:
-        n, b = self._count(), self.batch_size
-        return n // b if self.drop_last and n > b else -(-n // b)
-
-    def __iter__(self):
-        n = len(self.label)
-        order = (torch.randperm(self._count(), generator=self.generator) if self.shuffle
-                 else torch.arange(self._count()))
-        for k in range(len(self)):
-            chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
-            idx = chunk % n
-            target = NO_TARGET.expand(len(idx), 0) if self.target is None else self.target[idx].float()
-            yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n, target
-
-
-def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
-    """Logits of a batch of (B, 1, H, W) depth pairs in meters; with ``dense``, (logits, the
-    dense head's maps)."""
-    cfg = model.config
-    b = prepare(before.to(device, non_blocking=True), cfg)
-    a = prepare(after.to(device, non_blocking=True), cfg)
-    return model.forward_dense(b, a) if dense else model(b, a)
-
-
-def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row positions of (train, val) with whole scenes on one side: never split by pair."""
-    scenes = np.unique(frame["scene_id"].to_numpy())
-    rng = np.random.default_rng(seed)
-    val_scenes = rng.choice(scenes, size=max(1, int(round(len(scenes) * fraction))), replace=False)
-    is_val = frame["scene_id"].isin(val_scenes).to_numpy()
-    return np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
 
 
 def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False):
@@ -264,8 +140,8 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
         val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
                               reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
         return train, val, what + " in memory"
-    train_set = _Pairs(train_subset, cfg.reverse_negatives, cap)
-    val_set = _Pairs(val_pairs)
+    train_set = PairDataset(train_subset, cfg.reverse_negatives, cap)
+    val_set = PairDataset(val_pairs)
     kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
@@ -274,12 +150,13 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     return train_loader, val_loader, what
 
 
-def clearance_cap(path) -> float:
-    """The clearance cap (m) a CHID file's labels were computed with (its generator config)."""
-    from chid.schema import open_pairs
-
-    with open_pairs(path) as f:
-        return float(json.loads(f.attrs["config"])["label"]["clearance_cap"])
+def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
+    """Logits of a batch of (B, 1, H, W) depth pairs in meters; with ``dense``, (logits, the
+    dense head's maps)."""
+    cfg = model.config
+    b = prepare(before.to(device, non_blocking=True), cfg)
+    a = prepare(after.to(device, non_blocking=True), cfg)
+    return model.forward_dense(b, a) if dense else model(b, a)
 
 
 def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
@@ -368,7 +245,7 @@ def evaluate(model, loader, device) -> dict:
         probs.append(torch.softmax(logits, 1)[:, 1].cpu())
         labels.append(label)
     p, y = torch.cat(probs).numpy(), torch.cat(labels).numpy()
-    return {"loss": loss_sum / max(len(y), 1), "acc": float(((p >= 0.5) == y).mean()) if len(y) else 0.0,
+    return {"loss": loss_sum / max(len(y), 1), "acc": float(((p >= DECISION_THRESHOLD) == y).mean()) if len(y) else 0.0,
             "probability": p, "label": y}
 
 
@@ -389,23 +266,9 @@ def _plot_curves(rows: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _write_metrics_csv(rows: list[dict], path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
-
-
-def _jsonable(cfg: TrainConfig) -> dict:
-    return json.loads(json.dumps(cfg.to_dict()))
 
 
 def make_optimizer(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
@@ -423,11 +286,12 @@ def make_scheduler(cfg: TrainConfig, optimizer, steps_per_epoch: int):
 
 
 def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
-         device: torch.device | None = None) -> dict:
-    """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png, config.json."""
+         device: torch.device | None = None, command: str | None = None) -> dict:
+    """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png and config.json
+    (``cfg`` and the ``command`` line that ran it)."""
     out = Path(cfg.out)
     last, best = out / "last.pt", out / "best.pt"
-    device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = device or default_device()
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
                               f"choose another --out")
@@ -447,8 +311,11 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     rows, start, best_acc = [], 1, -1.0
     if resume and last.exists():
         state = read_checkpoint(last)
-        saved = {k: v for k, v in state["train_config"].items() if k != "epochs"}
-        if saved != {k: v for k, v in _jsonable(cfg).items() if k != "epochs"}:
+        try:
+            saved = from_dict(TrainConfig, state["train_config"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{last}: damaged training config ({e})") from None
+        if dataclasses.replace(saved, epochs=cfg.epochs) != cfg:
             raise CheckpointError(f"{last} was trained with another configuration; resume with "
                                   f"the same arguments (only --epochs may change)")
         model.load_state_dict(state["model"])
@@ -459,7 +326,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         generator.set_state(state["rng_loader"])
         augment_rng.set_state(state["rng_augment"])
         rows, best_acc, start = state["history"], state["best_acc"], state["epoch"] + 1
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    write_json(out / "config.json", {"command": command, "config": to_dict(cfg)})
     if progress:
         print(f"prnet-train: {what}, {cfg.model.backbone} on {device}, epochs {start}..{cfg.epochs}",
               file=sys.stderr)
@@ -472,7 +339,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         val = evaluate(model, val_loader, device)
         row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
         rows.append(row)
-        extra = dict(train_config=_jsonable(cfg), epoch=epoch,
+        extra = dict(train_config=to_dict(cfg), epoch=epoch,
                      history=rows, val_acc=val["acc"])
         if val["acc"] > best_acc:
             best_acc = val["acc"]
@@ -482,7 +349,7 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
                         rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
                         rng_augment=augment_rng.get_state(),
                         best_acc=best_acc, **extra)
-        _write_metrics_csv(rows, out / "metrics.csv")
+        write_csv(out / "metrics.csv", rows)
         _plot_curves(rows, out / "curves.png")
         if progress:
             print(f"epoch {epoch}: train loss {row['train_loss']:.4f} acc {row['train_acc']:.3f}, "
@@ -492,41 +359,74 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     return {"best_val_acc": best_acc, "history": rows}
 
 
+def _preset_help(text: str, name: str) -> str:
+    """``text`` and the default of an option that the presets may set, from TrainConfig (or
+    PRNetConfig for model fields) and :data:`PRESETS`: the paper's value, then each preset's."""
+    model = name in {f.name for f in dataclasses.fields(PRNetConfig)}
+
+    def value(preset: dict):
+        if model:
+            return getattr(preset.get("model", field_default(TrainConfig, "model")), name)
+        return preset.get(name, field_default(TrainConfig, name))
+
+    paper, others = value(PRESETS["paper"]), {}
+    for k, v in PRESETS.items():
+        if value(v) != paper:
+            others.setdefault(value(v), []).append(k)
+    return f"{text} (default {paper}" + "".join(
+        f"; --preset {'/'.join(ks)}: {v}" for v, ks in others.items()) + ")"
+
+
 def get_args_parser() -> argparse.ArgumentParser:
+    """Options; those the presets set default to None (the preset's value), the rest to
+    TrainConfig's."""
     from chid.cli import OneLineParser
+
+    def default(name):
+        return field_default(TrainConfig, name)
 
     p = OneLineParser(prog="prnet-train", description="Train PR-Net on CHID push pairs.")
     p.add_argument("--train", required=True, help="CHID training file")
-    p.add_argument("--val", default=None, help="CHID validation file (default: cut from --train)")
-    p.add_argument("--val-fraction", type=float, default=0.1,
-                   help="share of training scenes held out when there is no --val (default 0.1)")
+    p.add_argument("--val", default=default("val"),
+                   help="CHID validation file (default: cut from --train)")
+    p.add_argument("--val-fraction", type=float, default=default("val_fraction"),
+                   help="share of training scenes held out when there is no --val "
+                        "(default %(default)s)")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--backbone", choices=sorted(BACKBONES), default=None, help="trunk (default vgg16)")
+    p.add_argument("--backbone", choices=sorted(BACKBONES), default=None,
+                   help=_preset_help("trunk", "backbone"))
     p.add_argument("--shared-trunk", action="store_true", help="one trunk for before and after")
-    p.add_argument("--input-size", type=int, default=None, help="network input side (default 224)")
-    p.add_argument("--epochs", type=int, default=None, help="default 60")
-    p.add_argument("--batch-size", type=int, default=None, help="default 32")
-    p.add_argument("--optimizer", choices=("sgd", "adam"), default=None, help="default sgd")
-    p.add_argument("--lr", type=float, default=None, help="default 1e-4")
-    p.add_argument("--momentum", type=float, default=None, help="default 0.95")
-    p.add_argument("--weight-decay", type=float, default=None, help="default 2e-5")
-    p.add_argument("--schedule", choices=("constant", "cosine"), default=None,
-                   help="learning rate schedule (default constant, as the paper)")
+    p.add_argument("--input-size", type=int, default=None,
+                   help=_preset_help("network input side", "input_size"))
+    p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
+    p.add_argument("--batch-size", type=int, default=None,
+                   help=_preset_help("pairs per step", "batch_size"))
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default=None,
+                   help=_preset_help("sgd, or adam (AdamW)", "optimizer"))
+    p.add_argument("--lr", type=float, default=None, help=_preset_help("learning rate", "lr"))
+    p.add_argument("--momentum", type=float, default=None,
+                   help=_preset_help("SGD momentum", "momentum"))
+    p.add_argument("--weight-decay", type=float, default=None,
+                   help=_preset_help("weight decay", "weight_decay"))
+    p.add_argument("--schedule", choices=SCHEDULES, default=None,
+                   help=_preset_help("learning rate schedule", "schedule"))
     p.add_argument("--no-flips", action="store_true", help="no random horizontal/vertical flips")
     p.add_argument("--reverse-negatives", action="store_true",
                    help="add time-reversed pairs (after, before) labelled 0")
-    p.add_argument("--pretrained", default=None,
+    p.add_argument("--pretrained", default=default("pretrained"),
                    help="PATH of a torchvision state dict, or 'imagenet' (needs the internet)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
                    help="paper (default: VGG-16, the paper's training), cpu (the CPU "
                         "configuration) or quick; explicit options override it")
     p.add_argument("--quick", action="store_true", help="same as --preset quick")
-    p.add_argument("--max-pairs", type=int, default=None, help="use only the first N pairs")
-    p.add_argument("--workers", type=int, default=2, help="data loading processes (default 2)")
+    p.add_argument("--max-pairs", type=int, default=default("max_pairs"),
+                   help="use only the first N pairs")
+    p.add_argument("--workers", type=int, default=default("workers"),
+                   help="data loading processes (default %(default)s)")
     p.add_argument("--in-memory", action=argparse.BooleanOptionalAction, default=None,
-                   help="decode all depth pairs into memory once at the input size (default: on "
-                        "for the cpu and quick presets)")
-    p.add_argument("--seed", type=int, default=0)
+                   help=_preset_help("decode all depth pairs into memory once at the input size",
+                                     "in_memory"))
+    p.add_argument("--seed", type=int, default=default("seed"), help="default %(default)s")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
@@ -552,20 +452,26 @@ def config_from_args(args) -> TrainConfig:
 
 
 def cli(argv=None) -> int:
-    from chid.schema import SchemaError, open_pairs
+    """prnet-train. Exit status 2 for option values that make no sense, 1 for files or a run
+    that cannot be read or continued (chid.cli's rule), 130 when interrupted."""
+    from chid.cli import fail, usage_error
+    from chid.schema import open_pairs
 
+    prog = "prnet-train"
     args = get_args_parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
+    except ValueError as e:
+        return usage_error(prog, str(e))
+    command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
+    try:
         for path in filter(None, (cfg.train, cfg.val)):
             open_pairs(path).close()
-        main(cfg, resume=args.resume, progress=not args.quiet)
-    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError, SchemaError,
-            CheckpointError) as e:
-        print(f"prnet-train: error: {e}", file=sys.stderr)
-        return 1
+        main(cfg, resume=args.resume, progress=not args.quiet, command=command)
+    except (OSError, RuntimeError, ValueError) as e:   # SchemaError, CheckpointError: ValueErrors
+        return fail(prog, str(e))
     except KeyboardInterrupt:
-        print("prnet-train: interrupted; rerun with --resume to continue", file=sys.stderr)
+        print(f"{prog}: interrupted; rerun with --resume to continue", file=sys.stderr)
         return 130
     return 0
 

@@ -21,7 +21,7 @@ def evaluated(toy_file, toy_test_file, tmp_path_factory):
     argv = ["--checkpoint", str(run_dir / "last.pt"), "--data", str(toy_test_file), "--out", str(out),
             "--workers", "0", "--data-card", "data_cards/chid-default.md"]
     assert cli(argv) == 0
-    return run_dir / "last.pt", out
+    return run_dir / "last.pt", out, argv
 
 
 def _rows(text: str, heading: str) -> list[list[str]]:
@@ -43,8 +43,9 @@ def _same(cell: str, value: float | None) -> bool:
     return cell == "n/a" if _undefined(value) else cell == f"{value:.4f}"
 
 
+@pytest.mark.slow
 def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
-    checkpoint, out = evaluated
+    checkpoint, out, _ = evaluated
     card = (out / "MODEL_CARD.md").read_text()
     m = json.loads((out / "metrics.json").read_text())
     state = read_checkpoint(checkpoint)
@@ -81,3 +82,13 @@ def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
     assert re.search(r"`prnet-eval --checkpoint \S+last.pt --data \S+ --out \S+ --workers 0 "
                      r"--data-card data_cards/chid-default.md`", card)
     assert "## Limitations" in card and "Simulation only" in card
+
+
+@pytest.mark.slow
+def test_eval_writes_its_config_and_command_beside_the_results(evaluated):
+    checkpoint, out, argv = evaluated
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["command"] == "prnet-eval " + " ".join(argv)
+    assert saved["config"] == {"checkpoint": str(checkpoint), "data": argv[3], "out": str(out),
+                               "batch_size": 64, "workers": 0,
+                               "data_card": "data_cards/chid-default.md"}

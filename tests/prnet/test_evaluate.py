@@ -1,12 +1,10 @@
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from prnet.evaluate import classification_metrics, run
+from prnet.evaluate import EvalConfig, classification_metrics, cli, run
 from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
 from prnet.train import TrainConfig, main
 from tests.prnet.test_train import TOY_TRAINING
@@ -29,8 +27,9 @@ def test_metrics_exact():
     assert m["roc_auc"] == pytest.approx(8 / 9)
 
 
+@pytest.mark.slow
 def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_path):
-    result = run(str(trained), str(toy_test_file), str(tmp_path), workers=0)
+    result = run(EvalConfig(str(trained), str(toy_test_file), str(tmp_path), workers=0))
     assert result["accuracy"] >= 0.9
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert {"accuracy", "precision", "recall", "f1", "roc_auc", "confusion", "breakdown"} <= set(saved)
@@ -44,6 +43,7 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
     assert "| accuracy |" in (tmp_path / "metrics.md").read_text()
 
 
+@pytest.mark.slow
 def test_push_reward_for_one_pair_and_a_batch(trained, toy_test_file):
     import chid
     reward = PushReward(trained, device="cpu")
@@ -60,11 +60,15 @@ def test_push_reward_for_one_pair_and_a_batch(trained, toy_test_file):
         reward(np.zeros((2, 2, 3, 4, 5)), np.zeros((2, 2, 3, 4, 5)))
 
 
-def test_eval_cli_errors(tmp_path, toy_test_file):
-    r = subprocess.run([sys.executable, "-m", "prnet.evaluate", "--checkpoint", str(tmp_path / "x.pt"),
-                        "--data", str(toy_test_file), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True)
-    assert r.returncode == 1 and "no such checkpoint" in r.stderr and r.stderr.count("\n") == 1
+def test_eval_cli_errors(tmp_path, toy_test_file, capsys):
+    argv = ["--data", str(toy_test_file), "--out", str(tmp_path / "o")]
+    assert cli(["--checkpoint", str(tmp_path / "x.pt"), *argv]) == 1
+    err = capsys.readouterr().err
+    assert "no such checkpoint" in err and err.count("\n") == 1
+    assert cli(["--checkpoint", str(tmp_path / "x.pt"), *argv, "--batch-size", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("prnet-eval: error: ") and "batch size" in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
 
 
 def test_separation_change_bins_cover_the_whole_range():

@@ -10,6 +10,7 @@ def _count(module):
     return sum(p.numel() for p in module.parameters())
 
 
+@pytest.mark.slow
 def test_default_is_the_papers_architecture():
     net = PRNet()
     assert net.config.backbone == "vgg16" and not net.config.shared_trunk
@@ -27,6 +28,7 @@ def test_default_is_the_papers_architecture():
     assert _count(net) == 2 * vgg + head == 59_582_594
 
 
+@pytest.mark.slow
 def test_feature_shapes_of_the_default():
     net = PRNet().eval()
     x = torch.zeros(1, 3, 224, 224)
@@ -38,7 +40,8 @@ def test_feature_shapes_of_the_default():
         assert net(x, x).shape == (1, 2)
 
 
-@pytest.mark.parametrize("name", sorted(BACKBONES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "vgg16" else n
+                                  for n in sorted(BACKBONES)])
 def test_every_backbone_and_the_head_adapts(name):
     cfg = PRNetConfig(backbone=name, input_size=128, head_channels=64, fc=(64, 32))
     net = PRNet(cfg).eval()
@@ -73,6 +76,7 @@ def test_prepare_normalises_heights_in_meters():
     assert small.shape == (2, 3, 128, 128)
 
 
+@pytest.mark.slow
 def test_pretrained_from_a_local_state_dict(tmp_path):
     ref = models.resnet18()
     path = tmp_path / "resnet18.pth"

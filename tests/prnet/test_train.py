@@ -1,15 +1,15 @@
 import csv
 import dataclasses
-import subprocess
-import sys
+import json
 
 import numpy as np
 import pytest
 import torch
 
 from prnet.checkpoint import read_checkpoint
+from prnet.data import augment, clearance_cap, scene_split
 from prnet.model import PRNetConfig
-from prnet.train import PRESETS, TrainConfig, main, scene_split
+from prnet.train import PRESETS, TrainConfig, cli, load_data, main, seed_everything
 
 TINY = PRNetConfig(backbone="compact", input_size=96, head_channels=32, fc=(64, 32), dropout=0.1)
 # Cosine decay lets BatchNorm's running statistics catch up with the last weights.
@@ -21,6 +21,7 @@ def _cfg(toy_file, out, **kw):
     return TrainConfig(**{"train": str(toy_file), "out": str(out), **TOY_TRAINING, **kw})
 
 
+@pytest.mark.slow
 def test_training_learns_a_separable_toy_set(toy_file, tmp_path):
     result = main(_cfg(toy_file, tmp_path / "run"), progress=False)
     rows = result["history"]
@@ -35,6 +36,7 @@ def test_training_learns_a_separable_toy_set(toy_file, tmp_path):
     assert read_checkpoint(run / "best.pt")["val_acc"] == result["best_val_acc"]
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(toy_file, tmp_path):
     kw = dict(schedule="constant")   # a cosine schedule's length depends on --epochs
     full = main(_cfg(toy_file, tmp_path / "full", epochs=3, **kw), progress=False)
@@ -60,7 +62,6 @@ def test_validation_split_is_by_scene(toy_file):
 
 
 def test_reversed_negatives_double_the_training_set(toy_file, tmp_path):
-    from prnet.train import augment, load_data, seed_everything
     cfg = _cfg(toy_file, tmp_path, reverse_negatives=True)
     train, _, _ = load_data(cfg, seed_everything(0))
     plain, _, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
@@ -75,7 +76,6 @@ def test_reversed_negatives_double_the_training_set(toy_file, tmp_path):
 
 
 def test_flips_move_both_maps_together():
-    from prnet.train import augment
     before = torch.arange(2 * 16.0).view(2, 1, 4, 4)
     after = before + 100
     seen = set()
@@ -92,7 +92,6 @@ def test_flips_move_both_maps_together():
 
 
 def test_in_memory_batches_match_the_file(toy_file, tmp_path):
-    from prnet.train import load_data, seed_everything
     streamed, val_s, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
     cached, val_m, what = load_data(_cfg(toy_file, tmp_path, in_memory=True), seed_everything(0))
     assert "in memory" in what and len(cached) == len(streamed) and len(val_m) == len(val_s)
@@ -106,6 +105,7 @@ def test_in_memory_batches_match_the_file(toy_file, tmp_path):
     assert not torch.equal(labels, torch.cat([y for _, _, y, *_ in cached]))  # a new order per epoch
 
 
+@pytest.mark.slow
 def test_in_memory_training_learns_and_resumes_exactly(toy_file, tmp_path):
     kw = dict(schedule="constant", in_memory=True, reverse_negatives=True)
     full = main(_cfg(toy_file, tmp_path / "full", epochs=3, **kw), progress=False)
@@ -130,17 +130,27 @@ def test_quick_configuration_deviates_only_where_it_says():
         (60, 32, "sgd", 1e-4, 0.95, 2e-5, True)
 
 
-def test_cli_smoke_and_errors(toy_file, tmp_path):
+@pytest.mark.slow
+def test_cli_smoke_and_errors(toy_file, tmp_path, capsys):
     out = tmp_path / "cli"
-    r = subprocess.run([sys.executable, "-m", "prnet.train", "--train", str(toy_file), "--out",
-                        str(out), "--quick", "--epochs", "1", "--workers", "0", "--quiet"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    argv = ["--train", str(toy_file), "--out", str(out), "--quick", "--epochs", "1", "--workers",
+            "0", "--quiet"]
+    assert cli(argv) == 0, capsys.readouterr().err
     assert (out / "best.pt").exists()
-    r = subprocess.run([sys.executable, "-m", "prnet.train", "--train", str(tmp_path / "no.h5"),
-                        "--out", str(tmp_path / "x")], capture_output=True, text=True)
-    assert r.returncode == 1 and r.stderr.strip().count("\n") == 0 and "no such file" in r.stderr
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["command"] == "prnet-train " + " ".join(argv)
+    assert saved["config"]["epochs"] == 1 and saved["config"]["model"]["backbone"] == "compact"
+    capsys.readouterr()
+    assert cli(["--train", str(tmp_path / "no.h5"), "--out", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "no such file" in err
     assert not (tmp_path / "x").exists()
+    # an option value that makes no sense is a usage error (2), like a bad flag
+    assert cli(["--train", str(toy_file), "--out", str(tmp_path / "y"), "--val-fraction", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("prnet-train: error: ") and "val-fraction" in err
+    assert not (tmp_path / "y").exists()
+    assert cli(argv) == 1 and "--resume" in capsys.readouterr().err   # a run is there already
 
 
 def test_precise_batchnorm_re_estimates_the_statistics_of_the_current_weights():
@@ -160,10 +170,10 @@ def test_precise_batchnorm_re_estimates_the_statistics_of_the_current_weights():
     assert bn.momentum == 0.1 and bn.num_batches_tracked.item() == 2
 
 
+@pytest.mark.slow
 def test_dense_targets_are_the_pooled_clearance_maps_and_training_uses_them(toy_file, tmp_path):
     import chid
     from chid.separation import clearance_map
-    from prnet.train import clearance_cap, load_data, seed_everything
     model = dataclasses.replace(TINY, fusion="early", dense_head=True)
     cfg = _cfg(toy_file, tmp_path / "dense", model=model, dense_weight=10.0, epochs=3)
     for in_memory in (False, True):
