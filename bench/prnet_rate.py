@@ -8,7 +8,7 @@
 3. Reward latency: ``prnet.PushReward`` scoring 16 candidate pairs in one batch, in ms (median
    of 20 calls), for a checkpoint of the CPU presets' architecture (cpu and quick share it).
 
-Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5]
+Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5] [--wait-steps 60]
 """
 from __future__ import annotations
 
@@ -45,15 +45,27 @@ def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int,
     return steps * len(label) / (time.perf_counter() - t)
 
 
+def epochs_of(loader):
+    """The loader's batches, epoch after epoch, so that a small file still gives enough steps."""
+    while True:
+        empty = True
+        for batch in loader:
+            empty = False
+            yield batch
+        if empty:
+            raise ValueError("the loader gives no batch: the file holds too few pairs")
+
+
 def data_wait(cfg: TrainConfig, loader, batches: int = 60) -> tuple[float, float]:
-    """(share of the step time spent waiting for the next batch, ms per step) of ``loader``."""
+    """(share of the step time spent waiting for the next batch, ms per step) of ``loader``,
+    timed over ``batches`` steps after 5 warm-up steps."""
     model = PRNet(cfg.model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(0)
     wait = compute = 0.0
     timed = 0
     t_end = time.perf_counter()
-    for i, (before, after, label, rev, target) in enumerate(loader):
+    for i, (before, after, label, rev, target) in enumerate(epochs_of(loader)):
         t_data = time.perf_counter()
         before, after, label, target = augment(before, after, label, rev, target, cfg.flips, g)
         opt.zero_grad()
@@ -75,6 +87,8 @@ def main():
     p.add_argument("--size", type=int, default=224, help="input size for the backbone table")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--steps", type=int, default=5, help="timed steps per backbone")
+    p.add_argument("--wait-steps", type=int, default=60,
+                   help="timed steps of the data-wait measurement (default 60)")
     args = p.parse_args()
     torch.manual_seed(0)
     pairs = chid.PushPairs(args.file)
@@ -97,7 +111,7 @@ def main():
         t = time.perf_counter()
         loader, _, _ = load_data(quick, seed_everything(0))
         setup = time.perf_counter() - t
-        share, ms = data_wait(quick, loader)
+        share, ms = data_wait(quick, loader, args.wait_steps)
         how = (f"decoded into memory once ({setup / quick.max_pairs * 1e3:.2f} s per 1,000 pairs)" if in_memory
                else f"streamed from the file by {quick.workers} loader workers")
         print(f"quick preset, pairs {how}: {share:.1%} of the step time waiting for data "

@@ -15,7 +15,8 @@ import re
 import shlex
 
 from chid import schema
-from chid.config import PAPER_OBJECTS, PAPER_PAIRS, GenerateConfig, SceneConfig, field_default
+from chid.config import (PAPER_OBJECTS, PAPER_PAIRS, GenerateConfig, SceneConfig, field_default,
+                         from_dict)
 from chid.files import markdown_table, write_text
 from chid.info import summarize
 
@@ -184,7 +185,7 @@ def _software_sentence(summaries: list[dict]) -> str:
 def dataset_card(paths: list[str], command: str) -> str:
     """The Markdown card of the CHID files ``paths`` (e.g. train and test), made by ``command``."""
     summaries = [summarize(p) for p in paths]
-    configs = [GenerateConfig.from_json(json.dumps(s["config"])) for s in summaries]
+    configs = [from_dict(GenerateConfig, s["config"]) for s in summaries]
     splits = [s["split"] for s in summaries]
     if len(set(splits)) != len(splits):
         raise ValueError(f"one file per split, got splits {splits}")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -223,15 +224,15 @@ def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True) -> lis
     return rows
 
 
-def write_results(rows: list[dict], out: Path, config: EvalConfig, argv: list[str]) -> list[dict]:
-    """results.csv, table.md, pushes.png, episodes.csv and config.json (``config`` and the command
-    line ``argv``) into a new directory ``out``, atomically (written beside it, then renamed)."""
+def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str) -> list[dict]:
+    """results.csv, table.md, pushes.png, episodes.csv and config.json (``config`` and the
+    ``command`` line) into a new directory ``out``, atomically (written beside it, then renamed)."""
     summary = summarize(rows)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        write_json(tmp / "config.json", {"argv": list(argv), "config": to_dict(config)})
+        write_json(tmp / "config.json", {"command": command, "config": to_dict(config)})
         write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
         write_csv(tmp / "results.csv", summary)
         write_text(tmp / "table.md", f"Policy `{summary[0]['policy']}`\n\n" + results_table(summary))
@@ -302,7 +303,7 @@ def cli(argv=None) -> int:
     t0 = time.perf_counter()
     rows = evaluate(config, args.workers, progress=not args.no_progress)
     try:
-        summary = write_results(rows, args.out, config, argv)
+        summary = write_results(rows, args.out, config, shlex.join([prog, *argv]))
     except OSError as e:
         return fail(prog, f"cannot write the results to {args.out}: {e}")
     wall = time.perf_counter() - t0

@@ -118,7 +118,7 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
           "not a grasp-success predictor.",
           "- Breakdown rows with few pairs have wide uncertainty; n is given per row.", ""]
     L += ["## How this card was made", "",
-          f"Written by `prnet-eval` next to `metrics.json`"
+          "Written by `prnet-eval` next to `metrics.json`"
           + (f": `{command}`" if command else "") + ". Every number comes from `metrics.json` "
           "and the checkpoint.", ""]
     return "\n".join(L)

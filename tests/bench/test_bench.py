@@ -26,12 +26,13 @@ def run_bench(name: str, *args, timeout: float = 300) -> str:
 # Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file.
 CASES = {
     "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
-    "label_balance.py": (["--pairs", 16, "--workers", 1], "separation"),
+    "label_balance.py": (["--pairs", 16, "--workers", 1], "label 1 overall"),
     "label_ceiling.py": (["--file", "{file}", "--pairs", 12], "right"),
     "loading.py": (["--file", "{file}", "--workers", 0, "--epochs", 1, "--batch-size", 8], "pairs/s"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
-    "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1], "reward latency"),
+    "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
+                      "reward latency"),
     "storage.py": (["--file", "{file}"], "identical"),
 }
 

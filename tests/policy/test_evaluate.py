@@ -1,6 +1,7 @@
 """policy-eval on a tiny budget: the files, the table, determinism across workers, bad arguments."""
 import csv
 import json
+import shlex
 
 import pytest
 
@@ -18,7 +19,7 @@ def test_policy_eval_smoke(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "episodes.csv", "pushes.png",
                                                      "results.csv", "table.md"]
     written = json.loads((out / "config.json").read_text())
-    assert written["argv"] == argv
+    assert written["command"] == shlex.join(["policy-eval", *argv])
     assert from_dict(EvalConfig, written["config"]) == EvalConfig(
         policy="heuristic", objects=(3, 3), scenes_per_n=2, max_pushes=2, grasps_per_object=1)
     rows = list(csv.DictReader(open(out / "episodes.csv")))
