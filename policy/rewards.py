@@ -108,7 +108,7 @@ def local_reward(before, after, pushed, config: RewardConfig, label: LabelConfig
 
 
 class PRNetPushReward:
-    """PR-Net's judgement of the depth-state-maps (paper eq. 8), from a checkpoint."""
+    """PR-Net's judgement of the state maps before and after (paper eq. 8), from a checkpoint."""
 
     def __init__(self, checkpoint, device: str = "cpu"):
         from prnet.reward import PushReward     # torch: only for this push reward
@@ -117,7 +117,7 @@ class PRNetPushReward:
 
     def __call__(self, before, after, pushed, config: RewardConfig, label: LabelConfig,
                  workspace: Workspace) -> float:
-        return float(self.net(before.depth, after.depth).reward[0])
+        return float(self.net(before.depth, after.depth, before.color, after.color).reward[0])
 
 
 PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward}

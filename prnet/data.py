@@ -20,17 +20,29 @@ NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no
 TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
 
 
+def state_maps(item: dict, when: str, color: bool) -> torch.Tensor:
+    """One state of a :class:`chid.PushPairs` item as PR-Net's map channels
+    (:func:`prnet.model.prepare`): (1, S, S) heights in meters, with ``color`` followed by the
+    color-state-map's RGB in [0, 1] ((4, S, S); the item needs ``{when}_color``)."""
+    depth = item[when]
+    if not color:
+        return depth
+    return torch.cat([depth, item[f"{when}_color"].float() / 255.0])
+
+
 class PairDataset(Dataset):
-    """(before, after, label, reversed, target) depth pairs in meters; items from ``len(pairs)`` on
-    are the time-reversed copies when ``reverse_negatives`` is on. ``target`` is the pair's dense
+    """(before, after, label, reversed, target) state-map pairs (:func:`state_maps`: depth in
+    meters, and the color-state-map with ``color``, which the pairs then need); items from
+    ``len(pairs)`` on are the time-reversed copies when ``reverse_negatives`` is on. ``target`` is the pair's dense
     target (4, S/4, S/4), the before then after clearance maps (chid.separation.clearance_map) at
     1/4 resolution, when ``clearance_cap`` is given (``pairs`` then need ``seg`` and
     ``clearance``), else :data:`NO_TARGET`. Flips, reversal and normalisation happen on whole
     batches in the training process (:func:`augment`, :func:`prnet.train.forward`), where they
     are cheaper than per pair in loader workers."""
 
-    def __init__(self, pairs, reverse_negatives: bool = False, clearance_cap: float | None = None):
-        self.pairs, self.reverse, self.cap = pairs, reverse_negatives, clearance_cap
+    def __init__(self, pairs, reverse_negatives: bool = False, clearance_cap: float | None = None,
+                 color: bool = False):
+        self.pairs, self.reverse, self.cap, self.color = pairs, reverse_negatives, clearance_cap, color
 
     def __len__(self):
         return len(self.pairs) * (2 if self.reverse else 1)
@@ -42,7 +54,8 @@ class PairDataset(Dataset):
             maps = [clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(), self.cap)
                     for w in ("before", "after")]
             target = F.avg_pool2d(torch.from_numpy(np.concatenate(maps)), TARGET_POOL)
-        return item["before"], item["after"], item["label"], torch.tensor(i >= len(self.pairs)), target
+        return (state_maps(item, "before", self.color), state_maps(item, "after", self.color),
+                item["label"], torch.tensor(i >= len(self.pairs)), target)
 
 
 def augment(before, after, label, reversed_, target, flips: bool, generator: torch.Generator):
@@ -71,22 +84,25 @@ class InMemoryBatches:
     The maps are read through a DataLoader once, resized to the network's input size (area
     averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
     take 2 GB; dense targets (``clearance_cap``, see :class:`PairDataset`) another 0.8 GB at
-    224 px maps. Training then costs no decoding at all, which on a 2-core machine is the
+    224 px maps; the color-state-maps (``color``) 3.1 GB more as uint8. Training then costs no decoding at all, which on a 2-core machine is the
     difference between the loader competing with the model for the cores and not.
     """
 
     def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
-                 progress: bool = False, desc: str = "loading", clearance_cap: float | None = None):
+                 progress: bool = False, desc: str = "loading", clearance_cap: float | None = None,
+                 color: bool = False):
         from tqdm import tqdm
 
-        n = len(pairs)
-        self.before = torch.empty(n, 1, input_size, input_size, dtype=torch.float16)
+        n, s = len(pairs), input_size
+        self.before = torch.empty(n, 1, s, s, dtype=torch.float16)
         self.after = torch.empty_like(self.before)
+        self.before_color = torch.empty(n, 3, s, s, dtype=torch.uint8) if color else None
+        self.after_color = torch.empty_like(self.before_color) if color else None
         self.label = torch.empty(n, dtype=torch.int64)
         self.target = None
-        loader = DataLoader(PairDataset(pairs, clearance_cap=clearance_cap), batch_size=256,
-                            num_workers=workers)
+        loader = DataLoader(PairDataset(pairs, clearance_cap=clearance_cap, color=color),
+                            batch_size=256, num_workers=workers)
         i = 0
         for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
                                                     disable=not progress, leave=False):
@@ -95,15 +111,19 @@ class InMemoryBatches:
                 if self.target is None:
                     self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)
                 self.target[i:i + k] = target.half()
-            for src, dst in ((before, self.before), (after, self.after)):
-                if src.shape[-1] != input_size:
-                    src = F.interpolate(src, size=(input_size, input_size), mode="area")
-                dst[i:i + k] = src.half()
+            for src, depth, rgb in ((before, self.before, self.before_color),
+                                    (after, self.after, self.after_color)):
+                if src.shape[-1] != s:
+                    src = F.interpolate(src, size=(s, s), mode="area")
+                depth[i:i + k] = src[:, :1].half()
+                if color:
+                    rgb[i:i + k] = (src[:, 1:] * 255.0).round().to(torch.uint8)
             self.label[i:i + k] = label
             i += k
         self.batch_size, self.shuffle, self.drop_last = batch_size, shuffle, drop_last
         self.reverse, self.generator = reverse_negatives, generator
-        self.dataset = PairDataset(pairs, reverse_negatives, clearance_cap)   # what a DataLoader serves
+        # what a DataLoader would serve
+        self.dataset = PairDataset(pairs, reverse_negatives, clearance_cap, color)
 
     def _count(self) -> int:
         return len(self.label) * (2 if self.reverse else 1)
@@ -120,7 +140,14 @@ class InMemoryBatches:
             chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
             idx = chunk % n
             target = NO_TARGET.expand(len(idx), 0) if self.target is None else self.target[idx].float()
-            yield self.before[idx].float(), self.after[idx].float(), self.label[idx], chunk >= n, target
+            yield (self._maps(self.before, self.before_color, idx),
+                   self._maps(self.after, self.after_color, idx), self.label[idx], chunk >= n, target)
+
+    @staticmethod
+    def _maps(depth, rgb, idx) -> torch.Tensor:
+        if rgb is None:
+            return depth[idx].float()
+        return torch.cat([depth[idx].float(), rgb[idx].float() / 255.0], dim=1)
 
 
 def scene_split(frame, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -84,8 +84,9 @@ def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
     """The pair metadata of a CHID file with the model's P(separation) per pair."""
     import chid
 
-    pairs = chid.PushPairs(path)
-    loader = DataLoader(PairDataset(pairs), batch_size=batch_size, num_workers=workers)
+    color = model.config.color
+    pairs = chid.PushPairs(path, color=color)
+    loader = DataLoader(PairDataset(pairs, color=color), batch_size=batch_size, num_workers=workers)
     frame = pairs.frame.copy()
     frame["probability"] = evaluate(model, loader, device)["probability"]
     return frame

@@ -47,6 +47,13 @@ class PRNetConfig:
     height_range_m: float = 0.25
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
+    # Not in the paper, whose PR-Net sees depth only (section III-C): also the color-state-map of
+    # each state, 3 more channels per map standardised with color_mean and color_std after
+    # scaling to [0, 1]. Colour tells touching objects of similar height apart, which depth at
+    # this resolution cannot (docs/prnet.md). Compact trunk only.
+    color: bool = False
+    color_mean: tuple[float, float, float] = IMAGENET_MEAN
+    color_std: tuple[float, float, float] = IMAGENET_STD
     # Not in the paper (CPU presets): a head on the early-fused compact trunk's stride-4 features
     # that predicts each map's object occupancy and per-object clearance per pixel
     # (chid.separation.clearance_map), trained alongside the classifier (TrainConfig.dense_weight).
@@ -65,6 +72,8 @@ class PRNetConfig:
         if self.input_channels not in (1, 3) or (self.input_channels == 1 and
                                                   self.backbone != "compact"):
             raise ValueError("input_channels is 3, or 1 with the compact trunk")
+        if self.color and self.backbone != "compact":
+            raise ValueError("the color input needs the compact trunk")
         if self.dense_head and self.fusion != "early":
             raise ValueError("the dense head needs the compact trunk with early fusion")
         norm_layer(1 if self.norm == "batch" else 4, self.norm)   # validates the name
@@ -74,16 +83,36 @@ class PRNetConfig:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
 
 
-def prepare(depth: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
-    """(B, 1, H, W) heights above the table in meters -> (B, C, S, S) normalised network input,
-    C = ``config.input_channels``."""
-    x = (depth / config.height_range_m).clamp(0.0, 1.0)
+def map_channels(config: PRNetConfig) -> int:
+    """Channels of one state as :func:`prepare` takes it: depth, then RGB with ``config.color``."""
+    return 4 if config.color else 1
+
+
+def input_channels(config: PRNetConfig) -> int:
+    """Channels of one state as the network sees it (:func:`prepare`'s output)."""
+    return config.input_channels + (3 if config.color else 0)
+
+
+def prepare(maps: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
+    """(B, M, H, W) state maps -> (B, C, S, S) normalised network input, C =
+    :func:`input_channels`. Channel 0 of ``maps`` is the depth-state-map (heights above the
+    table in meters); with ``config.color`` channels 1-3 are the color-state-map's RGB in [0, 1]
+    (M = :func:`map_channels`)."""
+    if maps.shape[1] != map_channels(config):
+        raise ValueError(f"PR-Net {'with' if config.color else 'without'} the color input takes "
+                         f"{map_channels(config)} map channels, got {maps.shape[1]}")
+    x = torch.cat([(maps[:, :1] / config.height_range_m).clamp(0.0, 1.0), maps[:, 1:]], dim=1)
     if x.shape[-1] != config.input_size or x.shape[-2] != config.input_size:
         x = F.interpolate(x, size=(config.input_size, config.input_size), mode="area")
     c = config.input_channels
     mean = x.new_tensor(config.mean[:c]).view(1, c, 1, 1)
     std = x.new_tensor(config.std[:c]).view(1, c, 1, 1)
-    return (x.expand(-1, c, -1, -1) - mean) / std
+    depth = (x[:, :1].expand(-1, c, -1, -1) - mean) / std
+    if not config.color:
+        return depth
+    rgb = (x[:, 1:] - x.new_tensor(config.color_mean).view(1, 3, 1, 1)) \
+        / x.new_tensor(config.color_std).view(1, 3, 1, 1)
+    return torch.cat([depth, rgb], dim=1)
 
 
 DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages
@@ -97,7 +126,7 @@ class PRNet(nn.Module):
         backbone = get_backbone(config.backbone)
         early = config.fusion == "early"
         kw = {} if config.norm == "batch" else {"norm": config.norm}
-        c_in = config.input_channels
+        c_in = input_channels(config)
         channels = (2 * c_in,) if early else (c_in,) if c_in != 3 else ()
         self.trunk_before = backbone.build(*channels, **kw)
         self.trunk_after = (self.trunk_before if config.shared_trunk or early

@@ -19,10 +19,12 @@ class Reward:
 
 
 class PushReward:
-    """Score pushes from their depth-state-maps with a trained PR-Net checkpoint.
+    """Score pushes from their state maps with a trained PR-Net checkpoint.
 
-    ``reward(before, after)`` takes heights above the table in meters, one pair as (H, W) arrays
-    or a batch as (B, H, W) / (B, 1, H, W), numpy or torch.
+    ``reward(before, after)`` takes depth-state-maps (heights above the table in meters), one pair
+    as (H, W) arrays or a batch as (B, H, W) / (B, 1, H, W), numpy or torch. A model with the
+    color input (``PRNetConfig.color``) also needs ``before_color`` and ``after_color``, the
+    color-state-maps as (H, W, 3) or (B, H, W, 3) uint8 RGB; a depth-only model ignores them.
     """
 
     def __init__(self, checkpoint: str | os.PathLike, device: str | torch.device | None = None):
@@ -41,15 +43,33 @@ class PushReward:
             raise ValueError(f"expected depth maps (H, W), (B, H, W) or (B, 1, H, W), got {tuple(t.shape)}")
         return t
 
+    @staticmethod
+    def _color(x, depth: torch.Tensor) -> torch.Tensor:
+        """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (B, 3, H, W) in [0, 1], shaped like ``depth``."""
+        t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
+        t = t[None] if t.ndim == 3 else t
+        if t.ndim != 4 or t.shape[-1] != 3 or t.shape[:3] != (depth.shape[0], *depth.shape[2:]):
+            raise ValueError(f"expected color maps (H, W, 3) or (B, H, W, 3) matching the depth "
+                             f"maps {tuple(depth.shape)}, got {tuple(t.shape)}")
+        return t.permute(0, 3, 1, 2).float() / 255.0
+
+    def _maps(self, depth, color) -> torch.Tensor:
+        d = self._batch(depth)
+        if not self.model.config.color:
+            return d.to(self.device)
+        if color is None:
+            raise ValueError("this PR-Net uses the color input: pass before_color and after_color")
+        return torch.cat([d, self._color(color, d)], dim=1).to(self.device)
+
     @torch.inference_mode()
-    def probability(self, before, after) -> np.ndarray:
-        b, a = self._batch(before).to(self.device), self._batch(after).to(self.device)
+    def probability(self, before, after, before_color=None, after_color=None) -> np.ndarray:
+        b, a = self._maps(before, before_color), self._maps(after, after_color)
         if b.shape != a.shape:
             raise ValueError(f"before {tuple(b.shape)} and after {tuple(a.shape)} differ")
         cfg = self.model.config
         logits = self.model(prepare(b, cfg), prepare(a, cfg))
         return torch.softmax(logits.float(), dim=1)[:, 1].cpu().numpy()
 
-    def __call__(self, before, after) -> Reward:
-        p = self.probability(before, after)
+    def __call__(self, before, after, before_color=None, after_color=None) -> Reward:
+        p = self.probability(before, after, before_color, after_color)
         return Reward(np.where(p >= DECISION_THRESHOLD, SEPARATION_REWARD, AGGREGATION_REWARD), p)

@@ -114,8 +114,8 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     dense head."""
     import chid
 
-    dense = cfg.dense_weight > 0
-    train_pairs = chid.PushPairs(cfg.train, seg=dense, clearance=dense)
+    dense, color = cfg.dense_weight > 0, cfg.model.color
+    train_pairs = chid.PushPairs(cfg.train, seg=dense, clearance=dense, color=color)
     cap = clearance_cap(train_pairs.path) if dense else None
     if cfg.max_pairs:
         train_pairs = Subset(train_pairs, range(min(cfg.max_pairs, len(train_pairs))))
@@ -123,25 +123,25 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     else:
         frame = train_pairs.frame
     if cfg.val:
-        val_pairs = chid.PushPairs(cfg.val)
+        val_pairs = chid.PushPairs(cfg.val, color=color)
         train_idx = np.arange(len(frame))
     else:
         train_idx, val_idx = scene_split(frame, cfg.val_fraction, cfg.seed)
         # a reader of its own: validation needs no segmentation maps or clearances
-        val_pairs = Subset(chid.PushPairs(cfg.train), val_idx)
+        val_pairs = Subset(chid.PushPairs(cfg.train, color=color), val_idx)
     train_subset = Subset(train_pairs, train_idx)
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
     if cfg.in_memory:
         size, kw = cfg.model.input_size, dict(batch_size=cfg.batch_size, workers=cfg.workers,
-                                              progress=progress)
+                                              progress=progress, color=color)
         train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
                                 desc="loading train pairs", clearance_cap=cap, **kw)
         val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
                               reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
         return train, val, what + " in memory"
-    train_set = PairDataset(train_subset, cfg.reverse_negatives, cap)
-    val_set = PairDataset(val_pairs)
+    train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color)
+    val_set = PairDataset(val_pairs, color=color)
     kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
@@ -151,8 +151,8 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
 
 
 def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
-    """Logits of a batch of (B, 1, H, W) depth pairs in meters; with ``dense``, (logits, the
-    dense head's maps)."""
+    """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`); with
+    ``dense``, (logits, the dense head's maps)."""
     cfg = model.config
     b = prepare(before.to(device, non_blocking=True), cfg)
     a = prepare(after.to(device, non_blocking=True), cfg)
@@ -396,6 +396,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", choices=sorted(BACKBONES), default=None,
                    help=_preset_help("trunk", "backbone"))
     p.add_argument("--shared-trunk", action="store_true", help="one trunk for before and after")
+    p.add_argument("--color", action=argparse.BooleanOptionalAction, default=None,
+                   help=_preset_help("also the color-state-maps (compact trunk only)", "color"))
     p.add_argument("--input-size", type=int, default=None,
                    help=_preset_help("network input side", "input_size"))
     p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
@@ -435,8 +437,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 def config_from_args(args) -> TrainConfig:
     base = dict(PRESETS["quick" if args.quick else args.preset])
     model = base.pop("model", PRNetConfig())
-    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size))
-                  if v is not None}
+    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
+                                    ("color", args.color)) if v is not None}
     if args.shared_trunk:
         model_over["shared_trunk"] = True
     model = dataclasses.replace(model, **model_over)

@@ -47,3 +47,39 @@ def toy_file(tmp_path_factory):
 @pytest.fixture(scope="session")
 def toy_test_file(tmp_path_factory):
     return write_toy_file(tmp_path_factory.mktemp("toy") / "toy-test.h5", n=64, seed=1)
+
+
+def write_color_toy_file(path, n: int = 192, seed: int = 1):
+    """Pairs that only the color-state-maps tell apart: before and after show the same depth
+    blob of one dark colour; after a separating push (1) its right half is white, else it is
+    unchanged (two touching objects of equal height, told apart by colour alone)."""
+    config = GenerateConfig.for_split("train", pairs=n)
+    size, m = config.workspace.size, config.scene.objects_max
+    rng = np.random.default_rng(seed)
+    arrays = {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
+    for i in range(n):
+        label = i % 2
+        r, c = rng.integers(40, 120, size=2)
+        depth = np.zeros((size, size))
+        depth[r:r + 60, c:c + 60] = 0.05
+        a = rng.integers(30, 110, size=3)
+        before = np.zeros((size, size, 3), np.uint8)
+        before[r:r + 60, c:c + 60] = a
+        after = before.copy()
+        if label:
+            after[r:r + 60, c + 30:c + 60] = 255
+        arrays["before/depth"][i] = arrays["after/depth"][i] = schema.depth_to_units(depth)
+        arrays["before/color"][i], arrays["after/color"][i] = before, after
+        arrays["before/seg"][i] = arrays["after/seg"][i] = depth > 0
+        arrays["label"][i] = label
+        arrays["separation/after"][i] = 0.1 + 0.5 * label
+        arrays["scene/id"][i] = i // 2
+        arrays["scene/num_objects"][i] = 3
+        arrays["objects/kind"][i] = [0, 4, -1, -1, -1, -1]
+    _write(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
+    return path
+
+
+@pytest.fixture(scope="session")
+def color_toy_file(tmp_path_factory):
+    return write_color_toy_file(tmp_path_factory.mktemp("toy") / "color-toy.h5")
