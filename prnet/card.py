@@ -15,7 +15,7 @@ import os
 from chid.card import to_yaml
 from chid.files import markdown_table, write_text
 
-METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc")
+METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
 
 
 def _num(v) -> str:
@@ -72,7 +72,8 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
          "after a push, P(separation). The push reward is +0.5 for separation, -0.5 otherwise "
          "(`prnet.PushReward`).", "",
          f"On `{data}` ({result['n']} pairs): accuracy {_num(result['accuracy'])}, F1 "
-         f"{_num(result['f1'])}, ROC-AUC {_num(result['roc_auc'])}.", "",
+         f"{_num(result['f1'])}, ROC-AUC {_num(result['roc_auc'])}, ECE {_num(result['ece'])}, "
+         f"time-reversal agreement {_num(result['reversal_agreement'])}.", "",
          "## Model details", ""]
     L += markdown_table(["setting", "value"],
                         [[k, _cell(v)] for k, v in mc.items()] + [["parameters", parameters]])
@@ -102,6 +103,11 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
               f"validation accuracy {_num(last.get('val_acc'))}."]
     L += ["", "## Evaluation", "", f"`{data}`, {result['n']} pairs.", ""]
     L += markdown_table(["metric", "value"], [[m, _num(result[m])] for m in METRICS])
+    L += ["", "As a reward: `ece` is the expected calibration error of P(separation) in "
+          f"{result['ece_bins']} equal-width bins (sum over bins of the bin's share of pairs times |share of "
+          "label 1 - mean P| in it); `reversal_agreement` is the share of the "
+          f"{result['reversal_pairs']} label-1 pairs whose reversed pair (after, before), "
+          "aggregation by the label rule, is predicted 0 (`prnet/evaluate.py`)."]
     L += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
     L += markdown_table(["", "0", "1"], [["0", cm[0][0], cm[0][1]], ["1", cm[1][0], cm[1][1]]])
     for key, table in result["breakdown"].items():

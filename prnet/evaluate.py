@@ -1,10 +1,24 @@
 """prnet-eval: a checkpoint's metrics on a CHID file, broken down, with plots.
 
-Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, confusion, and
-breakdowns by number of objects, difficulty, object kind and change of the separation score),
+Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, ece, confusion, the
+time-reversal agreement, and breakdowns by number of objects, difficulty, object kind and change
+of the separation score),
 ``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
 ``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the :class:`EvalConfig` and the
 command line).
+
+Two metrics judge PR-Net as a reward rather than as a classifier:
+
+* ``ece``, the expected calibration error of P(separation): the pairs are put into
+  :data:`ECE_BINS` = 10 equal-width bins of P (bin b holds b/10 <= P < (b+1)/10, the last one
+  also P = 1), and ECE = sum_b n_b / N * |share of label 1 in b - mean P in b| (Naeini et al.
+  2015; the binary form on P(class 1), the quantity the reliability diagram plots).
+* ``reversal_agreement``: every pair is also scored reversed, as (after, before). Undoing a
+  separating push lowers S by more than the margin, so by the label rule the reversed pair of
+  every label-1 pair is aggregation (0). The agreement is the share of label-1 pairs whose
+  reversed pair is predicted 0 (``reversal_pairs`` of them). Label-0 pairs do not count: their
+  reversal is not determined by their label (a push that changed nothing is aggregation both
+  ways round, an aggregating one is separation reversed).
 """
 from __future__ import annotations
 
@@ -24,7 +38,7 @@ from chid.files import atomic_path, markdown_table, write_json, write_text
 from prnet.checkpoint import default_device, load_model, read_checkpoint
 from prnet.data import PairDataset
 from prnet.model import DECISION_THRESHOLD
-from prnet.train import evaluate
+from prnet.train import forward
 
 
 @dataclass(frozen=True)
@@ -44,14 +58,51 @@ class EvalConfig:
                              f"and {self.workers}")
 
 
+ECE_BINS = 10    # equal-width bins of P(separation) for the calibration error and its diagram
+
+
+def expected_calibration_error(probability: np.ndarray, label: np.ndarray,
+                               bins: int = ECE_BINS) -> float:
+    """ECE of P(separation) in ``bins`` equal-width bins (module docstring); NaN for no pairs."""
+    p, y = np.asarray(probability, float), np.asarray(label, float)
+    if p.size == 0:
+        return float("nan")
+    b = np.minimum((p * bins).astype(int), bins - 1)
+    n = np.bincount(b, minlength=bins)
+    gap = np.abs(np.bincount(b, y, bins) - np.bincount(b, p, bins))   # per bin: n_b * |share - mean P|
+    return float(gap.sum() / n.sum())
+
+
+def reversal_agreement(reversed_probability: np.ndarray, label: np.ndarray) -> tuple[float, int]:
+    """(share of label-1 pairs whose reversed pair (after, before) is predicted 0, their count);
+    NaN when there are none (module docstring)."""
+    separated = np.asarray(label) == 1
+    if not separated.any():
+        return float("nan"), 0
+    agree = np.asarray(reversed_probability)[separated] < DECISION_THRESHOLD
+    return float(agree.mean()), int(separated.sum())
+
+
 def classification_metrics(probability: np.ndarray, label: np.ndarray) -> dict:
-    """Accuracy, precision, recall, F1 (class 1 = separation), ROC-AUC and the confusion matrix."""
+    """Accuracy, precision, recall, F1 (class 1 = separation), ROC-AUC, ECE and the confusion
+    matrix."""
     pred = (probability >= DECISION_THRESHOLD).astype(int)
     p, r, f1, _ = skm.precision_recall_fscore_support(label, pred, average="binary", zero_division=0)
     auc = skm.roc_auc_score(label, probability) if len(np.unique(label)) == 2 else float("nan")
     return {"n": int(len(label)), "accuracy": float((pred == label).mean()), "precision": float(p),
             "recall": float(r), "f1": float(f1), "roc_auc": float(auc),
+            "ece": expected_calibration_error(probability, label),
             "confusion": skm.confusion_matrix(label, pred, labels=[0, 1]).tolist()}
+
+
+def reward_metrics(frame: pd.DataFrame) -> dict:
+    """:func:`classification_metrics` of ``frame``'s probability and label columns, with the
+    reversal agreement of its ``probability_reversed`` column."""
+    label = frame["label"].to_numpy()
+    out = classification_metrics(frame["probability"].to_numpy(), label)
+    out["reversal_agreement"], out["reversal_pairs"] = reversal_agreement(
+        frame["probability_reversed"].to_numpy(), label)
+    return out
 
 
 # Bins of the true change of the separation score, S after - S before: the label is 1 when it
@@ -60,8 +111,8 @@ CHANGE_BINS = (-1.0, -0.2, -0.06, -0.02, 0.01, 0.06, 0.2, 1.0)
 
 
 def breakdowns(frame: pd.DataFrame) -> dict:
-    """Metrics per number of objects, difficulty, object kind (a pair counts for each kind in
-    it) and bin of the separation score's change (:data:`CHANGE_BINS`)."""
+    """:func:`reward_metrics` per number of objects, difficulty, object kind (a pair counts for
+    each kind in it) and bin of the separation score's change (:data:`CHANGE_BINS`)."""
     change = (frame["separation_after"] - frame["separation_before"]).to_numpy()
     edges = CHANGE_BINS
     names = [f"[{lo:+.2f}, {hi:+.2f}{']' if hi == edges[-1] else ')'}"
@@ -73,21 +124,32 @@ def breakdowns(frame: pd.DataFrame) -> dict:
                              ("difficulty", "difficulty", frame),
                              ("kind", "kinds", frame.explode("kinds")),
                              ("separation_change", "separation_change", frame)):
-        out[name] = {str(k): {m: v for m, v in classification_metrics(g["probability"].to_numpy(),
-                                                                       g["label"].to_numpy()).items()
-                              if m != "confusion"}
+        out[name] = {str(k): {m: v for m, v in reward_metrics(g).items() if m != "confusion"}
                      for k, g in df.groupby(column, observed=True)}
     return out
 
 
+@torch.inference_mode()
+def probabilities(model, loader, device) -> tuple[np.ndarray, np.ndarray]:
+    """P(separation) of every pair of ``loader`` as (before, after) and reversed as (after,
+    before): one extra forward pass per batch, on the maps already loaded."""
+    model.eval()
+    forward_p, reversed_p = [], []
+    for before, after, *_ in loader:
+        for out, (a, b) in ((forward_p, (before, after)), (reversed_p, (after, before))):
+            out.append(torch.softmax(forward(model, a, b, device).float(), 1)[:, 1].cpu())
+    return torch.cat(forward_p).numpy(), torch.cat(reversed_p).numpy()
+
+
 def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
-    """The pair metadata of a CHID file with the model's P(separation) per pair."""
+    """The pair metadata of a CHID file with the model's P(separation) per pair, forward
+    (``probability``) and reversed (``probability_reversed``)."""
     import chid
 
     pairs = chid.PushPairs(path)
     loader = DataLoader(PairDataset(pairs), batch_size=batch_size, num_workers=workers)
     frame = pairs.frame.copy()
-    frame["probability"] = evaluate(model, loader, device)["probability"]
+    frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device)
     return frame
 
 
@@ -128,11 +190,11 @@ def _plots(frame: pd.DataFrame, result: dict, out: Path) -> None:
     _save(fig, out / "roc.png")
 
     fig, ax = plt.subplots(figsize=(4.2, 4))
-    frac, mean_p = calibration_curve(y, p, n_bins=10, strategy="uniform")
+    frac, mean_p = calibration_curve(y, p, n_bins=ECE_BINS, strategy="uniform")
     ax.plot(mean_p, frac, "o-", label="PR-Net")
     ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="perfectly calibrated")
     ax.set(xlabel="predicted P(separation)", ylabel="observed share of separation",
-           title="reliability", xlim=(0, 1), ylim=(0, 1))
+           title=f"reliability (ECE {result['ece']:.3f})", xlim=(0, 1), ylim=(0, 1))
     ax.legend(loc="upper left")
     _save(fig, out / "reliability.png")
 
@@ -146,19 +208,31 @@ def _strict_json(value):
     return None if isinstance(value, float) and np.isnan(value) else value
 
 
+# The metrics of metrics.md's and the model card's tables, in order.
+REPORTED = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
+BREAKDOWN_COLUMNS = ("accuracy", "f1", "roc_auc", "ece", "reversal_agreement")
+
+
+def _fmt(value, digits: int = 4) -> str:
+    """A metric as text; an undefined one (NaN or None) as n/a."""
+    return "n/a" if value is None or np.isnan(value) else f"{value:.{digits}f}"
+
+
 def _markdown(result: dict, checkpoint: str, data: str) -> str:
     lines = ["# PR-Net evaluation", "", f"- checkpoint: `{checkpoint}`", f"- data: `{data}`",
              f"- pairs: {result['n']}", ""]
-    lines += markdown_table(["metric", "value"], [[k, f"{result[k]:.4f}"] for k in
-                                                  ("accuracy", "precision", "recall", "f1", "roc_auc")])
+    lines += markdown_table(["metric", "value"], [[k, _fmt(result[k])] for k in REPORTED])
+    lines += ["", f"ECE: {ECE_BINS} equal-width bins of P(separation). Reversal agreement: the "
+              f"share of the {result['reversal_pairs']} label-1 pairs whose reversed pair (after, "
+              f"before) is predicted aggregation."]
     cm = result["confusion"]
     lines += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
     lines += markdown_table(["", 0, 1], [[0, *cm[0]], [1, *cm[1]]])
     for name, table in result["breakdown"].items():
         lines += ["", f"## By {name.replace('_', ' ')}", ""]
-        lines += markdown_table([name, "pairs", "accuracy", "f1", "roc_auc"],
-                                [[k, v["n"], f"{v['accuracy']:.3f}", f"{v['f1']:.3f}",
-                                  f"{v['roc_auc']:.3f}"] for k, v in table.items()])
+        lines += markdown_table([name, "pairs", *BREAKDOWN_COLUMNS],
+                                [[k, v["n"], *(_fmt(v[m], 3) for m in BREAKDOWN_COLUMNS)]
+                                 for k, v in table.items()])
     return "\n".join(lines) + "\n"
 
 
@@ -170,7 +244,8 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
     device = device or default_device()
     model = load_model(cfg.checkpoint, device)
     frame = predict(model, cfg.data, cfg.batch_size, cfg.workers, device)
-    result = classification_metrics(frame["probability"].to_numpy(), frame["label"].to_numpy())
+    result = reward_metrics(frame)
+    result["ece_bins"] = ECE_BINS
     result["breakdown"] = breakdowns(frame)
     result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
     state = read_checkpoint(cfg.checkpoint)
@@ -221,8 +296,9 @@ def cli(argv=None) -> int:
         result = run(cfg, command=command)
     except (OSError, ValueError) as e:   # CheckpointError and SchemaError are ValueErrors
         return fail(prog, str(e))
-    print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f} "
-          f"on {result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
+    print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f}, "
+          f"ece {result['ece']:.4f}, reversal agreement {_fmt(result['reversal_agreement'])} on "
+          f"{result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
     return 0
 
 

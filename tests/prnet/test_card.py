@@ -5,6 +5,7 @@ import re
 import pytest
 
 from chid.schema import open_pairs
+from prnet.card import _num
 from prnet.checkpoint import load_model, read_checkpoint
 from prnet.evaluate import cli
 from prnet.train import TrainConfig, main
@@ -22,6 +23,9 @@ def evaluated(toy_file, toy_test_file, tmp_path_factory):
             "--workers", "0", "--data-card", "data_cards/chid-default.md"]
     assert cli(argv) == 0
     return run_dir / "last.pt", out, argv
+
+
+METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
 
 
 def _rows(text: str, heading: str) -> list[list[str]]:
@@ -50,12 +54,14 @@ def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
     m = json.loads((out / "metrics.json").read_text())
     state = read_checkpoint(checkpoint)
     front = card.split("---\n")[1]
-    for name in ("accuracy", "precision", "recall", "f1", "roc_auc"):
+    for name in METRICS:
         if not _undefined(m[name]):
             assert f"- type: {name}\n      value: {m[name]!r}\n" in front
     assert {r[0]: r[1] for r in _rows(card, "## Evaluation")} == {
         k: ("n/a" if _undefined(m[k]) else f"{m[k]:.4f}")
-        for k in ("accuracy", "precision", "recall", "f1", "roc_auc")}
+        for k in METRICS}
+    assert f"share of the {m['reversal_pairs']} label-1 pairs" in card
+    assert f"ECE {_num(m['ece'])}, time-reversal agreement {_num(m['reversal_agreement'])}." in card
     confusion = _rows(card, "Confusion (rows true")
     assert [[int(c) for c in r[1:]] for r in confusion] == m["confusion"]
     for key, table in m["breakdown"].items():
@@ -64,8 +70,8 @@ def test_every_number_of_the_model_card_matches_metrics_json(evaluated):
         for value, v in table.items():
             r = rows[value]
             assert int(r[1]) == v["n"]
-            assert all(_same(c, v[k]) for c, k in zip(r[2:], ("accuracy", "precision", "recall",
-                                                               "f1", "roc_auc")))
+            assert len(r) == 2 + len(METRICS)
+            assert all(_same(c, v[k]) for c, k in zip(r[2:], METRICS))
     details = {r[0]: r[1] for r in _rows(card, "## Model details")}
     model = load_model(checkpoint)
     assert int(details["parameters"]) == sum(p.numel() for p in model.parameters())

@@ -4,7 +4,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from prnet.evaluate import EvalConfig, classification_metrics, cli, run
+import torch
+from torch import nn
+
+from prnet.evaluate import (EvalConfig, classification_metrics, cli, expected_calibration_error,
+                            probabilities, reversal_agreement, run)
+from prnet.model import PRNetConfig
 from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
 from prnet.train import TrainConfig, main
 from tests.prnet.test_train import TOY_TRAINING
@@ -32,11 +37,16 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
     result = run(EvalConfig(str(trained), str(toy_test_file), str(tmp_path), workers=0))
     assert result["accuracy"] >= 0.9
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert {"accuracy", "precision", "recall", "f1", "roc_auc", "confusion", "breakdown"} <= set(saved)
+    assert {"accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement",
+            "confusion", "breakdown"} <= set(saved)
+    assert saved["ece_bins"] == 10 and 0 <= saved["ece"] <= 1
+    assert saved["reversal_pairs"] == 32 and 0 <= saved["reversal_agreement"] <= 1   # 32 label-1 pairs
     assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change"}
     change = saved["breakdown"]["separation_change"]   # the toy file: dS = 0.1 (label 0) or 0.6
     assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00]"]["n"] == 32
     assert change["[+0.06, +0.20)"]["roc_auc"] is None    # one class: NaN is written as null
+    assert change["[+0.06, +0.20)"]["reversal_agreement"] is None     # no label-1 pairs in it
+    assert change["[+0.20, +1.00]"]["reversal_pairs"] == 32
     assert sum(v["n"] for v in saved["breakdown"]["num_objects"].values()) == 64
     for png in ("confusion.png", "roc.png", "reliability.png"):
         assert (tmp_path / png).stat().st_size > 1000
@@ -77,6 +87,66 @@ def test_separation_change_bins_cover_the_whole_range():
     frame = pd.DataFrame({"separation_before": np.where(change < 0, -change, 0.0),
                           "separation_after": np.where(change > 0, change, 0.0),
                           "label": (change > 0.02).astype(int), "probability": 0.5,
+                          "probability_reversed": 0.5,
                           "scene_num_objects": 3, "difficulty": "easy", "kinds": [("a",)] * 8})
     bins = breakdowns(frame)["separation_change"]
     assert [v["n"] for v in bins.values()] == [1, 1, 1, 1, 1, 1, 2]   # -1 and +1 included
+
+
+def test_ece_of_a_perfectly_calibrated_set_is_zero():
+    # 20 pairs in each bin, all at P = b/10 + 0.05, of which exactly that share is labelled 1
+    p = np.repeat(np.arange(10) / 10 + 0.05, 20)
+    y = np.concatenate([np.r_[np.ones(2 * b + 1), np.zeros(19 - 2 * b)] for b in range(10)])
+    assert expected_calibration_error(p, y) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ece_of_a_miscalibrated_set_by_hand():
+    # bin 9: P 0.95, 0.95, 0.95, 1.0 (P = 1 falls in the last bin), labels 1 1 0 0: |0.5 - 0.9625|
+    # bin 1: P 0.15, 0.15, labels 0 0: |0 - 0.15|
+    p = np.array([0.95, 0.95, 0.95, 1.0, 0.15, 0.15])
+    y = np.array([1, 1, 0, 0, 0, 0])
+    assert expected_calibration_error(p, y) == pytest.approx(4 / 6 * 0.4625 + 2 / 6 * 0.15)
+    assert classification_metrics(p, y)["ece"] == pytest.approx(4 / 6 * 0.4625 + 2 / 6 * 0.15)
+    assert np.isnan(expected_calibration_error(np.array([]), np.array([])))
+
+
+class MeanHeightStub(nn.Module):
+    """Logits from the maps' mean heights: ``ordered`` -> class 1 when after is higher than
+    before (flips under swapping); else class 1 when the two together are high (ignores order)."""
+
+    def __init__(self, ordered: bool):
+        super().__init__()
+        self.config, self.ordered = PRNetConfig(), ordered
+
+    def forward(self, before, after):
+        b, a = before.mean((1, 2, 3)), after.mean((1, 2, 3))
+        z = 100 * (a - b) if self.ordered else 100 * (a + b)
+        return torch.stack([torch.zeros_like(z), z], 1)
+
+
+def _loader():
+    # 4 label-1 pairs whose after is higher than before, 2 label-0 pairs the other way round.
+    # The order-blind stub says 1 where before + after standardised is above 0, i.e. where the
+    # two heights add up to more than 2 * 0.485 * 0.25 m (PRNetConfig's mean and height range).
+    heights = [(0.0, 0.1), (0.0, 0.1), (0.1, 0.2), (0.1, 0.2), (0.1, 0.0), (0.2, 0.1)]
+    items = [(torch.full((1, 16, 16), b), torch.full((1, 16, 16), a), torch.tensor(int(a > b)))
+             for b, a in heights]
+    return torch.utils.data.DataLoader(items, batch_size=4)
+
+
+def test_reversal_agreement_of_a_model_that_flips_under_swapping_is_one():
+    p, p_rev = probabilities(MeanHeightStub(ordered=True), _loader(), torch.device("cpu"))
+    label = np.array([1, 1, 1, 1, 0, 0])
+    assert np.array_equal(p >= 0.5, label == 1) and np.array_equal(p_rev < 0.5, label == 1)
+    assert reversal_agreement(p_rev, label) == (1.0, 4)
+
+
+def test_reversal_agreement_of_a_model_that_ignores_order():
+    model = MeanHeightStub(ordered=False)
+    p, p_rev = probabilities(model, _loader(), torch.device("cpu"))
+    assert np.allclose(p, p_rev)                      # the same answer both ways round
+    label = np.array([1, 1, 1, 1, 0, 0])
+    assert np.array_equal(p >= 0.5, [0, 0, 1, 1, 0, 1])
+    # reversed = forward: of the 4 label-1 pairs, the 2 it calls aggregation either way agree
+    assert reversal_agreement(p_rev, label) == (0.5, 4)
+    assert np.isnan(reversal_agreement(p_rev, np.zeros(6))[0])
