@@ -144,7 +144,7 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
     return arrays, stats
 
 
-def _write(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
+def write_pairs(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
     n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
     with atomic_path(path) as tmp, schema.create_file(
             tmp, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
@@ -170,7 +170,7 @@ def run_shard(config: GenerateConfig, index: int, directory: str | os.PathLike,
         if own:
             sim.close()
     names = _catalogue(config.catalogue).names
-    _write(shard_path(directory, index), arrays, config, names,
+    write_pairs(shard_path(directory, index), arrays, config, names,
            {"shard_index": index, "stats": json.dumps(dataclasses.asdict(stats)),
             schema.SOFTWARE_ATTR: json.dumps(schema.software_versions())})
     return stats

@@ -4,7 +4,7 @@ import pytest
 
 from chid import schema
 from chid.config import GenerateConfig
-from chid.generate import _write
+from chid.generate import write_pairs
 from chid.schema import FIELDS, SchemaError, open_pairs, validate_arrays
 
 
@@ -25,7 +25,7 @@ def test_round_trip(tmp_path):
     config = GenerateConfig.for_split("train", pairs=5)
     arrays = _arrays(5)
     path = tmp_path / "rt.h5"
-    _write(path, arrays, config, ["a", "b"], {})
+    write_pairs(path, arrays, config, ["a", "b"], {})
     with open_pairs(path) as f:
         for name, a in arrays.items():
             assert np.array_equal(f[name][...], a), name

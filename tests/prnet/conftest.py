@@ -5,7 +5,7 @@ import pytest
 from chid import schema
 from chid.catalogue import builtin_catalogue
 from chid.config import GenerateConfig
-from chid.generate import _write
+from chid.generate import write_pairs
 from chid.schema import FIELDS
 
 
@@ -35,7 +35,7 @@ def write_toy_file(path, n: int = 192, seed: int = 0):
         arrays["scene/num_objects"][i] = 3 + i % 3
         arrays["scene/difficulty"][i] = i % 2
         arrays["objects/kind"][i] = [i % 4, 4, -1, -1, -1, -1]
-    _write(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
+    write_pairs(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
     return path
 
 
