@@ -23,11 +23,14 @@ def run_bench(name: str, *args, timeout: float = 300) -> str:
     return done.stdout
 
 
-# Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file.
+# Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file,
+# ``{tmp}`` a fresh directory for what a script writes.
 CASES = {
     "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
     "label_balance.py": (["--pairs", 16, "--workers", 1], "label 1 overall"),
     "label_ceiling.py": (["--file", "{file}", "--pairs", 12], "right"),
+    "label_noise.py": (["--file", "{file}", "--pairs", 3, "--repeats", 2, "--png", "{tmp}/noise.png"],
+                       "implied accuracy ceiling"),
     "loading.py": (["--file", "{file}", "--workers", 0, "--epochs", 1, "--batch-size", 8], "pairs/s"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
@@ -43,7 +46,7 @@ def test_every_script_has_a_case():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_bench_script_runs(name, small_file):
+def test_bench_script_runs(name, small_file, tmp_path):
     args, phrase = CASES[name]
-    out = run_bench(name, *(str(small_file) if a == "{file}" else a for a in args))
+    out = run_bench(name, *(str(a).format(file=small_file, tmp=tmp_path) for a in args))
     assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"
