@@ -23,7 +23,6 @@ Run:  python bench/label_noise.py --file chid-train.h5 [--pairs 300] [--repeats 
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 

@@ -37,9 +37,11 @@ from pathlib import Path
 import numpy as np
 
 from chid import schema
-from chid.config import DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default, to_dict
+from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
+                         to_dict)
 from chid.files import atomic_path
 from chid.generate import scene_id, write_pairs
+from chid.separation import push_label
 from policy.actions import PUSH
 from policy.baselines import POLICIES, make_policy
 from policy.env import EnvConfig, Observation, PushGraspEnv
@@ -120,8 +122,6 @@ def _state(obs: Observation, poses: np.ndarray, m: int) -> dict:
 
 def _pair(before: dict, after: dict, out: bool, start, direction: int, target: int, length: float,
           kinds: np.ndarray, difficulty: str, seed: int, sid: int, k: int, margin: float) -> dict:
-    from chid.separation import push_label
-
     record = {f"{when}/{name}": side[name] for when, side in (("before", before), ("after", after))
               for name in ("depth", "color", "seg")}
     n = int(np.count_nonzero(kinds >= 0))

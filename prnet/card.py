@@ -104,8 +104,8 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
     L += ["", "## Evaluation", "", f"`{data}`, {result['n']} pairs.", ""]
     L += markdown_table(["metric", "value"], [[m, _num(result[m])] for m in METRICS])
     L += ["", "As a reward: `ece` is the expected calibration error of P(separation) in "
-          f"{result['ece_bins']} equal-width bins (sum over bins of the bin's share of pairs times |share of "
-          "label 1 - mean P| in it); `reversal_agreement` is the share of the "
+          f"{result['ece_bins']} equal-width bins (sum over bins of the bin's share of pairs "
+          "times |share of label 1 - mean P| in it); `reversal_agreement` is the share of the "
           f"{result['reversal_pairs']} label-1 pairs whose reversed pair (after, before), "
           "aggregation by the label rule, is predicted 0 (`prnet/evaluate.py`)."]
     L += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]

@@ -208,7 +208,7 @@ def _strict_json(value):
     return None if isinstance(value, float) and np.isnan(value) else value
 
 
-# The metrics of metrics.md's and the model card's tables, in order.
+# The metrics of metrics.md's tables, in order (prnet.card lists the card's).
 REPORTED = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
 BREAKDOWN_COLUMNS = ("accuracy", "f1", "roc_auc", "ece", "reversal_agreement")
 
