@@ -76,7 +76,7 @@ def write_color_toy_file(path, n: int = 192, seed: int = 1):
         arrays["scene/id"][i] = i // 2
         arrays["scene/num_objects"][i] = 3
         arrays["objects/kind"][i] = [0, 4, -1, -1, -1, -1]
-    _write(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
+    write_pairs(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
     return path
 
 
