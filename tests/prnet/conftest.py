@@ -9,11 +9,16 @@ from chid.generate import write_pairs
 from chid.schema import FIELDS
 
 
-def write_toy_file(path, n: int = 192, seed: int = 0):
+def _blank(n: int):
+    """(config, map size, zeroed arrays of every schema field) of an n-pair toy file."""
     config = GenerateConfig.for_split("train", pairs=n)
     size, m = config.workspace.size, config.scene.objects_max
+    return config, size, {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
+
+
+def write_toy_file(path, n: int = 192, seed: int = 0):
+    config, size, arrays = _blank(n)
     rng = np.random.default_rng(seed)
-    arrays = {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
     for i in range(n):
         label = i % 2
         r, c = rng.integers(40, 150, size=2)
@@ -53,10 +58,8 @@ def write_color_toy_file(path, n: int = 192, seed: int = 1):
     """Pairs that only the color-state-maps tell apart: before and after show the same depth
     blob of one dark colour; after a separating push (1) its right half is white, else it is
     unchanged (two touching objects of equal height, told apart by colour alone)."""
-    config = GenerateConfig.for_split("train", pairs=n)
-    size, m = config.workspace.size, config.scene.objects_max
+    config, size, arrays = _blank(n)
     rng = np.random.default_rng(seed)
-    arrays = {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
     for i in range(n):
         label = i % 2
         r, c = rng.integers(40, 120, size=2)
