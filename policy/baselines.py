@@ -22,6 +22,7 @@ from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_ban
 from chid.workspace import Workspace
 from policy.actions import GRASP, PUSH, Action, grasp_angle
 from policy.env import EnvConfig, Observation
+from policy.grasp import opening_px
 from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
                           to_pixels)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
@@ -59,6 +60,13 @@ class Policy:
     def select(self, obs: Observation, kind: str) -> Action | None:
         raise NotImplementedError
 
+    def openings(self, objects: np.ndarray):
+        """PolicyNMS's finger placement on the object mask ``objects``: a function of (pixels
+        (N, 2), grasp direction indices (N,)) -> (N,) planned jaw openings in pixels, the
+        environment's gripper's (:func:`policy.grasp.opening_px`)."""
+        return lambda pixels, directions: opening_px(objects, pixels, grasp_angle(directions),
+                                                     self.workspace.resolution, self.env.grasp)
+
 
 class QMapPolicy(Policy):
     """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps."""
@@ -72,21 +80,30 @@ class QMapPolicy(Policy):
                 else grasp_mask(obs.depth, self.masks))
         if not mask.any():
             return None
-        choice = policy_nms(kind, self.q_maps(obs, kind), mask, object_mask(obs.depth, self.masks),
-                            self.nms)
+        objects = object_mask(obs.depth, self.masks)
+        choice = policy_nms(kind, self.q_maps(obs, kind), mask, objects, self.nms,
+                            self.openings(objects))
         return Action(kind, choice.pixel, choice.direction)
 
 
-def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0) -> Action | None:
+def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0,
+               openings=None) -> Action | None:
     """The grasp with the most room for the fingers (largest pi_NMS) over every contour centre
     (the grasp mask's points) and the 16 jaw angles, ties going to the jaw closest to the blob's
     short axis (:func:`policy.masks.jaw_axis`; what eq. 9's angle term rewards); ``rank`` > 0
-    takes the next best ones (cyclically); None on an empty table."""
+    takes the next best ones (cyclically); None on an empty table. ``openings``: a function of
+    the object mask giving :func:`policy.nms.policy_nms`'s ``openings`` (:meth:`Policy.openings`);
+    None: the fixed released finger boxes."""
     centres = np.rint(contour_centres(obs.depth, masks)).astype(int)
     if centres.size == 0:
         return None
     objects = object_mask(obs.depth, masks)
-    pi = nms_confidence(GRASP, objects, centres, nms)                              # (k, 16)
+    open_px = None
+    if openings is not None:
+        dirs = np.tile(np.arange(NUM_DIRECTIONS), len(centres))
+        open_px = openings(objects)(np.repeat(centres, NUM_DIRECTIONS, axis=0), dirs)
+        open_px = open_px.reshape(len(centres), NUM_DIRECTIONS)
+    pi = nms_confidence(GRASP, objects, centres, nms, openings=open_px)            # (k, 16)
     _, blobs = cv2.connectedComponents(objects.astype(np.uint8))
     jaw = np.degrees(grasp_angle(np.arange(NUM_DIRECTIONS)))
     dtheta = np.zeros_like(pi)
@@ -103,7 +120,9 @@ class GraspOnly(Policy):
     name = "grasp-only"
 
     def select(self, obs, kind):
-        return None if kind == PUSH else best_grasp(obs, self.masks, self.nms, self._seen(obs))
+        if kind == PUSH:
+            return None
+        return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
 
 
 class RandomPusher(Policy):
@@ -111,7 +130,7 @@ class RandomPusher(Policy):
 
     def select(self, obs, kind):
         if kind == GRASP:
-            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
         rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push))
         if rows.size == 0:
             return None
@@ -163,7 +182,7 @@ class SeparationHeuristic(Policy):
 
     def select(self, obs, kind):
         if kind == GRASP:
-            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
         stuck = self._seen(obs)
         crowd = np.array([ring_occupancy(obs.seg, i, self.ring_px) for i in range(obs.num_objects)])
         if crowd.size == 0 or crowd.max() <= 0:

@@ -122,6 +122,39 @@ def _first_run(line: np.ndarray) -> int:
     return int(hits[0] + gaps[0] - 1) if gaps.size else line.size - 1
 
 
+def _jaw_line(depth: np.ndarray, objects: np.ndarray, pixel, angle: float, resolution: float,
+              config: GraspConfig) -> tuple[float, float]:
+    """(open half width in m, the object's top in m) along the jaw line: the object is the first
+    run of mask pixels each side of ``pixel`` up to the full stroke (a neighbour across a gap is
+    not included), and the jaw opens to its farther end plus ``open_margin``."""
+    h, w = objects.shape
+    t = np.arange(int(np.ceil(config.open_half_width / resolution)) + 1)
+    reach, top = 0, 0.0
+    for sign in (1, -1):
+        rows = np.rint(pixel[0] + sign * t * np.sin(angle)).astype(int)
+        cols = np.rint(pixel[1] + sign * t * np.cos(angle)).astype(int)
+        on = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        rows, cols = np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)
+        end = _first_run(on & objects[rows, cols])
+        if end >= 0:
+            reach = max(reach, end)
+            if depth is not None:
+                top = max(top, float(depth[rows[:end + 1], cols[:end + 1]].max()))
+    half = float(np.clip((reach + 0.5) * resolution + config.open_margin, config.min_open_half_width,
+                         config.open_half_width))
+    return half, top
+
+
+def opening_px(objects: np.ndarray, pixels, angles, resolution: float,
+               config: GraspConfig = GraspConfig()) -> np.ndarray:
+    """How far (px) each finger's inner face opens from the grasp centre, for each (pixel,
+    heading) pair: the opening :func:`plan_grasp` plans. pixels: (N, 2) (row, col); angles:
+    (N,) rad; returns (N,) float. PolicyNMS (:func:`policy.nms.nms_confidence`) puts the finger
+    boxes there."""
+    return np.array([_jaw_line(None, objects, p, float(a), resolution, config)[0] / resolution
+                     for p, a in zip(np.asarray(pixels).reshape(-1, 2), np.ravel(angles))])
+
+
 def plan_grasp(depth: np.ndarray, objects: np.ndarray, pixel, angle: float, resolution: float,
                config: GraspConfig = GraspConfig()) -> GraspPlan:
     """The heights and the opening of a grasp, from a depth-state-map and its object mask.
@@ -135,18 +168,7 @@ def plan_grasp(depth: np.ndarray, objects: np.ndarray, pixel, angle: float, reso
     """
     depth = np.asarray(depth)
     h, w = depth.shape
-    t = np.arange(int(np.ceil(config.open_half_width / resolution)) + 1)
-    reach, top = 0, 0.0
-    for sign in (1, -1):
-        rows = np.rint(pixel[0] + sign * t * np.sin(angle)).astype(int)
-        cols = np.rint(pixel[1] + sign * t * np.cos(angle)).astype(int)
-        on = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-        rows, cols = np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)
-        end = _first_run(on & objects[rows, cols])
-        if end >= 0:
-            reach, top = max(reach, end), max(top, float(depth[rows[:end + 1], cols[:end + 1]].max()))
-    half = float(np.clip((reach + 0.5) * resolution + config.open_margin, config.min_open_half_width,
-                         config.open_half_width))
+    half, top = _jaw_line(depth, objects, pixel, angle, resolution, config)
     out_px = (half + 2 * config.finger_half_extents[0]) / resolution + 1
     rr, cc = np.ogrid[:h, :w]
     near = (rr - pixel[0]) ** 2 + (cc - pixel[1]) ** 2 <= out_px ** 2

@@ -10,6 +10,7 @@ from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, pr
 from policy.nms import NMSConfig, box_occupancy, nms_confidence, policy_nms
 
 S = 224
+WS = Workspace()
 
 
 def heightmap(*blocks, h=0.05):
@@ -151,3 +152,67 @@ def test_nms_config_validation():
     with pytest.raises(ValueError):
         NMSConfig(shifts=0)
     assert np.allclose(NMSConfig().shift_offsets(), [-2, 0, 2])
+
+
+@pytest.mark.parametrize("kind", [PUSH, GRASP])
+def test_policy_nms_never_picks_outside_the_mask_when_q_is_negative(kind):
+    # every Q below -0.1: the released (Q + 0.1) x mask made the masked-out pixels the best (0)
+    d = heightmap((100, 130, 130, 160))
+    mask = push_mask(d) if kind == PUSH else grasp_mask(d)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-5.0, -0.2, (16, S, S))
+    choice = policy_nms(kind, q, mask, object_mask(d))
+    assert mask[choice.pixel]
+    # every pi 0 (an empty object mask): the fallback is the masked global argmax, inside the mask
+    fallback = policy_nms(kind, q, mask, np.zeros((S, S), bool))
+    masked = np.where(mask[None], q, -np.inf)
+    assert mask[fallback.pixel] and (fallback.direction, *fallback.pixel) == np.unravel_index(
+        masked.argmax(), masked.shape)
+
+
+def test_policy_nms_ranks_negative_q_by_q_and_pi():
+    d = heightmap((100, 130, 130, 160))
+    mask = push_mask(d)
+    q = np.full((16, S, S), -3.0)
+    q[:, 115, 124] = -0.5                    # the least bad start, 6 px left of the block
+    q[:, 60, 60] = 2.0                       # far better, but outside the mask
+    choice = policy_nms(PUSH, q, mask, object_mask(d))
+    assert choice.pixel == (115, 124) and choice.direction == 0 and not choice.fallback
+    assert choice.score == pytest.approx((-0.5 + 3.1) * 1.0)   # shifted by -min(Q) + 0.1
+    # mixed signs: a positive masked Q beats a negative one at equal pi
+    q[0, 115, 124], q[1, 115, 124] = -0.4, 0.3
+    assert policy_nms(PUSH, q, mask, object_mask(d)).direction in range(16)
+    q2 = np.full((16, S, S), -1.0)
+    q2[0, 115, 124], q2[0, 112, 124] = 0.3, -0.4
+    assert policy_nms(PUSH, q2, mask, object_mask(d)).pixel == (115, 124)
+
+
+def test_policy_nms_rejects_an_empty_mask():
+    with pytest.raises(ValueError, match="empty"):
+        policy_nms(PUSH, np.zeros((16, S, S)), np.zeros((S, S), bool), np.zeros((S, S), bool))
+
+
+def test_finger_boxes_go_where_the_planned_fingers_go():
+    # a tissue box (11.5 cm square = 33 px) alone: the released boxes, 10-16 px from the centre,
+    # lie on the box itself at every angle; the fingers open to its extent and stand free
+    from policy.grasp import GraspConfig, opening_px
+    from policy.actions import grasp_angle
+    d = heightmap((96, 129, 96, 129), h=0.125)
+    obj = object_mask(d)
+    centre = [(112, 112)]
+    assert nms_confidence(GRASP, obj, centre).max() < 0.01           # released: always suppressed
+    dirs = np.arange(16)
+    open_px = opening_px(obj, np.repeat(centre, 16, axis=0), grasp_angle(dirs), WS.resolution,
+                         GraspConfig())
+    # 16.5 px to the box's edge + 1.5 cm margin exceeds the stroke: the full 7 cm = 20 px
+    assert open_px[0] == pytest.approx(GraspConfig().open_half_width / WS.resolution)
+    pi = nms_confidence(GRASP, obj, centre, openings=open_px[None])[0]
+    assert pi.max() == 1.0 and pi[0] == 1.0 and pi[8] == 1.0         # across either pair of faces
+    # the opening of 10 px reproduces the released boxes exactly
+    np.testing.assert_array_equal(nms_confidence(GRASP, obj, centre, openings=np.full((1, 16), 10.0)),
+                                  nms_confidence(GRASP, obj, centre))
+    # and policy_nms with the openings takes a grasp that is not the fallback
+    mask = grasp_mask(d)
+    choice = policy_nms(GRASP, np.zeros((16, S, S)), mask, obj,
+                        openings=lambda p, k: opening_px(obj, p, grasp_angle(k), WS.resolution))
+    assert not choice.fallback and choice.pi.max() == 1.0
