@@ -50,10 +50,10 @@ class Policy:
 
     def _seen(self, obs: Observation) -> int:
         """How many times in a row the policy has been asked about a scene that its last action did
-        not change (the released change detection; 0 after a change): an action that changed
+        not change (the change detection, :func:`policy.rewards.scene_changed`; 0 after a change): an action that changed
         nothing should not simply be repeated."""
         same = (getattr(self, "_last", None) is not None
-                and not scene_changed(self._last, obs.depth, self.env.rewards))
+                and not scene_changed(self._last, obs.depth, self.env.rewards, self.workspace))
         self.stuck, self._last = (self.stuck + 1 if same else 0), obs.depth
         return self.stuck
 

@@ -154,7 +154,7 @@ class PushGraspEnv:
         before = self.observation
         info = self._push(action) if action.kind == PUSH else self._grasp(action)
         after = self.observation
-        changed = scene_changed(before.depth, after.depth, self.config.rewards)
+        changed = scene_changed(before.depth, after.depth, self.config.rewards, self.sim.workspace)
         info["changed"] = changed
         if action.kind == PUSH:
             reward = push_reward(self.push_reward_fn, before, after, changed, info["pushed"],

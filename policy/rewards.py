@@ -38,8 +38,16 @@ class RewardConfig:
     push_out: float = -5.0
     grasp_success: float = 1.5        # G of eq. (9)
     angle_weight: float = 0.02        # lambda of eq. (9), per degree
-    change_pixels: int = 580          # released change detection: more than this many pixels ...
-    change_band: tuple[float, float] = (0.02, 0.3)   # ... whose height changed by this much (m)
+    # Change detection: a step changed the scene when more than change_area / resolution^2
+    # pixels changed height by change_band. The release counts 580 px at 0.0035 m/px (71 cm^2),
+    # more than the footprint of 26 of chid's 30 kinds: a juice box pushed 42 px changed 446 px,
+    # lifting one small object 153 px, read as "no change". Measured on 8 random and heuristic
+    # episodes of 5 objects (policy.env, seed 1): pushes that moved nothing changed 0-23 px,
+    # nudges of under 2.2 mm 13-59 px, pushes moving an object >= 3.8 cm 317-2148 px, lifts of
+    # one object 153-1038 px. 8 cm^2 (65 px at 0.0035 m/px) lies above the nudges and below the
+    # smallest footprint (a salt shaker at -10% size, 11 cm^2 = 100 px).
+    change_area: float = 0.0008       # m^2
+    change_band: tuple[float, float] = (0.02, 0.3)   # m: the released band
     # local ([16]): ring between the object and its dilation by ring_px() (chid's clearance cap,
     # 2 cm = 6 px); the push separates when the ring's occupancy by other objects falls by this.
     local_margin: float = 0.05
@@ -47,15 +55,22 @@ class RewardConfig:
     def __post_init__(self):
         if self.push not in PUSH_REWARD_NAMES:
             raise ValueError(f"unknown push reward {self.push!r}; choose from {PUSH_REWARD_NAMES}")
-        if self.change_pixels < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
-            raise ValueError("need change_pixels >= 0 and 0 <= change band low < high")
+        if self.change_area < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
+            raise ValueError("need change_area >= 0 and 0 <= change band low < high")
 
-def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig()) -> bool:
-    """The released change detection on two depth-state-maps (m): more than ``change_pixels``
-    pixels whose height changed by ``change_band``."""
+
+def change_pixels(config: RewardConfig, workspace: Workspace) -> float:
+    """The change threshold in pixels of ``workspace``'s maps: ``change_area`` / resolution^2."""
+    return config.change_area / workspace.resolution ** 2
+
+
+def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig(),
+                  workspace: Workspace = Workspace()) -> bool:
+    """Change detection on two depth-state-maps (m) of ``workspace``: more than
+    :func:`change_pixels` pixels whose height changed by ``change_band``."""
     diff = np.abs(np.asarray(after, float) - np.asarray(before, float))
     lo, hi = config.change_band
-    return int(np.count_nonzero((diff >= lo) & (diff <= hi))) > config.change_pixels
+    return int(np.count_nonzero((diff >= lo) & (diff <= hi))) > change_pixels(config, workspace)
 
 
 def angle_difference(gripper_deg: float, object_deg: float) -> float:

@@ -5,9 +5,9 @@ import pytest
 from chid.config import LabelConfig
 from chid.workspace import Workspace
 from policy.env import Observation
-from policy.rewards import (RewardConfig, angle_difference, grasp_reward, ground_truth_reward,
-                            local_reward, make_push_reward, push_reward, ring_occupancy, ring_px,
-                            scene_changed)
+from policy.rewards import (RewardConfig, angle_difference, change_pixels, grasp_reward,
+                            ground_truth_reward, local_reward, make_push_reward, push_reward,
+                            ring_occupancy, ring_px, scene_changed)
 
 LABEL, WS = LabelConfig(), Workspace()
 
@@ -21,12 +21,13 @@ def obs(score=0.0, out=False, seg=None, depth=None):
                        int(seg.max()))
 
 
-def test_change_detection_is_the_released_rule():
+def test_change_detection_counts_an_area_at_the_maps_resolution():
     before = np.zeros((S, S), np.float32)
     after = before.copy()
-    after.flat[:580] = 0.05
-    assert not scene_changed(before, after)          # more than 580 px are needed
-    after.flat[580] = 0.05
+    assert change_pixels(RewardConfig(), WS) == pytest.approx(65.3, abs=0.1)   # 8 cm^2 / 3.5 mm^2
+    after.flat[:65] = 0.05
+    assert not scene_changed(before, after)          # more than 65 px are needed
+    after.flat[65] = 0.05
     assert scene_changed(before, after)
     small = before.copy()
     small.flat[:2000] = 0.01                         # below the 2 cm band: noise
@@ -34,6 +35,44 @@ def test_change_detection_is_the_released_rule():
     huge = before.copy()
     huge.flat[:2000] = 0.5                           # above 0.3 m: not a push's change
     assert not scene_changed(before, huge)
+    # the same area at twice the resolution is four times the pixels
+    fine = Workspace(size=448)
+    assert change_pixels(RewardConfig(), fine) == pytest.approx(4 * change_pixels(RewardConfig(), WS))
+
+
+def box(d, r, c, h, w, height):
+    d[r:r + h, c:c + w] = height
+    return d
+
+
+def disc(d, r, c, diameter, height, floor=None):
+    rr, cc = np.mgrid[:S, :S]
+    radius = np.hypot(rr - r, cc - c)
+    d[radius <= diameter / 2] = height
+    if floor is not None:                            # a vessel: its inside is its floor
+        d[radius <= diameter / 2 - 1] = floor
+    return d
+
+
+def test_change_detection_sees_small_objects_move_and_leave():
+    px = WS.resolution
+    empty = np.zeros((S, S), np.float32)
+    # a juice box (6.3 x 4 cm, 10.5 cm high) pushed 42 px (0.147 m) along +x
+    jb = (round(0.063 / px), round(0.04 / px))
+    before = box(empty.copy(), 100, 60, *jb, 0.105)
+    after = box(empty.copy(), 100, 60 + 42, *jb, 0.105)
+    assert np.count_nonzero(np.abs(after - before) >= 0.02) < 580   # the released count missed it
+    assert scene_changed(before, after)                              # the area rule sees it
+    # a tumbler (7.5 cm, 10 cm high, a 5 mm floor inside a 3 mm wall) pushed 30 px
+    t = round(0.075 / px)
+    assert scene_changed(disc(empty.copy(), 112, 80, t, 0.1, 0.005),
+                         disc(empty.copy(), 112, 110, t, 0.1, 0.005))
+    # a salt shaker at -10% size (4 cm, 9 cm high) lifted away: the smallest footprint
+    shaker = disc(empty.copy(), 60, 60, 0.9 * 0.044 / px, 0.09)
+    assert scene_changed(box(shaker.copy(), 120, 120, *jb, 0.105), box(empty.copy(), 120, 120, *jb, 0.105))
+    # a push that moved nothing, and one that nudged the juice box by 1 px (3.5 mm): no change
+    assert not scene_changed(before, before.copy())
+    assert not scene_changed(before, box(empty.copy(), 100, 61, *jb, 0.105))
 
 
 def test_grasp_reward_is_equation_9():
