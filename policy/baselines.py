@@ -24,7 +24,7 @@ from policy.actions import GRASP, PUSH, Action, grasp_angle
 from policy.env import EnvConfig, Observation
 from policy.grasp import opening_px
 from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
-                          to_pixels)
+                          pusher_band_px, to_pixels)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, ring_px, scene_changed
 
@@ -76,8 +76,8 @@ class QMapPolicy(Policy):
         raise NotImplementedError
 
     def select(self, obs: Observation, kind: str) -> Action | None:
-        mask = (push_mask(obs.depth, self.masks, self.env.push) if kind == PUSH
-                else grasp_mask(obs.depth, self.masks))
+        mask = (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
+                if kind == PUSH else grasp_mask(obs.depth, self.masks))
         if not mask.any():
             return None
         objects = object_mask(obs.depth, self.masks)
@@ -131,7 +131,8 @@ class RandomPusher(Policy):
     def select(self, obs, kind):
         if kind == GRASP:
             return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
-        rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push))
+        rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push,
+                                          workspace=self.workspace))
         if rows.size == 0:
             return None
         k = int(self.rng.integers(rows.size))
@@ -149,9 +150,6 @@ class SeparationHeuristic(Policy):
 
     name = "heuristic"
     tries_per_target = 3
-    # Starts 5-9 px (1.8-3.2 cm) outside objects, wider than the 3-7 px push mask: the pusher's
-    # half-diagonal is 1.6 cm, so an inner-band start turned across the push is often blocked.
-    band_px = (11, 19)
     # A push carries its object up to the push length (travel_px: 0.15 m = 43 px) and a rolling
     # one further: directions that would end the object's centre within edge_margin (8 cm = 23 px)
     # of the map's edge are skipped, so that pushes out of the workspace (which end an episode)
@@ -164,6 +162,8 @@ class SeparationHeuristic(Policy):
         self.ring_px = ring_px(env.label, workspace)     # crowding: chid's clearance cap, 6 px
         self.travel_px = to_pixels(env.push.length, workspace)
         self.edge_px = to_pixels(self.edge_margin, workspace)
+        # starts where the pusher fits, the push mask's band (6-9 px, 2.1-3.2 cm, out)
+        self.band_px = pusher_band_px(env.push, workspace=workspace)
 
     def push_heading(self, centre, away, shape) -> np.ndarray:
         """Unit (row, col) heading of the push: of the 16 push directions, the one closest to

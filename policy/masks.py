@@ -4,16 +4,19 @@
 All functions take a depth-state-map ``depth``: (S, S) float heights in meters above the table,
 pixel (row, col) as :class:`chid.workspace.Workspace` (rows along +y, cols along +x). Masks are
 (S, S) bool arrays in the same frame. Pixel sizes are the released simulation's, at 0.0035 m/px;
-the push band is chid's (:class:`chid.config.PushConfig`), the one the dataset's pushes start in.
+the push band is as wide as chid's (:class:`chid.config.PushConfig`, the one the dataset's
+pushes start in) but starts where the pusher fits (:func:`pusher_band_px`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
 
-from chid.config import PushConfig
+from chid.config import PhysicsConfig, PushConfig
 from chid.push import push_band_mask
 from chid.workspace import Workspace
 
@@ -51,11 +54,30 @@ def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndar
     return cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel) > 0
 
 
+def pusher_band_px(push: PushConfig = PushConfig(), physics: PhysicsConfig = PhysicsConfig(),
+                   workspace: Workspace = Workspace()) -> tuple[int, int]:
+    """(inner, outer) square-dilation sizes of the policy's push band (:func:`push_mask`).
+
+    The inner edge is the first whole pixel farther from every object pixel than the pusher's
+    half-diagonal (``physics.pusher_half_extents``, 1.6 cm = 4.6 px at 0.0035 m/px) plus half a
+    pixel (the object pixel's own extent), so a pusher turned to any of the 16 directions stands
+    clear of the objects: 6 px (2.1 cm) at the defaults, where chid's released band starts at
+    4 px (1.4 cm) and 11% of its starts were blocked (0.4% from 6 px; 240 starts on 6 packed
+    scenes of 6 training objects). The band keeps chid's width, ``band_outer_px -
+    band_inner_px``: 6-9 px out. The dataset's band (chid.push) is unchanged.
+    """
+    hx, hy = physics.pusher_half_extents[:2]
+    inner = 2 * math.floor(math.hypot(hx, hy) / workspace.resolution + 0.5) + 1
+    return inner, inner + push.band_outer_px - push.band_inner_px
+
+
 def push_mask(depth: np.ndarray, config: MaskConfig = MaskConfig(),
-              push: PushConfig = PushConfig()) -> np.ndarray:
-    """Where a push may start: chid's push band around objects (the released one: dilate(15 x 15)
-    minus dilate(7 x 7) of the object mask, 4-7 px, about 1.2-2.5 cm, outside them)."""
-    return push_band_mask(object_mask(depth, config), push.band_inner_px, push.band_outer_px)
+              push: PushConfig = PushConfig(), physics: PhysicsConfig = PhysicsConfig(),
+              workspace: Workspace = Workspace()) -> np.ndarray:
+    """Where a push may start: a band around the object mask where the pusher fits
+    (:func:`pusher_band_px`; dilate(19 x 19) minus dilate(11 x 11), 6-9 px, about 2.1-3.2 cm, out
+    at the defaults)."""
+    return push_band_mask(object_mask(depth, config), *pusher_band_px(push, physics, workspace))
 
 
 def contour_centres(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:

@@ -119,15 +119,58 @@ def test_a_push_from_a_free_start_moves_the_object(env):
     assert not step.done and step.info["reason"] == ""
 
 
-def test_a_small_object_pushed_away_is_no_change(env):
-    """The released change detection needs more than 580 changed pixels: a juice box (18 x 12 px)
-    moved by 14 cm changes about 430."""
+def test_a_small_object_pushed_away_is_a_change(env):
+    """A juice box (18 x 12 px) moved by 14 cm changes about 430 px: the released rule (more
+    than 580 px) read it as no change; the area rule (more than 65 px) sees it."""
     obs = load(env, ("juice_box", (0.0, 0.0), 0.0))
     rows, cols = np.nonzero(obs.seg == 1)
     x0 = env.sim.poses()[0, 0]
     step = env.step(Action(PUSH, (int(rows.mean()), int(cols.min()) - 6), 0))
     assert step.info["outcome"] == "done" and 0.10 < env.sim.poses()[0, 0] - x0 < 0.17
-    assert not step.info["changed"] and step.reward == -0.1
+    changed = np.abs(step.observation.depth - obs.depth)
+    assert 65 < np.count_nonzero((changed >= 0.02) & (changed <= 0.3)) < 580
+    assert step.info["changed"] and step.reward == -0.5   # a lone object's S cannot rise
+
+
+def test_a_grasp_of_a_small_object_is_a_change(env):
+    obs = load(env, ("juice_box", (0.0, 0.0), 0.0))
+    step = env.step(Action(GRASP, centre_pixel(obs, 0), 8))      # jaw along y, across its 4 cm
+    assert step.info["success"] and step.info["changed"]
+
+
+@pytest.mark.slow
+def test_push_mask_starts_are_not_blocked_on_packed_scenes(env):
+    """Starts drawn from the policy's push mask, turned to random directions, on packed scenes
+    of 6 training objects: the pusher placed there (as chid.sim.Simulation.push places it)
+    overlaps no object (measured: 3 of 200, residue not traced to the band's distance: an inner
+    edge 1 px farther out blocks as often); from chid's released band (4-7 px out) about one
+    start in eight does (26 of 200)."""
+    from chid.push import push_band_mask
+    from chid.sim import pb
+    from policy.actions import action_angle
+    from policy.masks import push_mask
+
+    sim, rng = env.sim, np.random.default_rng(0)
+    train = PushGraspEnv(sim, env.catalogue, EnvConfig(split="train"))
+    z = sim.workspace.z_min + sim.physics.pusher_clearance + sim.physics.pusher_half_extents[2]
+    blocked = {"policy": 0, "released": 0}
+    for scene_index in range(4):
+        obs = train.reset(3, 6, scene_index)
+        bands = {"policy": push_mask(obs.depth),
+                 "released": push_band_mask(object_mask(obs.depth), 7, 15)}
+        for name, band in bands.items():
+            starts = np.argwhere(band)
+            for r, c in starts[rng.choice(len(starts), 50)]:
+                x, y = sim.workspace.pixel_to_world(r, c)
+                yaw = float(action_angle(PUSH, rng.integers(16)))
+                pb.resetBasePositionAndOrientation(sim.pusher, [x, y, z], pb.getQuaternionFromEuler(
+                    [0, 0, yaw]), physicsClientId=sim.client)
+                pb.performCollisionDetection(physicsClientId=sim.client)
+                blocked[name] += any(pb.getClosestPoints(sim.pusher, b, 0.0, physicsClientId=sim.client)
+                                     for b in sim.bodies)
+        pb.resetBasePositionAndOrientation(sim.pusher, [0, 0, 5], [0, 0, 0, 1],
+                                           physicsClientId=sim.client)
+    assert blocked["policy"] <= 4 and blocked["released"] >= 16, blocked   # of 200 starts each
 
 
 def test_a_push_starting_inside_an_object_is_blocked(env):

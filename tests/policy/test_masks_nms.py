@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from chid.config import LabelConfig, PushConfig
+from chid.config import LabelConfig, PhysicsConfig, PushConfig
 from chid.workspace import Workspace
 from policy.actions import GRASP, PUSH
 from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
-                          push_mask)
+                          push_mask, pusher_band_px)
 from policy.nms import NMSConfig, box_occupancy, nms_confidence, policy_nms
 
 S = 224
@@ -30,16 +30,22 @@ def test_object_mask_threshold_and_opening():
     assert m[100:120, 100:120].sum() == 396 and m.sum() == 396
 
 
-def test_push_mask_is_the_released_band():
+def test_push_mask_starts_where_the_pusher_fits():
     m = push_mask(heightmap((100, 120, 100, 120)))
-    # dilate(15) - dilate(7): 4..7 px outside the block on each side
-    assert m[110, 100 - 4] and m[110, 100 - 7] and not m[110, 100 - 3] and not m[110, 100 - 8]
+    # the pusher's half-diagonal is 1.6 cm = 4.6 px (+ 0.5): dilate(19) - dilate(11), 6..9 px out
+    assert pusher_band_px() == (11, 19)
+    assert m[110, 100 - 6] and m[110, 100 - 9] and not m[110, 100 - 5] and not m[110, 100 - 10]
     assert not m[100:120, 100:120].any()
-    assert m.sum() == 34 ** 2 - 26 ** 2
-    # the band is chid's push config's: dilate(11) - dilate(5) is 3..5 px outside
+    assert m.sum() == 38 ** 2 - 30 ** 2
+    # the band keeps chid's push config's width: (5, 11) is 3 px wide, 6..8 px out
     narrow = push_mask(heightmap((100, 120, 100, 120)), push=PushConfig(band_inner_px=5,
                                                                         band_outer_px=11))
-    assert narrow.sum() == 30 ** 2 - 24 ** 2
+    assert narrow.sum() == 36 ** 2 - 30 ** 2
+    # a bigger pusher starts farther out; a finer map counts more pixels
+    assert pusher_band_px(physics=PhysicsConfig(pusher_half_extents=(0.02, 0.02, 0.03))) == (17, 25)
+    assert pusher_band_px(workspace=Workspace(size=448)) == (19, 27)
+    # the dataset's band is chid's and stays the released one
+    assert PushConfig().band_inner_px == 7 and PushConfig().band_outer_px == 15
 
 
 def test_grasp_mask_circles_at_contour_centres():
