@@ -20,7 +20,7 @@ import numpy as np
 
 from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_band_mask
 from chid.workspace import Workspace
-from policy.actions import GRASP, PUSH, Action, grasp_angle
+from policy.actions import GRASP, PUSH, Action, action_angle, grasp_angle
 from policy.env import EnvConfig, Observation
 from policy.grasp import opening_px
 from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
@@ -36,6 +36,7 @@ class Policy:
     policy's masks, push band, change detection and pixel distances come from them."""
 
     name = "policy"
+    learned_stop = False     # True: the policy decides when to stop pushing (policy-eval --stop)
 
     def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
                  nms: NMSConfig = NMSConfig()):
@@ -69,21 +70,34 @@ class Policy:
 
 
 class QMapPolicy(Policy):
-    """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps."""
+    """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps.
+    ``use_nms`` False takes the masked argmax of Q alone (the paper's Model 1)."""
+
+    use_nms = True
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         """(16, S, S) Q values of ``kind`` for each direction, in the state map's frame."""
         raise NotImplementedError
 
-    def select(self, obs: Observation, kind: str) -> Action | None:
-        mask = (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
+    def action_mask(self, obs: Observation, kind: str) -> np.ndarray:
+        """M(s_t, kind) of eq. (1): (S, S) bool, where an action of ``kind`` may be taken."""
+        return (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
                 if kind == PUSH else grasp_mask(obs.depth, self.masks))
+
+    def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray) -> Action:
+        """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask``."""
+        if not self.use_nms:
+            d, r, c = np.unravel_index(int(np.where(mask[None], q, -np.inf).argmax()), q.shape)
+            return Action(kind, (int(r), int(c)), int(d))
+        objects = object_mask(obs.depth, self.masks)
+        choice = policy_nms(kind, q, mask, objects, self.nms, self.openings(objects))
+        return Action(kind, choice.pixel, choice.direction)
+
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
-        objects = object_mask(obs.depth, self.masks)
-        choice = policy_nms(kind, self.q_maps(obs, kind), mask, objects, self.nms,
-                            self.openings(objects))
-        return Action(kind, choice.pixel, choice.direction)
+        return self.choose(obs, kind, self.q_maps(obs, kind), mask)
 
 
 def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0,
@@ -209,11 +223,56 @@ class SeparationHeuristic(Policy):
         return Action(PUSH, (int(r), int(c)), int(direction_index(np.arctan2(aim[0], aim[1]))))
 
 
-POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}
+class DQNPolicy(QMapPolicy):
+    """Action-PNet and Action-GNet (:mod:`policy.qnet`) from a ``policy-train`` checkpoint, or
+    given ``nets`` ({"push": QNet, "grasp": QNet}) and their ``config``
+    (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
+
+    The learned stop (section III-A): a push is declined (None) when the largest push Q inside
+    the mask is below ``config.preset.dqn.stop_q``. PolicyNMS is on unless the run trained
+    without it (``config.nms``).
+    """
+
+    name = "dqn"
+    learned_stop = True
+
+    def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
+                 nms: NMSConfig = NMSConfig(), checkpoint=None, nets=None, config=None):
+        super().__init__(env, workspace, nms)
+        from policy.checkpoint import load_nets       # torch: only for the learned policies
+
+        if nets is None:
+            if checkpoint is None:
+                raise ValueError("the dqn policy needs a policy-train checkpoint (--checkpoint "
+                                 "PATH); no trained weights ship with the package yet")
+            config, nets = load_nets(checkpoint)
+        self.config, self.nets = config, nets
+        self.use_nms = config.nms
+        self.stop_q = config.preset.dqn.stop_q
+        self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
+        self.last_q_max = float("nan")     # the largest masked Q of the last select()
+
+    def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
+        from policy.qnet import q_maps
+
+        return q_maps(self.nets[kind], obs.color, obs.depth, self.angles[kind])
+
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        mask = self.action_mask(obs, kind)
+        if not mask.any():
+            return None
+        q = self.q_maps(obs, kind)
+        self.last_q_max = float(q[:, mask].max())
+        if kind == PUSH and self.last_q_max < self.stop_q:
+            return None
+        return self.choose(obs, kind, q, mask)
+
+
+POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic, DQNPolicy)}
 
 
 def make_policy(name: str, **kw) -> Policy:
-    """The registered policy called ``name``."""
+    """The registered policy called ``name`` (``dqn`` takes ``checkpoint=PATH``)."""
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
     return POLICIES[name](**kw)

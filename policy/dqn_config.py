@@ -119,6 +119,13 @@ class DQNConfig:
                                            # is 8 states x 16 rotations through the target net
     learning_starts: int = 8               # not in the paper: first update once a batch is stored
     seed: int = 0
+    # The learned switch from pushing to grasping (section III-A: "the pushing state-action value
+    # decreases to a low level when the objects are already separated"; the paper gives no
+    # level): the policy stops pushing when the largest masked push Q falls below stop_q. With
+    # gamma 0.5, a separated scene's pushes earn -0.1 (no change) or -0.5 (a change cannot
+    # separate further), so its Q tends to -0.2 .. -1; a push that separates earns +0.5: 0 lies
+    # between them.
+    stop_q: float = 0.0
 
     def __post_init__(self):
         if not 0 <= self.gamma < 1:
@@ -147,16 +154,67 @@ class DQNPreset:
 
 PRESETS: dict[str, DQNPreset] = {
     "paper": DQNPreset(),
-    # A laptop CPU: the compact FCN at half resolution (112 px, 0.007 m/px), all 16 rotations in
-    # one batch; the replay holds 2,000 transitions (240 MiB at 112 px).
-    "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=112),
-                     replay=ReplayConfig(capacity=2_000, size=112),
-                     dqn=DQNConfig()),
+    # A 2-core CPU (about 5 training steps/s, bench/dqn_step.py): the compact FCN, thinner
+    # (8-16-32 channels, a 32-channel head), on 64 px maps (0.0123 m/px: 4 cm objects are 3 px),
+    # all 16 rotations in one batch for acting and the TD target. VPG-style updates: one replayed
+    # transition per step through the executed rotation only (the paper's batch is not given),
+    # so a step costs one 16-rotation target forward. Measured on the loaded machine, 1 thread:
+    # 16-rotation forward 43 ms at 64 px (8-16-32) vs 499 ms at 112 px (16-32-64).
+    # The replay holds 2,000 transitions (90 MiB at 64 px, saved in last.pt for --resume).
+    "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=64, compact_channels=(8, 16, 32),
+                                     head_channels=32),
+                     replay=ReplayConfig(capacity=2_000, size=64),
+                     dqn=DQNConfig(batch_size=1, learning_starts=1)),
 }
-
-
 def get_preset(name: str) -> DQNPreset:
     try:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown DQN preset {name!r}; choose from {', '.join(PRESETS)}") from None
+
+
+REWARD_SOURCES = ("prnet", "ground_truth", "final")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``policy-train``: the two phases, the scenes and the bookkeeping of one run."""
+
+    preset: DQNPreset = field(default_factory=lambda: PRESETS["cpu"])
+    preset_name: str = "cpu"
+    # Push reward (section III-C): PR-Net (the paper), the simulator's label, or only a final
+    # reward once the scene is separated (the paper's Model 1 of Table III).
+    reward: str = "prnet"
+    prnet: str | None = None               # PR-Net checkpoint for reward "prnet"
+    nms: bool = True                       # PolicyNMS on the greedy action (Model 1: off)
+    angle_reward: bool = True              # eq. (9)'s -lambda dTheta term (Model 1: off)
+    # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
+    # objects) first, then difficult (tightly packed) ones. The paper gives no switch point:
+    # the first easy_share of each phase's steps.
+    objects: tuple[int, int] = (3, 6)
+    easy_share: float = 0.25
+    # A push episode ends after 2n pushes (the protocol's success budget), at an environment's
+    # end, or after_separation pushes made in a separated scene: those teach the net that a
+    # separated scene's pushes are worth little (the learned stop).
+    pushes_per_object: int = 2
+    after_separation: int = 1
+    grasps_per_object: int = 2
+    checkpoint_every: int = 250            # steps between last.pt writes (at an episode's end)
+    eval_every: int = 500                  # steps between evaluations on held-out scenes (best.pt)
+    eval_scenes: int = 3                   # held-out training scenes per evaluation ...
+    eval_objects: int = 4                  # ... of this many difficult objects
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.reward not in REWARD_SOURCES:
+            raise ValueError(f"unknown push reward {self.reward!r}; choose from {REWARD_SOURCES}")
+        lo, hi = self.objects
+        if not 1 <= lo <= hi:
+            raise ValueError(f"need 1 <= objects min <= max, got {lo} {hi}")
+        if not 0 <= self.easy_share <= 1:
+            raise ValueError("easy_share must lie in [0, 1]")
+        if min(self.checkpoint_every, self.eval_every, self.eval_scenes, self.eval_objects,
+               self.pushes_per_object, self.grasps_per_object) < 1 or self.after_separation < 0:
+            raise ValueError("step intervals, scene counts and budgets must be positive")
+        if self.seed < 0:
+            raise ValueError(f"seed must be non-negative, got {self.seed}")

@@ -5,9 +5,10 @@ For each n in [3, 8], ``scenes_per_n`` seeded scenes of n tightly stacked test o
 episode has two phases in one environment:
 
 1. push: the policy is asked for pushes until the scene is separated (chid's separation score
-   S = 1, :meth:`policy.env.PushGraspEnv.separated`; the evaluator checks this, so every policy
-   is stopped by the same rule), the policy declines (``None``), ``max_pushes`` pushes were made,
-   or the episode ends (a push-out, more than 15 actions without change).
+   S = 1, :meth:`policy.env.PushGraspEnv.separated`: with ``stop="oracle"`` the evaluator checks
+   this, so every policy is stopped by the same rule; with ``stop="learned"`` only the policy
+   decides), the policy declines (``None``), ``max_pushes`` pushes were made, or the episode ends
+   (a push-out, more than 15 actions without change).
 2. grasp: then grasps until the table is empty, ``grasps_per_object * n`` attempts, or the end.
 
 Metrics per n: success of separation (separated within 2n pushes), mean and standard deviation of
@@ -37,6 +38,7 @@ from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
+STOPS = ("oracle", "learned")
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,12 @@ class EvalConfig:
     # The paper gives no grasp budget; two attempts per object lets each object fail once.
     grasps_per_object: int = 2
     reward: str = "ground_truth"           # push reward summed per episode (reported only)
-    checkpoint: str | None = None          # PR-Net checkpoint, for reward "prnet"
+    prnet: str | None = None               # PR-Net checkpoint, for reward "prnet"
+    checkpoint: str | None = None          # policy-train checkpoint, for policy "dqn"
+    # Who ends the push phase: "oracle", the simulator's separation check (the same rule for
+    # every policy), or "learned", the policy itself (declining a push: the DQN's push Q falls
+    # below its stop threshold). policy-eval's default is "learned" for learned policies.
+    stop: str = "oracle"
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def __post_init__(self):
@@ -59,8 +66,10 @@ class EvalConfig:
             raise ValueError(f"need 1 <= objects min <= max, got {lo} {hi}")
         if self.scenes_per_n < 1 or self.max_pushes < 0 or self.grasps_per_object < 0:
             raise ValueError("need scenes_per_n >= 1, max_pushes >= 0, grasps_per_object >= 0")
-        if self.reward == "prnet" and self.checkpoint is None:
-            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--checkpoint PATH)")
+        if self.reward == "prnet" and self.prnet is None:
+            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--prnet PATH)")
+        if self.stop not in STOPS:
+            raise ValueError(f"unknown stop {self.stop!r}; choose from {STOPS}")
 
     def episodes(self) -> list[tuple[int, int]]:
         return [(n, k) for n in range(self.objects[0], self.objects[1] + 1)
@@ -87,7 +96,8 @@ def run_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: in
     row = {"policy": policy.name, "n": n, "scene": scene, "seed": env.seed, "score_start": obs.score,
            "pushes": 0, "blocked_pushes": 0, "grasp_attempts": 0, "grasped": 0,
            "push_reward": 0.0, "grasp_reward": 0.0, "end": ""}
-    while not env.separated() and row["pushes"] < config.max_pushes and not env.done:
+    oracle = config.stop == "oracle"
+    while (not oracle or not env.separated()) and row["pushes"] < config.max_pushes and not env.done:
         action = policy.select(env.observation, PUSH)
         if action is None:
             break
@@ -129,6 +139,10 @@ def summarize(rows: list[dict]) -> list[dict]:
                                           if attempts else float("nan")),
                     "push_outs": sum(r["end"] == "push-out" for r in rs)})
     return out
+
+
+def results_title(config: EvalConfig) -> str:
+    return f"Policy `{config.policy}`, push phase ended by the {config.stop} stop"
 
 
 def results_table(summary: list[dict]) -> str:
@@ -177,14 +191,20 @@ def _make_runner(config: EvalConfig):
     env_cfg = config.env_config()
     sim = Simulation()
     env = PushGraspEnv(sim, load_catalogue(env_cfg.catalogue), env_cfg,
-                       make_push_reward(config.reward, config.checkpoint))
-    return env, make_policy(config.policy, env=env_cfg, workspace=sim.workspace)
+                       make_push_reward(config.reward, config.prnet))
+    return env, make_policy(config.policy, env=env_cfg, workspace=sim.workspace,
+                            **policy_arguments(config))
+
+
+def policy_arguments(config: EvalConfig) -> dict:
+    """The registry's extra arguments for ``config.policy``: a learned policy's checkpoint."""
+    return {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
 
 
 def _pool_episode(config: EvalConfig, n: int, scene: int) -> dict:
     global _worker  # one simulation and policy per worker process, reused across episodes
     if _worker is None:
-        if config.reward == "prnet":
+        if config.reward == "prnet" or config.checkpoint is not None:
             import torch
             torch.set_num_threads(1)
         _worker = _make_runner(config)
@@ -198,7 +218,7 @@ def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True) -> lis
     from chid.catalogue import load_catalogue
     from policy.baselines import make_policy
 
-    make_policy(config.policy)                       # fail on a bad name before any work
+    make_policy(config.policy, **policy_arguments(config))   # fail on a bad policy before any work
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
     todo = config.episodes()
     bar = tqdm(total=len(todo), unit="scene", disable=not progress, desc=f"policy-eval {config.policy}")
@@ -235,7 +255,7 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str)
         write_json(tmp / "config.json", {"command": command, "config": to_dict(config)})
         write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
         write_csv(tmp / "results.csv", summary)
-        write_text(tmp / "table.md", f"Policy `{summary[0]['policy']}`\n\n" + results_table(summary))
+        write_text(tmp / "table.md", results_title(config) + "\n\n" + results_table(summary))
         plot_pushes(summary, tmp / "pushes.png")
         if out.exists():
             out.rmdir()                              # empty: checked by the caller
@@ -272,7 +292,11 @@ def get_args_parser():
     p.add_argument("--reward", choices=PUSH_REWARD_NAMES, default=default("reward"),
                    help="push reward summed per episode (reported; the metrics do not use it; "
                         "default %(default)s)")
-    p.add_argument("--checkpoint", help="PR-Net checkpoint for --reward prnet")
+    p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
+    p.add_argument("--checkpoint", help="policy-train checkpoint for --policy dqn")
+    p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
+                   "separation check (oracle) or the policy (learned); default: learned for "
+                   "learned policies (dqn), oracle for the scripted ones")
     p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
     p.add_argument("--out", required=True, type=Path, help="new directory for the results")
     p.add_argument("--no-progress", action="store_true")
@@ -289,15 +313,32 @@ def cli(argv=None) -> int:
         return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
     if args.seed < 0:
         return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
+    from policy.baselines import POLICIES
+
+    learned = POLICIES[args.policy].learned_stop
+    if learned and args.checkpoint is None:
+        return usage_error(prog, f"--policy {args.policy} needs --checkpoint PATH (a policy-train "
+                                 f"checkpoint; no trained weights ship with the package yet)")
+    if not learned and args.checkpoint is not None:
+        return usage_error(prog, f"--checkpoint is for learned policies; --policy {args.policy} "
+                                 f"takes none")
     try:
         config = EvalConfig(policy=args.policy, objects=tuple(args.objects),
                             scenes_per_n=args.scenes_per_n, seed=args.seed,
                             max_pushes=args.max_pushes, grasps_per_object=args.grasps_per_object,
-                            reward=args.reward, checkpoint=args.checkpoint)
+                            reward=args.reward, prnet=args.prnet, checkpoint=args.checkpoint,
+                            stop=args.stop or ("learned" if learned else "oracle"))
     except ValueError as e:
         return usage_error(prog, str(e))
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        return fail(prog, f"--checkpoint {args.checkpoint}: no such file")
+    for flag, path in (("--prnet", args.prnet), ("--checkpoint", args.checkpoint)):
+        if path is not None and not Path(path).is_file():
+            return fail(prog, f"{flag} {path}: no such file")
+    if args.checkpoint is not None:
+        from policy.checkpoint import CheckpointError, read_checkpoint
+        try:
+            read_checkpoint(args.checkpoint)
+        except CheckpointError as e:
+            return fail(prog, f"--checkpoint {e}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         return fail(prog, f"--out {args.out} exists and is not an empty directory; choose a new one")
     t0 = time.perf_counter()
@@ -307,7 +348,7 @@ def cli(argv=None) -> int:
     except OSError as e:
         return fail(prog, f"cannot write the results to {args.out}: {e}")
     wall = time.perf_counter() - t0
-    print(results_table(summary), end="")
+    print(results_title(config) + "\n\n" + results_table(summary), end="")
     print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "
           f"{args.workers} workers) -> {args.out}", file=sys.stderr)
     return 0

@@ -27,7 +27,7 @@ from chid.schema import DEPTH_SCALE_M, depth_to_units
 from policy.dqn_config import ReplayConfig
 
 FORMAT = "policy-replay"
-VERSION = 1
+VERSION = 2                    # 2: the next state's action mask is stored
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,10 @@ FIELDS: tuple[TransitionField, ...] = tuple(
         TransitionField("reward", "float32", (), "-", "r_t (section III-C)"),
         TransitionField("done", "bool", (), "-", "s_{t+1} ends the episode: no bootstrapping"),
     ]
-    + _state_fields("next_", "s_{t+1}, after the action"))
+    + _state_fields("next_", "s_{t+1}, after the action")
+    + [TransitionField("next_mask", "bool", ("S", "S"), "-",
+                       "M(s_{t+1}, kind) of eq. (1): where the next action of the net's kind may "
+                       "start; the TD target's max runs over it")])
 FIELD_NAMES = tuple(f.name for f in FIELDS)
 
 
@@ -131,12 +134,23 @@ class PrioritizedReplay:
         interpolation = cv2.INTER_AREA if image.shape[0] > s else cv2.INTER_LINEAR
         return cv2.resize(image, (s, s), interpolation=interpolation)
 
-    def encode(self, color, depth, action, reward, done, next_color, next_depth) -> dict:
+    def _resize_mask(self, mask: np.ndarray) -> np.ndarray:
+        """A bool mask at the stored side: a stored pixel is in when any map pixel under it is
+        (a thin push band survives the shrinking)."""
+        s = self.config.size
+        mask = np.asarray(mask, bool)
+        if mask.shape[0] == s:
+            return mask
+        return cv2.resize(mask.astype(np.float32), (s, s), interpolation=cv2.INTER_AREA) > 0
+
+    def encode(self, color, depth, action, reward, done, next_color, next_depth,
+               next_mask=None) -> dict:
         """One transition from the environment's maps -> the stored field values.
 
         color, next_color: (S, S, 3) uint8; depth, next_depth: (S, S) float m above the table;
         action: (rotation index, row, col) with the pixel in the (S, S) map, any S (the maps are
-        resized to ``config.size`` and the pixel moves with them).
+        resized to ``config.size`` and the pixel moves with them); next_mask: (S, S) bool action
+        mask of the next state (None: every pixel).
         """
         k, row, col = (int(a) for a in action)
         ratio = self.config.size / np.shape(depth)[0]
@@ -145,7 +159,9 @@ class PrioritizedReplay:
                 "depth": depth_to_units(self._resize(np.asarray(depth, np.float32))),
                 "action": np.array(stored, np.int16), "reward": np.float32(reward),
                 "done": np.bool_(done), "next_color": self._resize(np.asarray(next_color)),
-                "next_depth": depth_to_units(self._resize(np.asarray(next_depth, np.float32)))}
+                "next_depth": depth_to_units(self._resize(np.asarray(next_depth, np.float32))),
+                "next_mask": (np.ones((self.config.size,) * 2, bool) if next_mask is None
+                              else self._resize_mask(next_mask))}
 
     def validate(self, values: dict) -> None:
         """Raise ``ValueError`` listing every missing, unknown or ill-typed field of one
@@ -168,10 +184,10 @@ class PrioritizedReplay:
         if problems:
             raise ValueError("bad transition: " + "; ".join(problems))
 
-    def add(self, color, depth, action, reward, done, next_color, next_depth) -> int:
+    def add(self, color, depth, action, reward, done, next_color, next_depth, next_mask=None) -> int:
         """Store one transition (arguments as :meth:`encode`) at the largest priority seen;
         the oldest is overwritten once the buffer is full. Returns its slot."""
-        values = self.encode(color, depth, action, reward, done, next_color, next_depth)
+        values = self.encode(color, depth, action, reward, done, next_color, next_depth, next_mask)
         self.validate(values)
         i = self.position
         for name, value in values.items():

@@ -7,7 +7,9 @@ or aggregation (-0.5) from one of the push-reward functions registered in :data:
 * ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`
   (torch is imported only when this one is made);
 * ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
-* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object.
+* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object;
+* ``final``: the paper's Model 1 (Table III): +0.5 only for the push that leaves the scene
+  separated (S reaches 1), 0 for any other change.
 
 Grasp reward, paper eq. (9): r_g = G - lambda * dTheta, G = 1.5 on success else 0.
 Depth-state-maps are (S, S) heights in meters above the table; seg maps as :mod:`chid.maps`.
@@ -27,7 +29,7 @@ from chid.workspace import Workspace
 from policy.masks import to_pixels
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
-PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
+PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local", "final")   # the keys of PUSH_REWARDS below
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,15 @@ def local_reward(before, after, pushed, config: RewardConfig, label: LabelConfig
     return SEPARATION_REWARD if drop > config.local_margin else AGGREGATION_REWARD
 
 
+def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+                 workspace: Workspace) -> float:
+    """The paper's Model 1: a reward only when the separation is done: +0.5 for the push that
+    makes every clearance reach chid's cap (S = 1, :attr:`policy.env.EnvConfig.separated_score`),
+    0 for any other change (no judgement of the pushes before it)."""
+    done = after.score >= 1.0 - 1e-9 and before.score < 1.0 - 1e-9
+    return SEPARATION_REWARD if done else 0.0
+
+
 class PRNetPushReward:
     """PR-Net's judgement of the depth-state-maps (paper eq. 8), from a checkpoint."""
 
@@ -135,7 +146,8 @@ class PRNetPushReward:
         return float(self.net(before.depth, after.depth).reward[0])
 
 
-PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward}
+PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward,
+                "final": final_reward}
 
 
 def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
@@ -144,7 +156,7 @@ def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
         raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
     if name == "prnet":
         if checkpoint is None:
-            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--checkpoint PATH)")
+            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--prnet PATH)")
         return PRNetPushReward(checkpoint, device)
     return PUSH_REWARDS[name]
 

@@ -46,7 +46,7 @@ def test_results_do_not_depend_on_workers():
 
 def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
-        cli(["--policy", "dqn", "--out", str(tmp_path / "x")])
+        cli(["--policy", "nonsense", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "invalid choice" in err and err.count("\n") == 1
     assert not (tmp_path / "x").exists()
@@ -57,8 +57,11 @@ def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
     (["--policy", "random", "--seed", "-1"], 2, "--seed"),
     (["--policy", "random", "--objects", "5", "3"], 2, "objects"),
     (["--policy", "random", "--scenes-per-n", "0"], 2, "scenes_per_n"),
-    (["--policy", "random", "--reward", "prnet"], 2, "checkpoint"),
-    (["--policy", "random", "--reward", "prnet", "--checkpoint", "missing.pt"], 1, "no such file"),
+    (["--policy", "random", "--reward", "prnet"], 2, "--prnet"),
+    (["--policy", "random", "--reward", "prnet", "--prnet", "missing.pt"], 1, "no such file"),
+    (["--policy", "dqn"], 2, "needs --checkpoint"),
+    (["--policy", "random", "--checkpoint", "x.pt"], 2, "takes none"),
+    (["--policy", "dqn", "--checkpoint", "missing.pt"], 1, "no such file"),
 ])
 def test_bad_arguments_give_one_line_and_their_status(tmp_path, capsys, argv, status, message):
     assert cli(argv + ["--out", str(tmp_path / "x")]) == status
@@ -76,6 +79,8 @@ def test_an_existing_output_is_refused(tmp_path, capsys):
 
 
 def test_policy_registry():
-    assert set(POLICIES) == {"grasp-only", "random", "heuristic"}
+    assert set(POLICIES) == {"grasp-only", "random", "heuristic", "dqn"}
     with pytest.raises(ValueError, match="choose from"):
+        make_policy("nonsense")
+    with pytest.raises(ValueError, match="needs a policy-train checkpoint"):
         make_policy("dqn")

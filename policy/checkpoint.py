@@ -1,0 +1,74 @@
+"""Checkpoints of Action-PNet and Action-GNet that rebuild the nets alone and never execute code
+when loaded (the format of :mod:`prnet.checkpoint`).
+
+A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.save`` and read
+with ``torch.load(weights_only=True)``: ``format``, ``version``, ``config`` (the
+:class:`policy.dqn_config.TrainConfig` of the run, the nets' input normalisation included) and
+``nets`` (``{"push": state dict, "grasp": state dict}``); a training checkpoint adds the target
+nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.train`).
+"""
+from __future__ import annotations
+
+import os
+import pickle
+
+import torch
+
+from chid.config import from_dict, to_dict
+from chid.files import atomic_path
+from policy.actions import GRASP, PUSH
+from policy.dqn_config import TrainConfig
+from policy.qnet import QNet
+
+FORMAT = "policy-dqn-checkpoint"
+VERSION = 1
+KINDS = (PUSH, GRASP)       # Action-PNet, Action-GNet
+
+
+class CheckpointError(ValueError):
+    """A file is not a DQN checkpoint this version can read, or is unsafe."""
+
+
+def save_checkpoint(path: str | os.PathLike, config: TrainConfig, nets: dict, **extra) -> None:
+    """Write ``config``, the ``nets`` ({kind: QNet}) and ``extra`` entries atomically.
+
+    ``extra`` values must be tensors, state dicts or JSON-like (numbers, strings, lists, dicts).
+    """
+    state = {"format": FORMAT, "version": VERSION, "config": to_dict(config),
+             "nets": {k: nets[k].state_dict() for k in KINDS}, **extra}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """The checkpoint dict, after checking that it is a safe DQN checkpoint of this version."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: refused, it is not a plain weights file "
+                              f"(weights-only loading: {str(e).splitlines()[0]})") from None
+    except Exception as e:  # zip/EOF/format errors of damaged or foreign files
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({e})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a policy DQN checkpoint (policy-train writes them)")
+    if state.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, "
+                              f"this policy reads version {VERSION}")
+    return state
+
+
+def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
+    """(TrainConfig, {kind: QNet in eval mode on ``device``}) of a checkpoint."""
+    state = read_checkpoint(path)
+    try:
+        config = from_dict(TrainConfig, state["config"])
+        nets = {}
+        for kind in KINDS:
+            nets[kind] = QNet(config.preset.qnet)
+            nets[kind].load_state_dict(state["nets"][kind])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: damaged DQN checkpoint ({str(e).splitlines()[0]})") from None
+    return config, {k: n.to(device).eval() for k, n in nets.items()}
