@@ -1,0 +1,480 @@
+"""``policy-train``: Action-PNet, then Action-GNet, by deep Q-learning (paper sections III-A,
+III-C, IV-A), on chid's training scenes.
+
+Two phases, as the paper: Action-PNet learns on push episodes from the push reward (-0.1 without
+change, -5 for a push-out, otherwise +-0.5 from PR-Net, the simulator's label, or the final-only
+reward of Model 1); then Action-GNet learns on grasp episodes from eq. (9). Every step is one
+environment step and one DQN update (:mod:`policy.dqn`): the action is epsilon-greedy over
+eq. (2)'s masked, PolicyNMS-suppressed Q (a random pixel of the mask and a random heading with
+probability epsilon, annealed over each phase), the TD target's max runs over the next state's
+action mask. Scenes: n in [3, 6] training objects, easy scenes first, then difficult ones
+(:class:`policy.dqn_config.TrainConfig`).
+
+Files in ``--out``: ``config.json`` (the command line and the config), ``metrics.csv`` (a row per
+episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomically every
+``checkpoint_every`` steps, at the end of an episode, and at the end) and ``best.pt`` (the nets
+of the best held-out evaluation). Checkpoints load with ``torch.load(weights_only=True)``
+(:mod:`policy.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
+both nets, their target nets and optimizers, the replay buffer of the current phase (saved, not
+refilled), the counters, the metrics rows and the numpy and torch RNG states. A run killed
+between two checkpoints repeats the episodes after the last one: episodes start from seeded
+scenes, so the resumed run is the uninterrupted one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from chid.config import from_dict, to_dict
+from chid.files import atomic_path, write_csv, write_json
+from policy.actions import GRASP, PUSH, Action, action_angle
+from policy.baselines import DQNPolicy
+from policy.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
+from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, sync_target,
+                        to_tensors, update)
+from policy.dqn_config import PRESETS, TrainConfig, get_preset
+from policy.env import EnvConfig, PushGraspEnv
+from policy.qnet import QNet
+from policy.replay import PrioritizedReplay
+
+HELD_OUT = 1_000_000        # scene indices from here on are the held-out evaluation scenes
+TIMED = ("env", "reward", "act", "update", "replay")    # where a step's time goes
+METRIC_FIELDS = ("row", "step", "phase", "episode", "n", "difficulty", "actions", "return",
+                 "separated", "grasped", "end", "epsilon", "loss", "td_error", "steps_per_s",
+                 "eval_success", "eval_pushes", "eval_grasp_success", "eval_score")
+
+
+@dataclass
+class RunState:
+    """Everything of a run that changes while it trains (what last.pt restores)."""
+
+    step: int = 0                  # environment steps (= training steps) over both phases
+    phase: int = 0                 # index into KINDS: 0 Action-PNet, 1 Action-GNet
+    phase_step: int = 0
+    episode: int = 0               # episodes started, both phases: the training scene index
+    updates: dict = field(default_factory=lambda: {k: 0 for k in KINDS})
+    best: float = -math.inf        # the best held-out score so far
+    next_checkpoint: int = 0
+    next_eval: int = 0
+    rows: list = field(default_factory=list)
+
+
+def phase_steps(config: TrainConfig, kind: str) -> int:
+    return config.preset.dqn.push_steps if kind == PUSH else config.preset.dqn.grasp_steps
+
+
+class Trainer:
+    """The nets, the replay, the environments and the counters of one run."""
+
+    def __init__(self, config: TrainConfig, out: Path, device: torch.device | str = "cpu",
+                 push_reward_fn=None):
+        from chid.catalogue import load_catalogue
+        from chid.sim import Simulation
+        from policy.rewards import make_push_reward
+
+        self.config, self.out, self.device = config, Path(out), torch.device(device)
+        preset = config.preset
+        self.rng = seed_everything(config.seed)
+        self.nets = {k: QNet(preset.qnet).to(self.device).eval() for k in KINDS}
+        self.targets = {k: make_target(self.nets[k]) for k in KINDS}
+        self.optimizers = {k: make_optimizer(self.nets[k], preset.dqn) for k in KINDS}
+        self.replay = PrioritizedReplay(preset.replay)
+        self.angles = {k: action_angle(k, np.arange(preset.qnet.rotations)) for k in KINDS}
+        self.state = RunState()
+        self.timings = dict.fromkeys(TIMED, 0.0)
+        self._mask = (None, None, None)
+        base = EnvConfig(split="train")
+        rewards = dataclasses.replace(
+            base.rewards, push=config.reward,
+            angle_weight=base.rewards.angle_weight if config.angle_reward else 0.0)
+        fn = push_reward_fn or make_push_reward(config.reward, config.prnet, str(self.device))
+        self.sim = Simulation()
+        catalogue = load_catalogue(base.catalogue)
+        # room for a push and a grasp episode of the largest n (and for an evaluation's both)
+        most = max(config.objects[1], config.eval_objects)
+        budget = most * (config.pushes_per_object + config.grasps_per_object) \
+            + config.after_separation + 1
+        self.envs = {d: PushGraspEnv(self.sim, catalogue, dataclasses.replace(
+            base, difficulty=d, rewards=rewards, max_actions=budget), self._timed(fn))
+            for d in ("easy", "difficult")}
+        self.policy = DQNPolicy(self.envs["difficult"].config, self.sim.workspace,
+                                nets=self.nets, config=config)
+
+    def _timed(self, fn):
+        def timed(*args):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                self.timings["reward"] += time.perf_counter() - t0
+        return timed
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # --- acting and learning ----------------------------------------------------------------
+
+    def mask(self, obs, kind: str) -> np.ndarray:
+        """The policy's action mask of ``obs``, computed once per observation (a step stores the
+        next state's mask, and the next step acts on it)."""
+        if self._mask[0] is not obs or self._mask[1] != kind:
+            self._mask = (obs, kind, self.policy.action_mask(obs, kind))
+        return self._mask[2]
+
+    def act(self, obs, kind: str, eps: float) -> Action | None:
+        """Epsilon-greedy over eq. (2): a random pixel of the action mask and a random heading
+        with probability ``eps``, else the policy's masked (PolicyNMS-suppressed) choice."""
+        mask = self.mask(obs, kind)
+        if not mask.any():
+            return None
+        if self.rng.random() < eps:
+            pixels = np.argwhere(mask)
+            r, c = pixels[self.rng.integers(len(pixels))]
+            return Action(kind, (int(r), int(c)), int(self.rng.integers(len(self.angles[kind]))))
+        return self.policy.choose(obs, kind, self.policy.q_maps(obs, kind), mask)
+
+    def learn(self, kind: str) -> dict | None:
+        """One DQN update of ``kind``'s net on a replayed batch, the priorities refreshed and the
+        target synced on schedule; None before ``learning_starts`` transitions are stored."""
+        dqn = self.config.preset.dqn
+        if len(self.replay) < dqn.learning_starts:
+            return None
+        t0 = time.perf_counter()
+        sample = self.replay.sample(dqn.batch_size, self.rng, self.state.phase_step)
+        t1 = time.perf_counter()
+        net = self.nets[kind].train()
+        out = update(net, self.targets[kind], self.optimizers[kind],
+                     to_tensors(sample, self.device), dqn, self.angles[kind])
+        net.eval()
+        t2 = time.perf_counter()
+        self.replay.update_priorities(sample["index"], out["td_error"].cpu().numpy())
+        self.state.updates[kind] += 1
+        sync_target(net, self.targets[kind], self.state.updates[kind], dqn)
+        self.timings["update"] += t2 - t1
+        self.timings["replay"] += (t1 - t0) + (time.perf_counter() - t2)
+        return out
+
+    def difficulty(self, kind: str) -> str:
+        steps = phase_steps(self.config, kind)
+        return "easy" if self.state.phase_step < self.config.easy_share * steps else "difficult"
+
+    def episode(self, kind: str) -> dict:
+        """One training episode of ``kind`` on the next training scene; its metrics row."""
+        cfg, s = self.config, self.state
+        steps = phase_steps(cfg, kind)
+        schedule = dataclasses.replace(cfg.preset.dqn, epsilon_steps=max(1, steps))
+        difficulty = self.difficulty(kind)
+        env = self.envs[difficulty]
+        n = int(self.rng.integers(cfg.objects[0], cfg.objects[1] + 1))
+        t_start = time.perf_counter()
+        obs = env.reset(cfg.seed, n, s.episode)
+        s.episode += 1
+        budget = n * (cfg.pushes_per_object if kind == PUSH else cfg.grasps_per_object)
+        actions, ret, grasped, after, losses, tds, end = 0, 0.0, 0, 0, [], [], ""
+        eps = epsilon(s.phase_step, schedule)
+        while s.phase_step < steps and actions < budget and not env.done:
+            if kind == PUSH and env.separated():
+                if after >= cfg.after_separation:
+                    break
+                after += 1
+            eps = epsilon(s.phase_step, schedule)
+            t0 = time.perf_counter()
+            action = self.act(obs, kind, eps)
+            t1 = time.perf_counter()
+            if action is None:
+                break
+            reward_before = self.timings["reward"]
+            result = env.step(action)
+            t2 = time.perf_counter()
+            nxt = result.observation
+            terminal = result.info["reason"] in ("push-out", "empty")
+            self.replay.add(obs.color, obs.depth, (action.direction, *action.pixel), result.reward,
+                            terminal, nxt.color, nxt.depth, self.mask(nxt, kind))
+            t3 = time.perf_counter()
+            self.timings["act"] += t1 - t0
+            self.timings["env"] += (t2 - t1) - (self.timings["reward"] - reward_before)
+            self.timings["replay"] += t3 - t2
+            out = self.learn(kind)
+            if out is not None:
+                losses.append(out["loss"])
+                tds.append(float(out["td_error"].abs().mean()))
+            obs, ret, actions = nxt, ret + result.reward, actions + 1
+            grasped += len(result.info.get("lifted", ()))
+            end = result.info["reason"]
+            s.step += 1
+            s.phase_step += 1
+        wall = time.perf_counter() - t_start
+        return {"row": "episode", "step": s.step, "phase": kind, "episode": s.episode - 1, "n": n,
+                "difficulty": difficulty, "actions": actions, "return": round(ret, 4),
+                "separated": bool(env.separated()), "grasped": grasped, "end": end,
+                "epsilon": round(eps, 4),
+                "loss": round(float(np.mean(losses)), 6) if losses else "",
+                "td_error": round(float(np.mean(tds)), 6) if tds else "",
+                "steps_per_s": round(actions / wall, 3) if wall > 0 else ""}
+
+    def evaluate(self) -> dict:
+        """The greedy policy with its learned stop on ``eval_scenes`` held-out difficult
+        training scenes of ``eval_objects`` objects (the protocol's episode,
+        :func:`policy.evaluate.run_episode`); score = separation success + grasp success - 1%
+        per push."""
+        from policy.evaluate import EvalConfig, run_episode
+
+        cfg = self.config
+        n = cfg.eval_objects
+        protocol = EvalConfig(policy="dqn", objects=(n, n), scenes_per_n=cfg.eval_scenes,
+                              seed=cfg.seed, stop="learned", max_pushes=cfg.pushes_per_object * n,
+                              grasps_per_object=cfg.grasps_per_object)
+        env = self.envs["difficult"]
+        rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
+                for k in range(cfg.eval_scenes)]
+        success = float(np.mean([r["success"] for r in rows]))
+        pushes = float(np.mean([r["pushes"] for r in rows]))
+        attempts = sum(r["grasp_attempts"] for r in rows)
+        grasp = sum(r["grasped"] for r in rows) / attempts if attempts else 0.0
+        return {"row": "eval", "step": self.state.step, "phase": KINDS[self.state.phase],
+                "eval_success": round(success, 4), "eval_pushes": round(pushes, 3),
+                "eval_grasp_success": round(grasp, 4),
+                "eval_score": round(success + grasp - 0.01 * pushes, 4)}
+
+    # --- checkpoints ------------------------------------------------------------------------
+
+    def save(self, path: Path, full: bool = True) -> None:
+        """``last.pt`` (``full``: everything to resume) or ``best.pt`` (config and nets)."""
+        if not full:
+            save_checkpoint(path, self.config, self.nets)
+            return
+        s = self.state
+        save_checkpoint(
+            path, self.config, self.nets,
+            targets={k: t.state_dict() for k, t in self.targets.items()},
+            optimizers={k: o.state_dict() for k, o in self.optimizers.items()},
+            replay=self.replay.state_dict(),
+            run={"step": s.step, "phase": s.phase, "phase_step": s.phase_step,
+                 "episode": s.episode, "updates": dict(s.updates), "best": s.best,
+                 "next_checkpoint": s.next_checkpoint, "next_eval": s.next_eval},
+            rows=s.rows, rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state())
+
+    def restore(self, state: dict) -> None:
+        """Continue from a full checkpoint dict (:meth:`save`)."""
+        for k in KINDS:
+            self.nets[k].load_state_dict(state["nets"][k])
+            self.targets[k].load_state_dict(state["targets"][k])
+            self.optimizers[k].load_state_dict(state["optimizers"][k])
+        self.replay.load_state_dict(state["replay"])
+        run = state["run"]
+        self.state = RunState(step=run["step"], phase=run["phase"], phase_step=run["phase_step"],
+                              episode=run["episode"], updates=dict(run["updates"]),
+                              best=run["best"], next_checkpoint=run["next_checkpoint"],
+                              next_eval=run["next_eval"], rows=list(state["rows"]))
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
+    def write_outputs(self) -> None:
+        write_csv(self.out / "metrics.csv", self.state.rows, METRIC_FIELDS)
+        plot_curves(self.state.rows, self.out / "curves.png")
+
+    # --- the loop ---------------------------------------------------------------------------
+
+    def run(self, progress: bool = True, stop_after: int | None = None) -> RunState:
+        """Train to the end of both phases (from wherever the state is). ``stop_after``: return
+        right after the first checkpoint at or past that many steps, as a killed run would
+        leave it (for tests)."""
+        from tqdm import tqdm
+
+        cfg, s = self.config, self.state
+        total = sum(phase_steps(cfg, k) for k in KINDS)
+        bar = tqdm(total=total, initial=s.step, unit="step", disable=not progress,
+                   desc="policy-train", dynamic_ncols=True)
+        try:
+            while s.phase < len(KINDS):
+                kind = KINDS[s.phase]
+                if s.phase_step >= phase_steps(cfg, kind):
+                    s.phase, s.phase_step = s.phase + 1, 0
+                    self.replay = PrioritizedReplay(cfg.preset.replay)   # one buffer per net
+                    continue
+                before = s.step
+                row = self.episode(kind)
+                s.rows.append(row)
+                bar.update(s.step - before)
+                bar.set_postfix(phase=kind, ret=row["return"], eps=row["epsilon"],
+                                success=f"{recent_success(s.rows, kind):.2f}", refresh=False)
+                if s.step >= s.next_eval:
+                    ev = self.evaluate()
+                    s.rows.append(ev)
+                    s.next_eval = s.step + cfg.eval_every
+                    if ev["eval_score"] > s.best:
+                        s.best = ev["eval_score"]
+                        self.save(self.out / "best.pt", full=False)
+                if s.step >= s.next_checkpoint:
+                    s.next_checkpoint = s.step + cfg.checkpoint_every
+                    self.checkpoint()
+                    if stop_after is not None and s.step >= stop_after:
+                        return s
+            self.checkpoint()
+        finally:
+            bar.close()
+        return s
+
+    def checkpoint(self) -> None:
+        self.save(self.out / "last.pt")
+        self.write_outputs()
+
+
+def recent_success(rows: list[dict], kind: str, last: int = 10) -> float:
+    """Push phase: the share of the last episodes that ended separated; grasp phase: objects
+    lifted per grasp attempt over them."""
+    rs = [r for r in rows if r["row"] == "episode" and r["phase"] == kind][-last:]
+    if not rs:
+        return 0.0
+    if kind == PUSH:
+        return float(np.mean([r["separated"] for r in rs]))
+    return sum(r["grasped"] for r in rs) / max(1, sum(r["actions"] for r in rs))
+
+
+def plot_curves(rows: list[dict], path: Path) -> None:
+    """Pushes per push episode and grasp success per grasp episode against the step (the
+    paper's Figs. 9-10), with a 10-episode running mean."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, kind, label in ((axes[0], PUSH, "pushes per episode"),
+                            (axes[1], GRASP, "grasp success per episode")):
+        rs = [r for r in rows if r["row"] == "episode" and r["phase"] == kind]
+        x = np.array([r["step"] for r in rs])
+        y = np.array([r["actions"] if kind == PUSH else r["grasped"] / max(1, r["actions"])
+                      for r in rs], float)
+        if len(rs):
+            ax.plot(x, y, ".", alpha=0.3)
+            k = min(10, len(y))
+            ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), "-")
+        ax.set_xlabel("training step")
+        ax.set_ylabel(label)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True,
+          stop_after: int | None = None, push_reward_fn=None) -> Trainer:
+    """Run (or with ``resume``, continue from ``out/last.pt``) a training run into ``out``."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(config, out, push_reward_fn=push_reward_fn)
+    try:
+        if resume:
+            trainer.restore(read_checkpoint(Path(out) / "last.pt"))
+        trainer.run(progress, stop_after)
+    finally:
+        trainer.close()
+    return trainer
+
+
+# --- policy-train -------------------------------------------------------------------------------
+
+def get_args_parser():
+    from chid.cli import OneLineParser
+    from chid.config import field_default
+    from policy.dqn_config import REWARD_SOURCES
+
+    p = OneLineParser(prog="policy-train", description="Train Action-PNet, then Action-GNet, "
+                      "by deep Q-learning on chid's training scenes (paper section IV-A).")
+    p.add_argument("--out", required=True, type=Path, help="directory of the run")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=field_default(TrainConfig, "preset_name"),
+                   help="nets, replay and update constants (default %(default)s)")
+    p.add_argument("--push-steps", type=int, help="Action-PNet steps (default: the preset's)")
+    p.add_argument("--grasp-steps", type=int, help="Action-GNet steps (default: the preset's)")
+    p.add_argument("--reward", choices=REWARD_SOURCES, default=field_default(TrainConfig, "reward"),
+                   help="push reward (default %(default)s)")
+    p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
+    p.add_argument("--no-nms", action="store_true", help="greedy actions without PolicyNMS")
+    p.add_argument("--no-angle-reward", action="store_true", help="eq. (9) without -lambda dTheta")
+    p.add_argument("--seed", type=int, default=field_default(TrainConfig, "seed"),
+                   help="root seed (default %(default)s)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def config_from_args(args) -> TrainConfig:
+    """The run's config; ValueError for invalid values."""
+    preset = get_preset(args.preset)
+    dqn = preset.dqn
+    for name, value in (("push_steps", args.push_steps), ("grasp_steps", args.grasp_steps)):
+        if value is not None:
+            if value < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {value}")
+            dqn = dataclasses.replace(dqn, **{name: value})
+    preset = dataclasses.replace(preset, dqn=dqn)
+    return TrainConfig(preset=preset, preset_name=args.preset, reward=args.reward,
+                       prnet=args.prnet, nms=not args.no_nms, angle_reward=not args.no_angle_reward,
+                       seed=args.seed)
+
+
+def cli(argv=None) -> int:
+    from chid.cli import fail, usage_error
+
+    prog = "policy-train"
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = get_args_parser().parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except ValueError as e:
+        return usage_error(prog, str(e))
+    if config.reward == "prnet" and config.prnet is None:
+        return usage_error(prog, "--reward prnet needs --prnet CHECKPOINT: no PR-Net ships with "
+                                 "the package yet (train one with prnet-train, or use --reward "
+                                 "ground_truth)")
+    if config.reward != "prnet" and config.prnet is not None:
+        return usage_error(prog, f"--prnet is for --reward prnet, not {config.reward}")
+    if config.prnet is not None:
+        from prnet.checkpoint import CheckpointError as PRNetCheckpointError
+        from prnet.checkpoint import read_checkpoint as read_prnet
+        try:
+            read_prnet(config.prnet)
+        except PRNetCheckpointError as e:
+            return fail(prog, f"--prnet {e}")
+    out, last = args.out, args.out / "last.pt"
+    if args.resume:
+        if not last.is_file():
+            return fail(prog, f"--resume: {last} does not exist; start the run without --resume")
+        try:
+            saved = from_dict(TrainConfig, read_checkpoint(last)["config"])
+        except (CheckpointError, ValueError, TypeError) as e:
+            return fail(prog, f"--resume: {e}")
+        if saved != config:
+            differ = [k for k, v in to_dict(config).items() if to_dict(saved)[k] != v]
+            return fail(prog, f"--resume: the run in {out} was started with other settings "
+                              f"({', '.join(differ)}); repeat its command line with --resume")
+    else:
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            return fail(prog, f"--out {out} exists and is not an empty directory; choose a new "
+                              f"one or continue it with --resume")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / "config.json", {"command": shlex.join([prog, *argv]),
+                                             "config": to_dict(config)})
+        except OSError as e:
+            return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
+    if not os.access(out, os.W_OK):
+        return fail(prog, f"cannot write to --out {out}: permission denied")
+    torch.set_num_threads(1)    # measured faster than 2 on the 2-core machine (bench/dqn_step.py)
+    t0 = time.perf_counter()
+    state = train(config, out, resume=args.resume, progress=not args.no_progress).state
+    print(f"{state.step} steps in {time.perf_counter() - t0:.1f} s; best held-out score "
+          f"{state.best:.3f} -> {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
