@@ -75,6 +75,21 @@ def dqn_loss(q_maps: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor,
     return (weights * per_sample).mean(), (targets - q).detach()
 
 
+def executed_q(online: QNet, batch: dict, angles: torch.Tensor) -> torch.Tensor:
+    """(B, 1, S, S) online Q of each sample's executed heading only. The loss reads one heading
+    per sample, so only that rotation goes through the online net (as VPG does): R times less
+    work than the full stack, the same gradient."""
+    k = batch["action"][:, 0]
+    return online(batch["color"], batch["depth"], angles[k][:, None])
+
+
+def batch_target(target: QNet, batch: dict, config: DQNConfig, angles: torch.Tensor) -> torch.Tensor:
+    """(B,) TD targets y of a batch, the max over each next state's ``next_mask`` if present."""
+    return td_target(batch["reward"], batch["done"],
+                     next_q_max(target, batch["next_color"], batch["next_depth"], angles,
+                                batch.get("next_mask")), config.gamma)
+
+
 def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: dict,
            config: DQNConfig, angles) -> dict:
     """One gradient step on a replay batch (:func:`to_tensors` of
@@ -84,14 +99,10 @@ def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: 
     grasp: the jaw headings). Returns ``loss`` (float) and ``td_error`` ((B,) tensor).
     """
     angles = torch.as_tensor(angles, dtype=torch.float32, device=batch["depth"].device)
-    y = td_target(batch["reward"], batch["done"],
-                  next_q_max(target, batch["next_color"], batch["next_depth"], angles,
-                             batch.get("next_mask")), config.gamma)
-    # The loss reads one heading per sample, so only that rotation goes through the online net
-    # (as VPG does): R times less work than the full stack, the same gradient.
-    k = batch["action"][:, 0]
-    q = online(batch["color"], batch["depth"], angles[k][:, None])           # (B, 1, S, S)
-    executed = torch.stack([torch.zeros_like(k), batch["action"][:, 1], batch["action"][:, 2]], 1)
+    y = batch_target(target, batch, config, angles)
+    q = executed_q(online, batch, angles)                                     # (B, 1, S, S)
+    a = batch["action"]
+    executed = torch.stack([torch.zeros_like(a[:, 0]), a[:, 1], a[:, 2]], 1)
     loss, td_error = dqn_loss(q, executed, y, batch["weight"], config.huber_delta)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()

@@ -199,6 +199,9 @@ class TrainConfig:
     pushes_per_object: int = 2
     after_separation: int = 1
     grasps_per_object: int = 2
+    # 0: a new seeded scene for every episode; k > 0: the episodes cycle through k scenes (a
+    # tiny scene set, for tests and overfitting checks)
+    train_scenes: int = 0
     checkpoint_every: int = 250            # steps between last.pt writes (at an episode's end)
     eval_every: int = 500                  # steps between evaluations on held-out scenes (best.pt)
     eval_scenes: int = 3                   # held-out training scenes per evaluation ...
@@ -214,7 +217,8 @@ class TrainConfig:
         if not 0 <= self.easy_share <= 1:
             raise ValueError("easy_share must lie in [0, 1]")
         if min(self.checkpoint_every, self.eval_every, self.eval_scenes, self.eval_objects,
-               self.pushes_per_object, self.grasps_per_object) < 1 or self.after_separation < 0:
+               self.pushes_per_object, self.grasps_per_object) < 1 or self.after_separation < 0 \
+                or self.train_scenes < 0:
             raise ValueError("step intervals, scene counts and budgets must be positive")
         if self.seed < 0:
             raise ValueError(f"seed must be non-negative, got {self.seed}")

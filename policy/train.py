@@ -176,7 +176,7 @@ class Trainer:
         env = self.envs[difficulty]
         n = int(self.rng.integers(cfg.objects[0], cfg.objects[1] + 1))
         t_start = time.perf_counter()
-        obs = env.reset(cfg.seed, n, s.episode)
+        obs = env.reset(cfg.seed, n, s.episode % cfg.train_scenes if cfg.train_scenes else s.episode)
         s.episode += 1
         budget = n * (cfg.pushes_per_object if kind == PUSH else cfg.grasps_per_object)
         actions, ret, grasped, after, losses, tds, end = 0, 0.0, 0, 0, [], [], ""

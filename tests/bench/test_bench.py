@@ -25,6 +25,7 @@ def run_bench(name: str, *args, timeout: float = 300) -> str:
 
 # Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file.
 CASES = {
+    "dqn_step.py": (["--push-steps", 6, "--grasp-steps", 3], "training steps/s"),
     "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
     "label_balance.py": (["--pairs", 16, "--workers", 1], "label 1 overall"),
     "label_ceiling.py": (["--file", "{file}", "--pairs", 12], "right"),

@@ -1,0 +1,209 @@
+"""policy-train on tiny budgets: it runs end to end and learns, resumes exactly, refuses bad
+arguments in one line; DQNPolicy loads its checkpoints and acts inside the masks."""
+import copy
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from chid.config import from_dict
+from policy.actions import GRASP, PUSH
+from policy.baselines import DQNPolicy
+from policy.checkpoint import CheckpointError, load_nets, read_checkpoint, save_checkpoint
+from policy.dqn import batch_target, executed_q, to_tensors
+from policy.dqn_config import PRESETS, TrainConfig
+from policy.env import Observation
+from policy.masks import grasp_mask, push_mask
+from policy.qnet import QNet
+from policy.train import Trainer, cli, train
+
+S = 224
+
+
+def tiny(push_steps, grasp_steps, **kw) -> TrainConfig:
+    """The cpu preset with a few steps on a tiny scene set, ground-truth push reward."""
+    p = PRESETS["cpu"]
+    preset = dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, push_steps=push_steps,
+                                                            grasp_steps=grasp_steps))
+    return TrainConfig(**{**dict(preset=preset, reward="ground_truth", objects=(3, 3),
+                                 train_scenes=2, eval_scenes=1, eval_objects=3,
+                                 checkpoint_every=1000, eval_every=1000), **kw})
+
+
+def replay_td(trainer, online_state, kind=PUSH) -> float:
+    """Mean |TD error| over every stored transition, one at a time as the update sees it, for
+    the online weights ``online_state`` against the trainer's target net."""
+    net = QNet(trainer.config.preset.qnet)
+    net.load_state_dict(online_state)
+    net.train()                     # as in the update (BatchNorm on the batch); a copy
+    angles = torch.as_tensor(trainer.angles[kind], dtype=torch.float32)
+    errors = []
+    with torch.no_grad():
+        for i in range(len(trainer.replay)):
+            batch = {k: v[i:i + 1] for k, v in trainer.replay.data.items()}
+            batch["depth"] = batch["depth"] * np.float32(1e-4)
+            batch["next_depth"] = batch["next_depth"] * np.float32(1e-4)
+            b = to_tensors(batch, "cpu")
+            y = batch_target(trainer.targets[kind], b, trainer.config.preset.dqn, angles)
+            q = executed_q(net, b, angles)[0, 0, b["action"][0, 1], b["action"][0, 2]]
+            errors.append(float((y - q).abs()))
+    return float(np.mean(errors))
+
+
+@pytest.mark.slow
+def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
+    config = tiny(60, 12)
+    trainer = Trainer(config, tmp_path)
+    initial = copy.deepcopy(trainer.nets[PUSH].state_dict())
+    try:
+        trainer.state.phase_step = 0
+        while trainer.state.phase_step < 60:            # the push phase, by hand, to keep its replay
+            trainer.state.rows.append(trainer.episode(PUSH))
+        # no target sync within 60 updates: the target is the initial net, so the TD error on
+        # the stored transitions measures the online net's fit alone
+        assert trainer.state.updates[PUSH] == 60 < config.preset.dqn.target_update
+        before = replay_td(trainer, initial)
+        after = replay_td(trainer, trainer.nets[PUSH].state_dict())
+        assert after < 0.8 * before, (before, after)
+    finally:
+        trainer.close()
+    # the whole loop: both phases, the files, loadable checkpoints
+    out = tmp_path / "run"
+    state = train(config, out, progress=False).state
+    assert state.step == 72 and state.phase == 2 and state.updates == {PUSH: 60, GRASP: 12}
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "curves.png", "last.pt", "metrics.csv"]
+    rows = state.rows
+    assert {r["phase"] for r in rows if r["row"] == "episode"} == {PUSH, GRASP}
+    assert [r["row"] for r in rows].count("eval") == 1            # at the start (eval_every 1000)
+    saved, nets = load_nets(out / "last.pt")
+    assert saved == config and set(nets) == {PUSH, GRASP}
+    full = torch.load(out / "last.pt", weights_only=True)        # the plain format, no code
+    assert full["run"]["step"] == 72 and full["format"] == "policy-dqn-checkpoint"
+    best = read_checkpoint(out / "best.pt")
+    assert set(best) == {"format", "version", "config", "nets"}
+
+
+def assert_same_run(a: Trainer, b: Trainer):
+    for k in (PUSH, GRASP):
+        for (name, x), y in zip(a.nets[k].state_dict().items(), b.nets[k].state_dict().values()):
+            assert torch.equal(x, y), name
+        for x, y in zip(a.targets[k].state_dict().values(), b.targets[k].state_dict().values()):
+            assert torch.equal(x, y)
+    for name, x in a.replay.data.items():
+        np.testing.assert_array_equal(x, b.replay.data[name], err_msg=name)
+    np.testing.assert_array_equal(a.replay.tree.nodes, b.replay.tree.nodes)
+    drop = ("steps_per_s",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in a.state.rows] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in b.state.rows]
+    assert a.state.updates == b.state.updates and a.state.step == b.state.step
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+@pytest.mark.slow
+def test_resume_after_an_interruption_is_the_uninterrupted_run(tmp_path):
+    config = tiny(14, 6, checkpoint_every=5)
+    whole = train(config, tmp_path / "whole", progress=False)
+    # interrupted right after its first checkpoint past step 5, as a kill -9 leaves it, then resumed
+    part = train(config, tmp_path / "cut", progress=False, stop_after=5)
+    assert 5 <= part.state.step < 20 and part.state.phase == 0
+    resumed = train(config, tmp_path / "cut", resume=True, progress=False)
+    assert resumed.state.step == 20
+    assert_same_run(whole, resumed)
+
+
+def test_checkpoints_are_refused_when_foreign_or_missing(tmp_path):
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        read_checkpoint(tmp_path / "missing.pt")
+    torch.save({"format": "prnet-checkpoint", "version": 1}, tmp_path / "prnet.pt")
+    with pytest.raises(CheckpointError, match="not a policy DQN checkpoint"):
+        read_checkpoint(tmp_path / "prnet.pt")
+    (tmp_path / "junk.pt").write_text("not torch")
+    with pytest.raises(CheckpointError, match="refused|not a readable"):
+        read_checkpoint(tmp_path / "junk.pt")
+
+
+def observation():
+    depth = np.zeros((S, S), np.float32)
+    depth[100:120, 100:114] = 0.06
+    depth[100:120, 114:126] = 0.05                  # two touching boxes
+    depth[40:60, 150:170] = 0.08
+    color = np.random.default_rng(0).integers(0, 255, (S, S, 3), dtype=np.uint8)
+    return Observation(color, depth, np.zeros((S, S), np.uint8), np.zeros(0), 0.0, False, 3)
+
+
+def test_dqn_policy_loads_a_checkpoint_and_acts_inside_the_masks(tmp_path):
+    config = tiny(1, 1)
+    nets = {k: QNet(config.preset.qnet).eval() for k in (PUSH, GRASP)}
+    save_checkpoint(tmp_path / "best.pt", config, nets)
+    obs = observation()
+    # a stop threshold below every Q: it always pushes; above: the learned stop declines
+    for stop_q, pushes in ((-1e9, True), (1e9, False)):
+        cfg = dataclasses.replace(config, preset=dataclasses.replace(
+            config.preset, dqn=dataclasses.replace(config.preset.dqn, stop_q=stop_q)))
+        save_checkpoint(tmp_path / "p.pt", cfg, nets)
+        policy = DQNPolicy(checkpoint=tmp_path / "p.pt")
+        assert policy.q_maps(obs, PUSH).shape == (16, S, S)
+        push = policy.select(obs, PUSH)
+        assert (push is not None) == pushes
+        if push is not None:
+            assert push_mask(obs.depth)[push.pixel] and 0 <= push.direction < 16
+        grasp = policy.select(obs, GRASP)                   # the stop is for pushes only
+        assert grasp.kind == GRASP and grasp_mask(obs.depth)[grasp.pixel]
+    always = dataclasses.replace(config, preset=dataclasses.replace(
+        config.preset, dqn=dataclasses.replace(config.preset.dqn, stop_q=-1e9)))
+    no_nms = DQNPolicy(nets=nets, config=dataclasses.replace(always, nms=False))
+    assert not no_nms.use_nms and push_mask(obs.depth)[no_nms.select(obs, PUSH).pixel]
+
+
+def test_cli_error_lines(tmp_path, capsys):
+    from prnet.checkpoint import save_checkpoint as save_prnet
+    from prnet.model import PRNet, PRNetConfig
+
+    save_prnet(tmp_path / "prnet.pt", PRNet(PRNetConfig(backbone="compact", input_size=128,
+                                                          head_channels=32)))
+    torch.save({"format": "something-else"}, tmp_path / "foreign.pt")
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    out = str(tmp_path / "run")
+    cases = [
+        (["--out", out], 2, "--reward prnet needs --prnet CHECKPOINT: no PR-Net ships"),
+        (["--out", out, "--prnet", str(tmp_path / "missing.pt")], 1, "no such checkpoint"),
+        (["--out", out, "--prnet", str(tmp_path / "foreign.pt")], 1, "not a PR-Net checkpoint"),
+        (["--out", out, "--reward", "ground_truth", "--prnet", str(tmp_path / "prnet.pt")], 2,
+         "--prnet is for --reward prnet"),
+        (["--out", out, "--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
+        (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
+        (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
+        (["--out", str(tmp_path / "full"), "--reward", "final"], 1, "choose a new one"),
+        (["--out", str(tmp_path / "file" / "run"), "--reward", "final"], 1, "cannot write"),
+    ]
+    for argv, status, message in cases:
+        assert cli(argv) == status, argv
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and err.startswith("policy-train: error:"), err
+        assert not (tmp_path / "run").exists()
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+    with pytest.raises(SystemExit) as e:
+        cli(["--out", out, "--preset", "gpu"])
+    assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["--out", str(out), "--reward", "final", "--push-steps", "4", "--grasp-steps", "2",
+            "--no-nms", "--no-angle-reward", "--no-progress"]
+    assert cli(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "curves.png",
+                                                     "last.pt", "metrics.csv"]
+    written = json.loads((out / "config.json").read_text())
+    config = from_dict(TrainConfig, written["config"])
+    assert config.reward == "final" and not config.nms and not config.angle_reward
+    assert config.preset.dqn.push_steps == 4 and written["command"].startswith("policy-train --out")
+    capsys.readouterr()
+    assert cli(argv[:-1] + ["--seed", "5", "--resume"]) == 1
+    assert "other settings (seed)" in capsys.readouterr().err
+    assert cli(argv + ["--resume"]) == 0          # finished: nothing left to do
