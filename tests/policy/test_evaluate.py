@@ -84,3 +84,26 @@ def test_policy_registry():
         make_policy("nonsense")
     with pytest.raises(ValueError, match="needs a policy-train checkpoint"):
         make_policy("dqn")
+
+
+@pytest.mark.slow
+def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsys):
+    import dataclasses
+
+    from policy.checkpoint import save_checkpoint
+    from policy.dqn_config import PRESETS, TrainConfig
+    from policy.qnet import QNet
+
+    # untrained nets, a stop threshold below every Q: the learned stop never fires, so the
+    # push phase runs to --max-pushes even where the oracle would have stopped
+    p = PRESETS["cpu"]
+    config = TrainConfig(preset=dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, stop_q=-1e9)))
+    save_checkpoint(tmp_path / "dqn.pt", config, {k: QNet(p.qnet) for k in ("push", "grasp")})
+    out = tmp_path / "eval"
+    assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / "dqn.pt"), "--objects", "3", "3",
+                "--scenes-per-n", "1", "--max-pushes", "2", "--grasps-per-object", "1",
+                "--no-progress", "--out", str(out)]) == 0
+    assert "learned stop" in (out / "table.md").read_text()
+    assert "learned stop" in capsys.readouterr().out
+    row = next(csv.DictReader(open(out / "episodes.csv")))
+    assert row["policy"] == "dqn" and int(row["pushes"]) == 2

@@ -166,3 +166,14 @@ print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+def test_final_reward_is_model_1():
+    from policy.rewards import final_reward
+    cfg = RewardConfig()
+    assert final_reward(obs(0.4), obs(1.0), 0, cfg, LABEL, WS) == 0.5     # the separating push
+    assert final_reward(obs(0.4), obs(0.9), 0, cfg, LABEL, WS) == 0.0     # progress: no reward
+    assert final_reward(obs(1.0), obs(1.0), 0, cfg, LABEL, WS) == 0.0     # separated already
+    fn = make_push_reward("final")
+    assert push_reward(fn, obs(0.4), obs(1.0, out=True), True, 0, cfg, LABEL, WS) == -5.0
+    assert push_reward(fn, obs(0.4), obs(0.4), False, 0, cfg, LABEL, WS) == -0.1

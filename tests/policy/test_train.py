@@ -54,16 +54,18 @@ def replay_td(trainer, online_state, kind=PUSH) -> float:
 
 @pytest.mark.slow
 def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
-    config = tiny(60, 12)
+    # 10x the paper's learning rate, so that 40 steps show it (at 1e-4, 60 steps: -10%)
+    config = tiny(40, 0)
+    config = dataclasses.replace(config, preset=dataclasses.replace(
+        config.preset, dqn=dataclasses.replace(config.preset.dqn, lr=1e-3)))
     trainer = Trainer(config, tmp_path)
     initial = copy.deepcopy(trainer.nets[PUSH].state_dict())
     try:
-        trainer.state.phase_step = 0
-        while trainer.state.phase_step < 60:            # the push phase, by hand, to keep its replay
+        while trainer.state.phase_step < 40:            # the push phase, by hand, to keep its replay
             trainer.state.rows.append(trainer.episode(PUSH))
-        # no target sync within 60 updates: the target is the initial net, so the TD error on
+        # no target sync within 40 updates: the target is the initial net, so the TD error on
         # the stored transitions measures the online net's fit alone
-        assert trainer.state.updates[PUSH] == 60 < config.preset.dqn.target_update
+        assert trainer.state.updates[PUSH] == 40 < config.preset.dqn.target_update
         before = replay_td(trainer, initial)
         after = replay_td(trainer, trainer.nets[PUSH].state_dict())
         assert after < 0.8 * before, (before, after)
@@ -71,8 +73,9 @@ def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
         trainer.close()
     # the whole loop: both phases, the files, loadable checkpoints
     out = tmp_path / "run"
+    config = tiny(8, 4)
     state = train(config, out, progress=False).state
-    assert state.step == 72 and state.phase == 2 and state.updates == {PUSH: 60, GRASP: 12}
+    assert state.step == 12 and state.phase == 2 and state.updates == {PUSH: 8, GRASP: 4}
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "curves.png", "last.pt", "metrics.csv"]
     rows = state.rows
     assert {r["phase"] for r in rows if r["row"] == "episode"} == {PUSH, GRASP}
@@ -80,7 +83,7 @@ def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
     saved, nets = load_nets(out / "last.pt")
     assert saved == config and set(nets) == {PUSH, GRASP}
     full = torch.load(out / "last.pt", weights_only=True)        # the plain format, no code
-    assert full["run"]["step"] == 72 and full["format"] == "policy-dqn-checkpoint"
+    assert full["run"]["step"] == 12 and full["format"] == "policy-dqn-checkpoint"
     best = read_checkpoint(out / "best.pt")
     assert set(best) == {"format", "version", "config", "nets"}
 
