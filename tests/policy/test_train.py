@@ -210,3 +210,40 @@ def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, caps
     assert cli(argv[:-1] + ["--seed", "5", "--resume"]) == 1
     assert "other settings (seed)" in capsys.readouterr().err
     assert cli(argv + ["--resume"]) == 0          # finished: nothing left to do
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from policy.train import config_from_args, get_args_parser
+
+    out = tmp_path / "killed"
+    argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
+            "--grasp-steps", "2", "--no-progress"]
+    cmd = [sys.executable, "-m", "policy.train", *argv]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 300
+    while not (out / "last.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = read_checkpoint(out / "last.pt")["run"]["step"]
+    assert killed_at < 12, "the run finished before it could be killed"
+    refused = subprocess.run(cmd, capture_output=True, text=True)
+    assert refused.returncode == 1 and "--resume" in refused.stderr
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    resumed = read_checkpoint(out / "last.pt")
+    torch.set_num_threads(1)                   # as the command runs
+    whole = train(config_from_args(get_args_parser().parse_args(argv)), tmp_path / "whole",
+                  progress=False)
+    assert resumed["run"]["step"] == whole.state.step == 12
+    for k in (PUSH, GRASP):
+        for name, x in whole.nets[k].state_dict().items():
+            assert torch.equal(x, resumed["nets"][k][name]), name
