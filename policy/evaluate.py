@@ -334,9 +334,9 @@ def cli(argv=None) -> int:
         if path is not None and not Path(path).is_file():
             return fail(prog, f"{flag} {path}: no such file")
     if args.checkpoint is not None:
-        from policy.checkpoint import CheckpointError, read_checkpoint
+        from policy.checkpoint import CheckpointError, load_nets
         try:
-            read_checkpoint(args.checkpoint)
+            load_nets(args.checkpoint)          # the nets rebuild from it, or one line
         except CheckpointError as e:
             return fail(prog, f"--checkpoint {e}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):

@@ -70,6 +70,22 @@ def test_bad_arguments_give_one_line_and_their_status(tmp_path, capsys, argv, st
     assert not (tmp_path / "x").exists()
 
 
+def test_a_foreign_or_damaged_dqn_checkpoint_is_one_line(tmp_path, capsys):
+    import torch
+
+    from policy.dqn_config import TrainConfig
+    from chid.config import to_dict
+    torch.save({"format": "prnet-checkpoint", "version": 1}, tmp_path / "prnet.pt")
+    torch.save({"format": "policy-dqn-checkpoint", "version": 1, "config": to_dict(TrainConfig()),
+                "nets": {"push": {}, "grasp": {}}}, tmp_path / "empty.pt")
+    for name, message in (("prnet.pt", "not a policy DQN checkpoint"), ("empty.pt", "damaged")):
+        assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / name),
+                    "--out", str(tmp_path / "x")]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+
+
 def test_an_existing_output_is_refused(tmp_path, capsys):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
