@@ -73,8 +73,8 @@ def test_bad_arguments_give_one_line_and_their_status(tmp_path, capsys, argv, st
 def test_a_foreign_or_damaged_dqn_checkpoint_is_one_line(tmp_path, capsys):
     import torch
 
-    from policy.dqn_config import TrainConfig
     from chid.config import to_dict
+    from policy.dqn_config import TrainConfig
     torch.save({"format": "prnet-checkpoint", "version": 1}, tmp_path / "prnet.pt")
     torch.save({"format": "policy-dqn-checkpoint", "version": 1, "config": to_dict(TrainConfig()),
                 "nets": {"push": {}, "grasp": {}}}, tmp_path / "empty.pt")
