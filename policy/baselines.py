@@ -268,11 +268,14 @@ class DQNPolicy(QMapPolicy):
         return self.choose(obs, kind, q, mask)
 
 
-POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic, DQNPolicy)}
+POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}   # scripted
+LEARNED_POLICIES = {p.name: p for p in (DQNPolicy,)}     # built from a checkpoint
+ALL_POLICIES = {**POLICIES, **LEARNED_POLICIES}
 
 
 def make_policy(name: str, **kw) -> Policy:
-    """The registered policy called ``name`` (``dqn`` takes ``checkpoint=PATH``)."""
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
-    return POLICIES[name](**kw)
+    """The registered policy called ``name``, scripted or learned (``dqn`` takes
+    ``checkpoint=PATH``)."""
+    if name not in ALL_POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose from {sorted(ALL_POLICIES)}")
+    return ALL_POLICIES[name](**kw)

@@ -271,7 +271,7 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str)
 def get_args_parser():
     from chid.cli import OneLineParser
     from chid.config import field_default
-    from policy.baselines import POLICIES
+    from policy.baselines import ALL_POLICIES
     from policy.rewards import PUSH_REWARD_NAMES
 
     def default(name):
@@ -279,7 +279,7 @@ def get_args_parser():
 
     p = OneLineParser(prog="policy-eval", description="Score a policy with the paper's protocol "
                       "(Tables I-II): separation success, pushes, grasp success per n.")
-    p.add_argument("--policy", required=True, choices=sorted(POLICIES))
+    p.add_argument("--policy", required=True, choices=sorted(ALL_POLICIES))
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
                    default=list(default("objects")), help="n from MIN to MAX (default %(default)s)")
     p.add_argument("--scenes-per-n", type=int, default=default("scenes_per_n"),
@@ -313,9 +313,9 @@ def cli(argv=None) -> int:
         return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
     if args.seed < 0:
         return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
-    from policy.baselines import POLICIES
+    from policy.baselines import ALL_POLICIES
 
-    learned = POLICIES[args.policy].learned_stop
+    learned = ALL_POLICIES[args.policy].learned_stop
     if learned and args.checkpoint is None:
         return usage_error(prog, f"--policy {args.policy} needs --checkpoint PATH (a policy-train "
                                  f"checkpoint; no trained weights ship with the package yet)")

@@ -6,7 +6,7 @@ import shlex
 import pytest
 
 from chid.config import from_dict
-from policy.baselines import POLICIES, make_policy
+from policy.baselines import LEARNED_POLICIES, POLICIES, make_policy
 from policy.evaluate import EvalConfig, cli, evaluate, summarize
 
 
@@ -95,7 +95,8 @@ def test_an_existing_output_is_refused(tmp_path, capsys):
 
 
 def test_policy_registry():
-    assert set(POLICIES) == {"grasp-only", "random", "heuristic", "dqn"}
+    assert set(POLICIES) == {"grasp-only", "random", "heuristic"}       # the scripted ones
+    assert set(LEARNED_POLICIES) == {"dqn"}
     with pytest.raises(ValueError, match="choose from"):
         make_policy("nonsense")
     with pytest.raises(ValueError, match="needs a policy-train checkpoint"):
