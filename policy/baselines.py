@@ -20,10 +20,11 @@ import numpy as np
 
 from chid.push import NUM_DIRECTIONS, direction_angle, direction_index, push_band_mask
 from chid.workspace import Workspace
-from policy.actions import GRASP, PUSH, Action, grasp_angle
+from policy.actions import GRASP, PUSH, Action, action_angle, grasp_angle
 from policy.env import EnvConfig, Observation
+from policy.grasp import opening_px
 from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
-                          to_pixels)
+                          pusher_band_px, to_pixels)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, ring_px, scene_changed
 
@@ -35,6 +36,7 @@ class Policy:
     policy's masks, push band, change detection and pixel distances come from them."""
 
     name = "policy"
+    learned_stop = False     # True: the policy decides when to stop pushing (policy-eval --stop)
 
     def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
                  nms: NMSConfig = NMSConfig()):
@@ -49,44 +51,73 @@ class Policy:
 
     def _seen(self, obs: Observation) -> int:
         """How many times in a row the policy has been asked about a scene that its last action did
-        not change (the released change detection; 0 after a change): an action that changed
+        not change (the change detection, :func:`policy.rewards.scene_changed`; 0 after a change): an action that changed
         nothing should not simply be repeated."""
         same = (getattr(self, "_last", None) is not None
-                and not scene_changed(self._last, obs.depth, self.env.rewards))
+                and not scene_changed(self._last, obs.depth, self.env.rewards, self.workspace))
         self.stuck, self._last = (self.stuck + 1 if same else 0), obs.depth
         return self.stuck
 
     def select(self, obs: Observation, kind: str) -> Action | None:
         raise NotImplementedError
 
+    def openings(self, objects: np.ndarray):
+        """PolicyNMS's finger placement on the object mask ``objects``: a function of (pixels
+        (N, 2), grasp direction indices (N,)) -> (N,) planned jaw openings in pixels, the
+        environment's gripper's (:func:`policy.grasp.opening_px`)."""
+        return lambda pixels, directions: opening_px(objects, pixels, grasp_angle(directions),
+                                                     self.workspace.resolution, self.env.grasp)
+
 
 class QMapPolicy(Policy):
-    """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps."""
+    """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps.
+    ``use_nms`` False takes the masked argmax of Q alone (the paper's Model 1)."""
+
+    use_nms = True
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         """(16, S, S) Q values of ``kind`` for each direction, in the state map's frame."""
         raise NotImplementedError
 
-    def select(self, obs: Observation, kind: str) -> Action | None:
-        mask = (push_mask(obs.depth, self.masks, self.env.push) if kind == PUSH
-                else grasp_mask(obs.depth, self.masks))
-        if not mask.any():
-            return None
-        choice = policy_nms(kind, self.q_maps(obs, kind), mask, object_mask(obs.depth, self.masks),
-                            self.nms)
+    def action_mask(self, obs: Observation, kind: str) -> np.ndarray:
+        """M(s_t, kind) of eq. (1): (S, S) bool, where an action of ``kind`` may be taken."""
+        return (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
+                if kind == PUSH else grasp_mask(obs.depth, self.masks))
+
+    def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray) -> Action:
+        """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask``."""
+        if not self.use_nms:
+            d, r, c = np.unravel_index(int(np.where(mask[None], q, -np.inf).argmax()), q.shape)
+            return Action(kind, (int(r), int(c)), int(d))
+        objects = object_mask(obs.depth, self.masks)
+        choice = policy_nms(kind, q, mask, objects, self.nms, self.openings(objects))
         return Action(kind, choice.pixel, choice.direction)
 
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        mask = self.action_mask(obs, kind)
+        if not mask.any():
+            return None
+        return self.choose(obs, kind, self.q_maps(obs, kind), mask)
 
-def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0) -> Action | None:
+
+def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0,
+               openings=None) -> Action | None:
     """The grasp with the most room for the fingers (largest pi_NMS) over every contour centre
     (the grasp mask's points) and the 16 jaw angles, ties going to the jaw closest to the blob's
     short axis (:func:`policy.masks.jaw_axis`; what eq. 9's angle term rewards); ``rank`` > 0
-    takes the next best ones (cyclically); None on an empty table."""
+    takes the next best ones (cyclically); None on an empty table. ``openings``: a function of
+    the object mask giving :func:`policy.nms.policy_nms`'s ``openings`` (:meth:`Policy.openings`);
+    None: the fixed released finger boxes."""
     centres = np.rint(contour_centres(obs.depth, masks)).astype(int)
     if centres.size == 0:
         return None
     objects = object_mask(obs.depth, masks)
-    pi = nms_confidence(GRASP, objects, centres, nms)                              # (k, 16)
+    open_px = None
+    if openings is not None:
+        dirs = np.tile(np.arange(NUM_DIRECTIONS), len(centres))
+        open_px = openings(objects)(np.repeat(centres, NUM_DIRECTIONS, axis=0), dirs)
+        open_px = open_px.reshape(len(centres), NUM_DIRECTIONS)
+    pi = nms_confidence(GRASP, objects, centres, nms, openings=open_px)            # (k, 16)
     _, blobs = cv2.connectedComponents(objects.astype(np.uint8))
     jaw = np.degrees(grasp_angle(np.arange(NUM_DIRECTIONS)))
     dtheta = np.zeros_like(pi)
@@ -103,7 +134,9 @@ class GraspOnly(Policy):
     name = "grasp-only"
 
     def select(self, obs, kind):
-        return None if kind == PUSH else best_grasp(obs, self.masks, self.nms, self._seen(obs))
+        if kind == PUSH:
+            return None
+        return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
 
 
 class RandomPusher(Policy):
@@ -111,8 +144,9 @@ class RandomPusher(Policy):
 
     def select(self, obs, kind):
         if kind == GRASP:
-            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
-        rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push))
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
+        rows, cols = np.nonzero(push_mask(obs.depth, self.masks, self.env.push,
+                                          workspace=self.workspace))
         if rows.size == 0:
             return None
         k = int(self.rng.integers(rows.size))
@@ -130,9 +164,6 @@ class SeparationHeuristic(Policy):
 
     name = "heuristic"
     tries_per_target = 3
-    # Starts 5-9 px (1.8-3.2 cm) outside objects, wider than the 3-7 px push mask: the pusher's
-    # half-diagonal is 1.6 cm, so an inner-band start turned across the push is often blocked.
-    band_px = (11, 19)
     # A push carries its object up to the push length (travel_px: 0.15 m = 43 px) and a rolling
     # one further: directions that would end the object's centre within edge_margin (8 cm = 23 px)
     # of the map's edge are skipped, so that pushes out of the workspace (which end an episode)
@@ -145,6 +176,8 @@ class SeparationHeuristic(Policy):
         self.ring_px = ring_px(env.label, workspace)     # crowding: chid's clearance cap, 6 px
         self.travel_px = to_pixels(env.push.length, workspace)
         self.edge_px = to_pixels(self.edge_margin, workspace)
+        # starts where the pusher fits, the push mask's band (6-9 px, 2.1-3.2 cm, out)
+        self.band_px = pusher_band_px(env.push, workspace=workspace)
 
     def push_heading(self, centre, away, shape) -> np.ndarray:
         """Unit (row, col) heading of the push: of the 16 push directions, the one closest to
@@ -163,7 +196,7 @@ class SeparationHeuristic(Policy):
 
     def select(self, obs, kind):
         if kind == GRASP:
-            return best_grasp(obs, self.masks, self.nms, self._seen(obs))
+            return best_grasp(obs, self.masks, self.nms, self._seen(obs), self.openings)
         stuck = self._seen(obs)
         crowd = np.array([ring_occupancy(obs.seg, i, self.ring_px) for i in range(obs.num_objects)])
         if crowd.size == 0 or crowd.max() <= 0:
@@ -190,11 +223,59 @@ class SeparationHeuristic(Policy):
         return Action(PUSH, (int(r), int(c)), int(direction_index(np.arctan2(aim[0], aim[1]))))
 
 
-POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}
+class DQNPolicy(QMapPolicy):
+    """Action-PNet and Action-GNet (:mod:`policy.qnet`) from a ``policy-train`` checkpoint, or
+    given ``nets`` ({"push": QNet, "grasp": QNet}) and their ``config``
+    (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
+
+    The learned stop (section III-A): a push is declined (None) when the largest push Q inside
+    the mask is below ``config.preset.dqn.stop_q``. PolicyNMS is on unless the run trained
+    without it (``config.nms``).
+    """
+
+    name = "dqn"
+    learned_stop = True
+
+    def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
+                 nms: NMSConfig = NMSConfig(), checkpoint=None, nets=None, config=None):
+        super().__init__(env, workspace, nms)
+        from policy.checkpoint import load_nets       # torch: only for the learned policies
+
+        if nets is None:
+            if checkpoint is None:
+                raise ValueError("the dqn policy needs a policy-train checkpoint (--checkpoint "
+                                 "PATH); no trained weights ship with the package yet")
+            config, nets = load_nets(checkpoint)
+        self.config, self.nets = config, nets
+        self.use_nms = config.nms
+        self.stop_q = config.preset.dqn.stop_q
+        self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
+        self.last_q_max = float("nan")     # the largest masked Q of the last select()
+
+    def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
+        from policy.qnet import q_maps
+
+        return q_maps(self.nets[kind], obs.color, obs.depth, self.angles[kind])
+
+    def select(self, obs: Observation, kind: str) -> Action | None:
+        mask = self.action_mask(obs, kind)
+        if not mask.any():
+            return None
+        q = self.q_maps(obs, kind)
+        self.last_q_max = float(q[:, mask].max())
+        if kind == PUSH and self.last_q_max < self.stop_q:
+            return None
+        return self.choose(obs, kind, q, mask)
+
+
+POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}   # scripted
+LEARNED_POLICIES = {p.name: p for p in (DQNPolicy,)}     # built from a checkpoint
+ALL_POLICIES = {**POLICIES, **LEARNED_POLICIES}
 
 
 def make_policy(name: str, **kw) -> Policy:
-    """The registered policy called ``name``."""
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
-    return POLICIES[name](**kw)
+    """The registered policy called ``name``, scripted or learned (``dqn`` takes
+    ``checkpoint=PATH``)."""
+    if name not in ALL_POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose from {sorted(ALL_POLICIES)}")
+    return ALL_POLICIES[name](**kw)

@@ -7,7 +7,9 @@ or aggregation (-0.5) from one of the push-reward functions registered in :data:
 * ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`
   (torch is imported only when this one is made);
 * ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
-* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object.
+* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object;
+* ``final``: the paper's Model 1 (Table III): +0.5 only for the push that leaves the scene
+  separated (S reaches 1), 0 for any other change.
 
 Grasp reward, paper eq. (9): r_g = G - lambda * dTheta, G = 1.5 on success else 0.
 Depth-state-maps are (S, S) heights in meters above the table; seg maps as :mod:`chid.maps`.
@@ -27,7 +29,7 @@ from chid.workspace import Workspace
 from policy.masks import to_pixels
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
-PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local")   # the keys of PUSH_REWARDS below
+PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local", "final")   # the keys of PUSH_REWARDS below
 
 
 @dataclass(frozen=True)
@@ -38,8 +40,16 @@ class RewardConfig:
     push_out: float = -5.0
     grasp_success: float = 1.5        # G of eq. (9)
     angle_weight: float = 0.02        # lambda of eq. (9), per degree
-    change_pixels: int = 580          # released change detection: more than this many pixels ...
-    change_band: tuple[float, float] = (0.02, 0.3)   # ... whose height changed by this much (m)
+    # Change detection: a step changed the scene when more than change_area / resolution^2
+    # pixels changed height by change_band. The release counts 580 px at 0.0035 m/px (71 cm^2),
+    # more than the footprint of 26 of chid's 30 kinds: a juice box pushed 42 px changed 446 px,
+    # lifting one small object 153 px, read as "no change". Measured on 8 random and heuristic
+    # episodes of 5 objects (policy.env, seed 1): pushes that moved nothing changed 0-23 px,
+    # nudges of under 2.2 mm 13-59 px, pushes moving an object >= 3.8 cm 317-2148 px, lifts of
+    # one object 153-1038 px. 8 cm^2 (65 px at 0.0035 m/px) lies above the nudges and below the
+    # smallest footprint (a salt shaker at -10% size, 11 cm^2 = 100 px).
+    change_area: float = 0.0008       # m^2
+    change_band: tuple[float, float] = (0.02, 0.3)   # m: the released band
     # local ([16]): ring between the object and its dilation by ring_px() (chid's clearance cap,
     # 2 cm = 6 px); the push separates when the ring's occupancy by other objects falls by this.
     local_margin: float = 0.05
@@ -47,15 +57,22 @@ class RewardConfig:
     def __post_init__(self):
         if self.push not in PUSH_REWARD_NAMES:
             raise ValueError(f"unknown push reward {self.push!r}; choose from {PUSH_REWARD_NAMES}")
-        if self.change_pixels < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
-            raise ValueError("need change_pixels >= 0 and 0 <= change band low < high")
+        if self.change_area < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
+            raise ValueError("need change_area >= 0 and 0 <= change band low < high")
 
-def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig()) -> bool:
-    """The released change detection on two depth-state-maps (m): more than ``change_pixels``
-    pixels whose height changed by ``change_band``."""
+
+def change_pixels(config: RewardConfig, workspace: Workspace) -> float:
+    """The change threshold in pixels of ``workspace``'s maps: ``change_area`` / resolution^2."""
+    return config.change_area / workspace.resolution ** 2
+
+
+def scene_changed(before: np.ndarray, after: np.ndarray, config: RewardConfig = RewardConfig(),
+                  workspace: Workspace = Workspace()) -> bool:
+    """Change detection on two depth-state-maps (m) of ``workspace``: more than
+    :func:`change_pixels` pixels whose height changed by ``change_band``."""
     diff = np.abs(np.asarray(after, float) - np.asarray(before, float))
     lo, hi = config.change_band
-    return int(np.count_nonzero((diff >= lo) & (diff <= hi))) > config.change_pixels
+    return int(np.count_nonzero((diff >= lo) & (diff <= hi))) > change_pixels(config, workspace)
 
 
 def angle_difference(gripper_deg: float, object_deg: float) -> float:
@@ -107,6 +124,15 @@ def local_reward(before, after, pushed, config: RewardConfig, label: LabelConfig
     return SEPARATION_REWARD if drop > config.local_margin else AGGREGATION_REWARD
 
 
+def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+                 workspace: Workspace) -> float:
+    """The paper's Model 1: a reward only when the separation is done: +0.5 for the push that
+    makes every clearance reach chid's cap (S = 1, :attr:`policy.env.EnvConfig.separated_score`),
+    0 for any other change (no judgement of the pushes before it)."""
+    done = after.score >= 1.0 - 1e-9 and before.score < 1.0 - 1e-9
+    return SEPARATION_REWARD if done else 0.0
+
+
 class PRNetPushReward:
     """PR-Net's judgement of the state maps before and after (paper eq. 8), from a checkpoint."""
 
@@ -120,7 +146,8 @@ class PRNetPushReward:
         return float(self.net(before.depth, after.depth, before.color, after.color).reward[0])
 
 
-PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward}
+PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward,
+                "final": final_reward}
 
 
 def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
@@ -129,7 +156,7 @@ def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
         raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
     if name == "prnet":
         if checkpoint is None:
-            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--checkpoint PATH)")
+            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--prnet PATH)")
         return PRNetPushReward(checkpoint, device)
     return PUSH_REWARDS[name]
 
