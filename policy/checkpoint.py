@@ -10,7 +10,6 @@ nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`
 from __future__ import annotations
 
 import os
-import pickle
 
 import torch
 
@@ -19,6 +18,7 @@ from chid.files import atomic_path
 from policy.actions import GRASP, PUSH
 from policy.dqn_config import TrainConfig
 from policy.qnet import QNet
+from prnet.checkpoint import read_plain_checkpoint
 
 FORMAT = "policy-dqn-checkpoint"
 VERSION = 1
@@ -42,22 +42,9 @@ def save_checkpoint(path: str | os.PathLike, config: TrainConfig, nets: dict, **
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """The checkpoint dict, after checking that it is a safe DQN checkpoint of this version."""
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: refused, it is not a plain weights file "
-                              f"(weights-only loading: {str(e).splitlines()[0]})") from None
-    except Exception as e:  # zip/EOF/format errors of damaged or foreign files
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({e})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a policy DQN checkpoint (policy-train writes them)")
-    if state.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, "
-                              f"this policy reads version {VERSION}")
-    return state
+    return read_plain_checkpoint(path, FORMAT, VERSION,
+                                 "policy DQN checkpoint (policy-train writes them)", "policy",
+                                 CheckpointError)
 
 
 def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):

@@ -33,24 +33,32 @@ def save_checkpoint(path: str | os.PathLike, model: PRNet, **extra) -> None:
         torch.save(state, tmp)
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict:
-    """The checkpoint dict, after checking that it is a safe PR-Net checkpoint of this version."""
+def read_plain_checkpoint(path: str | os.PathLike, fmt: str, version: int, what: str,
+                          reader: str, error: type[ValueError] = CheckpointError) -> dict:
+    """The dict of a checkpoint file whose ``format`` is ``fmt`` and ``version`` is ``version``,
+    read with weights-only loading; else ``error`` naming ``what`` the file is not, or which
+    version ``reader`` reads. Shared by every checkpoint format of the toolkit."""
     path = os.fspath(path)
     if not os.path.exists(path):
-        raise CheckpointError(f"{path}: no such checkpoint")
+        raise error(f"{path}: no such checkpoint")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: refused, it is not a plain weights file "
-                              f"(weights-only loading: {str(e).splitlines()[0]})") from None
+        raise error(f"{path}: refused, it is not a plain weights file "
+                    f"(weights-only loading: {str(e).splitlines()[0]})") from None
     except Exception as e:  # zip/EOF/format errors of damaged or foreign files
-        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({e})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a PR-Net checkpoint")
-    if state.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {state.get('version')}, "
-                              f"this prnet reads version {VERSION}")
+        raise error(f"{path}: not a readable PyTorch checkpoint ({e})") from None
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise error(f"{path}: not a {what}")
+    if state.get("version") != version:
+        raise error(f"{path}: checkpoint version {state.get('version')}, "
+                    f"this {reader} reads version {version}")
     return state
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """The checkpoint dict, after checking that it is a safe PR-Net checkpoint of this version."""
+    return read_plain_checkpoint(path, FORMAT, VERSION, "PR-Net checkpoint", "prnet")
 
 
 def default_device() -> torch.device:
