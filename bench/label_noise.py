@@ -15,21 +15,26 @@ Prints the flip rate (repeats whose label differs from the stored one), the flip
 share of pairs by distance |dS - margin| of the stored change of the separation score from the
 margin, the share of pairs that never flip, and the implied accuracy ceiling of any classifier:
 1 - the mean over pairs of the minority label's share of its K repeats. ``--png PATH`` plots
-the flip rate against |dS - margin|. One run; nothing is asserted.
+the flip rate against |dS - margin|; ``--json PATH`` writes the summary with the command and the
+figure's path, which ``chid-card --label-noise PATH`` puts into the dataset card's labelling
+section. One run; nothing is asserted.
 
 Run:  python bench/label_noise.py --file chid-train.h5 [--pairs 300] [--repeats 8] [--seed 0]
-                                  [--png label_noise.png]
+                                  [--png label_noise.png] [--json label_noise.json]
 """
 from __future__ import annotations
 
 import argparse
+import os
+import shlex
+import sys
 
 import numpy as np
 
 from chid import schema
 from chid.catalogue import load_catalogue
 from chid.config import GenerateConfig
-from chid.files import atomic_path
+from chid.files import atomic_path, write_json
 from chid.observation import SceneObserver
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
@@ -170,6 +175,7 @@ def main():
     p.add_argument("--repeats", type=int, default=8, help="perturbed repeats per pair (default 8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--png", help="write the flip rate against |dS - margin| here")
+    p.add_argument("--json", help="write the summary here (for chid-card --label-noise)")
     args = p.parse_args()
     m = measure(args.file, args.pairs, args.repeats, args.seed)
     print(f"{args.file}: {m['drawn']} of {m['file_pairs']} pairs drawn; {m['not_reproduced']} whose "
@@ -190,6 +196,13 @@ def main():
     if args.png:
         plot(s, args.png)
         print(f"wrote {args.png}")
+    if args.json:
+        write_json(args.json, {
+            "command": shlex.join(["python", "bench/label_noise.py", *sys.argv[1:]]),
+            "file": os.path.basename(args.file), "shift_m": SHIFT_M,
+            "turn_deg": float(np.degrees(TURN_RAD)), "drawn": m["drawn"],
+            "png": args.png, **s})
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -182,8 +182,34 @@ def _software_sentence(summaries: list[dict]) -> str:
             f"{'does' if one else 'do'} not record them.")
 
 
-def dataset_card(paths: list[str], command: str) -> str:
-    """The Markdown card of the CHID files ``paths`` (e.g. train and test), made by ``command``."""
+def label_noise_section(noise: dict, card_dir: str | os.PathLike) -> list[str]:
+    """The card's label-noise paragraph from ``bench/label_noise.py --json``'s summary ``noise``;
+    its figure is linked relative to ``card_dir``, the folder the card is written to."""
+    pct = lambda k, n: f"{noise[k] / max(n, 1):.1%}"   # noqa: E731
+    L = ["### Label noise", "",
+         f"Repeating {noise['pairs']} pushes of `{noise['file']}` from their settled scenes with the "
+         f"start moved {noise['shift_m'] * 1e3:g} mm or the heading turned {noise['turn_deg']:g} "
+         f"degrees flips {pct('flips', noise['repeats'])} of the labels ({noise['flips']} of "
+         f"{noise['repeats']} repeats); {noise['never_flip']} of {noise['pairs']} pairs "
+         f"({pct('never_flip', noise['pairs'])}) never flip. The physics alone therefore caps any "
+         f"classifier's accuracy at about {noise['ceiling']:.1%} (1 - the mean minority share of "
+         f"a pair's repeats). The flips sit next to the margin:", ""]
+    L += markdown_table(["|dS - margin|", "pairs", "repeats", "flip rate"],
+                        [[b["bin"], b["pairs"], b["repeats"],
+                          f"{b['flips'] / b['repeats']:.1%}" if b["repeats"] else "-"]
+                         for b in noise["bins"]])
+    if noise.get("png"):
+        link = os.path.relpath(os.path.abspath(noise["png"]), os.path.abspath(card_dir))
+        L += ["", f"![Label flip rate against the distance of dS from the margin]({link})"]
+    L += ["", f"Measured by `{noise['command']}`.", ""]
+    return L
+
+
+def dataset_card(paths: list[str], command: str, label_noise: dict | None = None,
+                 card_dir: str | os.PathLike = ".") -> str:
+    """The Markdown card of the CHID files ``paths`` (e.g. train and test), made by ``command``;
+    ``label_noise``: the summary of ``bench/label_noise.py --json``, for the labelling section
+    (its figure linked relative to ``card_dir``)."""
     summaries = [summarize(p) for p in paths]
     configs = [from_dict(GenerateConfig, s["config"]) for s in summaries]
     splits = [s["split"] for s in summaries]
@@ -319,6 +345,8 @@ def dataset_card(paths: list[str], command: str) -> str:
     if len({c.label for c in configs}) > 1:
         L += ["The files use different label configs: " + "; ".join(
             f"{c.split}: cap {c.label.clearance_cap} m, margin {c.label.margin}" for c in configs), ""]
+    if label_noise is not None:
+        L += label_noise_section(label_noise, card_dir)
 
     ws = configs[0].workspace
     L += ["## Preprocessing", "",
@@ -384,8 +412,9 @@ def dataset_card(paths: list[str], command: str) -> str:
     return "\n".join(L)
 
 
-def write_card(paths: list[str], out: str | os.PathLike, command: str) -> str:
+def write_card(paths: list[str], out: str | os.PathLike, command: str,
+               label_noise: dict | None = None) -> str:
     """Write :func:`dataset_card` to ``out`` atomically; return the text."""
-    text = dataset_card(paths, command)
+    text = dataset_card(paths, command, label_noise, os.path.dirname(os.path.abspath(out)))
     write_text(out, text)
     return text

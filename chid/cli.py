@@ -234,6 +234,11 @@ def validate_main(argv=None) -> int:
     return 1 if failed else 0
 
 
+# what chid-card --label-noise needs from bench/label_noise.py's --json summary
+LABEL_NOISE_KEYS = ("command", "file", "shift_m", "turn_deg", "pairs", "repeats", "flips",
+                    "never_flip", "ceiling", "bins")
+
+
 def card_main(argv=None) -> int:
     """chid-card: write the dataset card of CHID files (one per split)."""
     prog = "chid-card"
@@ -242,6 +247,8 @@ def card_main(argv=None) -> int:
     p.add_argument("files", nargs="+", type=Path, metavar="FILE",
                    help="one file per split, e.g. chid-train.h5 chid-test.h5")
     p.add_argument("--out", required=True, type=Path, help="output card, e.g. data_cards/NAME.md")
+    p.add_argument("--label-noise", type=Path, metavar="JSON",
+                   help="the summary of bench/label_noise.py --json, for the labelling section")
     args = p.parse_args(argv)
     problem = _check_suffix(args.out, ".md")
     if problem:
@@ -256,8 +263,20 @@ def card_main(argv=None) -> int:
     from chid.schema import SchemaError
 
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
+    noise = None
+    if args.label_noise is not None:
+        import json
+
+        try:
+            noise = json.loads(args.label_noise.read_text())
+        except (OSError, ValueError) as e:
+            return fail(prog, f"--label-noise {args.label_noise}: {getattr(e, 'strerror', None) or e}")
+        missing = [k for k in LABEL_NOISE_KEYS if not isinstance(noise, dict) or k not in noise]
+        if missing:
+            return fail(prog, f"--label-noise {args.label_noise}: not a bench/label_noise.py "
+                              f"--json summary (missing {', '.join(missing)})")
     try:
-        write_card([str(f) for f in args.files], args.out, command)
+        write_card([str(f) for f in args.files], args.out, command, noise)
     except (SchemaError, ValueError) as e:
         return fail(prog, str(e))
     print(f"wrote {args.out}")

@@ -146,3 +146,44 @@ def test_bad_inputs_fail_in_one_line_and_write_nothing(files, tmp_path, monkeypa
         assert r.returncode == status and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert message in r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+NOISE = {"command": "python bench/label_noise.py --file train.h5 --pairs 4 --png figs/noise.png",
+         "file": "train.h5", "shift_m": 0.0005, "turn_deg": 0.5, "drawn": 4, "png": "figs/noise.png",
+         "pairs": 4, "repeats": 30, "flips": 3, "never_flip": 2, "ceiling": 0.9375,
+         "bins": [{"bin": "[0.00, 0.01)", "pairs": 1, "repeats": 8, "flips": 3},
+                  {"bin": "[0.01, 1.00]", "pairs": 3, "repeats": 22, "flips": 0},
+                  {"bin": "[1.00, 2.00]", "pairs": 0, "repeats": 0, "flips": 0}]}
+
+
+def test_the_label_noise_summary_goes_into_the_labelling_section(files, monkeypatch, run_cli):
+    monkeypatch.chdir(files)
+    (files / "noise.json").write_text(json.dumps(NOISE))
+    (files / "cards").mkdir(exist_ok=True)
+    r = run_cli(card_main, "train.h5", "--out", "cards/card.md", "--label-noise", "noise.json")
+    assert r.returncode == 0, r.stderr
+    text = (files / "cards" / "card.md").read_text()
+    section = text[text.index("## Labelling"):text.index("## Preprocessing")]
+    assert "### Label noise" in section
+    assert "flips 10.0% of the labels (3 of 30 repeats); 2 of 4 pairs (50.0%) never flip" in section
+    assert "at about 93.8%" in section and "moved 0.5 mm" in section and "turned 0.5 degrees" in section
+    assert _section_table(section, "### Label noise") == [["[0.00, 0.01)", "1", "8", "37.5%"],
+                                                          ["[0.01, 1.00]", "3", "22", "0.0%"],
+                                                          ["[1.00, 2.00]", "0", "0", "-"]]
+    # the figure is linked from the card's folder; the command that measured it is named
+    assert "](../figs/noise.png)" in section and f"`{NOISE['command']}`" in section
+    no_noise = run_cli(card_main, "train.h5", "--out", "plain.md")
+    assert no_noise.returncode == 0 and "Label noise" not in (files / "plain.md").read_text()
+
+
+def test_a_bad_label_noise_file_fails_in_one_line(files, tmp_path, monkeypatch, run_cli):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bad.json").write_text("{oops")
+    (tmp_path / "other.json").write_text(json.dumps({"pairs": 3}))
+    (tmp_path / "list.json").write_text("[1, 2]")
+    for name, message in (("none.json", "No such file"), ("bad.json", "Expecting"),
+                          ("other.json", "missing command"), ("list.json", "not a bench")):
+        r = run_cli(card_main, files / "train.h5", "--out", "c.md", "--label-noise", name)
+        assert r.returncode == FAILURE and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert message in r.stderr
+    assert not (tmp_path / "c.md").exists()
