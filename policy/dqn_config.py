@@ -185,7 +185,8 @@ class TrainConfig:
     # Push reward (section III-C): PR-Net (the paper), the simulator's label, or only a final
     # reward once the scene is separated (the paper's Model 1 of Table III).
     reward: str = "prnet"
-    prnet: str | None = None               # PR-Net checkpoint for reward "prnet"
+    prnet: str | None = None               # PR-Net checkpoint for reward "prnet"; None: the
+                                           # package's shipped weights (prnet.shipped)
     nms: bool = True                       # PolicyNMS on the greedy action (Model 1: off)
     angle_reward: bool = True              # eq. (9)'s -lambda dTheta term (Model 1: off)
     # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between

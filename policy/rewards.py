@@ -4,7 +4,8 @@ Push reward (docs/paper-notes.md "Rewards and DQN"): -0.1 when no change is dete
 the episode ends) when an object left the workspace, otherwise a judgement of separation (+0.5)
 or aggregation (-0.5) from one of the push-reward functions registered in :data:`PUSH_REWARDS`:
 
-* ``prnet``: PR-Net on the depth-state-maps before and after (paper eq. 8), :class:`prnet.PushReward`
+* ``prnet`` (the default, as the paper): PR-Net on the state maps before and after (paper
+  eq. 8), :class:`prnet.PushReward`, from a checkpoint or the weights that ship with the package
   (torch is imported only when this one is made);
 * ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
 * ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object;
@@ -34,8 +35,7 @@ PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local", "final")   # the keys of 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    push: str = "ground_truth"        # the paper uses "prnet"; it needs a checkpoint, and the
-                                      # evaluation protocol does not depend on the push reward
+    push: str = "prnet"               # the paper's; PUSH_REWARD_NAMES lists the others
     no_change: float = -0.1
     push_out: float = -5.0
     grasp_success: float = 1.5        # G of eq. (9)
@@ -134,9 +134,10 @@ def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig
 
 
 class PRNetPushReward:
-    """PR-Net's judgement of the state maps before and after (paper eq. 8), from a checkpoint."""
+    """PR-Net's judgement of the state maps before and after (paper eq. 8), from a checkpoint
+    (None: the shipped weights)."""
 
-    def __init__(self, checkpoint, device: str = "cpu"):
+    def __init__(self, checkpoint=None, device: str = "cpu"):
         from prnet.reward import PushReward     # torch: only for this push reward
 
         self.net = PushReward(checkpoint, device)
@@ -151,12 +152,11 @@ PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "
 
 
 def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
-    """The push-reward function called ``name``; ``prnet`` needs a ``checkpoint``."""
+    """The push-reward function called ``name``; ``prnet`` reads ``checkpoint`` (None: the
+    weights that ship with the package)."""
     if name not in PUSH_REWARDS:
         raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
     if name == "prnet":
-        if checkpoint is None:
-            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--prnet PATH)")
         return PRNetPushReward(checkpoint, device)
     return PUSH_REWARDS[name]
 

@@ -422,6 +422,7 @@ def config_from_args(args) -> TrainConfig:
 
 
 def cli(argv=None) -> int:
+    from chid.card import file_sha256
     from chid.cli import fail, usage_error
 
     prog = "policy-train"
@@ -431,19 +432,19 @@ def cli(argv=None) -> int:
         config = config_from_args(args)
     except ValueError as e:
         return usage_error(prog, str(e))
-    if config.reward == "prnet" and config.prnet is None:
-        return usage_error(prog, "--reward prnet needs --prnet CHECKPOINT: no PR-Net ships with "
-                                 "the package yet (train one with prnet-train, or use --reward "
-                                 "ground_truth)")
     if config.reward != "prnet" and config.prnet is not None:
         return usage_error(prog, f"--prnet is for --reward prnet, not {config.reward}")
-    if config.prnet is not None:
+    reward_weights = None
+    if config.reward == "prnet":
         from prnet.checkpoint import CheckpointError as PRNetCheckpointError
         from prnet.checkpoint import read_checkpoint as read_prnet
+        from prnet.shipped import shipped_checkpoint
         try:
-            read_prnet(config.prnet)
+            path = config.prnet if config.prnet is not None else shipped_checkpoint()
+            read_prnet(path)
         except PRNetCheckpointError as e:
             return fail(prog, f"--prnet {e}")
+        reward_weights = {"path": str(path), "sha256": file_sha256(path)}
     out, last = args.out, args.out / "last.pt"
     if args.resume:
         if not last.is_file():
@@ -463,7 +464,8 @@ def cli(argv=None) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
             write_json(out / "config.json", {"command": shlex.join([prog, *argv]),
-                                             "config": to_dict(config)})
+                                             "config": to_dict(config),
+                                             "prnet_weights": reward_weights})
         except OSError as e:
             return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
     if not os.access(out, os.W_OK):

@@ -19,7 +19,8 @@ class Reward:
 
 
 class PushReward:
-    """Score pushes from their state maps with a trained PR-Net checkpoint.
+    """Score pushes from their state maps with a trained PR-Net checkpoint; with none, the
+    weights that ship with the package (:func:`prnet.shipped.shipped_checkpoint`).
 
     ``reward(before, after)`` takes depth-state-maps (heights above the table in meters), one pair
     as (H, W) arrays or a batch as (B, H, W) / (B, 1, H, W), numpy or torch. A model with the
@@ -27,9 +28,13 @@ class PushReward:
     color-state-maps as (H, W, 3) or (B, H, W, 3) uint8 RGB; a depth-only model ignores them.
     """
 
-    def __init__(self, checkpoint: str | os.PathLike, device: str | torch.device | None = None):
+    def __init__(self, checkpoint: str | os.PathLike | None = None,
+                 device: str | torch.device | None = None):
+        from prnet.shipped import shipped_checkpoint
+
+        self.checkpoint = checkpoint if checkpoint is not None else shipped_checkpoint()
         self.device = torch.device(device or default_device())
-        self.model = load_model(checkpoint, self.device)
+        self.model = load_model(self.checkpoint, self.device)
 
     @staticmethod
     def _batch(x) -> torch.Tensor:

@@ -136,8 +136,8 @@ def test_prnet_push_reward_from_a_tiny_checkpoint(tmp_path):
     r = fn(obs(depth=before), obs(depth=after), 0, RewardConfig(push="prnet"), LABEL, WS)
     p = float(PushReward(path, "cpu").probability(before, after)[0])
     assert r == (0.5 if p >= 0.5 else -0.5)          # the network's judgement of these maps
-    with pytest.raises(ValueError, match="checkpoint"):
-        make_push_reward("prnet")
+    with pytest.raises(ValueError, match="no such checkpoint"):    # prnet.CheckpointError
+        make_push_reward("prnet", tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="choose from"):
         RewardConfig(push="nope")
 

@@ -160,7 +160,8 @@ def test_dqn_policy_loads_a_checkpoint_and_acts_inside_the_masks(tmp_path):
     assert not no_nms.use_nms and push_mask(obs.depth)[no_nms.select(obs, PUSH).pixel]
 
 
-def test_cli_error_lines(tmp_path, capsys):
+def test_cli_error_lines(tmp_path, capsys, monkeypatch):
+    import prnet.shipped
     from prnet.checkpoint import save_checkpoint as save_prnet
     from prnet.model import PRNet, PRNetConfig
 
@@ -172,7 +173,6 @@ def test_cli_error_lines(tmp_path, capsys):
     (tmp_path / "full" / "keep.txt").write_text("mine")
     out = str(tmp_path / "run")
     cases = [
-        (["--out", out], 2, "--reward prnet needs --prnet CHECKPOINT: no PR-Net ships"),
         (["--out", out, "--prnet", str(tmp_path / "missing.pt")], 1, "no such checkpoint"),
         (["--out", out, "--prnet", str(tmp_path / "foreign.pt")], 1, "not a PR-Net checkpoint"),
         (["--out", out, "--reward", "ground_truth", "--prnet", str(tmp_path / "prnet.pt")], 2,
@@ -188,6 +188,12 @@ def test_cli_error_lines(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1 and err.startswith("policy-train: error:"), err
         assert not (tmp_path / "run").exists()
+    # the default push reward is the shipped PR-Net: an install without it says so
+    monkeypatch.setattr(prnet.shipped, "SHIPPED_NAME", "absent.pt")
+    assert cli(["--out", out]) == 1
+    err = capsys.readouterr().err
+    assert "shipped PR-Net weights are missing" in err and err.count("\n") == 1
+    assert not (tmp_path / "run").exists()
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
     with pytest.raises(SystemExit) as e:
         cli(["--out", out, "--preset", "gpu"])
