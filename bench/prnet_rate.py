@@ -5,8 +5,8 @@
 2. For the quick preset: the share of a training step spent waiting for data, with the pairs
    decoded into memory once (the preset's default) and streamed from the file by 2 DataLoader
    workers, on 4,000 pairs of the file.
-3. Reward latency: ``prnet.PushReward`` scoring 16 candidate pairs in one batch, in ms (median
-   of 20 calls), for a checkpoint of the CPU presets' architecture (cpu and quick share it).
+3. Reward latency: ``prnet.PushReward()``, the shipped model, scoring 16 candidate pairs in one
+   batch, in ms (median of 20 calls).
 
 Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5] [--wait-steps 60]
 """
@@ -14,15 +14,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
 import chid
 from prnet.backbones import BACKBONES
-from prnet.checkpoint import save_checkpoint
 from prnet.data import augment
 from prnet.model import PRNet, PRNetConfig
 from prnet.reward import PushReward
@@ -120,18 +117,16 @@ def main():
     sixteen = items[:16]
     b = torch.stack([it["before"] for it in sixteen])
     a = torch.stack([it["after"] for it in sixteen])
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "cpu.pt"
-        save_checkpoint(path, PRNet(cfg))
-        reward = PushReward(path, device="cpu")
+    reward = PushReward(device="cpu")            # the shipped model (prnet.shipped)
+    reward(b, a)
+    times = []
+    for _ in range(20):
+        t = time.perf_counter()
         reward(b, a)
-        times = []
-        for _ in range(20):
-            t = time.perf_counter()
-            reward(b, a)
-            times.append(time.perf_counter() - t)
-        print(f"reward latency, the CPU presets' model, 16 pairs in one batch: "
-              f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
+        times.append(time.perf_counter() - t)
+    print(f"reward latency, the shipped model ({reward.model.config.backbone}, "
+          f"{reward.model.config.input_size} px), 16 pairs in one batch: "
+          f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
 
 
 if __name__ == "__main__":
