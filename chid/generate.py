@@ -1,15 +1,16 @@
-"""Generating CHID: the shard plan, one shard as a pure unit of work, the local pool, merge, resume.
+"""Generating CHID: the shard plan, one shard as a pure unit of work, the backends, merge, resume.
 
 The job is cut into shards of ``shard_size`` pairs. Shard ``k`` is a pure function of the config
 and ``k``: its scenes draw their seeds from ``SeedSequence(seed, spawn_key=(k, scene, attempt))``
 and each scene starts from a freshly reset PyBullet world, so the output depends on the seed and
 config only, never on how many workers ran or in what order. A shard is written to a temporary
 file and renamed when complete; the final file is merged from the shards the same way. Any
-process that can call :func:`run_shard` (a local pool here, a cluster engine elsewhere) can make
-the shards.
+process that can call :func:`run_shard` can make the shards: the local pool here, a Ray cluster
+in :mod:`chid.ray_backend`.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import glob
@@ -20,6 +21,7 @@ import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -176,7 +178,13 @@ def run_shard(config: GenerateConfig, index: int, directory: str | os.PathLike,
     return stats
 
 
-# --- the local pool ----------------------------------------------------------------------------
+# --- backends: who runs the shards -----------------------------------------------------------
+#
+# A backend has ``connect()``: a context manager that yields ``run(config, parts, todo)``, an
+# iterator over the counts of the shards ``todo`` as they complete, each shard file complete under
+# its final name (``shard_path(parts, k)``) by the time its counts come. :func:`generate` enters
+# ``connect()`` before it writes anything, so a backend that cannot start leaves no trace.
+# Here: :class:`LocalPool`; on a cluster: :class:`chid.ray_backend.RayCluster`.
 
 _worker_sim: Simulation | None = None
 
@@ -187,6 +195,39 @@ def _pool_run(config_json: str, index: int, directory: str) -> tuple[int, dict]:
     if _worker_sim is None:
         _worker_sim = Simulation(config.workspace, config.physics)
     return index, dataclasses.asdict(run_shard(config, index, directory, _worker_sim))
+
+
+@dataclass(frozen=True)
+class LocalPool:
+    """Shards in processes of this machine; ``workers`` 1 runs them in this process."""
+
+    workers: int = 1
+
+    def __post_init__(self):
+        if self.workers < 1:
+            raise ValueError(f"workers must be at least 1, got {self.workers}")
+
+    @contextlib.contextmanager
+    def connect(self) -> Iterator[Callable[..., Iterator[ShardStats]]]:
+        yield self.run
+
+    def run(self, config: GenerateConfig, parts: Path, todo: list[int]) -> Iterator[ShardStats]:
+        if self.workers == 1:
+            sim = Simulation(config.workspace, config.physics)
+            try:
+                for k in todo:
+                    yield run_shard(config, k, parts, sim)
+            finally:
+                sim.close()
+            return
+        # The platform's default start method: fork on Linux, where workers inherit the
+        # catalogue built by generate() (the parent never opens a PyBullet client), spawn elsewhere.
+        ctx = multiprocessing.get_context()
+        with ProcessPoolExecutor(self.workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_pool_run, config.to_json(), k, str(parts)) for k in todo]
+            for fut in as_completed(futures):
+                _, s = fut.result()
+                yield ShardStats(**s)
 
 
 def _shard_stats(path: Path) -> ShardStats:
@@ -239,10 +280,17 @@ def parts_dir(out: Path) -> Path:
 
 
 def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,
-             progress: bool = True) -> ShardStats:
-    """Make ``out`` from ``config`` with ``workers`` processes; ``resume`` finishes a killed run."""
+             progress: bool = True, backend=None) -> ShardStats:
+    """Make ``out`` from ``config``; ``resume`` finishes a killed run.
+
+    ``backend`` runs the shards: by default a :class:`LocalPool` of ``workers`` processes, or a
+    :class:`chid.ray_backend.RayCluster`. The file does not depend on which."""
     from tqdm import tqdm
 
+    if backend is None:
+        backend = LocalPool(workers)
+    elif workers != 1:
+        raise ValueError("workers is the local pool's; pass LocalPool(workers) as the backend")
     out = Path(out)
     parts = parts_dir(out)
     plan = parts / "plan.json"
@@ -263,43 +311,27 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
         if not plan.exists() or plan.read_text() != config.to_json():
             raise GenerateError(f"{parts} was started with a different configuration; rerun with "
                                 f"the same arguments or remove it")
-    else:
-        parts.mkdir(parents=True)
-        write_text(plan, config.to_json())
-    # What a killed run left half-written (chid.files.atomic_path's temporaries): shards, the
-    # plan, the merged file.
-    for stale in [*parts.glob("*.tmp"), *out.parent.glob(glob.escape(out.name) + ".*.tmp")]:
-        stale.unlink()
-    _catalogue(config.catalogue)  # build mesh caches once, before the workers need them
-    todo = [k for k in range(config.num_shards) if not shard_path(parts, k).exists()]
-    stats = ShardStats()
-    for k in set(range(config.num_shards)) - set(todo):
-        stats.add(_shard_stats(shard_path(parts, k)))
-    bar = tqdm(total=config.pairs, initial=stats.pairs, unit="pair", disable=not progress,
-               desc=f"chid {config.split}", smoothing=0.1)
-    try:
-        if workers == 1:
-            sim = Simulation(config.workspace, config.physics)
-            try:
-                for k in todo:
-                    s = run_shard(config, k, parts, sim)
-                    stats.add(s)
-                    bar.update(s.pairs)
-            finally:
-                sim.close()
-        else:
-            # The platform's default start method: fork on Linux, where workers inherit the
-            # catalogue built above (the parent never opens a PyBullet client), spawn elsewhere.
-            ctx = multiprocessing.get_context()
-            with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-                futures = [pool.submit(_pool_run, config.to_json(), k, str(parts)) for k in todo]
-                for fut in as_completed(futures):
-                    _, s = fut.result()
-                    stats.add(ShardStats(**s))
-                    bar.update(s["pairs"])
-    finally:
-        bar.close()
+    with backend.connect() as run:
+        if not parts.exists():
+            parts.mkdir(parents=True)
+            write_text(plan, config.to_json())
+        # What a killed run left half-written (chid.files.atomic_path's temporaries): shards, the
+        # plan, the merged file.
+        for stale in [*parts.glob("*.tmp"), *out.parent.glob(glob.escape(out.name) + ".*.tmp")]:
+            stale.unlink()
+        _catalogue(config.catalogue)  # build mesh caches once, before the workers need them
+        todo = [k for k in range(config.num_shards) if not shard_path(parts, k).exists()]
+        stats = ShardStats()
+        for k in set(range(config.num_shards)) - set(todo):
+            stats.add(_shard_stats(shard_path(parts, k)))
+        bar = tqdm(total=config.pairs, initial=stats.pairs, unit="pair", disable=not progress,
+                   desc=f"chid {config.split}", smoothing=0.1)
+        try:
+            for s in run(config, parts, todo):
+                stats.add(s)
+                bar.update(s.pairs)
+        finally:
+            bar.close()
     merge_shards(config, parts, out, stats)
     shutil.rmtree(parts)
     return stats
-
