@@ -11,6 +11,8 @@ from pathlib import Path
 from chid.config import (PAPER_OBJECTS, PAPER_PAIRS, SCENE_MODES, GenerateConfig, SceneConfig,
                          field_default)
 
+RAY_TRANSFERS = ("object-store", "shared-fs")   # chid.ray_backend.TRANSFERS, without importing it
+
 
 # Exit statuses of every command-line tool of the toolkit: 0 done; USAGE_ERROR for arguments
 # that make no sense (argparse's own convention, so a bad value and a bad flag read alike);
@@ -49,7 +51,8 @@ def generate_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", type=int, default=None,
                    help=f"number of pairs (default: the paper's {_per_split(PAPER_PAIRS)})")
     p.add_argument("--out", required=True, type=Path, help="output HDF5 file")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (default %(default)s)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel processes of the local backend (default 1)")
     p.add_argument("--seed", type=int, default=field_default(GenerateConfig, "seed"),
                    help="root seed (default %(default)s)")
     p.add_argument("--difficulty", choices=SCENE_MODES, default=field_default(SceneConfig, "difficulty"),
@@ -68,6 +71,18 @@ def generate_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run of the same command")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    ray = p.add_argument_group("Ray backend", "shards as tasks on a Ray cluster; the file is the "
+                               "same as the local backend's (needs pip install -e \".[ray]\")")
+    ray.add_argument("--backend", choices=("local", "ray"), default="local",
+                     help="who runs the shards: this machine's processes or a Ray cluster "
+                          "(default %(default)s)")
+    ray.add_argument("--address", default=None, metavar="auto|HOST:PORT",
+                     help="the Ray cluster: auto (the one this machine belongs to) or a head's "
+                          "HOST:PORT (default: RAY_ADDRESS, else a cluster on this machine, "
+                          "else a new local one)")
+    ray.add_argument("--ray-transfer", choices=RAY_TRANSFERS, default=None,
+                     help="how shards come back: object-store (any cluster) or shared-fs (FILE.parts "
+                          "is on storage every node mounts at the same path) (default object-store)")
     return p
 
 
@@ -88,8 +103,14 @@ def generate_main(argv=None) -> int:
     args = generate_parser().parse_args(argv)
     if args.pairs is not None and args.pairs < 1:
         return usage_error(prog, f"--pairs must be at least 1, got {args.pairs}")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
+    if args.backend == "ray" and args.workers is not None:
+        return usage_error(prog, "--workers is for --backend local; on Ray every CPU of the "
+                                 "cluster runs a shard")
+    for flag, value in (("--address", args.address), ("--ray-transfer", args.ray_transfer)):
+        if args.backend != "ray" and value is not None:
+            return usage_error(prog, f"{flag} needs --backend ray")
     if args.objects is not None and not 1 <= args.objects[0] <= args.objects[1]:
         return usage_error(prog, f"--objects MIN MAX needs 1 <= MIN <= MAX, got {args.objects[0]} "
                                  f"{args.objects[1]}")
@@ -106,8 +127,20 @@ def generate_main(argv=None) -> int:
         return fail(prog, problem)
 
     from chid.catalogue import ManifestError, load_catalogue
-    from chid.generate import GenerateError, generate
+    from chid.generate import GenerateError, LocalPool, generate
 
+    if args.backend == "ray":
+        from chid.ray_backend import RayCluster, import_ray
+        try:
+            import_ray()
+        except GenerateError as e:
+            return fail(prog, str(e))
+        backend = RayCluster(address=args.address, transfer=args.ray_transfer or "object-store")
+        ran_on = "on the Ray cluster"
+    else:
+        workers = args.workers or 1
+        backend = LocalPool(workers)
+        ran_on = f"with {workers} worker{'s' if workers > 1 else ''}"
     try:
         catalogue = load_catalogue(config.catalogue)
         if not catalogue.in_split(config.split):
@@ -116,8 +149,8 @@ def generate_main(argv=None) -> int:
         return fail(prog, str(e))
     t0 = time.perf_counter()
     try:
-        stats = generate(config, args.out, workers=args.workers, resume=args.resume,
-                         progress=not args.quiet)
+        stats = generate(config, args.out, resume=args.resume, progress=not args.quiet,
+                         backend=backend)
     except GenerateError as e:
         return fail(prog, str(e))
     except KeyboardInterrupt:
@@ -133,8 +166,7 @@ def generate_main(argv=None) -> int:
           f"rejected: {stats.rejected_scenes} scenes not at rest or overlapping after settling, "
           f"{stats.rejected_pushes} pushes that left the scene moving or overlapping, "
           f"{stats.blocked_starts} blocked pusher starts (all resampled)\n"
-          f"time: {seconds:.1f} s this run ({stats.pairs / max(seconds, 1e-9):.1f} pairs/s with "
-          f"{args.workers} worker{'s' if args.workers > 1 else ''}); "
+          f"time: {seconds:.1f} s this run ({stats.pairs / max(seconds, 1e-9):.1f} pairs/s {ran_on}); "
           f"file: {size / 1e6:.1f} MB, {size / max(stats.pairs, 1) / 1e3:.1f} KB per pair")
     return 0
 
