@@ -71,10 +71,10 @@ def generate_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run of the same command")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    ray = p.add_argument_group("Ray backend", "shards as tasks on a Ray cluster; the file is the "
-                               "same as the local backend's (needs pip install -e \".[ray]\")")
+    ray = p.add_argument_group("backends", "who runs the shards; the file is the same with either "
+                               "(Ray needs pip install -e \".[ray]\")")
     ray.add_argument("--backend", choices=("local", "ray"), default="local",
-                     help="who runs the shards: this machine's processes or a Ray cluster "
+                     help="this machine's processes (--workers) or tasks on a Ray cluster "
                           "(default %(default)s)")
     ray.add_argument("--address", default=None, metavar="auto|HOST:PORT",
                      help="the Ray cluster: auto (the one this machine belongs to) or a head's "
