@@ -11,7 +11,8 @@ import pytest
 
 from chid.cli import FAILURE
 from chid.config import GenerateConfig
-from chid.generate import GenerateError, generate, parts_dir, run_shard, scene_seed, shard_path
+from chid.generate import (GenerateError, LocalPool, generate, parts_dir, run_shard, scene_seed,
+                           shard_path)
 from chid.schema import FIELDS, open_pairs
 
 
@@ -90,6 +91,14 @@ def test_a_shard_is_a_pure_unit_of_work(tmp_path, small_file, small_config):
         for fld in FIELDS:
             a, b = s[fld.name][...], f[fld.name][8:16]
             assert np.array_equal(a, b, equal_nan=np.issubdtype(a.dtype, np.floating)), fld.name
+
+
+def test_a_backend_and_workers_are_not_both_given(tmp_path, small_config):
+    with pytest.raises(ValueError, match="at least 1"):
+        LocalPool(0)
+    with pytest.raises(ValueError, match="LocalPool"):
+        generate(small_config, tmp_path / "x.h5", workers=2, backend=LocalPool(2), progress=False)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_shards_outside_the_plan_are_refused(tmp_path, small_config):
