@@ -2,7 +2,9 @@
 
 The HDF5 handle is opened lazily, once per process, on first item access; a ``DataLoader`` with
 ``num_workers > 0`` therefore gives every worker its own handle. Reading an item reads only that
-pair's chunks.
+pair's chunks. A ``DataLoader`` reads each batch through :meth:`PushPairs.__getitems__`, one h5py
+call per run of consecutive pairs and field: with :class:`chid.sampler.BlockShuffleSampler`
+a batch is a few such runs.
 """
 from __future__ import annotations
 
@@ -66,52 +68,100 @@ class PushPairs(Dataset):
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
-        self._file, self._pid, self._ds = None, None, {}
+        self._file, self._pid, self._ds, self._scratch = None, None, {}, {}
 
     def __len__(self) -> int:
         return len(self.indices)
 
-    def _read(self, name: str, j: int) -> np.ndarray:
-        """Pair ``j`` of dataset ``name``, through this process's own file handle."""
+    def _dataset(self, name: str):
+        """Dataset ``name`` of this process's own file handle (opened on first use)."""
         if self._pid != os.getpid():
             self._file, self._pid, self._ds = schema.open_pairs(self.path), os.getpid(), {}
+            self._scratch = {}
         ds = self._ds.get(name)
         if ds is None:
             ds = self._ds[name] = self._file[name]
-        return ds[j]
+        return ds
+
+    def _read_rows(self, name: str, rows: np.ndarray, runs: list[tuple[int, int]],
+                   scratch: bool = False) -> np.ndarray:
+        """Rows ``rows`` of dataset ``name`` stacked in that order, one h5py call per run of
+        consecutive rows (``runs``: (start, stop) positions in ``rows``). With ``scratch`` the
+        rows land in a buffer of this process that the next call overwrites (for data that is
+        converted at once): fresh pages cost more than the copy."""
+        ds = self._dataset(name)
+        shape = (len(rows), *ds.shape[1:])
+        if scratch:
+            buf = self._scratch.get(name)
+            if buf is None or len(buf) < len(rows):
+                buf = self._scratch[name] = np.empty(shape, ds.dtype)
+            out = buf[:len(rows)]
+        else:
+            out = np.empty(shape, ds.dtype)
+        for a, b in runs:
+            ds.read_direct(out, np.s_[int(rows[a]):int(rows[a]) + b - a], np.s_[a:b])
+        return out
 
     def __getstate__(self):
         state = self.__dict__.copy()
         # Never ship an open handle to a DataLoader worker: each process opens its own.
-        state["_file"], state["_pid"], state["_ds"] = None, None, {}
+        state["_file"], state["_pid"], state["_ds"], state["_scratch"] = None, None, {}, {}
         return state
 
-    def _depth(self, name: str, j: int) -> torch.Tensor:
-        return torch.from_numpy(self._read(name, j).astype(np.float32) * np.float32(self.scale_m))[None]
-
     def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"pair {i} out of range for {len(self)} pairs")
-        j = int(self.indices[i])
-        item = {"before": self._depth("before/depth", j), "after": self._depth("after/depth", j),
-                "label": self._labels[i], "index": j}
-        if self.color:
-            for when in ("before", "after"):
-                item[f"{when}_color"] = torch.from_numpy(self._read(f"{when}/color", j)).permute(2, 0, 1)
-        if self.seg:
-            for when in ("before", "after"):
-                item[f"{when}_seg"] = torch.from_numpy(self._read(f"{when}/seg", j).astype(np.int64))
-        if self.clearance:
-            for when in ("before", "after"):
-                item[f"{when}_clearance"] = torch.from_numpy(self._read(f"objects/clearance_{when}", j))
-        if self.metadata:
-            item["meta"] = self.frame.iloc[i].to_dict()
-        return self.transform(item) if self.transform else item
+        return self._items([i])[0]
+
+    def __getitems__(self, positions) -> list[dict]:
+        """The items at ``positions``, in that order, equal to ``[self[i] for i in positions]``.
+
+        Runs of consecutive pairs in the file are read with one h5py call per field, so a batch
+        of a few runs (:class:`chid.sampler.BlockShuffleSampler`) costs a few calls instead of
+        one per pair; ``DataLoader`` calls this with each batch's indices.
+        """
+        return self._items(positions)
+
+    def _items(self, positions) -> list[dict]:
+        n = len(self)
+        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
+        if not len(pos):
+            return []
+        bad = pos[(pos < -n) | (pos >= n)]
+        if len(bad):
+            raise IndexError(f"pair {int(bad[0])} out of range for {n} pairs")
+        pos = pos % n
+        rows = self.indices[pos]
+        cut = np.flatnonzero(np.diff(rows) != 1) + 1
+        runs = list(zip([0, *cut.tolist()], [*cut.tolist(), len(rows)]))
+        scale = np.float32(self.scale_m)
+
+        def depth(name):   # uint16 units -> float32 meters, (K, 1, S, S)
+            return torch.from_numpy(np.multiply(self._read_rows(name, rows, runs, scratch=True),
+                                                scale, dtype=np.float32))[:, None]
+
+        before, after = depth("before/depth"), depth("after/depth")
+        extra = {}   # the optional fields, (K, ...) each, in the per-item order of the docstring
+        for when in ("before", "after") if self.color else ():
+            extra[f"{when}_color"] = torch.from_numpy(
+                self._read_rows(f"{when}/color", rows, runs)).permute(0, 3, 1, 2)
+        for when in ("before", "after") if self.seg else ():
+            extra[f"{when}_seg"] = torch.from_numpy(
+                self._read_rows(f"{when}/seg", rows, runs, scratch=True).astype(np.int64))
+        for when in ("before", "after") if self.clearance else ():
+            extra[f"{when}_clearance"] = torch.from_numpy(
+                self._read_rows(f"objects/clearance_{when}", rows, runs))
+        items = []
+        for k, (i, j) in enumerate(zip(pos.tolist(), rows.tolist())):
+            item = {"before": before[k], "after": after[k], "label": self._labels[i], "index": j,
+                    **{name: values[k] for name, values in extra.items()}}
+            if self.metadata:
+                item["meta"] = self.frame.iloc[i].to_dict()
+            items.append(self.transform(item) if self.transform else item)
+        return items
 
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
-        self._file, self._pid, self._ds = None, None, {}
+        self._file, self._pid, self._ds, self._scratch = None, None, {}, {}
 
 
 def _as_list(x) -> list:

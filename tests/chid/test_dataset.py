@@ -85,3 +85,112 @@ def test_reading_a_few_pairs_reads_a_small_part_of_the_file(small_file):
         ds[i]
     read = _read_bytes() - before
     assert read < 0.25 * os.path.getsize(small_file)
+
+
+def _runs(order) -> int:
+    """Number of runs of consecutive indices in ``order``."""
+    return 1 + sum(b != a + 1 for a, b in zip(order, order[1:]))
+
+
+@pytest.mark.parametrize("n, block", [(24, 8), (103, 8), (50, 1), (5, 16)])
+def test_block_sampler_covers_every_index_once_per_epoch_in_runs(n, block):
+    from chid.sampler import BlockShuffleSampler
+
+    sampler = BlockShuffleSampler(range(n), block, seed=4)
+    epochs = [list(sampler) for _ in range(3)]        # each pass moves on to the next epoch
+    for order in epochs:
+        assert sorted(order) == list(range(n)) and len(sampler) == n
+        assert _runs(order) <= -(-n // block) + 1     # whole blocks, one cut by the offset
+    if n > block:
+        assert epochs[0] != epochs[1] != epochs[2]
+    again = BlockShuffleSampler(range(n), block, seed=4)
+    assert [list(again) for _ in range(3)] == epochs            # seeded: the same epochs
+    again.set_epoch(1)
+    assert list(again) == epochs[1] == sampler.epoch_order(1)   # an epoch on its own
+    if n > 2 * block:
+        assert list(BlockShuffleSampler(range(n), block, seed=5)) != epochs[0]
+    assert list(BlockShuffleSampler(range(n), block, shuffle=False)) == list(range(n))
+
+
+def test_block_sampler_splits_ranks_like_distributed_sampler():
+    from torch.utils.data import DistributedSampler
+
+    from chid.sampler import BlockShuffleSampler
+
+    n, world = 103, 3
+    for drop_last in (False, True):
+        parts = [BlockShuffleSampler(range(n), 8, seed=1, num_replicas=world, rank=r,
+                                     drop_last=drop_last) for r in range(world)]
+        reference = DistributedSampler(range(n), num_replicas=world, rank=0, drop_last=drop_last)
+        orders = [list(p) for p in parts]
+        assert {len(o) for o in orders} == {len(reference)} == {len(parts[0])}
+        order = parts[0].epoch_order(0)
+        assert sum(orders, []) == (order + order)[:world * len(reference)]   # contiguous stretches
+        if drop_last:
+            assert len(set(sum(orders, []))) == world * len(reference) == 102    # disjoint
+        else:
+            assert set(sum(orders, [])) == set(range(n))                          # all, 2 padded
+    with pytest.raises(ValueError, match="block_size"):
+        BlockShuffleSampler(range(n), 0)
+
+
+def test_batched_reads_equal_per_item_reads_and_the_file(small_file):
+    meta = pair_metadata(small_file)
+    ds = chid.PushPairs(small_file, color=True, seg=True, clearance=True, metadata=True,
+                        difficulty="easy")      # a filter: the file rows have gaps
+    assert 4 <= len(ds) < 24 and (np.diff(ds.indices) > 1).any()
+    positions = [0, 1, 2, 3, len(ds) - 1, 2, -1, 1, 0]   # runs, a gap, back, repeats, negative
+    batch = ds.__getitems__(positions)
+    assert len(batch) == len(positions)
+    with open_pairs(small_file) as f:
+        for pos, item in zip(positions, batch):
+            single = ds[pos]
+            assert list(item) == list(single)
+            for key, value in single.items():
+                if isinstance(value, torch.Tensor):
+                    assert value.dtype == item[key].dtype and value.shape == item[key].shape, key
+                    assert torch.equal(value, item[key]) or torch.allclose(value, item[key],
+                                                                           equal_nan=True), key
+                else:
+                    assert value == item[key], key
+            j = int(ds.indices[pos])
+            assert item["index"] == j and item["meta"]["pair"] == j
+            raw = f["before/depth"][j].astype(np.float32) * np.float32(DEPTH_SCALE_M)
+            assert torch.equal(item["before"], torch.from_numpy(raw)[None])
+            assert torch.equal(item["after_color"], torch.from_numpy(f["after/color"][j]).permute(2, 0, 1))
+            assert torch.equal(item["before_seg"], torch.from_numpy(f["before/seg"][j].astype(np.int64)))
+            np.testing.assert_array_equal(item["after_clearance"].numpy(), f["objects/clearance_after"][j])
+            assert item["label"].item() == int(f["label"][j]) == meta["label"][j]
+    assert ds.__getitems__([]) == []
+    with pytest.raises(IndexError, match="out of range"):
+        ds.__getitems__([0, len(ds)])
+
+
+def test_a_run_of_pairs_is_one_h5py_call_per_field(small_file, monkeypatch):
+    import h5py
+
+    calls = []
+    read_direct = h5py.Dataset.read_direct
+    monkeypatch.setattr(h5py.Dataset, "read_direct",
+                        lambda self, *a, **k: calls.append(self.name) or read_direct(self, *a, **k))
+    ds = chid.PushPairs(small_file)
+    assert len(ds.__getitems__(list(range(4, 20)))) == 16
+    assert sorted(calls) == ["/after/depth", "/before/depth"]
+    calls.clear()
+    ds.__getitems__([3, 4, 5, 10, 11, 0])                    # three runs
+    assert len(calls) == 6
+
+
+def test_block_shuffled_dataloader_with_workers_sees_every_pair_once(small_file):
+    from chid.sampler import BlockShuffleSampler
+
+    ds = chid.PushPairs(small_file)
+    sampler = BlockShuffleSampler(ds, 4, seed=2)
+    loader = DataLoader(ds, batch_size=8, num_workers=2, sampler=sampler)
+    batches = list(loader)
+    assert ds._file is None  # the parent never opened a handle the workers could inherit
+    seen = torch.cat([b["index"] for b in batches])
+    assert sorted(seen.tolist()) == list(range(24)) and seen.tolist() == sampler.epoch_order(0)
+    for b in batches[:2]:
+        k = int(b["index"][3])
+        assert torch.equal(b["after"][3], ds[k]["after"]) and b["label"][3] == ds[k]["label"]
