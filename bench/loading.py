@@ -1,44 +1,75 @@
-"""Data-loading throughput: pairs/s that a PyTorch DataLoader over ``chid.PushPairs`` delivers.
+"""Data-loading throughput: pairs/s that a PyTorch DataLoader over ``chid.PushPairs`` delivers,
+reading one pair at a time (shuffled) against reading runs of consecutive pairs (block-shuffled).
 
-For each W in ``--workers`` (default 0 and 2) it builds
-``DataLoader(PushPairs(path), batch_size=64, num_workers=W, shuffle=True)``, takes one warm-up
-batch (worker start, file open), then times 2 full epochs (each epoch starts its workers anew,
-as in training) and prints pairs/s and MB/s of depth maps delivered. The target is 2000 pairs/s
-with W=2. One run on a noisy machine; nothing is asserted.
+For each W in ``--workers`` (default 0 and 2) it builds two loaders of ``batch_size=64`` and
+``num_workers=W`` and times them in one run, one after the other:
 
-Run:  python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2]
-      [--epochs 2] [--batch-size 64]
+- per pair: ``DataLoader(PushPairs(path), shuffle=True)`` with batched reads switched off, so
+  every pair costs one h5py call per field (the loader as it was before batched reads);
+- blocks: ``DataLoader(PushPairs(path), sampler=BlockShuffleSampler(pairs, B))`` for each B in
+  ``--block-size`` (default 8): each batch is about 64 / B runs of B consecutive pairs, read by
+  ``PushPairs.__getitems__`` with one h5py call per run and field.
+
+Each loader takes one warm-up batch (worker start, file open), then ``--epochs`` full epochs are
+timed (each epoch starts its workers anew, as in training). It prints pairs/s, MB/s of depth maps
+delivered, the CPU time per pair of the process and its workers (the figure to compare on a
+machine whose cores are shared), the ratios blocks / per pair, and what the blocks cost in
+randomness: the mean number of distinct scenes in a batch of each loader's order. The target is 4000 pairs/s with W=2. One
+run on a noisy machine; nothing is asserted.
+
+Run:  python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2] [--epochs 2]
+      [--batch-size 64] [--block-size 8] [--limit N]
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, RandomSampler, Subset
 
 import chid
 from chid.config import GenerateConfig
 from chid.generate import generate
+from chid.sampler import BlockShuffleSampler
 
-TARGET = 2000  # pairs/s with 2 workers
+TARGET = 4000  # pairs/s with 2 workers
 
 
-def rate(path: Path, workers: int, epochs: int, batch_size: int) -> tuple[float, float]:
-    """(pairs/s, MB/s of the before+after depth tensors) over ``epochs`` after one warm-up batch."""
-    loader = DataLoader(chid.PushPairs(path), batch_size=batch_size, num_workers=workers,
-                        shuffle=True)
+class PerPairReads(chid.PushPairs):
+    """PushPairs with DataLoader's batched reads switched off: one h5py call per pair and field."""
+
+    __getitems__ = None
+
+
+def cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its finished children (loader workers)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def rate(loader: DataLoader, epochs: int) -> tuple[float, float, float]:
+    """(pairs/s, MB/s of the before+after depth tensors, CPU ms per pair of the process and its
+    workers) over ``epochs`` after one warm-up batch."""
     next(iter(loader))  # warm-up
     pairs = nbytes = 0
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), cpu_seconds()
     for _ in range(epochs):
         for batch in loader:
             pairs += batch["label"].shape[0]
             nbytes += batch["before"].nbytes + batch["after"].nbytes
-    seconds = time.perf_counter() - t
-    return pairs / seconds, nbytes / seconds / 1e6
+    seconds, cpu = time.perf_counter() - t, cpu_seconds() - cpu   # the workers have exited
+    return pairs / seconds, nbytes / seconds / 1e6, cpu / pairs * 1e3
+
+
+def scenes_per_batch(order: list[int], scene: np.ndarray, batch_size: int) -> float:
+    """Mean number of distinct scenes in the batches of one epoch's ``order``."""
+    counts = [len(np.unique(scene[order[k:k + batch_size]])) for k in range(0, len(order), batch_size)]
+    return float(np.mean(counts))
 
 
 def main():
@@ -48,6 +79,10 @@ def main():
     p.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="num_workers values")
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--block-size", type=int, nargs="+", default=[8],
+                   help="consecutive pairs per block (one or more values)")
+    p.add_argument("--limit", type=int, default=None,
+                   help="read only the first N pairs of the file (a shorter epoch)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = args.file
@@ -57,13 +92,37 @@ def main():
             generate(GenerateConfig.for_split("train", pairs=args.pairs), path, workers=2,
                      progress=False)
             print(f"generated {args.pairs} train pairs in {time.perf_counter() - t:.1f} s")
-        n = len(chid.PushPairs(path))
+
+        def pairs(cls):
+            ds = cls(path)
+            return Subset(ds, range(min(args.limit, len(ds)))) if args.limit else ds
+
+        n = len(pairs(chid.PushPairs))
+        scene = chid.pair_metadata(path)["scene_id"].to_numpy()[:n]
         print(f"{path.name}: {n} pairs, batch {args.batch_size}, {args.epochs} epochs timed, "
               f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads")
+        shuffled = list(RandomSampler(range(n), generator=torch.Generator().manual_seed(0)))
+        print(f"per pair: {scenes_per_batch(shuffled, scene, args.batch_size):.1f} distinct "
+              f"scenes per batch of {args.batch_size}")
+        for b in args.block_size:
+            order = BlockShuffleSampler(range(n), b).epoch_order(0)
+            print(f"blocks of {b}: {scenes_per_batch(order, scene, args.batch_size):.1f} distinct "
+                  f"scenes per batch of {args.batch_size}")
         for w in args.workers:
-            pairs_s, mb_s = rate(path, w, args.epochs, args.batch_size)
-            extra = f"  (target {TARGET}: {pairs_s / TARGET:.0%} of it)" if w == 2 else ""
-            print(f"num_workers={w}: {pairs_s:7.0f} pairs/s, {mb_s:6.1f} MB/s of depth maps{extra}")
+            old = DataLoader(pairs(PerPairReads), batch_size=args.batch_size, num_workers=w,
+                             shuffle=True)
+            old_rate, old_mb, old_cpu = rate(old, args.epochs)
+            print(f"num_workers={w}, per pair:    {old_rate:7.0f} pairs/s, {old_mb:6.1f} MB/s of depth "
+                  f"maps, {old_cpu:.2f} CPU ms per pair")
+            for b in args.block_size:
+                ds = pairs(chid.PushPairs)
+                new = DataLoader(ds, batch_size=args.batch_size, num_workers=w,
+                                 sampler=BlockShuffleSampler(ds, b))
+                new_rate, new_mb, new_cpu = rate(new, args.epochs)
+                extra = f", target {TARGET}: {new_rate / TARGET:.0%} of it" if w == 2 else ""
+                print(f"num_workers={w}, blocks of {b:<2}: {new_rate:7.0f} pairs/s, {new_mb:6.1f} MB/s "
+                      f"of depth maps, {new_cpu:.2f} CPU ms per pair; {new_rate / old_rate:.2f}x "
+                      f"the pairs/s, {old_cpu / new_cpu:.2f}x less CPU per pair{extra}")
 
 
 if __name__ == "__main__":
