@@ -12,7 +12,7 @@ import json
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from chid.separation import clearance_map
 
@@ -48,7 +48,18 @@ class PairDataset(Dataset):
         return len(self.pairs) * (2 if self.reverse else 1)
 
     def __getitem__(self, i):
-        item = self.pairs[i % len(self.pairs)]
+        return self._sample(self.pairs[i % len(self.pairs)], i)
+
+    def __getitems__(self, indices) -> list:
+        """The samples at ``indices``, through the pairs' batched reads where they have them
+        (:meth:`chid.PushPairs.__getitems__`, also behind a ``Subset``)."""
+        n = len(self.pairs)
+        keys = [int(i) % n for i in indices]
+        fetch = getattr(self.pairs, "__getitems__", None)
+        items = fetch(keys) if callable(fetch) else [self.pairs[k] for k in keys]
+        return [self._sample(item, int(i)) for item, i in zip(items, indices)]
+
+    def _sample(self, item: dict, i: int):
         target = NO_TARGET
         if self.cap is not None:
             maps = [clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(), self.cap)
@@ -86,12 +97,17 @@ class InMemoryBatches:
     take 2 GB; dense targets (``clearance_cap``, see :class:`PairDataset`) another 0.8 GB at
     224 px maps; the color-state-maps (``color``) 3.1 GB more as uint8. Training then costs no decoding at all, which on a 2-core machine is the
     difference between the loader competing with the model for the cores and not.
+
+    With ``num_replicas`` > 1 (a distributed run) each epoch's order comes from a
+    :class:`~torch.utils.data.DistributedSampler` (``seed``, :meth:`set_epoch`) and this process
+    serves its ``rank``'s part of it; every process holds all pairs, since every epoch deals
+    them out anew.
     """
 
     def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
                  progress: bool = False, desc: str = "loading", clearance_cap: float | None = None,
-                 color: bool = False):
+                 color: bool = False, num_replicas: int = 1, rank: int = 0, seed: int = 0):
         from tqdm import tqdm
 
         n, s = len(pairs), input_size
@@ -124,18 +140,30 @@ class InMemoryBatches:
         self.reverse, self.generator = reverse_negatives, generator
         # what a DataLoader would serve
         self.dataset = PairDataset(pairs, reverse_negatives, clearance_cap, color)
+        self.sampler = (DistributedSampler(range(self._count()), num_replicas, rank, shuffle=shuffle,
+                                           seed=seed) if num_replicas > 1 else None)
 
     def _count(self) -> int:
         return len(self.label) * (2 if self.reverse else 1)
 
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose order a distributed run serves next (DistributedSampler.set_epoch)."""
+        if self.sampler is not None:
+            self.sampler.set_epoch(epoch)
+
     def __len__(self) -> int:
-        n, b = self._count(), self.batch_size
+        n = self._count() if self.sampler is None else len(self.sampler)
+        b = self.batch_size
         return n // b if self.drop_last and n > b else -(-n // b)
 
     def __iter__(self):
         n = len(self.label)
-        order = (torch.randperm(self._count(), generator=self.generator) if self.shuffle
-                 else torch.arange(self._count()))
+        if self.sampler is not None:
+            order = torch.tensor(list(self.sampler))
+        elif self.shuffle:
+            order = torch.randperm(self._count(), generator=self.generator)
+        else:
+            order = torch.arange(self._count())
         for k in range(len(self)):
             chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
             idx = chunk % n
