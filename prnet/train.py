@@ -5,11 +5,19 @@ Flat functions in order: ``load_data``, ``train_one_epoch``, ``evaluate``, ``mai
 :mod:`prnet.data`. Defaults are the paper's (VGG-16 trunks, SGD lr 1e-4, momentum 0.95,
 weight decay 2e-5, batch 32, 60 epochs, random horizontal and vertical flips); ``--quick`` is a
 configuration that trains on a laptop CPU in minutes.
+
+Under ``torchrun`` (``torchrun --nproc_per_node N -m prnet.train ...``) it trains with
+DistributedDataParallel, one process per GPU (NCCL) or CPU process (gloo); the process group is
+made from the environment torchrun sets, and a single process trains exactly as without it.
+``--batch-size`` stays the global batch (the paper's 32), split evenly over the processes; each
+process reads its part of every epoch through a distributed sampler; only rank 0 evaluates and
+writes. See :func:`main` and docs/prnet.md.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import random
 import shlex
 import sys
@@ -19,12 +27,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import DataLoader, Subset
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from chid.config import field_default, from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
+from chid.sampler import BlockShuffleSampler
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
 from prnet.data import InMemoryBatches, PairDataset, augment, clearance_cap, scene_split
@@ -42,7 +53,7 @@ class TrainConfig:
     val_fraction: float = 0.1          # of the training scenes, when no --val file is given
     model: PRNetConfig = field(default_factory=PRNetConfig)
     epochs: int = 60
-    batch_size: int = 32
+    batch_size: int = 32               # the global batch: split over the processes of torchrun
     optimizer: str = "sgd"
     lr: float = 1e-4
     momentum: float = 0.95
@@ -60,6 +71,15 @@ class TrainConfig:
     # Decode all depth pairs into memory once, at the input size, instead of streaming them
     # from the file every epoch (see InMemoryBatches); for the CPU presets.
     in_memory: bool = False
+    # Not in the paper: when streaming from the file, shuffle blocks of this many consecutive pairs
+    # (chid.sampler.BlockShuffleSampler) and read each block with one h5py call per field; a batch
+    # of 32 then holds 32 / read_block runs of consecutive pushes, often of one scene. 1 = the
+    # paper's shuffle of single pairs. bench/loading.py measures the rate and the cost.
+    read_block: int = 1
+    # BatchNorm over the global batch in a distributed run on GPUs (SyncBatchNorm): the paper's
+    # BN layers (eqs. 5-6) normalised over its batch of 32, which 8 GPUs would otherwise cut into
+    # batches of 4. torch has no SyncBatchNorm on CPUs, so gloo runs normalise per process.
+    sync_batchnorm: bool = True
     # Weight of the dense head's loss (mean squared error against each map's occupancy and
     # clearance, chid.separation.clearance_map) added to the cross-entropy; 0 = the paper's loss.
     # Needs model.dense_head.
@@ -72,6 +92,8 @@ class TrainConfig:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
             raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
+        if self.read_block < 1:
+            raise ValueError(f"--read-block must be at least 1, got {self.read_block}")
         if self.val is None and not 0 < self.val_fraction < 1:
             raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
         if self.dense_weight < 0 or (self.dense_weight > 0) != self.model.dense_head:
@@ -100,6 +122,44 @@ PRESETS = {
 }
 
 
+@dataclass(frozen=True)
+class Processes:
+    """Where this process stands in a torchrun job; the defaults are a single process."""
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+    backend: str | None = None          # "nccl" on GPUs, "gloo" on CPUs; None: no process group
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the process that evaluates and writes."""
+        return self.rank == 0
+
+
+SINGLE = Processes()
+
+
+def processes_from_env() -> Processes:
+    """The job torchrun describes in WORLD_SIZE, RANK and LOCAL_RANK (an initialised process
+    group wins); one process without them. A job of one process is a single process."""
+    if dist.is_available() and dist.is_initialized():
+        return Processes(dist.get_rank(), int(os.environ.get("LOCAL_RANK", 0)),
+                         dist.get_world_size(), dist.get_backend())
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if world < 2:
+        return SINGLE
+    return Processes(int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", 0)), world,
+                     "nccl" if torch.cuda.is_available() else "gloo")
+
+
+def per_process_batch(cfg: "TrainConfig", procs: Processes) -> int:
+    """The batch of one process: the global ``cfg.batch_size`` over the processes."""
+    if cfg.batch_size % procs.world_size:
+        raise ValueError(f"--batch-size {cfg.batch_size} is the global batch and must divide "
+                         f"evenly over the {procs.world_size} processes")
+    return cfg.batch_size // procs.world_size
+
+
 def seed_everything(seed: int) -> torch.Generator:
     random.seed(seed)
     np.random.seed(seed)
@@ -107,11 +167,14 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False):
+def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False,
+              procs: Processes = SINGLE):
     """(train batches, val batches, description) from the CHID files of ``cfg``: DataLoaders
     streaming from the file, or :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
     (before, after, label, reversed, target) batches; targets only for training, and only with a
-    dense head."""
+    dense head. In a distributed run (``procs``) the training batches are this process's part
+    of each epoch (:func:`per_process_batch` pairs each; set the epoch with :func:`set_epoch`),
+    and only rank 0 gets validation batches (the others get None)."""
     import chid
 
     dense, color = cfg.dense_weight > 0, cfg.model.color
@@ -131,32 +194,80 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
         val_pairs = Subset(chid.PushPairs(cfg.train, color=color), val_idx)
     train_subset = Subset(train_pairs, train_idx)
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
+    batch, split = per_process_batch(cfg, procs), procs.world_size > 1
     if cfg.in_memory:
-        size, kw = cfg.model.input_size, dict(batch_size=cfg.batch_size, workers=cfg.workers,
+        size, kw = cfg.model.input_size, dict(batch_size=batch, workers=cfg.workers,
                                               progress=progress, color=color)
         train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
-                                desc="loading train pairs", clearance_cap=cap, **kw)
+                                desc="loading train pairs", clearance_cap=cap, seed=cfg.seed,
+                                num_replicas=procs.world_size, rank=procs.rank, **kw)
         val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
-                              reverse_negatives=False, generator=None, desc="loading val pairs", **kw)
+                              reverse_negatives=False, generator=None, desc="loading val pairs",
+                              **kw) if procs.main else None
         return train, val, what + " in memory"
     train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color)
     val_set = PairDataset(val_pairs, color=color)
-    kw = dict(batch_size=cfg.batch_size, num_workers=cfg.workers,
+    kw = dict(batch_size=batch, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
-    train_loader = DataLoader(train_set, shuffle=True, drop_last=len(train_set) > cfg.batch_size,
-                              generator=generator, **kw)
-    val_loader = DataLoader(val_set, shuffle=False, **kw)
+    if cfg.read_block > 1:
+        sampler = BlockShuffleSampler(train_set, cfg.read_block, seed=cfg.seed,
+                                      num_replicas=procs.world_size, rank=procs.rank)
+    elif split:
+        sampler = DistributedSampler(train_set, procs.world_size, procs.rank, seed=cfg.seed)
+    else:
+        sampler = None     # DataLoader's shuffle with the seeded generator, as before
+    share = len(train_set) if sampler is None else len(sampler)
+    train_loader = DataLoader(train_set, shuffle=sampler is None, sampler=sampler,
+                              drop_last=share > batch, generator=generator, **kw)
+    val_loader = DataLoader(val_set, shuffle=False, **kw) if procs.main else None
     return train_loader, val_loader, what
 
 
-def forward(model: PRNet, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
+def set_epoch(batches, epoch: int) -> None:
+    """Tell a distributed or block sampler which epoch's order to serve (no-op for the rest)."""
+    target = batches if isinstance(batches, InMemoryBatches) else getattr(batches, "sampler", None)
+    if hasattr(target, "set_epoch"):
+        target.set_epoch(epoch)
+
+
+class TrainForward(nn.Module):
+    """PR-Net's training forward, logits or (logits, dense maps), as one module's forward: DDP
+    reduces the gradients of what runs through the forward of the module it wraps, and
+    ``forward_dense`` is not ``PRNet.forward``."""
+
+    def __init__(self, model: PRNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, before, after, dense: bool = False):
+        return self.model.forward_dense(before, after) if dense else self.model(before, after)
+
+
+def unwrap(model) -> PRNet:
+    """The PRNet inside a DDP-wrapped :class:`TrainForward` (or the PRNet itself)."""
+    return model.module.model if isinstance(model, DistributedDataParallel) else model
+
+
+def forward(model, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
     """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`); with
-    ``dense``, (logits, the dense head's maps)."""
-    cfg = model.config
+    ``dense``, (logits, the dense head's maps). ``model``: a PRNet, or a DDP-wrapped
+    :class:`TrainForward`."""
+    cfg = unwrap(model).config
     b = prepare(before.to(device, non_blocking=True), cfg)
     a = prepare(after.to(device, non_blocking=True), cfg)
+    if isinstance(model, DistributedDataParallel):
+        return model(b, a, dense)
     return model.forward_dense(b, a) if dense else model(b, a)
+
+
+def all_sum(values: list[float], device) -> list[float]:
+    """``values`` summed over the processes of a distributed run (unchanged in a single one)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return t.tolist()
 
 
 def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
@@ -202,6 +313,7 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
                         pairs_s=f"{total / max(t_end - t_start, 1e-9):.0f}")
     bar.close()
     elapsed = time.perf_counter() - t_start
+    total, loss_sum, correct = all_sum([total, loss_sum, correct], device)   # all processes' pairs
     return {"train_loss": loss_sum / max(total, 1), "train_acc": correct / max(total, 1),
             "train_pairs_per_s": total / max(elapsed, 1e-9),
             "data_wait_share": wait / max(elapsed, 1e-9)}
@@ -215,6 +327,11 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
     The running averages that training keeps lag behind the weights at high learning rates, so
     evaluation normalises with statistics of older weights; this pass makes validation (and so
     ``best.pt``) measure the network as it is. Costs ``batches`` forward passes.
+
+    In a distributed run every process averages its own ``batches`` batches, then the processes'
+    means and second moments (variance + mean^2) are averaged, so every process ends with the
+    statistics of all their batches together (the batches are of equal size; each batch's
+    variance keeps BatchNorm's unbiased estimate). With SyncBatchNorm they are equal already.
     """
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     if not norms or batches < 1:
@@ -231,6 +348,14 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
         forward(model, before, after, device)
     for m, momentum in zip(norms, momenta):
         m.momentum = momentum
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        world = dist.get_world_size()
+        for m in norms:
+            moments = torch.stack([m.running_mean, m.running_var + m.running_mean ** 2])
+            dist.all_reduce(moments)
+            mean, square = moments / world
+            m.running_mean.copy_(mean)
+            m.running_var.copy_(square - mean ** 2)
 
 
 @torch.inference_mode()
@@ -288,23 +413,67 @@ def make_scheduler(cfg: TrainConfig, optimizer, steps_per_epoch: int):
 def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
          device: torch.device | None = None, command: str | None = None) -> dict:
     """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png and config.json
-    (``cfg`` and the ``command`` line that ran it)."""
+    (``cfg``, the ``command`` line that ran it, and the effective batch and learning rate).
+    Returns the best validation accuracy, the history and the trained ``model``.
+
+    Under torchrun (WORLD_SIZE > 1 in the environment) it first joins the process group torchrun
+    describes (NCCL on GPUs, each process on the GPU of its LOCAL_RANK; gloo on CPUs), unless one
+    is initialised already, and leaves it at the end; :func:`train` does the rest.
+    """
+    procs = processes_from_env()
+    per_process_batch(cfg, procs)                 # refuse an uneven split before anything starts
+    owns_group = procs.world_size > 1 and not dist.is_initialized()
+    if owns_group:
+        if procs.backend == "nccl":
+            torch.cuda.set_device(procs.local_rank)
+        dist.init_process_group(procs.backend)    # env://: MASTER_ADDR, MASTER_PORT, RANK, ...
+    try:
+        if device is None and procs.backend == "nccl":
+            device = torch.device("cuda", procs.local_rank)
+        return train(cfg, procs, resume, progress and procs.main, device or default_device(),
+                     command)
+    finally:
+        if owns_group:
+            dist.destroy_process_group()
+
+
+def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, device: torch.device,
+          command: str | None) -> dict:
+    """The training of :func:`main` in this process of ``procs``.
+
+    A distributed run wraps the model in DistributedDataParallel (with SyncBatchNorm on GPUs when
+    ``cfg.sync_batchnorm``), gives each process its own random streams (seeds ``seed + 2 rank``
+    and ``seed + 2 rank + 1``; rank 0 keeps a single process's), evaluates and writes on rank 0
+    only, and saves every process's random state in ``last.pt`` so that ``--resume`` with the
+    same number of processes continues exactly.
+    """
     out = Path(cfg.out)
     last, best = out / "last.pt", out / "best.pt"
-    device = device or default_device()
+    distributed = procs.world_size > 1
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
                               f"choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    generator = seed_everything(cfg.seed)
+    if distributed:
+        dist.barrier()                            # every process has looked before rank 0 writes
+    if procs.main:
+        out.mkdir(parents=True, exist_ok=True)
+    generator = seed_everything(cfg.seed + 2 * procs.rank)
     model = PRNet(cfg.model)
     if cfg.pretrained:
         backbone = get_backbone(cfg.model.backbone)
         for trunk in model.trunks():
             load_pretrained(trunk, backbone, cfg.pretrained)
     model.to(device)
-    augment_rng = torch.Generator().manual_seed(cfg.seed + 1)   # flips, in this process
-    train_loader, val_loader, what = load_data(cfg, generator, progress)
+    sync_bn = distributed and cfg.sync_batchnorm and device.type == "cuda"
+    net = model
+    if distributed:
+        if sync_bn:
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        # DDP starts every process from rank 0's weights and buffers
+        net = DistributedDataParallel(TrainForward(model),
+                                      device_ids=[device.index] if device.type == "cuda" else None)
+    augment_rng = torch.Generator().manual_seed(cfg.seed + 2 * procs.rank + 1)  # flips, here
+    train_loader, val_loader, what = load_data(cfg, generator, progress, procs)
     optimizer = make_optimizer(cfg, model)
     scheduler = make_scheduler(cfg, optimizer, len(train_loader))
     scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda")
@@ -318,45 +487,76 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         if dataclasses.replace(saved, epochs=cfg.epochs) != cfg:
             raise CheckpointError(f"{last} was trained with another configuration; resume with "
                                   f"the same arguments (only --epochs may change)")
+        saved_world = int(state.get("world_size", 1))
+        if saved_world != procs.world_size:
+            raise CheckpointError(f"{last} was trained by {saved_world} process(es); resume it "
+                                  f"with {saved_world}, not {procs.world_size} (the data order, "
+                                  f"the batch per process and the random streams depend on it)")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         scaler.load_state_dict(state["scaler"])
-        torch.set_rng_state(state["rng_cpu"])
+        rng_cpu, rng_augment = ((state["rng_cpu"], state["rng_augment"]) if not distributed
+                                else state["rng_ranks"][procs.rank])
+        torch.set_rng_state(rng_cpu)
         generator.set_state(state["rng_loader"])
-        augment_rng.set_state(state["rng_augment"])
+        augment_rng.set_state(rng_augment)
         rows, best_acc, start = state["history"], state["best_acc"], state["epoch"] + 1
-    write_json(out / "config.json", {"command": command, "config": to_dict(cfg)})
+    batch = per_process_batch(cfg, procs)
+    effective = {"processes": procs.world_size, "backend": procs.backend,
+                 "batch_per_process": batch, "global_batch": cfg.batch_size, "lr": cfg.lr,
+                 "batchnorm": ("none" if not any(isinstance(m, nn.modules.batchnorm._BatchNorm)
+                                                 for m in model.modules())
+                               else "SyncBatchNorm" if sync_bn
+                               else "per process" if distributed else "BatchNorm")}
+    if procs.main:
+        write_json(out / "config.json", {"command": command, "config": to_dict(cfg),
+                                          "effective": effective})
     if progress:
-        print(f"prnet-train: {what}, {cfg.model.backbone} on {device}, epochs {start}..{cfg.epochs}",
+        where = f"{device}" + (f" x {procs.world_size} processes ({procs.backend}, BatchNorm: "
+                               f"{effective['batchnorm']})" if distributed else "")
+        print(f"prnet-train: {what}, {cfg.model.backbone} on {where}, global batch "
+              f"{cfg.batch_size} ({batch} per process), lr {cfg.lr:g}, epochs {start}..{cfg.epochs}",
               file=sys.stderr)
     for epoch in range(start, cfg.epochs + 1):
         t0 = time.perf_counter()
-        row = {"epoch": epoch, **train_one_epoch(model, train_loader, optimizer, scheduler, scaler,
+        set_epoch(train_loader, epoch)
+        row = {"epoch": epoch, **train_one_epoch(net, train_loader, optimizer, scheduler, scaler,
                                                  device, epoch, progress, cfg.flips, augment_rng,
                                                  cfg.dense_weight)}
         precise_batchnorm(model, train_loader, device, cfg.precise_bn_batches, cfg.flips, augment_rng)
-        val = evaluate(model, val_loader, device)
-        row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
-        rows.append(row)
-        extra = dict(train_config=to_dict(cfg), epoch=epoch,
-                     history=rows, val_acc=val["acc"])
-        if val["acc"] > best_acc:
-            best_acc = val["acc"]
-            save_checkpoint(best, model, **extra)
-        save_checkpoint(last, model, optimizer=optimizer.state_dict(),
-                        scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
-                        rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
-                        rng_augment=augment_rng.get_state(),
-                        best_acc=best_acc, **extra)
-        write_csv(out / "metrics.csv", rows)
-        _plot_curves(rows, out / "curves.png")
+        rng_ranks = None
+        if distributed:   # every process's random streams, for an exact resume
+            rng_ranks = [None] * procs.world_size
+            dist.all_gather_object(rng_ranks, [torch.get_rng_state(), augment_rng.get_state()])
+        if procs.main:
+            val = evaluate(model, val_loader, device)
+            row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
+            rows.append(row)
+            extra = dict(train_config=to_dict(cfg), epoch=epoch,
+                         history=rows, val_acc=val["acc"])
+            if val["acc"] > best_acc:
+                best_acc = val["acc"]
+                save_checkpoint(best, model, **extra)
+            save_checkpoint(last, model, optimizer=optimizer.state_dict(),
+                            scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
+                            rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
+                            rng_augment=augment_rng.get_state(), best_acc=best_acc,
+                            **({"world_size": procs.world_size, "rng_ranks": rng_ranks}
+                               if distributed else {}), **extra)
+            write_csv(out / "metrics.csv", rows)
+            _plot_curves(rows, out / "curves.png")
+        if distributed:   # rank 0's history (and its files written) before anyone goes on
+            shared = [rows, best_acc]
+            dist.broadcast_object_list(shared, src=0)
+            rows, best_acc = shared
         if progress:
+            row = rows[-1]
             print(f"epoch {epoch}: train loss {row['train_loss']:.4f} acc {row['train_acc']:.3f}, "
                   f"val loss {row['val_loss']:.4f} acc {row['val_acc']:.3f}, "
                   f"{row['train_pairs_per_s']:.0f} pairs/s, data wait {row['data_wait_share']:.0%}",
                   file=sys.stderr)
-    return {"best_val_acc": best_acc, "history": rows}
+    return {"best_val_acc": best_acc, "history": rows, "model": model}
 
 
 def _preset_help(text: str, name: str) -> str:
@@ -428,6 +628,13 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--in-memory", action=argparse.BooleanOptionalAction, default=None,
                    help=_preset_help("decode all depth pairs into memory once at the input size",
                                      "in_memory"))
+    p.add_argument("--read-block", type=int, default=default("read_block"),
+                   help="when streaming, shuffle blocks of this many consecutive pairs and read "
+                        "each with one call (default %(default)s: single pairs)")
+    p.add_argument("--sync-batchnorm", action=argparse.BooleanOptionalAction,
+                   default=default("sync_batchnorm"),
+                   help="under torchrun on GPUs, BatchNorm over the global batch (default "
+                        "%(default)s; CPU processes always normalise their own part)")
     p.add_argument("--seed", type=int, default=default("seed"), help="default %(default)s")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -450,28 +657,42 @@ def config_from_args(args) -> TrainConfig:
     return TrainConfig(train=args.train, val=args.val, val_fraction=args.val_fraction, out=args.out,
                        model=model, flips=not args.no_flips, reverse_negatives=args.reverse_negatives,
                        pretrained=args.pretrained, max_pairs=args.max_pairs, seed=args.seed,
-                       workers=args.workers, **{**base, **over})
+                       workers=args.workers, read_block=args.read_block,
+                       sync_batchnorm=args.sync_batchnorm, **{**base, **over})
 
 
 def cli(argv=None) -> int:
     """prnet-train. Exit status 2 for option values that make no sense, 1 for files or a run
-    that cannot be read or continued (chid.cli's rule), 130 when interrupted."""
-    from chid.cli import fail, usage_error
+    that cannot be read or continued (chid.cli's rule), 130 when interrupted.
+
+    Under torchrun every process runs this; the errors that every process meets alike (options,
+    input files) are printed by rank 0 alone, the others by the process they happened in."""
+    from chid.cli import FAILURE, USAGE_ERROR, fail
     from chid.schema import open_pairs
 
     prog = "prnet-train"
     args = get_args_parser().parse_args(argv)
+    procs = processes_from_env()
+
+    def refuse(message: str, status: int) -> int:     # the same on every process: rank 0 says it
+        return fail(prog, message, status) if procs.main else status
+
     try:
         cfg = config_from_args(args)
+        per_process_batch(cfg, procs)
     except ValueError as e:
-        return usage_error(prog, str(e))
+        return refuse(str(e), USAGE_ERROR)
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
     try:
         for path in filter(None, (cfg.train, cfg.val)):
             open_pairs(path).close()
+    except (OSError, ValueError) as e:                 # SchemaError
+        return refuse(str(e), FAILURE)
+    try:
         main(cfg, resume=args.resume, progress=not args.quiet, command=command)
     except (OSError, RuntimeError, ValueError) as e:   # SchemaError, CheckpointError: ValueErrors
-        return fail(prog, str(e))
+        where = f"rank {procs.rank} of {procs.world_size}: " if procs.world_size > 1 else ""
+        return fail(prog, where + str(e))
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; rerun with --resume to continue", file=sys.stderr)
         return 130
