@@ -87,6 +87,13 @@ def test_reading_a_few_pairs_reads_a_small_part_of_the_file(small_file):
     assert read < 0.25 * os.path.getsize(small_file)
 
 
+def _identical(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Same dtype, shape and values, NaN where the other has NaN."""
+    return a.dtype == b.dtype and a.shape == b.shape and torch.equal(
+        torch.nan_to_num(a, nan=-1.0) if a.is_floating_point() else a,
+        torch.nan_to_num(b, nan=-1.0) if b.is_floating_point() else b)
+
+
 def _runs(order) -> int:
     """Number of runs of consecutive indices in ``order``."""
     return 1 + sum(b != a + 1 for a, b in zip(order, order[1:]))
@@ -148,9 +155,7 @@ def test_batched_reads_equal_per_item_reads_and_the_file(small_file):
             assert list(item) == list(single)
             for key, value in single.items():
                 if isinstance(value, torch.Tensor):
-                    assert value.dtype == item[key].dtype and value.shape == item[key].shape, key
-                    assert torch.equal(value, item[key]) or torch.allclose(value, item[key],
-                                                                           equal_nan=True), key
+                    assert _identical(value, item[key]), key
                 else:
                     assert value == item[key], key
             j = int(ds.indices[pos])
@@ -194,3 +199,42 @@ def test_block_shuffled_dataloader_with_workers_sees_every_pair_once(small_file)
     for b in batches[:2]:
         k = int(b["index"][3])
         assert torch.equal(b["after"][3], ds[k]["after"]) and b["label"][3] == ds[k]["label"]
+
+
+def test_depth_units_are_the_stored_depth_and_convert_to_the_same_meters(small_file):
+    units = chid.PushPairs(small_file, depth_units=True)
+    meters = chid.PushPairs(small_file)
+    with open_pairs(small_file) as f:
+        stored = f["after/depth"][3:9]
+    batch = units.__getitems__(list(range(3, 9)))
+    assert batch[0]["before"].dtype == torch.uint16 and batch[0]["before"].shape == (1, 224, 224)
+    assert np.array_equal(torch.stack([b["after"] for b in batch]).numpy()[:, 0], stored)
+    for item, ref in zip(batch, meters.__getitems__(list(range(3, 9)))):
+        assert torch.equal(units.meters(item["before"]), ref["before"])
+        assert torch.equal(units.meters(item["after"]), ref["after"])
+
+
+@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True)])
+def test_a_list_of_positions_gives_the_collated_batch_also_from_workers(small_file, options):
+    from torch.utils.data import BatchSampler, default_collate
+
+    from chid.sampler import BlockShuffleSampler
+
+    ds = chid.PushPairs(small_file, **options)
+    positions = [5, 6, 7, 0, 23, 6]
+    expected = default_collate(ds.__getitems__(positions))
+    got = ds[positions]
+    assert list(got) == list(expected)
+    for key in expected:
+        assert _identical(got[key], expected[key]), key
+    blocks = BlockShuffleSampler(ds, 4, seed=1)
+    sampler = BatchSampler(blocks, batch_size=8, drop_last=False)
+    loader = DataLoader(ds, batch_size=None, sampler=sampler, num_workers=2)
+    orders = list(sampler)
+    blocks.set_epoch(0)                                   # the loader serves the same epoch
+    seen = []
+    for indices, batch in zip(orders, loader):
+        reference = default_collate([ds[i] for i in indices])
+        assert all(_identical(batch[key], reference[key]) for key in reference)
+        seen += batch["index"].tolist()
+    assert len(seen) == 24
