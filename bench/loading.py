@@ -1,21 +1,29 @@
 """Data-loading throughput: pairs/s that a PyTorch DataLoader over ``chid.PushPairs`` delivers,
 reading one pair at a time (shuffled) against reading runs of consecutive pairs (block-shuffled).
 
-For each W in ``--workers`` (default 0 and 2) it builds two loaders of ``batch_size=64`` and
+For each W in ``--workers`` (default 0 and 2) it builds these loaders of ``batch_size=64`` and
 ``num_workers=W`` and times them in one run, one after the other:
 
 - per pair: ``DataLoader(PushPairs(path), shuffle=True)`` with batched reads switched off, so
   every pair costs one h5py call per field (the loader as it was before batched reads);
-- blocks: ``DataLoader(PushPairs(path), sampler=BlockShuffleSampler(pairs, B))`` for each B in
-  ``--block-size`` (default 8): each batch is about 64 / B runs of B consecutive pairs, read by
-  ``PushPairs.__getitems__`` with one h5py call per run and field.
+- blocks, items: ``DataLoader(PushPairs(path), sampler=BlockShuffleSampler(pairs, B))`` for
+  each B in ``--block-size`` (default 8): each batch is about 64 / B runs of B consecutive
+  pairs, read by ``PushPairs.__getitems__`` with one h5py call per run and field, then stacked
+  by ``default_collate``;
+- blocks, batches: ``DataLoader(pairs, batch_size=None, sampler=BatchSampler(blocks, 64))``:
+  ``pairs[positions]`` reads the batch straight into the shared memory it is sent from, with
+  no per-item tensors and no stacking;
+- blocks, batches, units: the same with ``PushPairs(path, depth_units=True)``: the workers send
+  the stored uint16 depth, half the bytes of float32, and this process turns each batch into
+  float32 meters inside the timing (on a GPU that conversion would run on the device).
 
 Each loader takes one warm-up batch (worker start, file open), then ``--epochs`` full epochs are
-timed (each epoch starts its workers anew, as in training). It prints pairs/s, MB/s of depth maps
+timed (each epoch starts its workers anew, as in training); this process copies every batch's
+maps into float32 buffers it reuses (see :func:`rate`). It prints pairs/s, MB/s of depth maps
 delivered, the CPU time per pair of the process and its workers (the figure to compare on a
 machine whose cores are shared), the ratios blocks / per pair, and what the blocks cost in
-randomness: the mean number of distinct scenes in a batch of each loader's order. The target is 4000 pairs/s with W=2. One
-run on a noisy machine; nothing is asserted.
+randomness: the mean number of distinct scenes in a batch of each loader's order. The target is
+4000 pairs/s with W=2. One run on a noisy machine; nothing is asserted.
 
 Run:  python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2] [--epochs 2]
       [--batch-size 64] [--block-size 8] [--limit N]
@@ -30,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, RandomSampler, Subset
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Subset
 
 import chid
 from chid.config import GenerateConfig
@@ -38,6 +46,7 @@ from chid.generate import generate
 from chid.sampler import BlockShuffleSampler
 
 TARGET = 4000  # pairs/s with 2 workers
+LOADERS = ("items", "batches", "batches, units")
 
 
 class PerPairReads(chid.PushPairs):
@@ -52,16 +61,31 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def rate(loader: DataLoader, epochs: int) -> tuple[float, float, float]:
-    """(pairs/s, MB/s of the before+after depth tensors, CPU ms per pair of the process and its
-    workers) over ``epochs`` after one warm-up batch."""
+def rate(loader: DataLoader, epochs: int, scale_m: float | None = None) -> tuple[float, float, float]:
+    """(pairs/s, MB/s of float32 depth maps delivered, CPU ms per pair of the process and its
+    workers) over ``epochs`` after one warm-up batch.
+
+    Each batch's before and after maps are copied into float32 buffers of this process that are
+    reused from batch to batch, as ``pin_memory`` stages a batch for the GPU, so that every
+    loader pays for reading what it delivered; with ``scale_m`` the batch holds depth units and
+    the copy converts them to meters (``PushPairs.meters``: float32, times the scale).
+    """
     next(iter(loader))  # warm-up
     pairs = nbytes = 0
+    stage, scale = {}, torch.tensor(scale_m or 1.0, dtype=torch.float32)
     t, cpu = time.perf_counter(), cpu_seconds()
     for _ in range(epochs):
         for batch in loader:
+            for key in ("before", "after"):
+                maps = batch[key]
+                buf = stage.get(key)
+                if buf is None or buf.shape != maps.shape:
+                    buf = stage[key] = torch.empty(maps.shape, dtype=torch.float32)
+                buf.copy_(maps)
+                if scale_m is not None:
+                    buf.mul_(scale)
+                nbytes += buf.nbytes
             pairs += batch["label"].shape[0]
-            nbytes += batch["before"].nbytes + batch["after"].nbytes
     seconds, cpu = time.perf_counter() - t, cpu_seconds() - cpu   # the workers have exited
     return pairs / seconds, nbytes / seconds / 1e6, cpu / pairs * 1e3
 
@@ -93,11 +117,12 @@ def main():
                      progress=False)
             print(f"generated {args.pairs} train pairs in {time.perf_counter() - t:.1f} s")
 
-        def pairs(cls):
-            ds = cls(path)
-            return Subset(ds, range(min(args.limit, len(ds)))) if args.limit else ds
+        def pairs(cls, **kw):
+            """(the pairs to read, the PushPairs under them)."""
+            ds = cls(path, **kw)
+            return (Subset(ds, range(min(args.limit, len(ds)))) if args.limit else ds), ds
 
-        n = len(pairs(chid.PushPairs))
+        n = len(pairs(chid.PushPairs)[0])
         scene = chid.pair_metadata(path)["scene_id"].to_numpy()[:n]
         print(f"{path.name}: {n} pairs, batch {args.batch_size}, {args.epochs} epochs timed, "
               f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads")
@@ -109,21 +134,26 @@ def main():
             print(f"blocks of {b}: {scenes_per_batch(order, scene, args.batch_size):.1f} distinct "
                   f"scenes per batch of {args.batch_size}")
         for w in args.workers:
-            old = DataLoader(pairs(PerPairReads), batch_size=args.batch_size, num_workers=w,
+            old = DataLoader(pairs(PerPairReads)[0], batch_size=args.batch_size, num_workers=w,
                              shuffle=True)
             old_rate, old_mb, old_cpu = rate(old, args.epochs)
-            print(f"num_workers={w}, per pair:    {old_rate:7.0f} pairs/s, {old_mb:6.1f} MB/s of depth "
-                  f"maps, {old_cpu:.2f} CPU ms per pair")
-            for b in args.block_size:
-                ds = pairs(chid.PushPairs)
-                new = DataLoader(ds, batch_size=args.batch_size, num_workers=w,
-                                 sampler=BlockShuffleSampler(ds, b))
-                new_rate, new_mb, new_cpu = rate(new, args.epochs)
+            print(f"num_workers={w}, {'per pair:':<28} {old_rate:7.0f} pairs/s, {old_mb:6.1f} MB/s of "
+                  f"depth maps, {old_cpu:.2f} CPU ms per pair")
+            for b, how in [(b, how) for b in args.block_size for how in LOADERS]:
+                ds, base = pairs(chid.PushPairs, depth_units=how == "batches, units")
+                blocks = BlockShuffleSampler(ds, b)
+                if how == "items":
+                    new = DataLoader(ds, batch_size=args.batch_size, num_workers=w, sampler=blocks)
+                else:   # the dataset reads whole batches: ds[list of positions]
+                    new = DataLoader(ds, batch_size=None, num_workers=w,
+                                     sampler=BatchSampler(blocks, args.batch_size, drop_last=False))
+                scale = base.scale_m if base.depth_units else None
+                new_rate, new_mb, new_cpu = rate(new, args.epochs, scale)
                 extra = f", target {TARGET}: {new_rate / TARGET:.0%} of it" if w == 2 else ""
-                print(f"num_workers={w}, blocks of {b:<2}: {new_rate:7.0f} pairs/s, {new_mb:6.1f} MB/s "
+                name = f"blocks of {b}, {how}:"
+                print(f"num_workers={w}, {name:<28} {new_rate:7.0f} pairs/s, {new_mb:6.1f} MB/s "
                       f"of depth maps, {new_cpu:.2f} CPU ms per pair; {new_rate / old_rate:.2f}x "
                       f"the pairs/s, {old_cpu / new_cpu:.2f}x less CPU per pair{extra}")
-
 
 if __name__ == "__main__":
     main()
