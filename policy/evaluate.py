@@ -11,11 +11,23 @@ episode has two phases in one environment:
    (a push-out, more than 15 actions without change).
 2. grasp: then grasps until the table is empty, ``grasps_per_object * n`` attempts, or the end.
 
-Metrics per n: success of separation (separated within 2n pushes), mean and standard deviation of
-the pushes made, grasp success (objects lifted / grasp attempts). Episode (n, scene) uses the
-seeds ``chid.generate.scene_seed(seed, n, scene, attempt)`` for its scene and
-``SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM))`` for the policy, so results depend on
-the seed alone, never on the number of workers.
+Metrics per n (section IV; docs/policy.md "Evaluation protocol" states each rule):
+
+* success of separation: S = 1 within 2n pushes, and no object pushed off the table (a test that
+  ends in a push-out is a separation failure; its pushes count);
+* pushes: mean and standard deviation over the tests, the paper's "standard variance" read as the
+  population standard deviation of the tests (:data:`PUSHES_STD_DDOF` = 0);
+* grasp success: the mean over the tests of each test's ratio objects / grasp attempts
+  (:func:`grasp_ratio`), with every object the test did not lift (pushed out, or left on the
+  table) charged as one failed attempt. A grasp that lifts several touching objects counts each
+  (objects per attempt, as the paper), so a ratio can exceed 1; ``multi_lifts`` counts such
+  grasps. The pooled figure (all objects lifted / all attempts) is reported beside it.
+
+Episode (n, scene) uses the seeds ``chid.generate.scene_seed(seed, n, scene, attempt)`` for its
+scene and ``SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM))`` for the policy, so results
+depend on the seed alone, never on the number of workers. With a benchmark scene file
+(``EvalConfig.scenes``, :mod:`policy.scenes_file`) the scenes come from the file instead: scene j
+of those with n objects, in file order, is episode (n, j), placed at the file's poses and settled.
 """
 from __future__ import annotations
 
@@ -36,9 +48,15 @@ from chid.config import PAPER_OBJECTS, to_dict
 from chid.files import markdown_table, write_csv, write_json, write_text
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
+from policy.scenes_file import BenchmarkScene, ScenesFile, ScenesFileError, scene_from_sim
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
 STOPS = ("oracle", "learned")
+# The paper reports "the mean and standard variance of pushing times in 25 tests" (section IV)
+# without an estimator; we describe the tests themselves: the population standard deviation
+# (numpy's default, ddof = 0; the sample estimate, ddof = 1, is sqrt(T / (T - 1)) times larger,
+# 2% for T = 25). The reference rows of docs/policy.md were computed so.
+PUSHES_STD_DDOF = 0
 
 
 @dataclass(frozen=True)
@@ -58,6 +76,10 @@ class EvalConfig:
     # every policy), or "learned", the policy itself (declining a push: the DQN's push Q falls
     # below its stop threshold). policy-eval's default is "learned" for learned policies.
     stop: str = "oracle"
+    # A benchmark scene file (policy.scenes_file) to play instead of seeded scenes; policy-eval
+    # then sets ``objects`` to the file's range of n, ``scenes_per_n`` to the most scenes of one
+    # n, and ``env.catalogue`` to the file's catalogue.
+    scenes: str | None = None
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def __post_init__(self):
@@ -72,6 +94,7 @@ class EvalConfig:
             raise ValueError(f"unknown stop {self.stop!r}; choose from {STOPS}")
 
     def episodes(self) -> list[tuple[int, int]]:
+        """The seeded episodes (n, scene); a scene file has its own (:func:`episode_plan`)."""
         return [(n, k) for n in range(self.objects[0], self.objects[1] + 1)
                 for k in range(self.scenes_per_n)]
 
@@ -82,20 +105,55 @@ class EvalConfig:
         return dataclasses.replace(self.env, max_actions=max(1, budget), rewards=rewards)
 
 
-EPISODE_FIELDS = ("policy", "n", "scene", "seed", "score_start", "score_end", "separated",
-                  "success", "pushes", "blocked_pushes", "grasp_attempts", "grasped",
-                  "push_reward", "grasp_reward", "end", "physics_steps", "wall_s")
+EPISODE_FIELDS = ("policy", "n", "scene", "name", "seed", "score_start", "score_end", "separated",
+                  "success", "pushes", "blocked_pushes", "grasp_attempts", "grasped", "multi_lifts",
+                  "unlifted", "objects_out", "grasp_ratio", "push_reward", "grasp_reward", "end",
+                  "physics_steps", "wall_s")
 
 
-def run_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: int) -> dict:
-    """One evaluation episode of ``policy`` on scene (n, scene); a row of :data:`EPISODE_FIELDS`."""
+def grasp_ratio(n: int, attempts: int, grasped: int) -> float:
+    """The paper's grasp ratio of one test, objects / grasp attempts (section IV), for a test of
+    ``n`` objects that lifted ``grasped`` of them in ``attempts`` grasps.
+
+    The paper grasps until the table is empty, so every object is lifted and the ratio is
+    n / attempts. Here a test can end with objects not lifted (pushed off the table, left when a
+    push-out ended the episode, or when the grasp budget ran out or the policy declined): each
+    counts as one failed attempt, the fewest the paper's protocol could have added, so that
+    pushing objects away or giving up never raises the ratio. A grasp lifting two objects counts
+    both (objects per attempt), so the ratio exceeds 1 only through such grasps.
+    """
+    unlifted = n - grasped
+    if not 0 <= grasped <= n or attempts < 0 or attempts + unlifted == 0:
+        raise ValueError(f"need n >= 1, 0 <= grasped <= n, attempts >= 0; got {n}, {grasped}, "
+                         f"{attempts}")
+    return grasped / (attempts + unlifted)
+
+
+def play_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: int,
+                 start: BenchmarkScene | None = None) -> tuple[dict, BenchmarkScene]:
+    """One evaluation episode of ``policy`` on scene (n, scene): the seeded scene, or ``start``
+    (a scene of a benchmark file with n objects). Returns a row of :data:`EPISODE_FIELDS` and the
+    scene as it stood after its initial settle (for ``--save-scenes``)."""
     t0, steps0 = time.perf_counter(), env.sim.steps
-    obs = env.reset(config.seed, n, scene)
+    if start is None:
+        obs = env.reset(config.seed, n, scene)
+        name = f"n{n}-scene{scene}"
+        source = (f"policy-eval --seed {config.seed}: n {n}, scene {scene} (scene seed {env.seed}, "
+                  f"chid.generate.scene_seed)")
+    else:
+        if start.n != n:
+            raise ValueError(f"scene {start.name!r} has {start.n} objects, not {n}")
+        try:
+            obs = env.reset_to(start.spec(env.catalogue), start.poses())
+        except ValueError as e:
+            raise ScenesFileError(f"{config.scenes}: scene {start.name!r}: {e}") from None
+        name, source = start.name, start.source
+    settled = scene_from_sim(env.sim, env.spec, env.catalogue, name, source)
     policy.reset(np.random.default_rng(np.random.SeedSequence(config.seed,
                                                               spawn_key=(n, scene, POLICY_STREAM))))
-    row = {"policy": policy.name, "n": n, "scene": scene, "seed": env.seed, "score_start": obs.score,
-           "pushes": 0, "blocked_pushes": 0, "grasp_attempts": 0, "grasped": 0,
-           "push_reward": 0.0, "grasp_reward": 0.0, "end": ""}
+    row = {"policy": policy.name, "n": n, "scene": scene, "name": name, "seed": env.seed,
+           "score_start": obs.score, "pushes": 0, "blocked_pushes": 0, "grasp_attempts": 0,
+           "grasped": 0, "multi_lifts": 0, "push_reward": 0.0, "grasp_reward": 0.0, "end": ""}
     oracle = config.stop == "oracle"
     while (not oracle or not env.separated()) and row["pushes"] < config.max_pushes and not env.done:
         action = policy.select(env.observation, PUSH)
@@ -106,7 +164,8 @@ def run_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: in
         row["blocked_pushes"] += step.info["outcome"] == "blocked"
         row["push_reward"] += step.reward
         row["end"] = step.info["reason"]
-    row["separated"] = env.separated()
+    # a push-out is a separation failure, whatever S of the objects left on the table reads
+    row["separated"] = env.separated() and not env.observation.out
     row["success"] = row["separated"] and row["pushes"] <= config.success_pushes_per_object * n
     row["score_end"] = env.observation.score
     while (not env.done and env.observation.num_objects > 0
@@ -117,41 +176,70 @@ def run_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: in
         step = env.step(action)
         row["grasp_attempts"] += 1
         row["grasped"] += len(step.info["lifted"])
+        row["multi_lifts"] += len(step.info["lifted"]) > 1
         row["grasp_reward"] += step.reward
         row["end"] = step.info["reason"]
+    row["unlifted"] = n - row["grasped"]
+    row["objects_out"] = int(np.count_nonzero(env.sim.out_of_workspace()))
+    row["grasp_ratio"] = grasp_ratio(n, row["grasp_attempts"], row["grasped"])
     row["physics_steps"] = env.sim.steps - steps0
     row["wall_s"] = round(time.perf_counter() - t0, 3)
-    return row
+    return row, settled
+
+
+def run_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: int,
+                start: BenchmarkScene | None = None) -> dict:
+    """:func:`play_episode`'s row alone."""
+    return play_episode(env, policy, config, n, scene, start)[0]
 
 
 def summarize(rows: list[dict]) -> list[dict]:
-    """Per n: separation success (%), pushes mean and standard deviation, grasp success (%)."""
+    """Per n, from the episode rows: separation success (%), pushes mean and population standard
+    deviation (ddof :data:`PUSHES_STD_DDOF`), grasp success (%: the mean of the tests'
+    :func:`grasp_ratio`), the pooled grasp success (%: all lifted / all attempts), and the counts
+    behind them (attempts, lifted, unlifted objects, multi-lift grasps, push-outs)."""
     out = []
     for n in sorted({r["n"] for r in rows}):
         rs = [r for r in rows if r["n"] == n]
         pushes = np.array([r["pushes"] for r in rs], float)
         attempts = sum(r["grasp_attempts"] for r in rs)
+        grasped = sum(r["grasped"] for r in rs)
+        ratios = [grasp_ratio(r["n"], r["grasp_attempts"], r["grasped"]) for r in rs]
         out.append({"policy": rs[0]["policy"], "n": n, "scenes": len(rs),
                     "separation_success_pct": 100.0 * np.mean([r["success"] for r in rs]),
-                    "pushes_mean": float(pushes.mean()), "pushes_std": float(pushes.std()),
-                    "grasp_attempts": attempts, "grasped": sum(r["grasped"] for r in rs),
-                    "grasp_success_pct": (100.0 * sum(r["grasped"] for r in rs) / attempts
-                                          if attempts else float("nan")),
-                    "push_outs": sum(r["end"] == "push-out" for r in rs)})
+                    "pushes_mean": float(pushes.mean()),
+                    "pushes_std": float(pushes.std(ddof=PUSHES_STD_DDOF)),
+                    "grasp_success_pct": 100.0 * float(np.mean(ratios)),
+                    "grasp_success_pooled_pct": (100.0 * grasped / attempts if attempts
+                                                 else float("nan")),
+                    "grasp_attempts": attempts, "grasped": grasped,
+                    "unlifted": sum(r["n"] - r["grasped"] for r in rs),
+                    "multi_lifts": sum(r["multi_lifts"] for r in rs),
+                    "push_outs": sum(r["end"] == "push-out" for r in rs),
+                    "objects_out": sum(r["objects_out"] for r in rs)})
     return out
 
 
 def results_title(config: EvalConfig) -> str:
-    return f"Policy `{config.policy}`, push phase ended by the {config.stop} stop"
+    where = f", scenes of `{config.scenes}`" if config.scenes else ""
+    return f"Policy `{config.policy}`, push phase ended by the {config.stop} stop{where}"
 
 
 def results_table(summary: list[dict]) -> str:
     """The summary laid out like the paper's Tables I-II in Markdown: one column per n."""
-    rows = [("success of separation, <= 2n pushes (%)", lambda s: f"{s['separation_success_pct']:.0f}"),
-            ("pushes, mean +- std", lambda s: f"{s['pushes_mean']:.2f} +- {s['pushes_std']:.2f}"),
-            ("grasp success (%)", lambda s: "-" if np.isnan(s["grasp_success_pct"])
-             else f"{s['grasp_success_pct']:.2f}"),
-            ("grasped / attempts", lambda s: f"{s['grasped']} / {s['grasp_attempts']}"),
+    def pooled(s):
+        pct = s["grasp_success_pooled_pct"]
+        return f"{s['grasped']} / {s['grasp_attempts']}" + ("" if np.isnan(pct) else f" ({pct:.2f})")
+
+    rows = [("success of separation, <= 2n pushes, no push-out (%)",
+             lambda s: f"{s['separation_success_pct']:.0f}"),
+            ("pushes, mean +- std (population, ddof 0)",
+             lambda s: f"{s['pushes_mean']:.2f} +- {s['pushes_std']:.2f}"),
+            ("grasp success: mean of the tests' objects / attempts, unlifted = failed (%)",
+             lambda s: f"{s['grasp_success_pct']:.2f}"),
+            ("grasped / attempts, pooled (%)", pooled),
+            ("objects not lifted (each a failed attempt)", lambda s: str(s["unlifted"])),
+            ("multi-lift grasps (two or more objects)", lambda s: str(s["multi_lifts"])),
             ("episodes ended by a push-out", lambda s: str(s["push_outs"]))]
     lines = markdown_table(["metric"] + [f"n = {s['n']}" for s in summary],
                            [[name] + [f(s) for s in summary] for name, f in rows])
@@ -201,58 +289,104 @@ def policy_arguments(config: EvalConfig) -> dict:
     return {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
 
 
-def _pool_episode(config: EvalConfig, n: int, scene: int) -> dict:
+def _pool_episode(config: EvalConfig, n: int, scene: int, start: BenchmarkScene | None
+                  ) -> tuple[dict, BenchmarkScene]:
     global _worker  # one simulation and policy per worker process, reused across episodes
     if _worker is None:
         if config.reward == "prnet" or config.checkpoint is not None:
             import torch
             torch.set_num_threads(1)
         _worker = _make_runner(config)
-    return run_episode(*_worker, config, n, scene)
+    return play_episode(*_worker, config, n, scene, start)
 
 
-def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True) -> list[dict]:
-    """Every episode's row, in (n, scene) order."""
+def episode_plan(config: EvalConfig, scenes: ScenesFile | None = None
+                 ) -> list[tuple[int, int, BenchmarkScene | None]]:
+    """(n, scene, start) of every episode: the seeded (n, scene) of :meth:`EvalConfig.episodes`
+    with no start, or for a scene file its scenes in file order, the j-th scene of n objects as
+    episode (n, j)."""
+    if scenes is None:
+        return [(n, k, None) for n, k in config.episodes()]
+    counts: dict[int, int] = {}
+    plan = []
+    for s in scenes.scenes:
+        plan.append((s.n, counts.get(s.n, 0), s))
+        counts[s.n] = counts.get(s.n, 0) + 1
+    return plan
+
+
+def config_for_scenes(config: EvalConfig, path: str, scenes: ScenesFile) -> EvalConfig:
+    """``config`` playing the scene file ``path`` (loaded as ``scenes``): its catalogue, its
+    range of n, the most scenes of one n."""
+    ns = [s.n for s in scenes.scenes]
+    return dataclasses.replace(config, scenes=str(path), objects=(min(ns), max(ns)),
+                               scenes_per_n=max(ns.count(n) for n in set(ns)),
+                               env=dataclasses.replace(config.env, catalogue=scenes.catalogue))
+
+
+def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = True,
+                      scenes: ScenesFile | None = None) -> list[tuple[dict, BenchmarkScene]]:
+    """Every episode's row and its scene after the initial settle, in :func:`episode_plan`'s
+    order. ``scenes``: the loaded ``config.scenes`` (read here when not given)."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
     from policy.baselines import make_policy
+    from policy.scenes_file import load_scenes
 
+    if config.scenes is not None and scenes is None:
+        scenes = load_scenes(config.scenes)
+    if scenes is not None and (config.scenes is None or scenes.catalogue != config.env.catalogue):
+        raise ValueError("scenes need config.scenes and the file's catalogue "
+                         "(policy.evaluate.config_for_scenes)")
     make_policy(config.policy, **policy_arguments(config))   # fail on a bad policy before any work
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
-    todo = config.episodes()
+    todo = episode_plan(config, scenes)
     bar = tqdm(total=len(todo), unit="scene", disable=not progress, desc=f"policy-eval {config.policy}")
-    rows = []
+    results = []
     try:
         if workers == 1:
             env, policy = _make_runner(config)
             try:
-                for n, k in todo:
-                    rows.append(run_episode(env, policy, config, n, k))
+                for n, k, start in todo:
+                    results.append(play_episode(env, policy, config, n, k, start))
                     bar.update()
             finally:
                 env.sim.close()
         else:
             # fork on Linux (workers inherit the catalogue; the parent holds no PyBullet client)
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context()) as pool:
-                futures = [pool.submit(_pool_episode, config, n, k) for n, k in todo]
-                for fut in futures:
-                    rows.append(fut.result())
-                    bar.update()
+                futures = [pool.submit(_pool_episode, config, n, k, start) for n, k, start in todo]
+                try:
+                    for fut in futures:
+                        results.append(fut.result())
+                        bar.update()
+                except BaseException:
+                    pool.shutdown(cancel_futures=True)   # a bad scene stops the run at once
+                    raise
     finally:
         bar.close()
-    return rows
+    return results
 
 
-def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str) -> list[dict]:
-    """results.csv, table.md, pushes.png, episodes.csv and config.json (``config`` and the
-    ``command`` line) into a new directory ``out``, atomically (written beside it, then renamed)."""
+def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True,
+             scenes: ScenesFile | None = None) -> list[dict]:
+    """Every episode's row, in :func:`episode_plan`'s order ((n, scene) for seeded scenes)."""
+    return [row for row, _ in evaluate_episodes(config, workers, progress, scenes)]
+
+
+def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
+                  provenance: dict | None = None) -> list[dict]:
+    """results.csv, table.md, pushes.png, episodes.csv and config.json (``config``, the
+    ``command`` line and any ``provenance`` entries, e.g. the scene file's SHA-256) into a new
+    directory ``out``, atomically (written beside it, then renamed)."""
     summary = summarize(rows)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        write_json(tmp / "config.json", {"command": command, "config": to_dict(config)})
+        write_json(tmp / "config.json", {"command": command, "config": to_dict(config),
+                                         **(provenance or {})})
         write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
         write_csv(tmp / "results.csv", summary)
         write_text(tmp / "table.md", results_title(config) + "\n\n" + results_table(summary))
@@ -280,10 +414,17 @@ def get_args_parser():
     p = OneLineParser(prog="policy-eval", description="Score a policy with the paper's protocol "
                       "(Tables I-II): separation success, pushes, grasp success per n.")
     p.add_argument("--policy", required=True, choices=sorted(ALL_POLICIES))
+    lo, hi = default("objects")
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
-                   default=list(default("objects")), help="n from MIN to MAX (default %(default)s)")
-    p.add_argument("--scenes-per-n", type=int, default=default("scenes_per_n"),
-                   help="seeded scenes per n (default %(default)s)")
+                   help=f"n from MIN to MAX (default {lo} {hi}; not with --scenes)")
+    p.add_argument("--scenes-per-n", type=int,
+                   help=f"seeded scenes per n (default {default('scenes_per_n')}; not with --scenes)")
+    p.add_argument("--scenes", type=Path, metavar="FILE",
+                   help="play the fixed scenes of a benchmark scene file (policy/scenes_file.py) "
+                        "instead of seeded ones; each scene's n is its number of objects")
+    p.add_argument("--save-scenes", type=Path, metavar="FILE",
+                   help="also write the run's scenes, as they stood after their initial settle, "
+                        "as a new scene file (replayed by --scenes FILE)")
     p.add_argument("--seed", type=int, default=default("seed"), help="root seed (default %(default)s)")
     p.add_argument("--max-pushes", type=int, default=default("max_pushes"),
                    help="pushes per scene at most (default %(default)s)")
@@ -305,6 +446,7 @@ def get_args_parser():
 
 def cli(argv=None) -> int:
     from chid.cli import fail, usage_error
+    from chid.config import field_default
 
     prog = "policy-eval"
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -322,9 +464,17 @@ def cli(argv=None) -> int:
     if not learned and args.checkpoint is not None:
         return usage_error(prog, f"--checkpoint is for learned policies; --policy {args.policy} "
                                  f"takes none")
+    seeded_flags = [f for f, v in (("--objects", args.objects), ("--scenes-per-n", args.scenes_per_n))
+                    if v is not None]
+    if args.scenes is not None and seeded_flags:
+        return usage_error(prog, f"{' and '.join(seeded_flags)} choose seeded scenes; --scenes "
+                                 f"{args.scenes} has its own (drop one)")
     try:
-        config = EvalConfig(policy=args.policy, objects=tuple(args.objects),
-                            scenes_per_n=args.scenes_per_n, seed=args.seed,
+        config = EvalConfig(policy=args.policy,
+                            objects=tuple(args.objects or field_default(EvalConfig, "objects")),
+                            scenes_per_n=(field_default(EvalConfig, "scenes_per_n")
+                                          if args.scenes_per_n is None else args.scenes_per_n),
+                            seed=args.seed,
                             max_pushes=args.max_pushes, grasps_per_object=args.grasps_per_object,
                             reward=args.reward, prnet=args.prnet, checkpoint=args.checkpoint,
                             stop=args.stop or ("learned" if learned else "oracle"))
@@ -341,16 +491,45 @@ def cli(argv=None) -> int:
             return fail(prog, f"--checkpoint {e}")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         return fail(prog, f"--out {args.out} exists and is not an empty directory; choose a new one")
+    save = args.save_scenes
+    if save is not None:
+        if save.exists() or save.is_symlink():
+            return fail(prog, f"--save-scenes {save} exists; choose a new file name")
+        if not save.parent.is_dir():
+            return fail(prog, f"--save-scenes {save}: its folder does not exist")
+    scenes, provenance = None, {}
+    if args.scenes is not None:
+        from policy.scenes_file import load_scenes
+        try:
+            scenes = load_scenes(args.scenes)
+        except ScenesFileError as e:
+            return fail(prog, f"--scenes {e}")
+        config = config_for_scenes(config, str(args.scenes), scenes)
+        provenance["scenes_sha256"] = scenes.sha256
     t0 = time.perf_counter()
-    rows = evaluate(config, args.workers, progress=not args.no_progress)
     try:
-        summary = write_results(rows, args.out, config, shlex.join([prog, *argv]))
+        results = evaluate_episodes(config, args.workers, progress=not args.no_progress,
+                                    scenes=scenes)
+    except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
+        return fail(prog, f"--scenes {e}")
+    rows = [row for row, _ in results]
+    if save is not None:
+        from policy.scenes_file import write_scenes
+        try:
+            write_scenes(save, [scene for _, scene in results], config.env.catalogue)
+        except OSError as e:
+            return fail(prog, f"cannot write --save-scenes {save}: {e}")
+    try:
+        summary = write_results(rows, args.out, config, shlex.join([prog, *argv]), provenance)
     except OSError as e:
+        if save is not None:
+            save.unlink(missing_ok=True)         # no half of the run's output stays behind
         return fail(prog, f"cannot write the results to {args.out}: {e}")
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")
     print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "
-          f"{args.workers} workers) -> {args.out}", file=sys.stderr)
+          f"{args.workers} workers) -> {args.out}"
+          + (f", scenes -> {save}" if save is not None else ""), file=sys.stderr)
     return 0
 
 

@@ -152,6 +152,13 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _as_float(v) -> float:
+    try:
+        return float(v)
+    except OverflowError:                  # an integer too large for a float
+        return math.inf
+
+
 def _check_value(f: Field, v, at: str, path: Path) -> None:
     def bad(what):
         raise ScenesFileError(f"{_where(path, at)}: {what}")
@@ -167,7 +174,7 @@ def _check_value(f: Field, v, at: str, path: Path) -> None:
     if f.type == "3 numbers":
         if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
             bad(f"must be a list of 3 numbers ({f.units}), got {json.dumps(v)}")
-        if not all(math.isfinite(x) for x in v):
+        if not all(math.isfinite(x) for x in map(_as_float, v)):
             bad(f"must be finite, got {json.dumps(v)}")
         if f.range is not None and not all(f.range.contains(x) for x in v):
             bad(f"each number must be {f.range}, got {json.dumps(v)}")
@@ -199,6 +206,14 @@ def _reject_constant(name):
     raise ValueError(f"{name} is not a number JSON allows")
 
 
+def _unique_keys(pairs):
+    keys = [k for k, _ in pairs]
+    for k in keys:
+        if keys.count(k) > 1:
+            raise ValueError(f"key {k!r} appears twice in one object")
+    return dict(pairs)
+
+
 def read_document(path: str | os.PathLike) -> tuple[dict, str]:
     """The file's JSON, checked against :data:`FIELDS` (format, version, keys, types, ranges),
     and the SHA-256 of its bytes."""
@@ -215,8 +230,8 @@ def read_document(path: str | os.PathLike) -> tuple[dict, str]:
     except UnicodeDecodeError:
         raise ScenesFileError(f"{path}: not UTF-8 text, so not a JSON scene file") from None
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except ValueError as e:                 # JSONDecodeError, or NaN / Infinity
+        doc = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
+    except ValueError as e:                 # JSONDecodeError, NaN / Infinity, a repeated key
         raise ScenesFileError(f"{path}: not valid JSON: {e}") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__

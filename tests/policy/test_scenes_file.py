@@ -1,0 +1,214 @@
+"""Benchmark scene files: the format table and the docs, exact round trips, the shipped sample,
+every refusal in one line, and policy-eval --save-scenes / --scenes reproducing starting poses."""
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chid.catalogue import load_catalogue
+from chid.geometry import quaternion_matrix
+from chid.sim import Simulation
+from policy.env import EnvConfig, PushGraspEnv
+from policy.evaluate import cli
+from policy.scenes_file import (FIELD_BY_PATH, FIELDS, FORMAT, SAMPLE, TYPES, VERSION,
+                                BenchmarkScene, SceneObject, ScenesFileError, fields_markdown,
+                                load_scenes, scene_from_sim, write_scenes)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def env():
+    sim = Simulation()
+    yield PushGraspEnv(sim, load_catalogue(None), EnvConfig())
+    sim.close()
+
+
+def sample_doc() -> dict:
+    return json.loads(SAMPLE.read_text())
+
+
+def yaws(poses: np.ndarray) -> np.ndarray:
+    return np.array([np.arctan2(r[1, 0], r[0, 0]) for r in map(quaternion_matrix, poses[:, 3:])])
+
+
+def test_the_docs_table_is_the_fields_table():
+    assert fields_markdown() in (ROOT / "docs" / "policy.md").read_text()
+    assert {f.path for f in FIELDS} >= {"format", "version", "scenes[].objects[].kind",
+                                        "scenes[].objects[].pose"}
+    assert all(f.type in TYPES and (f.parent == "" or f.parent[:-2] in FIELD_BY_PATH)
+               for f in FIELDS)                        # every field hangs under a declared list
+
+
+def test_the_sample_loads_and_writing_it_back_gives_the_same_bytes(tmp_path):
+    loaded = load_scenes(SAMPLE)
+    assert [(s.name, s.n) for s in loaded.scenes] == [
+        ("n3-scene0", 3), ("n4-scene0", 4), ("n5-scene0", 5), ("three-long-in-a-row", 3)]
+    assert loaded.catalogue is None
+    assert loaded.sha256 == hashlib.sha256(SAMPLE.read_bytes()).hexdigest()
+    assert loaded.scenes[3].objects[0] == SceneObject("remote_control", (1.0, 1.0, 1.0),
+                                                      (0.15, 0.15, 0.18), (0.5, -0.0585, 0.0))
+    copy_path = tmp_path / "copy.json"
+    write_scenes(copy_path, loaded.scenes)
+    assert copy_path.read_bytes() == SAMPLE.read_bytes()       # floats survive exactly
+    assert load_scenes(copy_path).scenes == loaded.scenes
+    assert list(tmp_path.iterdir()) == [copy_path]             # no temporary file left
+
+
+def _edit(doc, where, value):
+    """Set the item of ``doc`` at the key path ``where`` to ``value`` (:data:`_DELETE` removes it)."""
+    *keys, last = where
+    for k in keys:
+        doc = doc[k]
+    if value is _DELETE:
+        del doc[last]
+    else:
+        doc[last] = value
+
+
+_DELETE = object()
+_OBJ = ("scenes", 0, "objects", 0)
+
+
+@pytest.mark.parametrize("edit, message", [
+    ((("format",), "chid-push-pairs"), "not a benchmark scene file (format 'chid-push-pairs'"),
+    ((("version",), 2), "scene file version 2; this toolkit reads version 1"),
+    ((("version",), _DELETE), "scene file version None"),
+    ((_OBJ + ("kind",), "spaceship"), "scenes[0].objects[0].kind: unknown kind 'spaceship'; known: "),
+    ((_OBJ + ("mass",), 0.2), "scenes[0].objects[0]: unknown field 'mass'; known: kind, scale"),
+    ((_OBJ + ("pose",), _DELETE), "scenes[0].objects[0]: missing field 'pose'"),
+    ((_OBJ + ("pose",), [0.5, 0.0]), "scenes[0].objects[0].pose: must be a list of 3 numbers"),
+    ((_OBJ + ("scale",), [True, 1, 1]), "scenes[0].objects[0].scale: must be a list of 3 numbers"),
+    ((_OBJ + ("scale",), [1, 1, 0]), "scale: each number must be [0.25, 4], got [1, 1, 0]"),
+    ((_OBJ + ("color",), [0.5, 1.5, 0.5]), "color: each number must be [0, 1]"),
+    ((_OBJ + ("kind",), 3), "scenes[0].objects[0].kind: must be a string, got 3"),
+    ((("scenes", 0, "objects"), []), "scenes[0].objects: must be a non-empty list"),
+    ((("scenes",), []), "scenes: must be a non-empty list"),
+    ((("scenes", 1, "name"), "n3-scene0"), "scenes[1].name: 'n3-scene0' names two scenes"),
+    ((_OBJ + ("pose",), [0.12, 0.0, 0.0]), "scenes[0].objects[0].pose: the object reaches off the "
+                                           "mapped table"),
+    ((("catalogue",), "absent-manifest.json"), "catalogue: manifest "),
+])
+def test_a_bad_scene_file_is_one_clear_error(tmp_path, edit, message):
+    doc = sample_doc()
+    _edit(doc, *edit)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ScenesFileError) as e:
+        load_scenes(path)
+    assert message in str(e.value) and str(e.value).startswith(f"{path}: ")
+    assert "\n" not in str(e.value)
+
+
+def test_overlapping_objects_are_refused_with_the_pair_and_depth(tmp_path):
+    doc = sample_doc()
+    row = doc["scenes"][3]["objects"]        # remote, butter pack, flashlight, 2 mm apart in y
+    row[1]["pose"] = [0.5, -0.0385, 0.0]     # the butter pack 2 cm into the remote control
+    path = tmp_path / "overlap.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ScenesFileError, match=r"scenes\[3\] \('three-long-in-a-row'\): objects 0 "
+                                              r"and 1 overlap by \d+\.\d mm \(at most 2 mm\)"):
+        load_scenes(path)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "not valid JSON: "),
+    ('[1, 2]', "not a benchmark scene file (format 'list'"),
+    (SAMPLE.read_text().replace("0.4516137370217386", "NaN", 1), "NaN is not a number JSON allows"),
+    (b"\xff\xfe{}", "not UTF-8 text"),
+    (SAMPLE.read_text().replace('"kind": "tea_cup"', '"kind": "tea_cup", "kind": "orange"', 1),
+     "key 'kind' appears twice in one object"),
+    (SAMPLE.read_text().replace("0.4516137370217386", "1" + "0" * 400, 1), "must be finite"),
+])
+def test_text_that_is_not_a_scene_document_is_one_clear_error(tmp_path, text, message):
+    path = tmp_path / "bad.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ScenesFileError) as e:
+        load_scenes(path)
+    assert message in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ScenesFileError, match="no such file"):
+        load_scenes(tmp_path / "absent.json")
+
+
+def test_a_settled_seeded_scene_replays_at_the_same_poses(env, tmp_path):
+    """scene_from_sim after reset, written and read back, then reset_to: the same start, to
+    within 0.5 mm and 0.5 deg (the replay settles again), the same kinds, sizes and colours."""
+    for n, k in ((3, 0), (6, 2)):
+        env.reset(0, n, k)
+        before, spec = env.sim.poses(), env.spec
+        path = tmp_path / f"n{n}.json"
+        write_scenes(path, [scene_from_sim(env.sim, spec, env.catalogue, "s", "test")])
+        scene = load_scenes(path).scenes[0]
+        replayed = scene.spec(env.catalogue)
+        assert [(o.kind, o.scale, o.color) for o in replayed.objects] == \
+            [(o.kind, o.scale, o.color) for o in spec.objects]
+        env.reset_to(replayed, scene.poses())
+        after = env.sim.poses()
+        assert np.abs(after[:, :2] - before[:, :2]).max() < 5e-4
+        dyaw = (yaws(after) - yaws(before) + np.pi) % (2 * np.pi) - np.pi
+        assert np.degrees(np.abs(dyaw)).max() < 0.5
+
+
+@pytest.mark.slow
+def test_policy_eval_save_scenes_then_scenes_replays_the_run(tmp_path, capsys):
+    common = ["--policy", "grasp-only", "--max-pushes", "0", "--grasps-per-object", "0",
+              "--no-progress"]
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    assert cli(common + ["--objects", "3", "4", "--scenes-per-n", "1", "--save-scenes", str(first),
+                         "--out", str(tmp_path / "a")]) == 0
+    assert cli(common + ["--scenes", str(first), "--save-scenes", str(second),
+                         "--out", str(tmp_path / "b")]) == 0
+    assert "scenes of `" in capsys.readouterr().out
+    a, b = load_scenes(first).scenes, load_scenes(second).scenes
+    assert [s.name for s in a] == [s.name for s in b] == ["n3-scene0", "n4-scene0"]
+    for sa, sb in zip(a, b):
+        assert sb.source == sa.source and "scene seed" in sa.source
+        assert [(o.kind, o.scale, o.color) for o in sa.objects] == \
+            [(o.kind, o.scale, o.color) for o in sb.objects]
+        assert np.abs(sa.poses()[:, :2] - sb.poses()[:, :2]).max() < 5e-4
+    rows = [list(csv.DictReader(open(tmp_path / d / "episodes.csv"))) for d in ("a", "b")]
+    assert [(r["n"], r["scene"], r["name"]) for r in rows[0]] == \
+        [(r["n"], r["scene"], r["name"]) for r in rows[1]] == [("3", "0", "n3-scene0"),
+                                                              ("4", "0", "n4-scene0")]
+    assert rows[1][0]["seed"] == ""                            # from the file, not a seed
+    written = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert written["config"]["scenes"] == str(first) and written["config"]["objects"] == [3, 4]
+    assert written["scenes_sha256"] == hashlib.sha256(first.read_bytes()).hexdigest()
+
+
+def test_policy_eval_refuses_bad_scene_files_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": FORMAT, "version": VERSION + 1, "scenes": []}))
+    existing = tmp_path / "existing.json"
+    existing.write_text("{}")
+    cases = [(["--scenes", str(bad)], 1, "version 2"),
+             (["--scenes", str(tmp_path / "absent.json")], 1, "no such file"),
+             (["--scenes", str(SAMPLE), "--objects", "3", "3"], 2, "--objects choose seeded scenes"),
+             (["--scenes", str(SAMPLE), "--scenes-per-n", "2"], 2, "--scenes-per-n choose seeded"),
+             (["--save-scenes", str(existing)], 1, "exists; choose a new file name"),
+             (["--save-scenes", str(tmp_path / "no" / "dir.json")], 1, "folder does not exist")]
+    for argv, status, message in cases:
+        assert cli(["--policy", "random", *argv, "--out", str(tmp_path / "x")]) == status, argv
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and err.startswith("policy-eval: error:")
+        assert not (tmp_path / "x").exists()
+    assert existing.read_text() == "{}"
+
+
+def test_a_scene_that_fails_to_settle_stops_the_run_with_its_name():
+    """play_episode turns reset_to's ValueError into a ScenesFileError naming file and scene."""
+    from policy.evaluate import EvalConfig, play_episode
+
+    class Env:
+        sim = type("Sim", (), {"steps": 0})()
+        catalogue = load_catalogue(None)
+
+        def reset_to(self, spec, poses):
+            raise ValueError("the scene is invalid (moving, overlapping or off the table)")
+
+    scene = BenchmarkScene("tower", (SceneObject("tuna_can", (1, 1, 1), (0, 0, 0), (0.5, 0, 0)),))
+    with pytest.raises(ScenesFileError, match=r"^hard\.json: scene 'tower': the scene is invalid"):
+        play_episode(Env(), None, EvalConfig(scenes="hard.json"), 1, 0, scene)
