@@ -97,9 +97,10 @@ FIELDS: tuple[Field, ...] = (
           Range(0.0, 1.0)),
     Field("scenes[].objects[].pose", "3 numbers", True, "m, m, rad",
           "(x, y, yaw) of the object's origin, robot frame (`chid.workspace.Workspace`); it rests "
-          "upright on the table; its whole footprint must lie on the mapped table and no two "
-          "objects may overlap (by more than `PhysicsConfig.max_penetration`); the episode lets "
-          "the scene settle first"),
+          "upright on the table; its whole footprint must lie on the mapped table, and no two "
+          "objects may overlap by more than `PhysicsConfig.max_penetration` (2 mm) as PyBullet "
+          "measures it, 1 mm collision margins included: hulls may touch but not "
+          "interpenetrate; the episode lets the scene settle first"),
 )
 FIELD_BY_PATH = {f.path: f for f in FIELDS}
 
@@ -307,7 +308,7 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
             objects.append(obj)
         scenes.append(BenchmarkScene(s["name"], tuple(objects), s.get("source")))
     if check_overlap:
-        from chid.sim import Simulation
+        from chid.sim import COLLISION_MARGIN, Simulation
 
         with Simulation(workspace) as sim:
             for i, scene in enumerate(scenes):
@@ -316,7 +317,9 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
                     a, b, depth = hit
                     raise ScenesFileError(
                         f"{path}: scenes[{i}] ({scene.name!r}): objects {a} and {b} overlap by "
-                        f"{depth * 1e3:.1f} mm (at most {sim.physics.max_penetration * 1e3:g} mm)")
+                        f"{depth * 1e3:.1f} mm as the simulator measures it (their "
+                        f"{COLLISION_MARGIN * 1e3:g} mm collision margins included; at most "
+                        f"{sim.physics.max_penetration * 1e3:g} mm)")
     return ScenesFile(tuple(scenes), manifest, sha256)
 
 

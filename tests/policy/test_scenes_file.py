@@ -106,11 +106,13 @@ def test_a_bad_scene_file_is_one_clear_error(tmp_path, edit, message):
 def test_overlapping_objects_are_refused_with_the_pair_and_depth(tmp_path):
     doc = sample_doc()
     row = doc["scenes"][3]["objects"]        # remote, butter pack, flashlight, 2 mm apart in y
-    row[1]["pose"] = [0.5, -0.0385, 0.0]     # the butter pack 2 cm into the remote control
+    row[1]["pose"] = [0.5, -0.0385, 0.0]     # the butter pack 18.5 mm into the remote control
     path = tmp_path / "overlap.json"
     path.write_text(json.dumps(doc))
     with pytest.raises(ScenesFileError, match=r"scenes\[3\] \('three-long-in-a-row'\): objects 0 "
-                                              r"and 1 overlap by \d+\.\d mm \(at most 2 mm\)"):
+                                              r"and 1 overlap by 2\d\.\d mm as the simulator "
+                                              r"measures it \(their 1 mm collision margins "
+                                              r"included; at most 2 mm\)"):
         load_scenes(path)
 
 
@@ -212,3 +214,37 @@ def test_a_scene_that_fails_to_settle_stops_the_run_with_its_name():
     scene = BenchmarkScene("tower", (SceneObject("tuna_can", (1, 1, 1), (0, 0, 0), (0.5, 0, 0)),))
     with pytest.raises(ScenesFileError, match=r"^hard\.json: scene 'tower': the scene is invalid"):
         play_episode(Env(), None, EvalConfig(scenes="hard.json"), 1, 0, scene)
+
+
+def test_a_mesh_of_ones_own_enters_through_the_files_catalogue(tmp_path):
+    """A kind from a manifest of user meshes (chid.catalogue.load_manifest), named relative to
+    the scene file; policy-eval's config takes the file's catalogue; writing elsewhere keeps the
+    manifest reachable."""
+    import trimesh
+
+    from policy.evaluate import EvalConfig, config_for_scenes
+
+    (tmp_path / "meshes").mkdir()
+    trimesh.creation.box((0.05, 0.04, 0.03)).export(tmp_path / "meshes" / "brick.obj")
+    (tmp_path / "manifest.json").write_text(json.dumps({"objects": [
+        {"name": "brick", "file": "meshes/brick.obj", "mass": 0.1, "friction": 0.5,
+         "split": "test"}]}))
+    doc = {"format": FORMAT, "version": VERSION, "catalogue": "manifest.json", "scenes": [
+        {"name": "two-bricks", "objects": [
+            {"kind": "brick", "scale": [1, 1, 1], "color": [0.7, 0.2, 0.1], "pose": [0.5, 0.0, 0.0]},
+            {"kind": "brick", "scale": [1, 1, 1], "color": [0.7, 0.2, 0.1], "pose": [0.5, 0.045, 0.0]}]}]}
+    (tmp_path / "scenes.json").write_text(json.dumps(doc))
+    loaded = load_scenes(tmp_path / "scenes.json")
+    assert loaded.catalogue == str((tmp_path / "manifest.json").resolve())
+    config = config_for_scenes(EvalConfig(), "scenes.json", loaded)
+    assert (config.env.catalogue, config.objects, config.scenes_per_n) == (loaded.catalogue, (2, 2), 1)
+    (tmp_path / "elsewhere").mkdir()
+    write_scenes(tmp_path / "elsewhere" / "copy.json", loaded.scenes, loaded.catalogue)
+    copied = json.loads((tmp_path / "elsewhere" / "copy.json").read_text())
+    assert copied["catalogue"] == "../manifest.json"
+    assert load_scenes(tmp_path / "elsewhere" / "copy.json").scenes == loaded.scenes
+    doc["scenes"][0]["objects"][1]["pose"] = [0.5, 0.03, 0.0]      # 1 cm into the first brick
+    (tmp_path / "scenes.json").write_text(json.dumps(doc))
+    # 10 mm of hull, and the two 1 mm collision margins PyBullet measures with
+    with pytest.raises(ScenesFileError, match="objects 0 and 1 overlap by 12.0 mm as the simulator"):
+        load_scenes(tmp_path / "scenes.json")
