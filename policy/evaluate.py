@@ -70,7 +70,7 @@ class EvalConfig:
     # The paper gives no grasp budget; two attempts per object lets each object fail once.
     grasps_per_object: int = 2
     reward: str = "ground_truth"           # push reward summed per episode (reported only)
-    prnet: str | None = None               # PR-Net checkpoint, for reward "prnet"
+    prnet: str | None = None               # PR-Net checkpoint for reward "prnet" (None: shipped)
     checkpoint: str | None = None          # policy-train checkpoint, for policy "dqn"
     # Who ends the push phase: "oracle", the simulator's separation check (the same rule for
     # every policy), or "learned", the policy itself (declining a push: the DQN's push Q falls
@@ -88,8 +88,6 @@ class EvalConfig:
             raise ValueError(f"need 1 <= objects min <= max, got {lo} {hi}")
         if self.scenes_per_n < 1 or self.max_pushes < 0 or self.grasps_per_object < 0:
             raise ValueError("need scenes_per_n >= 1, max_pushes >= 0, grasps_per_object >= 0")
-        if self.reward == "prnet" and self.prnet is None:
-            raise ValueError("the prnet push reward needs a PR-Net checkpoint (--prnet PATH)")
         if self.stop not in STOPS:
             raise ValueError(f"unknown stop {self.stop!r}; choose from {STOPS}")
 
@@ -433,7 +431,8 @@ def get_args_parser():
     p.add_argument("--reward", choices=PUSH_REWARD_NAMES, default=default("reward"),
                    help="push reward summed per episode (reported; the metrics do not use it; "
                         "default %(default)s)")
-    p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
+    p.add_argument("--prnet", metavar="CHECKPOINT",
+                   help="PR-Net checkpoint for --reward prnet (default: the shipped weights)")
     p.add_argument("--checkpoint", help="policy-train checkpoint for --policy dqn")
     p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
                    "separation check (oracle) or the policy (learned); default: learned for "

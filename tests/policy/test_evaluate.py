@@ -62,7 +62,6 @@ def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
     (["--policy", "random", "--seed", "-1"], 2, "--seed"),
     (["--policy", "random", "--objects", "5", "3"], 2, "objects"),
     (["--policy", "random", "--scenes-per-n", "0"], 2, "scenes_per_n"),
-    (["--policy", "random", "--reward", "prnet"], 2, "--prnet"),
     (["--policy", "random", "--reward", "prnet", "--prnet", "missing.pt"], 1, "no such file"),
     (["--policy", "dqn"], 2, "needs --checkpoint"),
     (["--policy", "random", "--checkpoint", "x.pt"], 2, "takes none"),
