@@ -182,6 +182,22 @@ def _software_sentence(summaries: list[dict]) -> str:
             f"{'does' if one else 'do'} not record them.")
 
 
+# what the card's label-noise section reads from bench/label_noise.py's --json summary
+LABEL_NOISE_KEYS = ("command", "file", "shift_m", "turn_deg", "pairs", "repeats", "flips",
+                    "never_flip", "ceiling", "bins")
+
+
+def read_label_noise(path: str | os.PathLike) -> dict:
+    """The summary that ``bench/label_noise.py --json`` wrote to ``path``; OSError when it cannot
+    be read, ValueError when it is not JSON or lacks one of :data:`LABEL_NOISE_KEYS`."""
+    with open(path) as f:
+        noise = json.load(f)
+    missing = [k for k in LABEL_NOISE_KEYS if not isinstance(noise, dict) or k not in noise]
+    if missing:
+        raise ValueError(f"not a bench/label_noise.py --json summary (missing {', '.join(missing)})")
+    return noise
+
+
 def label_noise_section(noise: dict, card_dir: str | os.PathLike) -> list[str]:
     """The card's label-noise paragraph from ``bench/label_noise.py --json``'s summary ``noise``;
     its figure is linked relative to ``card_dir``, the folder the card is written to."""

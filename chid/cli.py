@@ -266,11 +266,6 @@ def validate_main(argv=None) -> int:
     return 1 if failed else 0
 
 
-# what chid-card --label-noise needs from bench/label_noise.py's --json summary
-LABEL_NOISE_KEYS = ("command", "file", "shift_m", "turn_deg", "pairs", "repeats", "flips",
-                    "never_flip", "ceiling", "bins")
-
-
 def card_main(argv=None) -> int:
     """chid-card: write the dataset card of CHID files (one per split)."""
     prog = "chid-card"
@@ -291,22 +286,16 @@ def card_main(argv=None) -> int:
 
     import shlex
 
-    from chid.card import write_card
+    from chid.card import read_label_noise, write_card
     from chid.schema import SchemaError
 
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
     noise = None
     if args.label_noise is not None:
-        import json
-
         try:
-            noise = json.loads(args.label_noise.read_text())
+            noise = read_label_noise(args.label_noise)
         except (OSError, ValueError) as e:
             return fail(prog, f"--label-noise {args.label_noise}: {getattr(e, 'strerror', None) or e}")
-        missing = [k for k in LABEL_NOISE_KEYS if not isinstance(noise, dict) or k not in noise]
-        if missing:
-            return fail(prog, f"--label-noise {args.label_noise}: not a bench/label_noise.py "
-                              f"--json summary (missing {', '.join(missing)})")
     try:
         write_card([str(f) for f in args.files], args.out, command, noise)
     except (SchemaError, ValueError) as e:

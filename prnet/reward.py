@@ -10,6 +10,7 @@ import torch
 from prnet.checkpoint import default_device, load_model
 from prnet.model import DECISION_THRESHOLD, prepare
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
+from prnet.shipped import shipped_checkpoint
 
 
 @dataclass(frozen=True)
@@ -30,8 +31,6 @@ class PushReward:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None,
                  device: str | torch.device | None = None):
-        from prnet.shipped import shipped_checkpoint
-
         self.checkpoint = checkpoint if checkpoint is not None else shipped_checkpoint()
         self.device = torch.device(device or default_device())
         self.model = load_model(self.checkpoint, self.device)

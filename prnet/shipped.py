@@ -24,7 +24,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from chid.config import GenerateConfig, from_dict, to_dict
 from prnet.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
@@ -49,14 +48,13 @@ def shipped_checkpoint() -> Path:
     return path
 
 
-def check_probabilities(checkpoint: str | os.PathLike, data: str | os.PathLike,
-                        device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """(P(separation), label == 1) of every pair of the CHID file ``data`` under ``checkpoint``,
-    in file order."""
+def check_probabilities(model, data: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """(P(separation), label == 1) of every pair of the CHID file ``data`` under ``model`` (a
+    :class:`prnet.model.PRNet`, e.g. from :func:`prnet.checkpoint.load_model`), in file order."""
     from prnet.evaluate import predict
 
-    model = load_model(checkpoint, device)
-    frame = predict(model, data, batch_size=64, workers=0, device=torch.device(device))
+    device = next(model.parameters()).device
+    frame = predict(model, data, batch_size=64, workers=0, device=device)
     return frame["probability"].to_numpy(), frame["label"].to_numpy() == 1
 
 
@@ -75,7 +73,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, metrics: dict,
     ``metrics`` (the metrics.json dict) and the self-check file; returns the check entry."""
     state = read_checkpoint(checkpoint)
     model = load_model(checkpoint)
-    p, labels = check_probabilities(checkpoint, check_file)
+    p, labels = check_probabilities(model, check_file)
     check = {"data": to_dict(CHECK_DATA), "probability": [round(float(v), 6) for v in p],
              "accuracy": float(np.mean((p >= DECISION_THRESHOLD) == labels))}
     save_checkpoint(out, model, **{k: state[k] for k in KEPT if k in state},

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import prnet.shipped
-from prnet.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from prnet.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 from prnet.model import PRNet, PRNetConfig
 from prnet.reward import PushReward
 from prnet.shipped import (CHECK_DATA, check_probabilities, export, recorded_check,
@@ -30,7 +30,7 @@ def test_the_shipped_weights_reproduce_their_recorded_outputs(small_config, smal
     config, recorded, accuracy = recorded_check()
     # the self-check's file is the suite's small file, regenerated from its config
     assert config == small_config == CHECK_DATA
-    p, labels = check_probabilities(shipped_checkpoint(), small_file)
+    p, labels = check_probabilities(load_model(shipped_checkpoint()), small_file)
     assert p.shape == recorded.shape
     assert np.max(np.abs(p - recorded)) < 1e-3
     # accuracy as recorded, up to pairs that sit on the decision threshold
@@ -80,7 +80,7 @@ def test_export_keeps_the_model_and_drops_the_training_state(tmp_path, small_fil
     assert {"optimizer", "rng_cpu", "breakdown"}.isdisjoint(state)
     assert state["test_metrics"] == {"n": 10, "accuracy": 0.8, "ece": 0.02}
     assert state["test_data"] == "chid-test.h5" and state["val_acc"] == 0.75
-    p, labels = check_probabilities(src, small_file)
+    p, labels = check_probabilities(load_model(src), small_file)
     np.testing.assert_allclose(check["probability"], p, atol=1e-6)
     assert check["accuracy"] == pytest.approx(np.mean((p >= 0.5) == labels))
     for k, v in net.state_dict().items():
