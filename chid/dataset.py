@@ -100,13 +100,15 @@ class PushPairs(Dataset):
         buffer of this process that the next call overwrites, for data converted at once),
         with one h5py call per run of consecutive rows (``runs``: (start, stop) in ``rows``)."""
         ds = self._dataset(name)
+        if out is None and len(runs) == 1:     # one run: h5py's own array, no copy
+            return ds[int(rows[0]):int(rows[0]) + len(rows)]
         if out is None:
             out = self._scratch.get(name)
             if out is None or len(out) < len(rows):
                 out = self._scratch[name] = np.empty((len(rows), *ds.shape[1:]), ds.dtype)
             out = out[:len(rows)]
-        for a, b in runs:
-            ds.read_direct(out, np.s_[int(rows[a]):int(rows[a]) + b - a], np.s_[a:b])
+        for a, b in runs:   # a slice and a copy: faster than read_direct's selections
+            out[a:b] = ds[int(rows[a]):int(rows[a]) + b - a]
         return out
 
     def __getstate__(self):
@@ -146,13 +148,15 @@ class PushPairs(Dataset):
         stop) positions in that list)."""
         n = len(self)
         pos = np.asarray(positions, dtype=np.int64).reshape(-1)
-        bad = pos[(pos < -n) | (pos >= n)]
-        if len(bad):
+        if len(pos) and (pos.min() < -n or pos.max() >= n):
+            bad = pos[(pos < -n) | (pos >= n)]
             raise IndexError(f"pair {int(bad[0])} out of range for {n} pairs")
         pos = pos % max(n, 1)
         rows = self.indices[pos]
+        if len(rows) < 2:
+            return pos, rows, [(0, len(rows))] if len(rows) else []
         cut = (np.flatnonzero(np.diff(rows) != 1) + 1).tolist()
-        return pos, rows, list(zip([0, *cut], [*cut, len(rows)])) if len(rows) else []
+        return pos, rows, list(zip([0, *cut], [*cut, len(rows)]))
 
     def _columns(self, rows: np.ndarray, runs, shared: bool) -> dict[str, torch.Tensor]:
         """The map fields of ``rows`` as (K, ...) tensors in the items' key order; with
@@ -162,8 +166,8 @@ class PushPairs(Dataset):
 
         def empty(name: str, dtype: torch.dtype, shape=None) -> torch.Tensor:
             shape = (k, *(shape or self._dataset(name).shape[1:]))
-            if not shared:
-                return torch.empty(shape, dtype=dtype)
+            if not shared:   # numpy's memory: freed pages come back without new page faults
+                return torch.from_numpy(np.empty(shape, _NUMPY[dtype]))
             t = torch.empty(0, dtype=dtype)   # default_collate's way to a shared tensor
             return t.new(t._typed_storage()._new_shared(int(np.prod(shape)))).resize_(shape)
 
@@ -213,6 +217,10 @@ class PushPairs(Dataset):
         if self._file is not None:
             self._file.close()
         self._file, self._pid, self._ds, self._scratch = None, None, {}, {}
+
+
+_NUMPY = {torch.uint16: np.uint16, torch.float32: np.float32, torch.uint8: np.uint8,
+          torch.int64: np.int64}
 
 
 def _as_list(x) -> list:

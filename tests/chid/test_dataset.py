@@ -174,11 +174,11 @@ def test_batched_reads_equal_per_item_reads_and_the_file(small_file):
 def test_a_run_of_pairs_is_one_h5py_call_per_field(small_file, monkeypatch):
     import h5py
 
-    calls = []
-    read_direct = h5py.Dataset.read_direct
-    monkeypatch.setattr(h5py.Dataset, "read_direct",
-                        lambda self, *a, **k: calls.append(self.name) or read_direct(self, *a, **k))
     ds = chid.PushPairs(small_file)
+    calls = []
+    getitem = h5py.Dataset.__getitem__
+    monkeypatch.setattr(h5py.Dataset, "__getitem__",
+                        lambda self, *a, **k: calls.append(self.name) or getitem(self, *a, **k))
     assert len(ds.__getitems__(list(range(4, 20)))) == 16
     assert sorted(calls) == ["/after/depth", "/before/depth"]
     calls.clear()
