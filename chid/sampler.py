@@ -1,11 +1,12 @@
 """Block-shuffled sampling: an epoch order made of runs of consecutive pairs, for fast reads.
 
-A CHID file stores pair i's maps in chunk i, and one h5py call has a fixed cost of about a
-quarter of a millisecond per field on top of decompressing its chunks; a shuffled DataLoader
-pays it once per pair and field. :class:`BlockShuffleSampler` shuffles *blocks* of ``block_size``
-consecutive indices instead of single indices, so a batch of ``batch_size`` pairs is about
-``batch_size / block_size`` runs that :meth:`chid.PushPairs.__getitems__` reads with one call
-per run and field.
+A CHID file stores pair i's maps in chunk i, and every h5py call has a cost of its own on top of
+decompressing its chunks; a shuffled DataLoader pays it once per pair and field.
+:class:`BlockShuffleSampler` shuffles *blocks* of ``block_size`` consecutive indices instead of
+single indices, so a batch of ``batch_size`` pairs is about ``batch_size / block_size`` runs that
+:meth:`chid.PushPairs.__getitems__` reads with one call per run and field. (On the machine of
+docs/benchmarks.md the call costs about 0.015 ms against 0.09 ms to decompress a depth map, so
+small blocks already get what there is to get.)
 
 The cost is randomness. A batch holds ``batch_size / block_size`` blocks (one more when a block
 straddles two batches) instead of ``batch_size`` independent draws, and consecutive pairs are

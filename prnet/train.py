@@ -74,7 +74,8 @@ class TrainConfig:
     # Not in the paper: when streaming from the file, shuffle blocks of this many consecutive pairs
     # (chid.sampler.BlockShuffleSampler) and read each block with one h5py call per field; a batch
     # of 32 then holds 32 / read_block runs of consecutive pushes, often of one scene. 1 = the
-    # paper's shuffle of single pairs. bench/loading.py measures the rate and the cost.
+    # paper's shuffle of single pairs. bench/loading.py measures the rate and the cost: on 2
+    # CPU cores blocks of 8 read 1.2x faster as items, and blocks of 4 read as fast as 16.
     read_block: int = 1
     # BatchNorm over the global batch in a distributed run on GPUs (SyncBatchNorm): the paper's
     # BN layers (eqs. 5-6) normalised over its batch of 32, which 8 GPUs would otherwise cut into
