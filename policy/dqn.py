@@ -127,8 +127,11 @@ def make_target(online: QNet) -> QNet:
     return target
 
 
-def make_optimizer(net: QNet, config: DQNConfig) -> torch.optim.SGD:
-    """SGD with the paper's fixed learning rate 1e-4, momentum 0.95, weight decay 2e-5."""
+def make_optimizer(net: QNet, config: DQNConfig) -> torch.optim.Optimizer:
+    """The paper's SGD (fixed learning rate 1e-4, momentum 0.95, weight decay 2e-5), or Adam at
+    ``config.lr`` with the same weight decay (``config.optimizer``)."""
+    if config.optimizer == "adam":
+        return torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     return torch.optim.SGD(net.parameters(), lr=config.lr, momentum=config.momentum,
                            weight_decay=config.weight_decay)
 

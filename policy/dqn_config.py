@@ -16,7 +16,6 @@ from chid.push import NUM_DIRECTIONS
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 TRUNKS = ("densenet121", "compact")
-TRUNK_STRIDE = {"densenet121": 32, "compact": 8}    # input pixels per output cell
 
 
 @dataclass(frozen=True)
@@ -26,12 +25,15 @@ class QNetConfig:
     # "densenet121" (the paper): one DenseNet-121 trunk on the color-state-map and one on the
     # depth-state-map, features concatenated (2 x 1024 = 2048 channels).
     # "compact" (not in the paper; CPU preset): one small FCN on color and depth stacked as
-    # 4 channels, three stride-2 stages to 64 channels.
+    # 4 channels, three conv-BN-ReLU stages to compact_channels[-1] channels.
     trunk: str = "densenet121"
     input_size: int = 224                  # maps are resized to this before the net (224: paper)
     rotations: int = NUM_DIRECTIONS        # 16 pushing / 16 grasping directions (section III-A)
     head_channels: int = 64                # two BN-ReLU-Conv1x1 blocks: 2048 -> 64 -> 1
     compact_channels: tuple[int, int, int] = (16, 32, 64)   # compact trunk's stage widths
+    # The compact stages' strides (1 or 2); a stride-1 stage after a stride-2 one is dilated 2,
+    # so it keeps the receptive field that a stride-2 stage would have had.
+    compact_strides: tuple[int, int, int] = (2, 2, 2)
     # Rotated copies are padded to cover the map's diagonal so no pixel leaves the frame
     # (VPG pads its 224 px heightmap to 320 the same way); the padding is the table (depth 0)
     # and black color.
@@ -56,6 +58,9 @@ class QNetConfig:
             raise ValueError(f"input_size must be a multiple of 8 and >= 16, got {self.input_size}")
         if self.rotations < 1 or self.head_channels < 1 or min(self.compact_channels) < 1:
             raise ValueError("rotations, head_channels and compact_channels must be positive")
+        if len(self.compact_strides) != len(self.compact_channels) \
+                or not set(self.compact_strides) <= {1, 2}:
+            raise ValueError(f"compact_strides must be 1 or 2 per stage, got {self.compact_strides}")
         if self.depth_range_m <= 0 or min(self.color_std) <= 0 or min(self.depth_std) <= 0:
             raise ValueError("depth_range_m and the standard deviations must be positive")
 
@@ -65,9 +70,14 @@ class QNetConfig:
         return 3 if self.trunk == "densenet121" else 1
 
     @property
+    def stride(self) -> int:
+        """Input pixels per output cell of the trunk."""
+        return 32 if self.trunk == "densenet121" else math.prod(self.compact_strides)
+
+    @property
     def padded_size(self) -> int:
         """Side of the rotated inputs: the map's diagonal rounded up to the trunk's stride."""
-        stride = TRUNK_STRIDE[self.trunk]
+        stride = self.stride
         side = math.ceil(self.input_size * math.sqrt(2)) if self.pad_to_diagonal else self.input_size
         return stride * math.ceil(side / stride)
 
@@ -106,8 +116,9 @@ class DQNConfig:
     # Not in the paper: DQN [33] clips the TD error to [-1, 1], i.e. a Huber loss with delta 1;
     # VPG uses the same loss.
     huber_delta: float = 1.0
-    lr: float = 1e-4                       # SGD, fixed learning rate
-    momentum: float = 0.95
+    optimizer: str = "sgd"                 # "sgd" (the paper) or "adam"
+    lr: float = 1e-4                       # fixed learning rate
+    momentum: float = 0.95                 # SGD only
     weight_decay: float = 2e-5
     epsilon_start: float = 0.4             # epsilon-greedy [31]: 0.4 annealed to 0.1 ...
     epsilon_end: float = 0.1
@@ -134,6 +145,8 @@ class DQNConfig:
             raise ValueError("target_update, epsilon_steps and batch_size must be positive")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
             raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
+        if self.optimizer not in ("sgd", "adam"):
+            raise ValueError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
         if self.lr <= 0 or self.huber_delta <= 0 or self.push_steps < 0 or self.grasp_steps < 0:
             raise ValueError("need lr > 0, huber_delta > 0 and non-negative step counts")
 
@@ -154,17 +167,24 @@ class DQNPreset:
 
 PRESETS: dict[str, DQNPreset] = {
     "paper": DQNPreset(),
-    # A 2-core CPU (about 5 training steps/s, bench/dqn_step.py): the compact FCN, thinner
-    # (8-16-32 channels, a 32-channel head), on 64 px maps (0.0123 m/px: 4 cm objects are 3 px),
-    # all 16 rotations in one batch for acting and the TD target. VPG-style updates: one replayed
-    # transition per step through the executed rotation only (the paper's batch is not given),
-    # so a step costs one 16-rotation target forward. Measured on the loaded machine, 1 thread:
-    # 16-rotation forward 43 ms at 64 px (8-16-32) vs 499 ms at 112 px (16-32-64).
-    # The replay holds 2,000 transitions (90 MiB at 64 px, saved in last.pt for --resume).
-    "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=64, compact_channels=(8, 16, 32),
-                                     head_channels=32),
-                     replay=ReplayConfig(capacity=2_000, size=64),
-                     dqn=DQNConfig(batch_size=1, learning_starts=1)),
+    # A 2-core CPU. Every line below departs from the paper:
+    # - the compact FCN (16-32-64 channels, a 32-channel head) on 64 px maps (0.0123 m/px),
+    #   all 16 rotations in one batch for acting and the TD target; its last stage has stride 1
+    #   (dilated), so a Q cell is 4 px = 4.9 cm instead of 9.8 cm at stride 8. Its 16-rotation
+    #   forward costs what the 8-16-32 stride-8 net's did (rotations and resampling dominate).
+    # - Adam at lr 1e-3 and 2 replayed transitions per step (the executed rotation only through
+    #   the online net, VPG-style). The paper's SGD at 1e-4, one transition per step, did not
+    #   learn in 18,000 push steps of this randomly initialised net (docs/policy.md, "Learning");
+    #   fitting the reward of a stored replay, Adam 1e-3 with 2-4 per step ranks separating
+    #   pushes at AUC 0.74 where SGD 1e-4 reaches 0.66.
+    # - 10,000 push and 3,000 grasp steps (about an hour on 2 cores), the replay's beta annealed
+    #   over the push phase; the replay holds 2,000 transitions (90 MiB at 64 px, saved in
+    #   last.pt for --resume).
+    "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=64, compact_channels=(16, 32, 64),
+                                     compact_strides=(2, 2, 1), head_channels=32),
+                     replay=ReplayConfig(capacity=2_000, size=64, beta_steps=10_000),
+                     dqn=DQNConfig(optimizer="adam", lr=1e-3, batch_size=2, learning_starts=2,
+                                   push_steps=10_000, grasp_steps=3_000, epsilon_steps=10_000)),
 }
 def get_preset(name: str) -> DQNPreset:
     try:

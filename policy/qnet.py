@@ -75,12 +75,16 @@ def _densenet121() -> nn.Module:
     return models.densenet121(weights=None).features
 
 
-def _compact(in_channels: int, widths: tuple[int, ...]) -> nn.Module:
-    """Three stride-2 conv-BN-ReLU stages, 5x5 then 3x3: (N, C, H, W) -> (N, widths[-1], H/8, W/8)."""
+def _compact(in_channels: int, widths: tuple[int, ...], strides: tuple[int, ...]) -> nn.Module:
+    """Conv-BN-ReLU stages, 5x5 then 3x3, of the given strides: (N, C, H, W) ->
+    (N, widths[-1], H/s, W/s) with s the strides' product. A stride-1 stage after the first is
+    dilated 2 (the receptive field of the stride-2 stage it replaces)."""
     layers, c_in = [], in_channels
-    for i, c_out in enumerate(widths):
+    for i, (c_out, stride) in enumerate(zip(widths, strides)):
         k = 5 if i == 0 else 3
-        layers += [nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2, bias=False),
+        dilation = 2 if stride == 1 and i > 0 else 1
+        layers += [nn.Conv2d(c_in, c_out, k, stride=stride, padding=dilation * (k // 2),
+                             dilation=dilation, bias=False),
                    nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
         c_in = c_out
     return nn.Sequential(*layers)
@@ -104,7 +108,8 @@ class FCN(nn.Module):
             self.color_trunk, self.depth_trunk = _densenet121(), _densenet121()
             channels = 2 * 1024
         else:
-            self.trunk = _compact(3 + config.depth_channels, config.compact_channels)
+            self.trunk = _compact(3 + config.depth_channels, config.compact_channels,
+                                  config.compact_strides)
             channels = config.compact_channels[-1]
         self.head = _head(channels, config.head_channels)
 

@@ -89,6 +89,15 @@ def test_optimizer_has_the_papers_constants():
     assert (group["lr"], group["momentum"], group["weight_decay"]) == (1e-4, 0.95, 2e-5)
 
 
+def test_the_cpu_presets_adam_and_a_bad_optimizer_name():
+    config = PRESETS["cpu"].dqn
+    opt = make_optimizer(QNet(QNetConfig(trunk="compact", input_size=16)), config)
+    assert isinstance(opt, torch.optim.Adam)
+    assert (opt.param_groups[0]["lr"], opt.param_groups[0]["weight_decay"]) == (1e-3, 2e-5)
+    with pytest.raises(ValueError, match="optimizer"):
+        DQNConfig(optimizer="rmsprop")
+
+
 def toy_transitions(size):
     """One state: a 5 cm block 8 px to the +x side of pixel (16, 14). Pushing at that pixel
     with heading 0 (towards the block) pays 1 and ends the episode; every other recorded

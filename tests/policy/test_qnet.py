@@ -91,6 +91,36 @@ def test_output_is_one_q_map_per_rotation_in_map_pixels(map_size):
     assert one.shape == (2, 1, map_size, map_size)
 
 
+@pytest.mark.parametrize("strides, cells, field", [((2, 2, 2), 12, 17), ((2, 2, 1), 23, 25),
+                                                   ((2, 1, 1), 46, 21)])
+def test_compact_strides_set_the_q_cell_and_dilation_keeps_the_receptive_field(strides, cells, field):
+    config = QNetConfig(trunk="compact", input_size=64, compact_channels=(4, 4, 4),
+                        compact_strides=strides)
+    assert config.stride == int(np.prod(strides))
+    assert config.padded_size % config.stride == 0 and config.padded_size >= 64 * np.sqrt(2)
+    fcn = QNet(config).fcn.eval()
+    p = config.padded_size
+    out = fcn(torch.zeros(1, 3, p, p), torch.zeros(1, 1, p, p))
+    assert out.shape[-2:] == (p // config.stride,) * 2 == (cells,) * 2
+    # Positive weights on a positive input: every ReLU passes, and the input pixels that reach
+    # one output cell are exactly its receptive field. The stride-8 trunk's 5x5 / 3x3 / 3x3
+    # stages see 5 + 2 * 2 + 2 * 4 = 17 px; a dilated stride-1 stage sees no less.
+    for m in fcn.trunk.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.constant_(m.weight, 0.01)
+    x = torch.rand(1, 4, p, p, requires_grad=True)
+    fcn.trunk(x + 0.1)[0, :, cells // 2, cells // 2].sum().backward()
+    rows = torch.nonzero(x.grad[0].abs().sum(0).sum(1)).flatten()
+    assert int(rows.max() - rows.min()) + 1 == field
+
+
+def test_compact_strides_are_checked():
+    with pytest.raises(ValueError, match="compact_strides"):
+        QNetConfig(trunk="compact", compact_strides=(2, 3, 1))
+    with pytest.raises(ValueError, match="compact_strides"):
+        QNetConfig(trunk="compact", compact_strides=(2, 2))
+
+
 def test_bad_map_shapes_are_refused():
     net = QNet(QNetConfig(trunk="compact", input_size=32))
     with pytest.raises(ValueError, match="square"):
