@@ -224,8 +224,8 @@ class SeparationHeuristic(Policy):
 
 
 class DQNPolicy(QMapPolicy):
-    """Action-PNet and Action-GNet (:mod:`policy.qnet`) from a ``policy-train`` checkpoint, or
-    given ``nets`` ({"push": QNet, "grasp": QNet}) and their ``config``
+    """Action-PNet and Action-GNet (:mod:`policy.qnet`) from a ``policy-train`` checkpoint (none:
+    the package's shipped weights, :mod:`policy.shipped`), or given ``nets`` ({"push": QNet, "grasp": QNet}) and their ``config``
     (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
 
     The learned stop (section III-A): a push is declined (None) when the largest push Q inside
@@ -243,8 +243,8 @@ class DQNPolicy(QMapPolicy):
 
         if nets is None:
             if checkpoint is None:
-                raise ValueError("the dqn policy needs a policy-train checkpoint (--checkpoint "
-                                 "PATH); no trained weights ship with the package yet")
+                from policy.shipped import shipped_checkpoint
+                checkpoint = shipped_checkpoint()
             config, nets = load_nets(checkpoint)
         self.config, self.nets = config, nets
         self.use_nms = config.nms
@@ -275,7 +275,7 @@ ALL_POLICIES = {**POLICIES, **LEARNED_POLICIES}
 
 def make_policy(name: str, **kw) -> Policy:
     """The registered policy called ``name``, scripted or learned (``dqn`` takes
-    ``checkpoint=PATH``)."""
+    ``checkpoint=PATH``, default the shipped weights)."""
     if name not in ALL_POLICIES:
         raise ValueError(f"unknown policy {name!r}; choose from {sorted(ALL_POLICIES)}")
     return ALL_POLICIES[name](**kw)

@@ -433,7 +433,8 @@ def get_args_parser():
                         "default %(default)s)")
     p.add_argument("--prnet", metavar="CHECKPOINT",
                    help="PR-Net checkpoint for --reward prnet (default: the shipped weights)")
-    p.add_argument("--checkpoint", help="policy-train checkpoint for --policy dqn")
+    p.add_argument("--checkpoint", help="policy-train checkpoint for --policy dqn (default: the "
+                   "shipped weights)")
     p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
                    "separation check (oracle) or the policy (learned); default: learned for "
                    "learned policies (dqn), oracle for the scripted ones")
@@ -458,9 +459,13 @@ def cli(argv=None) -> int:
 
     learned = ALL_POLICIES[args.policy].learned_stop
     if learned and args.checkpoint is None:
-        return usage_error(prog, f"--policy {args.policy} needs --checkpoint PATH (a policy-train "
-                                 f"checkpoint; no trained weights ship with the package yet)")
-    if not learned and args.checkpoint is not None:
+        from policy.checkpoint import CheckpointError
+        from policy.shipped import shipped_checkpoint
+        try:
+            args.checkpoint = str(shipped_checkpoint())
+        except CheckpointError as e:
+            return fail(prog, f"--policy {args.policy} without --checkpoint: {e}")
+    elif not learned and args.checkpoint is not None:
         return usage_error(prog, f"--checkpoint is for learned policies; --policy {args.policy} "
                                  f"takes none")
     seeded_flags = [f for f, v in (("--objects", args.objects), ("--scenes-per-n", args.scenes_per_n))
@@ -482,12 +487,15 @@ def cli(argv=None) -> int:
     for flag, path in (("--prnet", args.prnet), ("--checkpoint", args.checkpoint)):
         if path is not None and not Path(path).is_file():
             return fail(prog, f"{flag} {path}: no such file")
+    provenance = {}
     if args.checkpoint is not None:
+        from chid.card import file_sha256
         from policy.checkpoint import CheckpointError, load_nets
         try:
             load_nets(args.checkpoint)          # the nets rebuild from it, or one line
         except CheckpointError as e:
             return fail(prog, f"--checkpoint {e}")
+        provenance["checkpoint_sha256"] = file_sha256(args.checkpoint)
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         return fail(prog, f"--out {args.out} exists and is not an empty directory; choose a new one")
     save = args.save_scenes
@@ -496,7 +504,7 @@ def cli(argv=None) -> int:
             return fail(prog, f"--save-scenes {save} exists; choose a new file name")
         if not save.parent.is_dir():
             return fail(prog, f"--save-scenes {save}: its folder does not exist")
-    scenes, provenance = None, {}
+    scenes = None
     if args.scenes is not None:
         from policy.scenes_file import load_scenes
         try:

@@ -63,7 +63,6 @@ def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
     (["--policy", "random", "--objects", "5", "3"], 2, "objects"),
     (["--policy", "random", "--scenes-per-n", "0"], 2, "scenes_per_n"),
     (["--policy", "random", "--reward", "prnet", "--prnet", "missing.pt"], 1, "no such file"),
-    (["--policy", "dqn"], 2, "needs --checkpoint"),
     (["--policy", "random", "--checkpoint", "x.pt"], 2, "takes none"),
     (["--policy", "dqn", "--checkpoint", "missing.pt"], 1, "no such file"),
 ])
@@ -103,8 +102,6 @@ def test_policy_registry():
     assert set(LEARNED_POLICIES) == {"dqn"}
     with pytest.raises(ValueError, match="choose from"):
         make_policy("nonsense")
-    with pytest.raises(ValueError, match="needs a policy-train checkpoint"):
-        make_policy("dqn")
 
 
 @pytest.mark.slow

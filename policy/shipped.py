@@ -1,0 +1,165 @@
+"""The Action-PNet / Action-GNet weights that ship with the package, how they are made, and their
+self-check.
+
+``DQNPolicy()`` with no checkpoint, and ``policy-eval --policy dqn`` without ``--checkpoint``,
+load :func:`shipped_checkpoint` (data_cards/dqn-cpu.md is its model card). The file is a DQN
+checkpoint (:mod:`policy.checkpoint`, read with weights-only loading) cut down to what acting
+needs: the run's config (its learned stop threshold included, :mod:`policy.stop`) and both nets,
+plus the training summary, the evaluation it scored, and a self-check: the nets' largest Q per
+heading on a constructed observation (:func:`check_observation`, numpy only), so a fresh install
+can confirm that it computes what the exported nets computed.
+
+Made by (data_cards/dqn-cpu.md gives the whole sequence)::
+
+    policy-train --out runs/dqn
+    python -m policy.stop --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt
+    policy-eval --policy dqn --checkpoint runs/dqn/stopped.pt --out runs/dqn/eval
+    python -m policy.shipped --checkpoint runs/dqn/stopped.pt --run runs/dqn --eval runs/dqn/eval
+"""
+from __future__ import annotations
+
+import csv
+import os
+import sys
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from chid.config import to_dict
+from chid.workspace import Workspace
+from policy.actions import GRASP, PUSH, action_angle
+from policy.checkpoint import (
+    KINDS,
+    CheckpointError,
+    load_nets,
+    read_checkpoint,
+    save_checkpoint,
+)
+
+SHIPPED_NAME = "dqn-cpu.pt"          # in policy/weights/
+# The results.csv columns of the evaluation that the shipped file records (policy-eval).
+EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_std",
+                "grasp_success_pct", "grasp_success_pooled_pct", "push_outs")
+
+
+def shipped_checkpoint() -> Path:
+    """Path of the shipped weights; :class:`CheckpointError` when this install has none."""
+    path = Path(str(resources.files("policy") / "weights" / SHIPPED_NAME))
+    if not path.is_file():
+        raise CheckpointError(f"{path}: the shipped DQN weights are missing from this install; "
+                              f"pass a policy-train checkpoint instead")
+    return path
+
+
+def check_observation(size: int = Workspace().size) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed (color (S, S, 3) uint8, depth (S, S) float32 m) pair of state maps, drawn with
+    numpy alone: three touching boxes and a free cylinder on the table, in the map frame."""
+    depth = np.zeros((size, size), np.float32)
+    color = np.zeros((size, size, 3), np.uint8)
+    r, c = np.mgrid[:size, :size] / size               # fractions of the map side
+    shapes = [((abs(r - 0.45) < 0.06) & (abs(c - 0.40) < 0.05), 0.06, (200, 40, 40)),
+              ((abs(r - 0.45) < 0.06) & (abs(c - 0.50) < 0.05), 0.09, (40, 160, 60)),
+              ((abs(r - 0.57) < 0.06) & (abs(c - 0.45) < 0.08), 0.04, (40, 60, 200)),
+              ((r - 0.30) ** 2 + (c - 0.70) ** 2 < 0.045 ** 2, 0.12, (220, 200, 50))]
+    for inside, height, rgb in shapes:
+        depth[inside], color[inside] = height, rgb
+    return color, depth
+
+
+def check_values(nets: dict) -> dict:
+    """{kind: (R,) largest Q of each heading over the whole map} of ``nets`` on
+    :func:`check_observation`, rounded to 1e-6."""
+    from policy.qnet import q_maps
+
+    color, depth = check_observation()
+    out = {}
+    for kind in KINDS:
+        q = q_maps(nets[kind], color, depth, action_angle(kind, np.arange(nets[kind].config.rotations)))
+        out[kind] = [round(float(v), 6) for v in q.reshape(len(q), -1).max(axis=1)]
+    return out
+
+
+def read_eval(folder: str | os.PathLike) -> list[dict]:
+    """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, as numbers."""
+    path = Path(folder) / "results.csv"
+    if not path.is_file():
+        raise CheckpointError(f"{folder}: no results.csv (not a policy-eval folder)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    missing = [c for c in EVAL_COLUMNS if rows and c not in rows[0]]
+    if not rows or missing:
+        raise CheckpointError(f"{path}: not a policy-eval results table "
+                              f"({'missing ' + ', '.join(missing) if missing else 'no rows'})")
+    return [{c: (int(r[c]) if c in ("n", "scenes", "push_outs") else float(r[c]))
+             for c in EVAL_COLUMNS} for r in rows]
+
+
+def training_summary(run: str | os.PathLike) -> dict:
+    """The totals of a policy-train run folder's metrics.csv: steps per phase, episodes, and
+    the wall time those steps took (from the episodes' steps/s)."""
+    path = Path(run) / "metrics.csv"
+    if not path.is_file():
+        raise CheckpointError(f"{run}: no metrics.csv (not a policy-train folder)")
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["row"] == "episode"]
+    out = {}
+    for kind in (PUSH, GRASP):
+        rs = [r for r in rows if r["phase"] == kind]
+        steps = sum(int(r["actions"]) for r in rs)
+        seconds = sum(int(r["actions"]) / float(r["steps_per_s"]) for r in rs
+                      if r["steps_per_s"] and float(r["steps_per_s"]) > 0)
+        out[kind] = {"episodes": len(rs), "steps": steps, "episode_seconds": round(seconds, 1)}
+    return out
+
+
+def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, evaluation=None) -> dict:
+    """Write the shipped file ``out`` from a DQN checkpoint, with the training summary of its run
+    folder ``run`` and the results of its policy-eval folder ``evaluation`` (both optional);
+    returns the self-check entry."""
+    state = read_checkpoint(checkpoint)
+    config, nets = load_nets(checkpoint)
+    extra = {"check": check_values(nets)}
+    if run is not None:
+        extra["training"] = training_summary(run)
+    if evaluation is not None:
+        extra["evaluation"] = read_eval(evaluation)
+        extra["evaluation_command"] = _eval_command(evaluation)
+    if "stop_fit" in state:
+        extra["stop_fit"] = state["stop_fit"]
+    save_checkpoint(out, config, nets, **extra)
+    return extra["check"]
+
+
+def _eval_command(folder) -> str:
+    import json
+
+    path = Path(folder) / "config.json"
+    return json.loads(path.read_text()).get("command", "") if path.is_file() else ""
+
+
+def main(argv=None) -> int:
+    from chid.cli import OneLineParser, fail
+
+    prog = "python -m policy.shipped"
+    p = OneLineParser(prog=prog, description="Write the package's shipped DQN weights from a "
+                                             "policy-train checkpoint.")
+    p.add_argument("--checkpoint", required=True, help="DQN checkpoint (best.pt, or policy.stop's)")
+    p.add_argument("--run", help="its policy-train folder (for the training summary)")
+    p.add_argument("--eval", help="its policy-eval folder (for the recorded results)")
+    p.add_argument("--out", default=str(Path(__file__).parent / "weights" / SHIPPED_NAME),
+                   help="default: the package's policy/weights/" + SHIPPED_NAME)
+    args = p.parse_args(argv)
+    try:
+        export(args.checkpoint, args.out, args.run, args.eval)
+    except (OSError, ValueError) as e:        # CheckpointError is a ValueError
+        return fail(prog, str(e))
+    config = load_nets(args.out)[0]
+    print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1e6:.2f} MB): preset "
+          f"{config.preset_name}, reward {config.reward}, stop_q {config.preset.dqn.stop_q:.4f}; "
+          f"config {to_dict(config)['preset']['qnet']['trunk']} trunk")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
