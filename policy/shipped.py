@@ -19,7 +19,10 @@ Made by (data_cards/dqn-cpu.md gives the whole sequence)::
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shlex
+import shutil
 import sys
 from importlib import resources
 from pathlib import Path
@@ -96,8 +99,9 @@ def read_eval(folder: str | os.PathLike) -> list[dict]:
 
 
 def training_summary(run: str | os.PathLike) -> dict:
-    """The totals of a policy-train run folder's metrics.csv: steps per phase, episodes, and
-    the wall time those steps took (from the episodes' steps/s)."""
+    """The totals of a policy-train run folder's metrics.csv (steps per phase, episodes, and the
+    wall time those steps took, from the episodes' steps/s), and its config.json's command line
+    and PR-Net weights."""
     path = Path(run) / "metrics.csv"
     if not path.is_file():
         raise CheckpointError(f"{run}: no metrics.csv (not a policy-train folder)")
@@ -110,6 +114,11 @@ def training_summary(run: str | os.PathLike) -> dict:
         seconds = sum(int(r["actions"]) / float(r["steps_per_s"]) for r in rs
                       if r["steps_per_s"] and float(r["steps_per_s"]) > 0)
         out[kind] = {"episodes": len(rs), "steps": steps, "episode_seconds": round(seconds, 1)}
+    config = Path(run) / "config.json"
+    if config.is_file():
+        saved = json.loads(config.read_text())
+        out["command"] = saved.get("command", "")
+        out["prnet_weights"] = saved.get("prnet_weights")
     return out
 
 
@@ -131,9 +140,31 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     return extra["check"]
 
 
-def _eval_command(folder) -> str:
-    import json
+def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
+               command: str = "python -m policy.shipped") -> None:
+    """The model card of the shipped file (:func:`policy.card.model_card`) at ``card``; with the
+    ``run`` folder, its curves.png is copied beside the card and linked."""
+    from chid.files import atomic_path, write_text
+    from policy.card import model_card
+    from policy.qnet import parameter_count
 
+    card = Path(card)
+    curves = None
+    if run is not None and (Path(run) / "curves.png").is_file():
+        curves = card.with_name(card.stem + "-curves.png")
+        with atomic_path(curves) as tmp:
+            shutil.copyfile(Path(run) / "curves.png", tmp)
+    nets = load_nets(shipped)[1]
+    write_text(card, model_card(read_checkpoint(shipped), {k: parameter_count(n) for k, n in nets.items()},
+                                command, paper=paper_rows(), curves=curves and curves.name))
+
+
+def paper_rows() -> dict | None:
+    """{n: (separation %, pushes mean, grasp %)} of the paper's proposed method (Tables I-II)."""
+    return None
+
+
+def _eval_command(folder) -> str:
     path = Path(folder) / "config.json"
     return json.loads(path.read_text()).get("command", "") if path.is_file() else ""
 
@@ -149,9 +180,13 @@ def main(argv=None) -> int:
     p.add_argument("--eval", help="its policy-eval folder (for the recorded results)")
     p.add_argument("--out", default=str(Path(__file__).parent / "weights" / SHIPPED_NAME),
                    help="default: the package's policy/weights/" + SHIPPED_NAME)
+    p.add_argument("--card", help="also write the model card here (e.g. data_cards/dqn-cpu.md), "
+                                  "with the run's curves.png beside it as <card>-curves.png")
     args = p.parse_args(argv)
     try:
         export(args.checkpoint, args.out, args.run, args.eval)
+        if args.card:
+            write_card(args.out, args.card, args.run, f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}")
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     config = load_nets(args.out)[0]

@@ -1,0 +1,125 @@
+"""The model card of the shipped DQN policy (data_cards/dqn-cpu.md), written from the shipped
+file alone (:mod:`policy.shipped`): YAML front matter with ``model-index`` metrics, the nets, how
+they were trained (command, reward weights, steps, wall time), the fitted stop, the evaluation on
+the paper's protocol beside the paper's Tables I-II, and the limits. No timestamps: the same file
+gives the same card.
+"""
+from __future__ import annotations
+
+from chid.card import to_yaml
+from chid.files import markdown_table
+from policy.actions import GRASP, PUSH
+
+
+def _pct(v: float) -> str:
+    return f"{v:.0f}" if float(v).is_integer() else f"{v:.1f}"
+
+
+def model_card(state: dict, parameters: dict, command: str, paper: dict | None = None,
+               curves: str | None = None) -> str:
+    """Markdown of the shipped checkpoint dict ``state``; ``parameters``: {kind: parameter count};
+    ``command``: the command that wrote the card; ``paper``: {n: (separation %, pushes mean,
+    grasp %)} of the paper's Tables I-II for the rows beside ours; ``curves``: a relative link to
+    the run's curves.png."""
+    config = state["config"]
+    qnet, dqn = config["preset"]["qnet"], config["preset"]["dqn"]
+    evaluation = state.get("evaluation") or []
+    training = state.get("training") or {}
+    fit = state.get("stop_fit")
+    name = (f"Action-PNet / Action-GNet ({config['preset_name']} preset, {qnet['trunk']} trunk, "
+            f"{qnet['input_size']} px)")
+    metrics = []
+    for row in evaluation:
+        metrics += [{"type": "separation_success", "value": row["separation_success_pct"],
+                     "name": f"separation success within 2n pushes, n = {row['n']} (%)"},
+                    {"type": "grasp_success", "value": row["grasp_success_pct"],
+                     "name": f"grasp success, n = {row['n']} (%)"}]
+    front = {"library_name": "pytorch", "license": "mit", "pipeline_tag": "robotics",
+             "tags": ["robotics", "pushing", "grasping", "dqn", "chid"], "datasets": ["chid"],
+             "model-index": [{"name": name, "results": [{
+                 "task": {"type": "robotics", "name": "push apart, then grasp, tightly packed objects"},
+                 "dataset": {"type": "chid", "name": "CHID test kinds, seeded difficult scenes"},
+                 "metrics": metrics}]}]}
+    lines = ["---", to_yaml(front).rstrip(), "---", "", f"# {name}", "",
+             f"Made by `{command}`.", "",
+             "Action-PNet and Action-GNet of the paper (section III-A): pixel-wise Q over 16 "
+             "headings, computed by rotating the color- and depth-state-maps to each heading, "
+             "running a fully convolutional net and rotating the Q map back. The policy acts by "
+             "eq. (2), masked Q with PolicyNMS" + (" (on)" if config["nms"] else " (off)") + ", and "
+             "stops pushing when the largest masked push Q falls below its threshold. It reads "
+             "the color- and depth-state-maps only, never the simulator's segmentation.", "",
+             "## Nets", "",
+             *markdown_table(["", "value"], [
+                 ["trunk", f"{qnet['trunk']} {tuple(qnet['compact_channels'])}, strides "
+                           f"{tuple(qnet['compact_strides'])}, head {qnet['head_channels']}"
+                  if qnet["trunk"] == "compact" else qnet["trunk"]],
+                 ["input", f"{qnet['input_size']} px color + depth (depth / "
+                           f"{qnet['depth_range_m']} m), padded to the diagonal"],
+                 ["parameters", ", ".join(f"{k} {v:,}" for k, v in parameters.items())],
+                 ["headings", f"{qnet['rotations']} per net"]]), ""]
+    push, grasp = training.get(PUSH, {}), training.get(GRASP, {})
+    weights = training.get("prnet_weights") or {}
+    lines += ["## Training", "",
+              f"`{training.get('command', 'policy-train')}` on chid's training kinds: n in "
+              f"[{config['objects'][0]}, {config['objects'][1]}], easy scenes for the first "
+              f"{config['easy_share']:.0%} of each phase, then difficult ones (section IV-A).", "",
+              *markdown_table(["", "value"], [
+                  ["push reward", config["reward"] + (f" (PR-Net weights sha256 "
+                                                      f"`{weights['sha256'][:12]}...`)"
+                                                      if weights.get("sha256") else "")],
+                  ["grasp reward", "eq. (9), G - lambda dTheta" if config["angle_reward"]
+                   else "eq. (9) without the angle term"],
+                  *[[f"{label} phase", f"{t['steps']:,} steps, {t['episodes']:,} episodes, "
+                                       f"{t['episode_seconds'] / 60:.0f} min of episodes"]
+                    for label, t in (("push", push), ("grasp", grasp)) if t],
+                  ["optimizer", f"{dqn['optimizer']} lr {dqn['lr']:g}, weight decay "
+                                f"{dqn['weight_decay']:g}, {dqn['batch_size']} transitions per step"],
+                  ["DQN", f"gamma {dqn['gamma']}, target sync every {dqn['target_update']} "
+                          f"updates, epsilon {dqn['epsilon_start']} -> {dqn['epsilon_end']}, "
+                          f"prioritized replay of {config['preset']['replay']['capacity']:,}"],
+                  ["seed", str(config["seed"])]]), ""]
+    if curves:
+        lines += [f"![Pushes per episode and grasp success against training steps]({curves})", "",
+                  "*The run's `curves.png` (policy-train writes it).*", ""]
+    lines += ["## Stop", ""]
+    if fit:
+        lines += [f"Pushing stops when the largest masked push Q is below {fit['threshold']:.4f}, "
+                  f"fitted by `python -m policy.stop` on {fit['states']} states of {fit['scenes']} "
+                  f"greedy episodes on held-out training scenes ({fit['separated_states']} "
+                  f"separated): balanced accuracy {fit['balanced_accuracy']:.3f}, separated states "
+                  f"recognised {fit['separated_recall']:.1%}, unseparated ones "
+                  f"{fit['unseparated_recall']:.1%}.", ""]
+    else:
+        lines += [f"The preset's threshold, {dqn['stop_q']}, not fitted to these nets.", ""]
+    lines += ["## Evaluation", ""]
+    if evaluation:
+        ns = [row["n"] for row in evaluation]
+        header = ["metric"] + [f"n = {n}" for n in ns]
+        body = [["separation success, <= 2n pushes (%)"]
+                + [_pct(r["separation_success_pct"]) for r in evaluation],
+                ["pushes, mean +- std (ddof 0)"]
+                + [f"{r['pushes_mean']:.2f} +- {r['pushes_std']:.2f}" for r in evaluation],
+                ["grasp success, mean of the tests' ratios (%)"]
+                + [f"{r['grasp_success_pct']:.1f}" for r in evaluation],
+                ["episodes ended by a push-out"] + [str(r["push_outs"]) for r in evaluation]]
+        if paper:
+            body += [["paper: separation success (%)"] + [_pct(paper[n][0]) for n in ns],
+                     ["paper: pushes, mean"] + [f"{paper[n][1]:.2f}" for n in ns],
+                     ["paper: grasp success (%)"] + [_pct(paper[n][2]) for n in ns]]
+        scenes = sorted({r["scenes"] for r in evaluation})
+        lines += [f"`{state.get('evaluation_command', 'policy-eval')}`: the paper's protocol "
+                  f"(section IV-B) on seeded difficult scenes of test kinds, "
+                  f"{'/'.join(map(str, scenes))} per n, the learned stop "
+                  "([docs/policy.md](../docs/policy.md#the-statistics) counts each statistic).", "",
+                  *markdown_table(header, body), ""]
+    else:
+        lines += ["Not evaluated.", ""]
+    lines += ["## Limits", "",
+              "- Trained and evaluated in simulation only (PyBullet, chid's procedural household "
+              "meshes); a real robot needs its own state maps at this resolution.",
+              f"- {qnet['input_size']} px maps over the 0.784 m workspace: "
+              f"{0.784 / qnet['input_size'] * 100:.1f} cm per pixel, so small gaps between "
+              "objects are below what the nets see.",
+              "- The push reward is PR-Net's judgement, with PR-Net's errors "
+              "([its card](prnet-cpu.md)).", ""]
+    return "\n".join(lines)

@@ -1,0 +1,124 @@
+"""The DQN weights that ship with the package: safe to load, reproduce their recorded Q values,
+act inside the masks, and serve as policy-eval's default; export and the model card."""
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import KINDS, CheckpointError, load_nets, read_checkpoint, save_checkpoint
+from policy.dqn_config import PRESETS, TrainConfig
+from policy.qnet import QNet
+from policy.shipped import (EVAL_COLUMNS, check_observation, check_values, export, main,
+                            read_eval, shipped_checkpoint)
+
+
+def test_the_shipped_file_is_small_plain_and_complete():
+    path = shipped_checkpoint()
+    assert path.stat().st_size < 5e6
+    state = torch.load(path, map_location="cpu", weights_only=True)     # no code runs
+    assert state["format"] == "policy-dqn-checkpoint"
+    assert not {"targets", "optimizers", "replay", "rng", "torch_rng"} & set(state)
+    config, _ = load_nets(path)
+    assert config.preset_name == "cpu" and config.reward == "prnet"
+    fit = state["stop_fit"]
+    assert config.preset.dqn.stop_q == fit["threshold"] and 0.5 <= fit["balanced_accuracy"] <= 1
+    assert [r["n"] for r in state["evaluation"]] == [3, 4, 5, 6, 7, 8]
+    assert all(r["scenes"] == 25 for r in state["evaluation"])
+
+
+def test_the_shipped_nets_reproduce_their_recorded_q_values():
+    recorded = read_checkpoint(shipped_checkpoint())["check"]
+    now = check_values(load_nets(shipped_checkpoint())[1])
+    for kind in KINDS:
+        assert len(now[kind]) == 16
+        np.testing.assert_allclose(now[kind], recorded[kind], atol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_shipped_policy_acts_inside_its_masks():
+    from chid.catalogue import load_catalogue
+    from chid.sim import Simulation
+    from policy.baselines import DQNPolicy, make_policy
+    from policy.env import EnvConfig, PushGraspEnv
+    from policy.rewards import make_push_reward
+
+    sim = Simulation()
+    try:
+        env = PushGraspEnv(sim, load_catalogue(), EnvConfig(), make_push_reward("ground_truth"))
+        policy = make_policy("dqn", env=env.config, workspace=sim.workspace)
+        assert isinstance(policy, DQNPolicy)
+        policy.stop_q = -np.inf                       # act, whatever Q says
+        policy.reset(np.random.default_rng(0))
+        obs = env.reset(0, 4, 0)
+        for kind in ("push", "grasp"):
+            action = policy.select(obs, kind)
+            assert action.kind == kind and policy.action_mask(obs, kind)[action.pixel]
+            assert 0 <= action.direction < 16
+    finally:
+        sim.close()
+
+
+def tiny_checkpoint(path):
+    torch.manual_seed(0)
+    p = PRESETS["cpu"]
+    save_checkpoint(path, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS},
+                    replay={"x": torch.zeros(3)}, rng={"state": 1})
+    return path
+
+
+def eval_folder(folder, rows=2):
+    folder.mkdir()
+    with open(folder / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["policy", *EVAL_COLUMNS])
+        w.writeheader()
+        for n in range(3, 3 + rows):
+            w.writerow({"policy": "dqn", "n": n, "scenes": 25, "separation_success_pct": 96.0,
+                        "pushes_mean": 2.5, "pushes_std": 1.0, "grasp_success_pct": 97.5,
+                        "grasp_success_pooled_pct": 98.0, "push_outs": 1})
+    (folder / "config.json").write_text('{"command": "policy-eval --policy dqn --out eval"}')
+    return folder
+
+
+def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
+    ckpt = tiny_checkpoint(tmp_path / "last.pt")
+    evaluation = eval_folder(tmp_path / "eval")
+    out, card = tmp_path / "shipped.pt", tmp_path / "cards" / "dqn.md"
+    card.parent.mkdir()
+    assert main(["--checkpoint", str(ckpt), "--eval", str(evaluation), "--out", str(out),
+                 "--card", str(card)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    state = read_checkpoint(out)
+    assert not {"replay", "rng"} & set(state)
+    assert state["evaluation"] == read_eval(evaluation)
+    assert state["evaluation_command"] == "policy-eval --policy dqn --out eval"
+    for kind in KINDS:       # the same nets: the same Q on the check observation
+        assert state["check"][kind] == check_values(load_nets(ckpt)[1])[kind]
+    text = card.read_text()
+    assert text.startswith("---\n") and "separation success" in text and "| 96 |" in text
+    assert "python -m policy.shipped --checkpoint" in text
+
+
+def test_the_check_observation_is_fixed_and_shows_four_objects():
+    color, depth = check_observation()
+    again = check_observation()
+    assert np.array_equal(color, again[0]) and np.array_equal(depth, again[1])
+    assert depth.shape == (224, 224) and color.shape == (224, 224, 3) and color.dtype == np.uint8
+    np.testing.assert_allclose(np.unique(depth), [0.0, 0.04, 0.06, 0.09, 0.12], atol=1e-6)
+
+
+def test_bad_inputs_give_one_line(tmp_path, capsys):
+    ckpt = tiny_checkpoint(tmp_path / "last.pt")
+    (tmp_path / "not-eval").mkdir()
+    bad = eval_folder(tmp_path / "bad", rows=0)
+    for argv, message in (
+            (["--checkpoint", str(tmp_path / "missing.pt")], "no such checkpoint"),
+            (["--checkpoint", str(ckpt), "--eval", str(tmp_path / "not-eval")], "no results.csv"),
+            (["--checkpoint", str(ckpt), "--eval", str(bad)], "no rows"),
+            (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-eval")], "no metrics.csv")):
+        assert main(argv + ["--out", str(tmp_path / "out.pt")]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+        assert not (tmp_path / "out.pt").exists()
+    with pytest.raises(CheckpointError):
+        export(tmp_path / "missing.pt", tmp_path / "out.pt")
