@@ -1,0 +1,114 @@
+"""How well Action-PNet settings learn a push reward: fit the executed-pixel Q to the rewards of a
+policy-train run's replay buffer, and rank held-out transitions.
+
+A policy-train ``last.pt`` holds the current phase's replay buffer (2,000 transitions for the cpu
+preset). This script trains fresh push nets of several settings on its rewards alone (gamma 0:
+Q(s, a) -> r, Huber loss on the executed pixel, as the DQN update with no bootstrap), and prints
+for each after every quarter of its steps the held-out ROC-AUC of Q at the executed pixel for the
+separating pushes (r > 0) against the rest. A setting that cannot rank the rewards it is given
+cannot learn from them by Q-learning either. docs/policy.md "The cpu preset" quotes the numbers.
+
+    python bench/replay_fit.py --checkpoint runs/dqn/last.pt
+    python bench/replay_fit.py --checkpoint runs/dqn/last.pt --settings sgd-s8 adam-s4
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from chid.schema import DEPTH_SCALE_M
+from policy.actions import PUSH, action_angle
+from policy.checkpoint import read_checkpoint
+from policy.dqn import make_optimizer
+from policy.dqn_config import DQNConfig, QNetConfig
+from policy.qnet import QNet
+
+STRIDE8 = QNetConfig(trunk="compact", input_size=64, compact_channels=(8, 16, 32), head_channels=32)
+STRIDE4 = dataclasses.replace(STRIDE8, compact_channels=(16, 32, 64), compact_strides=(2, 2, 1))
+# name: (net, optimizer, lr, transitions per step, steps): the same 4,000-8,000 transitions seen
+SETTINGS = {
+    "sgd-s8": (STRIDE8, "sgd", 1e-4, 1, 4000),        # the first cpu preset: the paper's SGD
+    "adam-s8": (STRIDE8, "adam", 1e-3, 8, 1000),
+    "adam-s4": (STRIDE4, "adam", 1e-3, 4, 2000),       # the cpu preset's trunk
+    "adam-s4-b2": (STRIDE4, "adam", 1e-3, 2, 4000),    # the cpu preset
+}
+
+
+def roc_auc(score: np.ndarray, positive: np.ndarray) -> float:
+    pos, neg = score[positive], score[~positive]
+    return float((pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean())
+
+
+def fit(name, data, train, test, seed: int) -> list[tuple[int, float, float]]:
+    qnet, optimizer_name, lr, batch, steps = SETTINGS[name]
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = QNet(dataclasses.replace(qnet, input_size=data["depth"].shape[-1]))
+    dqn = DQNConfig(optimizer=optimizer_name, lr=lr)
+    optimizer = make_optimizer(net, dqn)
+    angles = torch.as_tensor(action_angle(PUSH, np.arange(qnet.rotations)), dtype=torch.float32)
+
+    def executed_q(idx):
+        a = torch.as_tensor(data["action"][idx])
+        q = net(torch.as_tensor(data["color"][idx]), torch.as_tensor(data["depth"][idx]),
+                angles[a[:, 0]][:, None])[:, 0]
+        return q[torch.arange(len(idx)), a[:, 1], a[:, 2]]
+
+    out, t0 = [], time.perf_counter()
+    for step in range(1, steps + 1):
+        idx = rng.choice(train, batch)
+        net.train()
+        loss = F.huber_loss(executed_q(idx), torch.as_tensor(data["reward"][idx]))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step % (steps // 4) == 0:
+            net.eval()
+            with torch.no_grad():
+                q = np.concatenate([executed_q(test[i:i + 50]).numpy()
+                                    for i in range(0, len(test), 50)])
+            out.append((step, roc_auc(q, data["reward"][test] > 0), time.perf_counter() - t0))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True, help="a policy-train last.pt (push phase)")
+    p.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS))
+    p.add_argument("--held-out", type=int, default=300, help="transitions held out (default 300)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        fields = read_checkpoint(args.checkpoint)["replay"]["fields"]
+    except (ValueError, KeyError) as e:
+        print(f"replay_fit.py: error: {args.checkpoint}: {e}", file=sys.stderr)
+        return 1
+    data = {k: fields[k].numpy() for k in ("color", "depth", "action", "reward")}
+    data["depth"] = data["depth"].astype(np.float32) * DEPTH_SCALE_M     # stored units -> m
+    data["action"] = data["action"].astype(np.int64)
+    n = len(data["reward"])
+    if n <= args.held_out + 10:
+        print(f"replay_fit.py: error: {n} transitions; need more than --held-out + 10", file=sys.stderr)
+        return 1
+    perm = np.random.default_rng(args.seed).permutation(n)
+    test, train = perm[:args.held_out], perm[args.held_out:]
+    values, counts = np.unique(data["reward"].round(3), return_counts=True)
+    print(f"{n} transitions ({args.held_out} held out); rewards "
+          + ", ".join(f"{v:+g}: {c}" for v, c in zip(values, counts)))
+    print("setting      step   held-out ROC-AUC (r > 0 vs the rest)   seconds")
+    for name in args.settings:
+        for step, auc, seconds in fit(name, data, train, test, args.seed):
+            print(f"{name:<12} {step:>5}   {auc:.3f}                                 {seconds:.0f}",
+                  flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
