@@ -23,8 +23,8 @@ from chid.workspace import Workspace
 from policy.actions import GRASP, PUSH, Action, action_angle, grasp_angle
 from policy.env import EnvConfig, Observation
 from policy.grasp import opening_px
-from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask, push_mask,
-                          pusher_band_px, to_pixels)
+from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask,
+                          push_edge_mask, push_mask, pusher_band_px, to_pixels)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, ring_px, scene_changed
 
@@ -84,13 +84,27 @@ class QMapPolicy(Policy):
         return (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
                 if kind == PUSH else grasp_mask(obs.depth, self.masks))
 
+    def direction_mask(self, mask: np.ndarray, kind: str) -> np.ndarray:
+        """The actions eq. (2) chooses from: for pushes (16, S, S), ``mask`` per direction less
+        the pushes whose pusher would end within ``MaskConfig.push_edge_margin`` of the map's
+        edge (:func:`policy.masks.push_edge_mask`); otherwise ``mask`` itself."""
+        if kind != PUSH or self.masks.push_edge_margin <= 0:
+            return mask
+        return push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
+                              self.workspace)
+
     def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray) -> Action:
-        """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask``."""
+        """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask`` ((S, S)), less the
+        :meth:`direction_mask` exclusions (none left: ``mask`` as it is)."""
+        allowed = self.direction_mask(mask, kind)
+        if not allowed.any():
+            allowed = mask
         if not self.use_nms:
-            d, r, c = np.unravel_index(int(np.where(mask[None], q, -np.inf).argmax()), q.shape)
+            full = np.broadcast_to(allowed, q.shape)
+            d, r, c = np.unravel_index(int(np.where(full, q, -np.inf).argmax()), q.shape)
             return Action(kind, (int(r), int(c)), int(d))
         objects = object_mask(obs.depth, self.masks)
-        choice = policy_nms(kind, q, mask, objects, self.nms, self.openings(objects))
+        choice = policy_nms(kind, q, allowed, objects, self.nms, self.openings(objects))
         return Action(kind, choice.pixel, choice.direction)
 
     def select(self, obs: Observation, kind: str) -> Action | None:
@@ -262,7 +276,8 @@ class DQNPolicy(QMapPolicy):
         if not mask.any():
             return None
         q = self.q_maps(obs, kind)
-        self.last_q_max = float(q[:, mask].max())
+        allowed = self.direction_mask(mask, kind)
+        self.last_q_max = float(q[np.broadcast_to(allowed if allowed.any() else mask, q.shape)].max())
         if kind == PUSH and self.last_q_max < self.stop_q:
             return None
         return self.choose(obs, kind, q, mask)

@@ -28,10 +28,20 @@ class MaskConfig:
     open_px: int = 3                  # ellipse of the opening that removes specks (released: small)
     grasp_min_area_px: int = 10       # contours smaller than this get no grasp point
     grasp_radius_px: int = 2          # grasp mask: filled circles at the contour centres
+    # Not in the paper: the Q-map policies (eq. 2's choice, policy.baselines.QMapPolicy) push in
+    # direction d from pixel p only when the pusher's end, p + the push length along d, stays
+    # this far inside the map (:func:`push_edge_mask`), so that a push cannot carry its object
+    # off the table (which ends the episode). 5 cm: the pushed object rides ahead of the pusher
+    # by its half-extent, so its centre stays about as far in as the heuristic's 8 cm rule
+    # keeps it. 0: off. Learned Q cannot see the edge well at 64 px and learns it from rare
+    # push-outs only.
+    push_edge_margin: float = 0.05
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
             raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
+        if self.push_edge_margin < 0:
+            raise ValueError(f"push_edge_margin must be >= 0 m, got {self.push_edge_margin}")
 
 def to_pixels(meters: float, workspace: Workspace) -> int:
     """The nearest whole number of pixels of a distance in meters at ``workspace``'s resolution."""
@@ -52,6 +62,27 @@ def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndar
     raw |= (filled > 0) & (depth > config.inside_threshold)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (config.open_px, config.open_px))
     return cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel) > 0
+
+
+def push_edge_mask(mask: np.ndarray, length_m: float, margin_m: float,
+                   workspace: Workspace = Workspace()) -> np.ndarray:
+    """(16, S, S) bool: ``mask`` ((S, S) push starts) for each push direction d
+    (:func:`chid.push.direction_angle`), keeping the starts p whose pusher end p + length * (cos,
+    sin)(theta_d) lies at least ``margin_m`` inside the map on every side. Pixels (row, col) of
+    ``workspace``'s maps; lengths in m."""
+    from chid.push import NUM_DIRECTIONS, direction_angle
+
+    mask = np.asarray(mask, bool)
+    size = mask.shape[0]
+    travel = length_m / workspace.resolution
+    edge = margin_m / workspace.resolution
+    theta = direction_angle(np.arange(NUM_DIRECTIONS))
+    rows, cols = np.arange(size, dtype=float), np.arange(mask.shape[1], dtype=float)
+    end_r = rows[None, :] + travel * np.sin(theta)[:, None]                     # (16, S)
+    end_c = cols[None, :] + travel * np.cos(theta)[:, None]
+    ok_r = (end_r >= edge) & (end_r <= size - 1 - edge)
+    ok_c = (end_c >= edge) & (end_c <= mask.shape[1] - 1 - edge)
+    return mask[None] & ok_r[:, :, None] & ok_c[:, None, :]
 
 
 def pusher_band_px(push: PushConfig = PushConfig(), physics: PhysicsConfig = PhysicsConfig(),

@@ -129,7 +129,8 @@ def policy_nms(kind: str, q: np.ndarray, action_mask: np.ndarray, object_mask: n
 
     q: (16, S, S) Q values, direction d's map in the state map's frame (a DQN's rotated outputs
     rotated back). action_mask: (S, S) bool, the dynamic mask of eq. (1), with at least one
-    pixel. openings (grasps only): a function ``(pixels (N, 2), directions (N,)) -> (N,)`` of
+    pixel, or (16, S, S) with one mask per direction (e.g. :func:`policy.masks.push_edge_mask`);
+    a direction without a pixel is never chosen. openings (grasps only): a function ``(pixels (N, 2), directions (N,)) -> (N,)`` of
     the planned jaw openings in pixels (:func:`nms_confidence`); None: ``config.open_px``.
 
     Pixels outside the mask are -inf, so they are never chosen whatever the sign of Q (a DQN's
@@ -140,19 +141,23 @@ def policy_nms(kind: str, q: np.ndarray, action_mask: np.ndarray, object_mask: n
     """
     q = np.asarray(q, float)
     action_mask = np.asarray(action_mask, bool)
-    if q.shape != (NUM_DIRECTIONS, *action_mask.shape):
-        raise ValueError(f"q must be (16, {action_mask.shape[0]}, {action_mask.shape[1]}), got {q.shape}")
+    shape = action_mask.shape[-2:]
+    if q.shape != (NUM_DIRECTIONS, *shape) or action_mask.shape not in (shape, q.shape):
+        raise ValueError(f"q must be (16, S, S) and the mask (S, S) or (16, S, S), got "
+                         f"{q.shape} and {action_mask.shape}")
     if not action_mask.any():
         raise ValueError("the action mask is empty: there is no action to choose")
-    masked = np.where(action_mask[None], q, -np.inf).reshape(NUM_DIRECTIONS, -1)
+    full = np.broadcast_to(action_mask, q.shape)
+    masked = np.where(full, q, -np.inf).reshape(NUM_DIRECTIONS, -1)
     flat = masked.argmax(axis=1)
-    best = masked[np.arange(NUM_DIRECTIONS), flat]                                # (16,) finite
-    pixels = np.stack(np.unravel_index(flat, action_mask.shape), axis=1)          # (16, 2)
+    best = masked[np.arange(NUM_DIRECTIONS), flat]                    # (16,), -inf: no pixel
+    pixels = np.stack(np.unravel_index(flat, shape), axis=1)                      # (16, 2)
     directions = np.arange(NUM_DIRECTIONS)
     open_px = None if openings is None or kind == PUSH else openings(pixels, directions)
     pi = nms_confidence(kind, object_mask, pixels, config, directions=directions, openings=open_px)
-    shift = config.q_offset - min(float(q[:, action_mask].min()), 0.0)
-    scores = (best + shift) * pi
+    shift = config.q_offset - min(float(q[full].min()), 0.0)
+    allowed = np.isfinite(best)
+    scores = np.where(allowed, (np.where(allowed, best, 0.0) + shift) * pi, -np.inf)
     if scores.max() > 0:
         d = int(scores.argmax())
         return NMSChoice(tuple(int(x) for x in pixels[d]), d, float(scores[d]), pi, False)

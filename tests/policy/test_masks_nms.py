@@ -222,3 +222,40 @@ def test_finger_boxes_go_where_the_planned_fingers_go():
     choice = policy_nms(GRASP, np.zeros((16, S, S)), mask, obj,
                         openings=lambda p, k: opening_px(obj, p, grasp_angle(k), WS.resolution))
     assert not choice.fallback and choice.pi.max() == 1.0
+
+
+# --- the edge guard of the Q-map policies ----------------------------------------------------
+
+def test_push_edge_mask_keeps_pushes_whose_pusher_ends_inside_the_margin():
+    from chid.push import direction_angle
+    from policy.masks import push_edge_mask
+
+    ws = Workspace()
+    mask = np.zeros((ws.size, ws.size), bool)
+    mask[112, 200] = mask[112, 112] = True            # near the +x edge, and the centre
+    guarded = push_edge_mask(mask, 0.15, 0.05, ws)
+    assert guarded.shape == (16, ws.size, ws.size)
+    assert guarded[:, 112, 112].all()                 # 43 px from the centre stays 14 px inside
+    travel, edge = 0.15 / ws.resolution, 0.05 / ws.resolution
+    theta = direction_angle(np.arange(16))
+    end_col = 200 + travel * np.cos(theta)
+    np.testing.assert_array_equal(guarded[:, 112, 200], end_col <= ws.size - 1 - edge)
+    assert not guarded[0, 112, 200] and guarded[8, 112, 200]     # +x out, -x back in
+    assert not (guarded & ~mask[None]).any()          # never adds a start
+
+
+def test_policy_nms_with_a_mask_per_direction_never_picks_an_excluded_direction():
+    size = 32
+    q = np.zeros((16, size, size))
+    q[0, 16, 16] = 5.0                                # the best Q, direction 0
+    q[4, 16, 16] = 1.0
+    objects = np.zeros((size, size), bool)
+    objects[:, :] = True                              # pi > 0 everywhere
+    mask = np.zeros((16, size, size), bool)
+    mask[:, 16, 16] = True
+    assert policy_nms(PUSH, q, mask[0], objects).direction == 0
+    mask[0] = False                                   # direction 0 excluded
+    choice = policy_nms(PUSH, q, mask, objects)
+    assert choice.direction == 4 and choice.pixel == (16, 16) and not choice.fallback
+    with pytest.raises(ValueError, match="mask"):
+        policy_nms(PUSH, q, mask[:3], objects)
