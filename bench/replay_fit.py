@@ -10,6 +10,7 @@ cannot learn from them by Q-learning either. docs/policy.md "The cpu preset" quo
 
     python bench/replay_fit.py --checkpoint runs/dqn/last.pt
     python bench/replay_fit.py --checkpoint runs/dqn/last.pt --settings sgd-s8 adam-s4
+    python bench/replay_fit.py --checkpoint runs/dqn/last.pt --trained   # the run's own net
 """
 from __future__ import annotations
 
@@ -77,12 +78,36 @@ def fit(name, data, train, test, seed: int) -> list[tuple[int, float, float]]:
     return out
 
 
+def trained_q(checkpoint, data) -> None:
+    """The run's own Action-PNet on its replay: mean Q at the executed pixel per reward value,
+    and the in-sample ROC-AUC (what the trained net has learned of the rewards it was fed)."""
+    from policy.checkpoint import load_nets
+
+    net = load_nets(checkpoint)[1][PUSH]
+    angles = torch.as_tensor(action_angle(PUSH, np.arange(net.config.rotations)), dtype=torch.float32)
+    qs = []
+    with torch.no_grad():
+        for i in range(0, len(data["reward"]), 50):
+            a = torch.as_tensor(data["action"][i:i + 50])
+            q = net(torch.as_tensor(data["color"][i:i + 50]), torch.as_tensor(data["depth"][i:i + 50]),
+                    angles[a[:, 0]][:, None])[:, 0]
+            qs.append(q[torch.arange(len(a)), a[:, 1], a[:, 2]].numpy())
+    q, r = np.concatenate(qs), data["reward"]
+    print(f"the run's push net, in sample: ROC-AUC {roc_auc(q, r > 0):.3f} (r > 0 vs the rest)")
+    for v in np.unique(r.round(3)):
+        sel = r.round(3) == v
+        print(f"  r = {v:+g}: {int(sel.sum())} transitions, executed-pixel Q {q[sel].mean():+.3f} "
+              f"+- {q[sel].std():.3f}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="a policy-train last.pt (push phase)")
     p.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS))
     p.add_argument("--held-out", type=int, default=300, help="transitions held out (default 300)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trained", action="store_true",
+                   help="only score the run's own push net on its replay (no fitting)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -97,6 +122,9 @@ def main(argv=None) -> int:
     if n <= args.held_out + 10:
         print(f"replay_fit.py: error: {n} transitions; need more than --held-out + 10", file=sys.stderr)
         return 1
+    if args.trained:
+        trained_q(args.checkpoint, data)
+        return 0
     perm = np.random.default_rng(args.seed).permutation(n)
     test, train = perm[:args.held_out], perm[args.held_out:]
     values, counts = np.unique(data["reward"].round(3), return_counts=True)
