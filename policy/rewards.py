@@ -8,14 +8,21 @@ or aggregation (-0.5) from one of the push-reward functions registered in :data:
   eq. 8), :class:`prnet.PushReward`, from a checkpoint or the weights that ship with the package
   (torch is imported only when this one is made);
 * ``ground_truth``: the simulator's separation scores through :func:`chid.separation.push_label`;
-* ``local``: the baseline [16]: the occupancy by other objects of a ring around the pushed object;
-* ``final``: the paper's Model 1 (Table III): +0.5 only for the push that leaves the scene
-  separated (S reaches 1), 0 for any other change.
+* ``ring``: a proxy read from the simulator's segmentation (privileged): the occupancy by other
+  objects of a ring around the pushed object; it is not [16]'s reward (that is ``local``, below);
+* ``final``: the paper's Model 1 (Fig. 9, section IV-D): +0.5 only for the push that leaves the
+  scene separated (S reaches 1), 0 for any other change.
 
 Grasp reward, paper eq. (9): r_g = G - lambda * dTheta, G = 1.5 on success else 0.
 Depth-state-maps are (S, S) heights in meters above the table; seg maps as :mod:`chid.maps`.
-The ground-truth and local rewards read the environment's :class:`chid.config.LabelConfig` (its
-margin; its clearance cap, in pixels of the environment's workspace, is the local ring's width).
+The ground-truth and ring rewards read the environment's :class:`chid.config.LabelConfig` (its
+margin; its clearance cap, in pixels of the environment's workspace, is the ring's width).
+
+The local reward of Yang et al. [16] (paper sections I, II and IV-C: "the maximum Q value of local
+area around the push point before and after the pushing action") needs a Q network, so it is no
+entry of :data:`PUSH_REWARDS`: :func:`local_q_reward` judges two Q stacks, and ``policy-train
+--reward local`` computes them with the Action-PNet it is training
+(:meth:`policy.train.Trainer.local_push_reward`).
 """
 from __future__ import annotations
 
@@ -30,12 +37,15 @@ from chid.workspace import Workspace
 from policy.masks import to_pixels
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
-PUSH_REWARD_NAMES = ("prnet", "ground_truth", "local", "final")   # the keys of PUSH_REWARDS below
+PUSH_REWARD_NAMES = ("prnet", "ground_truth", "ring", "final")   # the keys of PUSH_REWARDS below
+# RewardConfig.push may also name [16]'s "local", which the environment gets as a function built
+# with a Q network (policy-train --reward local), never from the registry.
+PUSH_REWARD_SOURCES = PUSH_REWARD_NAMES + ("local",)
 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    push: str = "prnet"               # the paper's; PUSH_REWARD_NAMES lists the others
+    push: str = "prnet"               # the paper's; PUSH_REWARD_SOURCES lists the others
     no_change: float = -0.1
     push_out: float = -5.0
     grasp_success: float = 1.5        # G of eq. (9)
@@ -50,13 +60,17 @@ class RewardConfig:
     # smallest footprint (a salt shaker at -10% size, 11 cm^2 = 100 px).
     change_area: float = 0.0008       # m^2
     change_band: tuple[float, float] = (0.02, 0.3)   # m: the released band
-    # local ([16]): ring between the object and its dilation by ring_px() (chid's clearance cap,
+    # ring: the ring between the object and its dilation by ring_px() (chid's clearance cap,
     # 2 cm = 6 px); the push separates when the ring's occupancy by other objects falls by this.
-    local_margin: float = 0.05
+    ring_margin: float = 0.05
+    # local ([16]): the push separates when the largest Q within local_radius_px() of the push
+    # point rose by more than this. The paper gives no threshold: any rise.
+    local_q_margin: float = 0.0
 
     def __post_init__(self):
-        if self.push not in PUSH_REWARD_NAMES:
-            raise ValueError(f"unknown push reward {self.push!r}; choose from {PUSH_REWARD_NAMES}")
+        if self.push not in PUSH_REWARD_SOURCES:
+            raise ValueError(f"unknown push reward {self.push!r}; "
+                             f"choose from {PUSH_REWARD_SOURCES}")
         if self.change_area < 0 or not 0 <= self.change_band[0] < self.change_band[1]:
             raise ValueError("need change_area >= 0 and 0 <= change band low < high")
 
@@ -114,14 +128,16 @@ def ring_occupancy(seg: np.ndarray, obj: int, ring_px: int) -> float:
     return float(np.count_nonzero(ring & (seg > 0)) / max(1, np.count_nonzero(ring)))
 
 
-def local_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
-                 workspace: Workspace) -> float:
-    """The baseline [16]: +0.5 when the pushed object's neighbourhood got emptier, else -0.5."""
+def ring_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+                workspace: Workspace) -> float:
+    """A segmentation proxy (privileged: it reads the simulator's instance segmentation): +0.5
+    when the ring around the pushed object lost more than ``ring_margin`` of its occupancy by
+    other objects, else -0.5."""
     if pushed is None:
         return AGGREGATION_REWARD
     ring = ring_px(label, workspace)
     drop = ring_occupancy(before.seg, pushed, ring) - ring_occupancy(after.seg, pushed, ring)
-    return SEPARATION_REWARD if drop > config.local_margin else AGGREGATION_REWARD
+    return SEPARATION_REWARD if drop > config.ring_margin else AGGREGATION_REWARD
 
 
 def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
@@ -131,6 +147,39 @@ def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig
     0 for any other change (no judgement of the pushes before it)."""
     done = after.score >= 1.0 - 1e-9 and before.score < 1.0 - 1e-9
     return SEPARATION_REWARD if done else 0.0
+
+
+# --- the local reward of [16]: the change of the largest Q near the push point --------------------
+
+def local_radius_px(push_length: float, workspace: Workspace) -> int:
+    """The radius of [16]'s "local area around the push point" in pixels of ``workspace``: the
+    push's length (m; chid's :attr:`chid.config.PushConfig.length`, 15 cm = 43 px), the farthest
+    the pusher reaches from its start. The paper gives no size."""
+    return to_pixels(push_length, workspace)
+
+
+def local_max_q(q_maps: np.ndarray, pixel, radius_px: int) -> float:
+    """The largest Q over every heading and every pixel within ``radius_px`` (Euclidean) of
+    ``pixel`` (row, col). q_maps: (R, S, S) Q values of one state (:func:`policy.qnet.q_maps`)."""
+    q = np.asarray(q_maps)
+    r0, c0 = int(pixel[0]), int(pixel[1])
+    rows, cols = np.ogrid[:q.shape[1], :q.shape[2]]
+    near = (rows - r0) ** 2 + (cols - c0) ** 2 <= radius_px ** 2
+    if not near.any():
+        raise ValueError(f"pixel {tuple(pixel)} is not within {radius_px} px of a "
+                         f"{q.shape[1]} x {q.shape[2]} map")
+    return float(q[:, near].max())
+
+
+def local_q_reward(q_before: np.ndarray, q_after: np.ndarray, pixel, radius_px: int,
+                   config: RewardConfig = RewardConfig()) -> float:
+    """[16]'s judgement of a push from ``pixel`` (row, col): +0.5 when the largest Q within
+    ``radius_px`` of it (:func:`local_max_q`, over all headings) rose by more than
+    ``config.local_q_margin`` from the state before the push (``q_before``, (R, S, S)) to the
+    state after it (``q_after``), else -0.5. Push-outs and pushes without change are
+    :func:`push_reward`'s, as for every push reward."""
+    rise = local_max_q(q_after, pixel, radius_px) - local_max_q(q_before, pixel, radius_px)
+    return SEPARATION_REWARD if rise > config.local_q_margin else AGGREGATION_REWARD
 
 
 class PRNetPushReward:
@@ -147,13 +196,16 @@ class PRNetPushReward:
         return float(self.net(before.depth, after.depth, before.color, after.color).reward[0])
 
 
-PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "local": local_reward,
+PUSH_REWARDS = {"prnet": PRNetPushReward, "ground_truth": ground_truth_reward, "ring": ring_reward,
                 "final": final_reward}
 
 
 def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
     """The push-reward function called ``name``; ``prnet`` reads ``checkpoint`` (None: the
     weights that ship with the package)."""
+    if name == "local":
+        raise ValueError("the local reward of [16] reads a Q network: policy-train --reward local "
+                         "builds it from the Action-PNet it trains (policy.train.Trainer)")
     if name not in PUSH_REWARDS:
         raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
     if name == "prnet":

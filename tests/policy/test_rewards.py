@@ -6,8 +6,9 @@ from chid.config import LabelConfig
 from chid.workspace import Workspace
 from policy.env import Observation
 from policy.rewards import (RewardConfig, angle_difference, change_pixels, grasp_reward,
-                            ground_truth_reward, local_reward, make_push_reward, push_reward,
-                            ring_occupancy, ring_px, scene_changed)
+                            ground_truth_reward, local_max_q, local_q_reward, local_radius_px,
+                            make_push_reward, push_reward, ring_occupancy, ring_px, ring_reward,
+                            scene_changed)
 
 LABEL, WS = LabelConfig(), Workspace()
 
@@ -98,7 +99,7 @@ def test_ring_width_is_the_clearance_cap_in_pixels():
     assert ring_px(LabelConfig(clearance_cap=0.035), WS) == 10
 
 
-def test_local_reward_rings():
+def test_ring_reward_reads_the_segmentation_around_the_pushed_object():
     seg = np.zeros((S, S), np.uint8)
     seg[100:120, 100:120] = 1
     seg[100:120, 120:140] = 2                        # touching neighbour
@@ -113,10 +114,45 @@ def test_local_reward_rings():
     surrounded[100:120, 100:120] = 1
     assert ring_occupancy(surrounded, 0, 6) == 1.0
     assert ring_occupancy(seg, 2, 6) == 0.0          # no object 2 on the map
-    cfg = RewardConfig(push="local")
-    assert local_reward(obs(seg=seg), obs(seg=apart), 0, cfg, LABEL, WS) == 0.5
-    assert local_reward(obs(seg=apart), obs(seg=seg), 0, cfg, LABEL, WS) == -0.5
-    assert local_reward(obs(seg=seg), obs(seg=apart), None, cfg, LABEL, WS) == -0.5
+    cfg = RewardConfig(push="ring")
+    assert ring_reward(obs(seg=seg), obs(seg=apart), 0, cfg, LABEL, WS) == 0.5
+    assert ring_reward(obs(seg=apart), obs(seg=seg), 0, cfg, LABEL, WS) == -0.5
+    assert ring_reward(obs(seg=seg), obs(seg=apart), None, cfg, LABEL, WS) == -0.5
+    assert make_push_reward("ring") is ring_reward
+
+
+def test_local_area_is_the_push_length_around_the_push_point():
+    assert local_radius_px(0.15, WS) == 43            # 0.15 m / 0.0035 m/px = 42.9
+    assert local_radius_px(0.15, Workspace(size=448)) == 86
+
+
+def test_local_q_reward_is_the_rise_of_the_largest_q_near_the_push_point():
+    before = np.zeros((16, S, S), np.float32)
+    before[3, 50, 50] = 0.25
+    before[7, 150, 150] = 0.9                        # far from the push: never read
+    after = before.copy()
+    after[3, 50, 50] = 0.0
+    after[11, 50, 60] = 0.75                         # 10 px away, another heading
+    assert local_max_q(before, (50, 50), 10) == pytest.approx(0.25)
+    assert local_max_q(after, (50, 50), 10) == pytest.approx(0.75)   # on the disk's edge
+    assert local_max_q(after, (50, 50), 9) == pytest.approx(0.0)     # just outside it
+    assert local_max_q(before, (150, 150), 0) == pytest.approx(0.9)
+    assert local_q_reward(before, after, (50, 50), 10) == 0.5        # rose by 0.5
+    assert local_q_reward(after, before, (50, 50), 10) == -0.5       # fell by 0.5
+    assert local_q_reward(before, before, (50, 50), 10) == -0.5      # no rise: margin 0
+    assert local_q_reward(before, after, (50, 50), 10, RewardConfig(local_q_margin=0.5)) == -0.5
+    assert local_q_reward(before, after, (50, 50), 10, RewardConfig(local_q_margin=0.49)) == 0.5
+    # a disk clipped by the border; negative Q (a DQN's usual) compares the same way
+    edge = np.full((16, S, S), -0.4, np.float32)
+    lower = edge - 0.1
+    assert local_max_q(edge, (0, 0), 5) == pytest.approx(-0.4)
+    assert local_q_reward(lower, edge, (0, 0), 5) == 0.5
+    with pytest.raises(ValueError, match="not within"):
+        local_max_q(edge, (-20, -20), 5)
+    # it needs a Q network, so the environment's registry refuses to build it
+    with pytest.raises(ValueError, match="reads a Q network"):
+        make_push_reward("local")
+    assert RewardConfig(push="local").push == "local"
 
 
 @pytest.mark.slow          # imports torch
