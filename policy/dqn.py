@@ -14,6 +14,10 @@ does, per environment step t::
     replay.update_priorities(batch["index"], out["td_error"].cpu().numpy())
     sync_target(online, target, updates_done, config)
 
+The paper's Non-RL pushing baseline (section IV-C) trains the same net supervised instead:
+:func:`supervised_update` replaces :func:`update` for Action-PNet, a binary cross-entropy on the
+executed pixel whose target says whether the push reward judged the push separating.
+
 Shapes: B samples, R headings, (S, S) stored maps; an action is (rotation index k, row, col).
 """
 from __future__ import annotations
@@ -108,6 +112,32 @@ def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: 
     loss.backward()
     optimizer.step()
     return {"loss": loss.item(), "td_error": td_error}
+
+
+def separation_target(reward: torch.Tensor) -> torch.Tensor:
+    """(B,) float 1 where a push's reward is positive (the push reward's +0.5: separating), else
+    0 (aggregation -0.5, no change -0.1, push-out -5, and the final reward's 0)."""
+    return (reward > 0).float()
+
+
+def supervised_update(online: QNet, optimizer: torch.optim.Optimizer, batch: dict,
+                      angles) -> dict:
+    """One gradient step of the Non-RL pushing baseline on a replay batch: Action-PNet's output
+    at the executed pixel and heading is a logit, trained by importance-weighted binary
+    cross-entropy towards :func:`separation_target` (no target net, no gamma: the label of
+    this push alone). Returns ``loss`` (float) and ``td_error``, the (B,) target minus the
+    predicted probability, which the replay's priorities read as they read a TD error."""
+    angles = torch.as_tensor(angles, dtype=torch.float32, device=batch["depth"].device)
+    q = executed_q(online, batch, angles)                                     # (B, 1, S, S)
+    a = batch["action"]
+    logit = q[torch.arange(len(a), device=q.device), 0, a[:, 1], a[:, 2]]
+    target = separation_target(batch["reward"])
+    per_sample = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    loss = (batch["weight"] * per_sample).mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return {"loss": loss.item(), "td_error": (target - torch.sigmoid(logit)).detach()}
 
 
 def sync_target(online: QNet, target: QNet, step: int, config: DQNConfig) -> bool:

@@ -193,7 +193,8 @@ def get_preset(name: str) -> DQNPreset:
         raise ValueError(f"unknown DQN preset {name!r}; choose from {', '.join(PRESETS)}") from None
 
 
-REWARD_SOURCES = ("prnet", "ground_truth", "final")
+REWARD_SOURCES = ("prnet", "ground_truth", "final", "local")
+METHODS = ("dqn", "supervised")
 
 
 @dataclass(frozen=True)
@@ -202,8 +203,14 @@ class TrainConfig:
 
     preset: DQNPreset = field(default_factory=lambda: PRESETS["cpu"])
     preset_name: str = "cpu"
-    # Push reward (section III-C): PR-Net (the paper), the simulator's label, or only a final
-    # reward once the scene is separated (the paper's Model 1 of Table III).
+    # How Action-PNet learns: "dqn" (the paper's method), or "supervised", the paper's Non-RL
+    # pushing baseline (section IV-C, Table I): the same net trained by binary cross-entropy on
+    # the executed pixel, its target 1 when the push reward judged the push separating (+0.5),
+    # then used greedily; gamma plays no part. Action-GNet learns by DQN either way.
+    method: str = "dqn"
+    # Push reward (section III-C): PR-Net (the paper), the simulator's label, only a final
+    # reward once the scene is separated (the paper's Model 1 of Fig. 9), or the local reward of
+    # [16] (the rise of Action-PNet's largest Q near the push point, policy.rewards.local_q_reward).
     reward: str = "prnet"
     prnet: str | None = None               # PR-Net checkpoint for reward "prnet"; None: the
                                            # package's shipped weights (prnet.shipped)
@@ -232,6 +239,12 @@ class TrainConfig:
     def __post_init__(self):
         if self.reward not in REWARD_SOURCES:
             raise ValueError(f"unknown push reward {self.reward!r}; choose from {REWARD_SOURCES}")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
+        if self.method == "supervised" and self.reward == "local":
+            raise ValueError("the supervised method's targets are the push reward's separation "
+                             "judgements; the local reward of [16] judges by the net's own Q, "
+                             "which a supervised net does not estimate")
         lo, hi = self.objects
         if not 1 <= lo <= hi:
             raise ValueError(f"need 1 <= objects min <= max, got {lo} {hi}")

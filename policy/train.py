@@ -2,8 +2,11 @@
 III-C, IV-A), on chid's training scenes.
 
 Two phases, as the paper: Action-PNet learns on push episodes from the push reward (-0.1 without
-change, -5 for a push-out, otherwise +-0.5 from PR-Net, the simulator's label, or the final-only
-reward of Model 1); then Action-GNet learns on grasp episodes from eq. (9). Every step is one
+change, -5 for a push-out, otherwise +-0.5 from PR-Net, the simulator's label, the final-only
+reward of Model 1, or the local reward of [16] from Action-PNet's own Q); then Action-GNet learns
+on grasp episodes from eq. (9). ``--method supervised`` trains Action-PNet as the paper's Non-RL
+pushing baseline instead (:func:`policy.dqn.supervised_update`: binary cross-entropy towards the
+push reward's separation judgement; the same acting, replay and learned stop). Every step is one
 environment step and one DQN update (:mod:`policy.dqn`): the action is epsilon-greedy over
 eq. (2)'s masked, PolicyNMS-suppressed Q (a random pixel of the mask and a random heading with
 probability epsilon, annealed over each phase), the TD target's max runs over the next state's
@@ -39,8 +42,9 @@ from chid.files import atomic_path, write_csv, write_json
 from policy.actions import GRASP, PUSH, Action, action_angle
 from policy.baselines import DQNPolicy
 from policy.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
-from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, sync_target,
-                        to_tensors, update)
+from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, running_mean
+from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
+                        sync_target, to_tensors, update)
 from policy.dqn_config import PRESETS, TrainConfig, get_preset
 from policy.env import EnvConfig, PushGraspEnv
 from policy.qnet import QNet
@@ -96,7 +100,11 @@ class Trainer:
         rewards = dataclasses.replace(
             base.rewards, push=config.reward,
             angle_weight=base.rewards.angle_weight if config.angle_reward else 0.0)
-        fn = push_reward_fn or make_push_reward(config.reward, config.prnet, str(self.device))
+        if push_reward_fn is None:
+            push_reward_fn = (self.local_push_reward if config.reward == "local"
+                              else make_push_reward(config.reward, config.prnet, str(self.device)))
+        fn = push_reward_fn
+        self.pushing: Action | None = None      # the push being executed (read by the local reward)
         self.sim = Simulation()
         catalogue = load_catalogue(base.catalogue)
         # room for a push and a grasp episode of the largest n (and for an evaluation's both)
@@ -120,6 +128,18 @@ class Trainer:
 
     def close(self) -> None:
         self.sim.close()
+
+    def local_push_reward(self, before, after, pushed, config, label, workspace) -> float:
+        """The local reward of [16] (section IV-C): Action-PNet's largest Q within the push's
+        length of the push point, over all headings, after the push against before it
+        (:func:`policy.rewards.local_q_reward`); the online net as it acts now."""
+        from policy.rewards import local_q_reward, local_radius_px
+
+        if self.pushing is None:
+            raise RuntimeError("the local reward needs the push being executed (Trainer.pushing)")
+        radius = local_radius_px(self.envs["difficult"].config.push.length, workspace)
+        return local_q_reward(self.policy.q_maps(before, PUSH), self.policy.q_maps(after, PUSH),
+                              self.pushing.pixel, radius, config)
 
     # --- acting and learning ----------------------------------------------------------------
 
@@ -152,8 +172,12 @@ class Trainer:
         sample = self.replay.sample(dqn.batch_size, self.rng, self.state.phase_step)
         t1 = time.perf_counter()
         net = self.nets[kind].train()
-        out = update(net, self.targets[kind], self.optimizers[kind],
-                     to_tensors(sample, self.device), dqn, self.angles[kind])
+        batch = to_tensors(sample, self.device)
+        if kind == PUSH and self.config.method == "supervised":    # the Non-RL pushing baseline
+            out = supervised_update(net, self.optimizers[kind], batch, self.angles[kind])
+        else:
+            out = update(net, self.targets[kind], self.optimizers[kind], batch, dqn,
+                         self.angles[kind])
         net.eval()
         t2 = time.perf_counter()
         self.replay.update_priorities(sample["index"], out["td_error"].cpu().numpy())
@@ -193,6 +217,7 @@ class Trainer:
             if action is None:
                 break
             reward_before = self.timings["reward"]
+            self.pushing = action if kind == PUSH else None
             result = env.step(action)
             t2 = time.perf_counter()
             nxt = result.observation
@@ -341,25 +366,20 @@ def recent_success(rows: list[dict], kind: str, last: int = 10) -> float:
 
 
 def plot_curves(rows: list[dict], path: Path) -> None:
-    """Pushes per push episode and grasp success per grasp episode against the step (the
-    paper's Figs. 9-10), with a 10-episode running mean."""
+    """Pushes per push episode and grasp success per grasp episode against the phase's step
+    (the paper's Figs. 9-10), with a :data:`CURVE_WINDOW`-episode running mean."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, kind, label in ((axes[0], PUSH, "pushes per episode"),
-                            (axes[1], GRASP, "grasp success per episode")):
-        rs = [r for r in rows if r["row"] == "episode" and r["phase"] == kind]
-        x = np.array([r["step"] for r in rs])
-        y = np.array([r["actions"] if kind == PUSH else r["grasped"] / max(1, r["actions"])
-                      for r in rs], float)
-        if len(rs):
+    for ax, kind in zip(axes, (PUSH, GRASP)):
+        x, y = curve_points(rows, kind)
+        if len(x):
             ax.plot(x, y, ".", alpha=0.3)
-            k = min(10, len(y))
-            ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), "-")
-        ax.set_xlabel("training step")
-        ax.set_ylabel(label)
+            ax.plot(*running_mean(x, y), "-")
+        ax.set_xlabel(f"{kind} training step")
+        ax.set_ylabel(CURVE_LABELS[kind])
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -385,7 +405,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
 def get_args_parser():
     from chid.cli import OneLineParser
     from chid.config import field_default
-    from policy.dqn_config import REWARD_SOURCES
+    from policy.dqn_config import METHODS, REWARD_SOURCES
 
     p = OneLineParser(prog="policy-train", description="Train Action-PNet, then Action-GNet, "
                       "by deep Q-learning on chid's training scenes (paper section IV-A).")
@@ -394,8 +414,18 @@ def get_args_parser():
                    help="nets, replay and update constants (default %(default)s)")
     p.add_argument("--push-steps", type=int, help="Action-PNet steps (default: the preset's)")
     p.add_argument("--grasp-steps", type=int, help="Action-GNet steps (default: the preset's)")
+    p.add_argument("--method", choices=METHODS, default=field_default(TrainConfig, "method"),
+                   help="how Action-PNet learns: dqn, or supervised (the paper's Non-RL pushing "
+                        "baseline: binary cross-entropy towards the push reward's separation "
+                        "judgement); default %(default)s")
     p.add_argument("--reward", choices=REWARD_SOURCES, default=field_default(TrainConfig, "reward"),
-                   help="push reward (default %(default)s)")
+                   help="push reward: prnet, ground_truth (the simulator's label), final (only "
+                        "the separating push, Model 1), local ([16]: the rise of the largest Q "
+                        "near the push point); default %(default)s")
+    lo, hi = field_default(TrainConfig, "objects")
+    p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=(lo, hi),
+                   help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
+                        f"ablations of Figs. 9-10: 6 6)")
     p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
     p.add_argument("--no-nms", action="store_true", help="greedy actions without PolicyNMS")
     p.add_argument("--no-angle-reward", action="store_true", help="eq. (9) without -lambda dTheta")
@@ -416,8 +446,9 @@ def config_from_args(args) -> TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {value}")
             dqn = dataclasses.replace(dqn, **{name: value})
     preset = dataclasses.replace(preset, dqn=dqn)
-    return TrainConfig(preset=preset, preset_name=args.preset, reward=args.reward,
-                       prnet=args.prnet, nms=not args.no_nms, angle_reward=not args.no_angle_reward,
+    return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
+                       reward=args.reward, prnet=args.prnet, nms=not args.no_nms,
+                       angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
                        seed=args.seed)
 
 

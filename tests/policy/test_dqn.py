@@ -9,7 +9,10 @@ from policy.dqn import (
     make_optimizer,
     make_target,
     next_q_max,
+    executed_q,
     seed_everything,
+    separation_target,
+    supervised_update,
     sync_target,
     td_target,
     to_tensors,
@@ -155,3 +158,52 @@ def test_a_tiny_run_learns_which_pixel_pays(one_thread):
     values = [float(q[a]) for a, _, _ in transitions]
     assert values[0] > max(values[1:]) + 0.2, values
     assert abs(values[0] - 1.0) < 0.25 and abs(np.mean(values[1:]) - 0.5) < 0.25, values
+
+
+def test_the_supervised_target_is_a_separating_push_reward():
+    rewards = torch.tensor([0.5, -0.5, -0.1, -5.0, 0.0])     # separation, aggregation, no change,
+    assert separation_target(rewards).tolist() == [1.0, 0, 0, 0, 0]   # push-out, final's 0
+
+
+def test_supervised_update_is_weighted_cross_entropy_on_the_executed_pixel(one_thread):
+    size = 32
+    seed_everything(0)
+    angles = direction_angle(np.array([0, 8]))
+    color, depth, transitions = toy_transitions(size)
+    online = QNet(QNetConfig(trunk="compact", input_size=size, rotations=2)).train()
+    optimizer = make_optimizer(online, DQNConfig(optimizer="adam", lr=0.01))
+    batch = {"color": torch.as_tensor(color)[None].expand(3, -1, -1, -1),
+             "depth": torch.as_tensor(depth)[None].expand(3, -1, -1),
+             "action": torch.tensor([t[0] for t in transitions[:3]]),
+             "reward": torch.tensor([0.5, -0.5, -0.1]), "weight": torch.tensor([1.0, 0.5, 2.0])}
+    with torch.no_grad():
+        q = executed_q(online, batch, torch.as_tensor(angles, dtype=torch.float32))
+    a = batch["action"]
+    logit = q[torch.arange(3), 0, a[:, 1], a[:, 2]]
+    p = torch.sigmoid(logit)
+    bce = -torch.stack([torch.log(p[0]), torch.log(1 - p[1]), torch.log(1 - p[2])])
+    out = supervised_update(online, optimizer, batch, angles)
+    assert out["loss"] == pytest.approx(float((batch["weight"] * bce).mean()), rel=1e-5)
+    np.testing.assert_allclose(out["td_error"].numpy(), [1 - p[0], -p[1], -p[2]], rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_a_tiny_supervised_run_predicts_which_push_separates(one_thread):
+    size = 32
+    rng = seed_everything(0)
+    angles = direction_angle(np.array([0, 8]))
+    replay = PrioritizedReplay(ReplayConfig(capacity=8, size=size, beta_steps=100))
+    color, depth, transitions = toy_transitions(size)
+    for action, reward, done in transitions:          # the rewarded push separates: +0.5
+        replay.add(color, depth, action, 0.5 if reward else -0.5, done, color, depth)
+    online = QNet(QNetConfig(trunk="compact", input_size=size, rotations=2)).train()
+    optimizer = make_optimizer(online, DQNConfig(optimizer="adam", lr=0.01))
+    for step in range(1, 101):
+        sample = replay.sample(8, rng, step)
+        out = supervised_update(online, optimizer, to_tensors(sample, "cpu"), angles)
+        replay.update_priorities(sample["index"], out["td_error"].numpy())
+    online.eval()
+    with torch.no_grad():
+        q = online(torch.as_tensor(color)[None], torch.as_tensor(depth)[None], angles)[0]
+    p = [float(torch.sigmoid(q[a])) for a, _, _ in transitions]
+    assert p[0] > 0.8 and max(p[1:]) < 0.2, p

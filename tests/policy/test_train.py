@@ -65,7 +65,9 @@ def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
             trainer.state.rows.append(trainer.episode(PUSH))
         # no target sync within 40 updates: the target is the initial net, so the TD error on
         # the stored transitions measures the online net's fit alone
-        assert trainer.state.updates[PUSH] == 40 < config.preset.dqn.target_update
+        # (updates start once learning_starts transitions are stored)
+        first = config.preset.dqn.learning_starts - 1
+        assert trainer.state.updates[PUSH] == 40 - first < config.preset.dqn.target_update
         before = replay_td(trainer, initial)
         after = replay_td(trainer, trainer.nets[PUSH].state_dict())
         assert after < 0.8 * before, (before, after)
@@ -75,7 +77,8 @@ def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
     out = tmp_path / "run"
     config = tiny(8, 4)
     state = train(config, out, progress=False).state
-    assert state.step == 12 and state.phase == 2 and state.updates == {PUSH: 8, GRASP: 4}
+    assert state.step == 12 and state.phase == 2
+    assert state.updates == {PUSH: 8 - first, GRASP: 4 - first}     # a replay per phase
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "curves.png", "last.pt", "metrics.csv"]
     rows = state.rows
     assert {r["phase"] for r in rows if r["row"] == "episode"} == {PUSH, GRASP}
@@ -179,6 +182,8 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
          "--prnet is for --reward prnet"),
         (["--out", out, "--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
         (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
+        (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
+        (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
         (["--out", str(tmp_path / "full"), "--reward", "final"], 1, "choose a new one"),
         (["--out", str(tmp_path / "file" / "run"), "--reward", "final"], 1, "cannot write"),
@@ -253,3 +258,42 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     for k in (PUSH, GRASP):
         for name, x in whole.nets[k].state_dict().items():
             assert torch.equal(x, resumed["nets"][k][name]), name
+
+
+@pytest.mark.slow
+def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
+    from policy.actions import Action
+    from policy.rewards import RewardConfig
+
+    trainer = Trainer(tiny(1, 0, reward="local"), tmp_path)
+    try:
+        before, after = observation(), observation()
+        q = {id(before): np.zeros((16, S, S), np.float32),
+             id(after): np.zeros((16, S, S), np.float32)}
+        q[id(after)][5, 50, 50 + 43] = 0.3      # 43 px from the push point: the push's 15 cm
+        trainer.policy.q_maps = lambda obs, kind: q[id(obs)]
+        trainer.pushing = Action(PUSH, (50, 50), 0)
+        args = (None, RewardConfig(), trainer.envs["easy"].config.label, trainer.sim.workspace)
+        assert trainer.local_push_reward(before, after, *args) == 0.5
+        assert trainer.local_push_reward(after, before, *args) == -0.5
+        trainer.pushing = Action(PUSH, (50, 49), 0)                      # 44 px: outside
+        assert trainer.local_push_reward(before, after, *args) == -0.5
+        # the environment calls it: a training step's push reward is one of the push rewards
+        trainer.policy.q_maps = DQNPolicy.q_maps.__get__(trainer.policy)
+        trainer.run(progress=False)
+        episode = [r for r in trainer.state.rows if r["row"] == "episode"]
+        assert trainer.state.step == 1 and len(episode) == 1
+        assert episode[0]["return"] in (-5.0, -0.1, -0.5, 0.5)
+    finally:
+        trainer.close()
+
+
+@pytest.mark.slow
+def test_the_supervised_method_trains_the_push_net_by_cross_entropy(tmp_path):
+    trainer = train(tiny(4, 0, method="supervised"), tmp_path / "run", progress=False)
+    state = trainer.state
+    assert state.step == 4 and state.updates[PUSH] == 3       # from the 2nd transition on
+    losses = [r["loss"] for r in state.rows if r["row"] == "episode" and r["loss"] != ""]
+    assert losses and all(0 < v < 5 for v in losses)          # cross-entropies of logits near 0
+    saved, _ = load_nets(tmp_path / "run" / "last.pt")
+    assert saved.method == "supervised"
