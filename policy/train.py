@@ -42,7 +42,7 @@ from chid.files import atomic_path, write_csv, write_json
 from policy.actions import GRASP, PUSH, Action, action_angle
 from policy.baselines import DQNPolicy
 from policy.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
-from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, running_mean
+from policy.curves import CURVE_LABELS, curve_points, running_mean
 from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
                         sync_target, to_tensors, update)
 from policy.dqn_config import PRESETS, TrainConfig, get_preset
@@ -100,10 +100,8 @@ class Trainer:
         rewards = dataclasses.replace(
             base.rewards, push=config.reward,
             angle_weight=base.rewards.angle_weight if config.angle_reward else 0.0)
-        if push_reward_fn is None:
-            push_reward_fn = (self.local_push_reward if config.reward == "local"
-                              else make_push_reward(config.reward, config.prnet, str(self.device)))
-        fn = push_reward_fn
+        fn = push_reward_fn or (self.local_push_reward if config.reward == "local" else
+                                make_push_reward(config.reward, config.prnet, str(self.device)))
         self.pushing: Action | None = None      # the push being executed (read by the local reward)
         self.sim = Simulation()
         catalogue = load_catalogue(base.catalogue)
@@ -367,7 +365,8 @@ def recent_success(rows: list[dict], kind: str, last: int = 10) -> float:
 
 def plot_curves(rows: list[dict], path: Path) -> None:
     """Pushes per push episode and grasp success per grasp episode against the phase's step
-    (the paper's Figs. 9-10), with a :data:`CURVE_WINDOW`-episode running mean."""
+    (the paper's Figs. 9-10), with a :data:`policy.curves.CURVE_WINDOW`-episode running
+    mean."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
