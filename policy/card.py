@@ -102,7 +102,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                 ["grasp success, mean of the tests' ratios (%)"]
                 + [f"{r['grasp_success_pct']:.1f}" for r in evaluation],
                 ["episodes ended by a push-out"] + [str(r["push_outs"]) for r in evaluation]]
-        if paper:
+        if paper and all(n in paper for n in ns):
             body += [["paper: separation success (%)"] + [_pct(paper[n][0]) for n in ns],
                      ["paper: pushes, mean"] + [f"{paper[n][1]:.2f}" for n in ns],
                      ["paper: grasp success (%)"] + [_pct(paper[n][2]) for n in ns]]

@@ -159,9 +159,14 @@ def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
                                 command, paper=paper_rows(), curves=curves and curves.name))
 
 
-def paper_rows() -> dict | None:
+def paper_rows() -> dict:
     """{n: (separation %, pushes mean, grasp %)} of the paper's proposed method (Tables I-II)."""
-    return None
+    from policy.paper_tables import (OBJECTS, TABLE_I_PUSHES, TABLE_I_SEPARATION,
+                                     TABLE_II_GRASP)
+
+    row = "The proposed method"
+    return {n: (TABLE_I_SEPARATION[row][n], TABLE_I_PUSHES[row][n][0], TABLE_II_GRASP[row][n])
+            for n in OBJECTS}
 
 
 def _eval_command(folder) -> str:
