@@ -40,8 +40,10 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                  "task": {"type": "robotics", "name": "push apart, then grasp, tightly packed objects"},
                  "dataset": {"type": "chid", "name": "CHID test kinds, seeded difficult scenes"},
                  "metrics": metrics}]}]}
+    made = [c for c in (training.get("command"), (fit or {}).get("command"),
+                        state.get("evaluation_command"), command) if c]
     lines = ["---", to_yaml(front).rstrip(), "---", "", f"# {name}", "",
-             f"Made by `{command}`.", "",
+             "Made by, in order:", "", "```bash", *made, "```", "",
              "Action-PNet and Action-GNet of the paper (section III-A): pixel-wise Q over 16 "
              "headings, computed by rotating the color- and depth-state-maps to each heading, "
              "running a fully convolutional net and rotating the Q map back. The policy acts by "

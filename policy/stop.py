@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -112,7 +113,8 @@ def plot_fit(q: np.ndarray, separated: np.ndarray, fit: dict, path: Path) -> Non
     plt.close(fig)
 
 
-def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = None) -> dict:
+def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = None,
+              command: str = "") -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit."""
     from chid.catalogue import load_catalogue
@@ -135,7 +137,7 @@ def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = No
                                     config.pushes_per_object, config.after_separation)
     finally:
         sim.close()
-    fit = {**fit_threshold(q, separated), "scenes": scenes, "seed": seed}
+    fit = {**fit_threshold(q, separated), "scenes": scenes, "seed": seed, "command": command}
     dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
     config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
     save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit)
@@ -161,7 +163,8 @@ def main(argv=None) -> int:
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
     try:
-        fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"))
+        fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"),
+                        command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}")
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     print(f"stop below q = {fit['threshold']:.4f}: balanced accuracy "
