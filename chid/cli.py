@@ -130,10 +130,11 @@ def generate_main(argv=None) -> int:
     from chid.generate import GenerateError, LocalPool, generate
 
     if args.backend == "ray":
-        from chid.ray_backend import RayCluster, import_ray
+        from chid.ray_backend import RayCluster
+        from chid.ray_tasks import ClusterError, import_ray
         try:
             import_ray()
-        except GenerateError as e:
+        except ClusterError as e:
             return fail(prog, str(e))
         backend = RayCluster(address=args.address, transfer=args.ray_transfer or "object-store")
         ran_on = "on the Ray cluster"

@@ -15,7 +15,8 @@ How a shard file reaches ``FILE.parts/`` (``transfer``):
 - ``shared-fs``: every node sees ``FILE.parts/`` at the same path (NFS, a cluster file system)
   and the task writes its shard there directly; nothing large crosses the object store.
 
-A worker that dies (killed, out of memory, a lost node) makes Ray run the task again, up to
+Connecting and Ray's retries are :class:`chid.ray_tasks.RayTasks`'s, shared with policy-eval. A
+worker that dies (killed, out of memory, a lost node) makes Ray run the task again, up to
 ``max_retries`` times. A shard is written under its final name only once complete, and the merge
 reads each shard index once, so a retried shard is never duplicated. An exception raised by the
 shard itself is not retried: shards are pure functions of the config, so it would only repeat.
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import socket
 import tempfile
 from dataclasses import dataclass
@@ -35,19 +37,9 @@ from typing import Callable, Iterator
 from chid import generate as gen
 from chid.config import GenerateConfig
 from chid.files import atomic_path
+from chid.ray_tasks import ClusterError, RayTasks, TaskFailed
 
-INSTALL = 'pip install -e ".[ray]"'
 TRANSFERS = ("object-store", "shared-fs")
-
-
-def import_ray():
-    """The ``ray`` module, or a :class:`~chid.generate.GenerateError` that says how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise gen.GenerateError(f"the Ray backend needs Ray, which is not installed; install it "
-                                f"with {INSTALL}") from None
-    return ray
 
 
 # --- the tasks (run on the cluster's workers) -------------------------------------------------
@@ -74,23 +66,12 @@ def shard_as_bytes(config_json: str, index: int) -> tuple[dict, bytes]:
 
 # --- the driver ---------------------------------------------------------------------------------
 
-def _reason(error: Exception) -> str:
-    """One line for a failed task: the shard's own exception, or Ray's first line."""
-    cause = getattr(error, "cause", None)
-    if isinstance(cause, Exception):
-        return f"{type(cause).__name__}: {cause}"
-    lines = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {lines[0] if lines else ''}"
-
-
 @dataclass(frozen=True)
 class RayCluster:
     """Run the shards as Ray tasks, one CPU each.
 
-    ``address``: as ``ray.init``'s: None connects to the cluster of ``RAY_ADDRESS`` or of a
-    ``ray start`` on this machine, else starts a local one for the run; ``"auto"`` needs a
-    running cluster; ``"HOST:PORT"`` is a head node's GCS address. A process that has called
-    ``ray.init`` itself keeps its connection, and ``address`` is not used.
+    ``address``: the cluster, as :class:`chid.ray_tasks.RayTasks`'s (None: ``RAY_ADDRESS``, else
+    a ``ray start`` on this machine, else a new local one; ``"auto"``; ``"HOST:PORT"``).
     """
 
     address: str | None = None
@@ -100,48 +81,26 @@ class RayCluster:
     def __post_init__(self):
         if self.transfer not in TRANSFERS:
             raise ValueError(f"unknown transfer {self.transfer!r}; choose from {TRANSFERS}")
-        if self.max_retries < 0:
-            raise ValueError(f"max_retries must be non-negative, got {self.max_retries}")
+        RayTasks(self.address, self.max_retries)  # checks max_retries
 
     @contextlib.contextmanager
     def connect(self) -> Iterator[Callable[..., Iterator[gen.ShardStats]]]:
-        ray = import_ray()
-        started = not ray.is_initialized()
-        if started:
+        with contextlib.ExitStack() as stack:
             try:
-                # Workers' output stays in the session logs of their node: pybullet's banners
-                # would otherwise interleave with the progress bar.
-                ray.init(address=self.address, log_to_driver=False)
-            except (ConnectionError, RuntimeError, ValueError) as e:
-                where = f"at {self.address}" if self.address else "(none running, none started)"
-                raise gen.GenerateError(f"cannot connect to a Ray cluster {where}: "
-                                        f"{_reason(e)}") from None
-        try:
-            yield self.run
-        finally:
-            if started:
-                ray.shutdown()
+                tasks = stack.enter_context(RayTasks(self.address, self.max_retries).connect())
+            except ClusterError as e:
+                raise gen.GenerateError(str(e)) from None
+            yield functools.partial(self.run, tasks)
 
-    def run(self, config: GenerateConfig, parts: Path, todo: list[int]) -> Iterator[gen.ShardStats]:
-        ray = import_ray()
-        options = dict(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)
+    def run(self, tasks: RayTasks, config: GenerateConfig, parts: Path, todo: list[int]
+            ) -> Iterator[gen.ShardStats]:
         text = config.to_json()
         if self.transfer == "shared-fs":
-            task = ray.remote(shard_into_folder).options(**options)
-            pending = {task.remote(text, k, str(parts)): k for k in todo}
+            finished = tasks.run(shard_into_folder, {k: (text, k, str(parts)) for k in todo})
         else:
-            task = ray.remote(shard_as_bytes).options(**options)
-            pending = {task.remote(text, k): k for k in todo}
+            finished = tasks.run(shard_as_bytes, {k: (text, k) for k in todo})
         try:
-            while pending:
-                (ref,), _ = ray.wait(list(pending), num_returns=1)
-                k = pending.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except ray.exceptions.RayError as e:
-                    raise gen.GenerateError(
-                        f"shard {k} failed on the Ray cluster ({_reason(e)}); finished shards are "
-                        f"kept, rerun with --resume") from None
+            for k, result in finished:
                 if self.transfer == "shared-fs":
                     stats = result
                 else:
@@ -149,7 +108,8 @@ class RayCluster:
                     with atomic_path(gen.shard_path(parts, k)) as tmp:
                         tmp.write_bytes(data)
                 yield gen.ShardStats(**stats)
+        except TaskFailed as e:
+            raise gen.GenerateError(f"shard {e.key} failed on the Ray cluster ({e.reason}); "
+                                    f"finished shards are kept, rerun with --resume") from None
         finally:
-            if ray.is_initialized():  # a failure or Ctrl-C: what is still queued is not wanted
-                for ref in pending:
-                    ray.cancel(ref, force=True)
+            finished.close()  # cancels the queued shards where this generator is closed early

@@ -1,4 +1,4 @@
-"""Shared fixtures: a private mesh cache and small generated CHID files."""
+"""Shared fixtures: a private mesh cache, small generated CHID files, a local Ray cluster."""
 import os
 import shutil
 import tempfile
@@ -32,3 +32,14 @@ def small_file(tmp_path_factory, small_config):
     path = tmp_path_factory.mktemp("chid") / "small.h5"
     generate(small_config, path, workers=1, progress=False)
     return path
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A 2-CPU Ray head on 127.0.0.1 for the session (tests/ray_cluster.py), skipped without Ray."""
+    from tests.ray_cluster import HAVE_RAY, local_cluster
+
+    if not HAVE_RAY:
+        pytest.skip('Ray is not installed: pip install -e ".[ray]"')
+    with local_cluster() as cluster:
+        yield cluster

@@ -1,36 +1,19 @@
 """chid-generate --backend ray: the local backend's file, Ray's retries without duplicates, resume,
-and one clear line where Ray is missing.
-
-The cluster is a 2-CPU head of ``ray start --head --block`` on the loopback address, its temp
-dir, token and its workers' TMPDIR in one folder; the processes and the folder are gone after the
-module (checked)."""
-import contextlib
+and one clear line where Ray is missing. The cluster: tests/ray_cluster.py."""
 import dataclasses
-import importlib.util
 import os
-import secrets
-import shutil
-import signal
-import socket
 import subprocess
 import sys
-import tempfile
-import time
-import types
-from pathlib import Path
-from typing import NamedTuple
 
 import pytest
 
 from chid import cli
 from chid.cli import FAILURE, USAGE_ERROR, generate_main
-from chid.generate import GenerateError, generate, parts_dir, run_shard, shard_path
+from chid.generate import GenerateError, generate, parts_dir, run_shard
 from chid.schema import open_pairs
 from tests.chid.test_generate import SMALL_FILE_DIGEST, content_digest
+from tests.ray_cluster import needs_ray
 
-# Imported by the cluster fixture, once the environment keeps Ray on the loopback.
-HAVE_RAY = importlib.util.find_spec("ray") is not None
-needs_ray = pytest.mark.skipif(not HAVE_RAY, reason='Ray is not installed: pip install -e ".[ray]"')
 SMALL_ARGS = ["--split", "train", "--pairs", "24", "--shard-size", "8", "--seed", "3"]  # small_config
 
 
@@ -78,119 +61,6 @@ def test_a_shared_parts_folder_missing_on_a_node_is_named(tmp_path, small_config
 
 # --- on a local cluster ---------------------------------------------------------------------------
 
-class Cluster(NamedTuple):
-    address: str
-    root: Path
-    ray: types.ModuleType
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _processes_of(session: int, text: str) -> list[int]:
-    """Processes in ``session`` (the head's; Ray's agents rename themselves) or whose command line
-    or environment mentions ``text``."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
-        try:
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            if fields[0] == "Z":
-                continue  # exited, waiting for its parent to reap it
-            if int(fields[3]) == session or any(
-                    text.encode() in (proc / name).read_bytes() for name in ("cmdline", "environ")):
-                pids.append(int(proc.name))
-        except (OSError, IndexError, ValueError):
-            pass
-    return pids
-
-
-def _stop(head: subprocess.Popen, root: Path) -> list[int]:
-    """Stop the head and everything it started. The pids that outlived it by 30 s (killed)."""
-    head.send_signal(signal.SIGTERM)  # --block: the head stops every process it started
-    try:
-        head.wait(30)
-    except subprocess.TimeoutExpired:
-        head.kill()
-        head.wait()
-    deadline = time.time() + 30
-    while _processes_of(head.pid, str(root)) and time.time() < deadline:
-        time.sleep(0.2)
-    left = _processes_of(head.pid, str(root))
-    for sig in (signal.SIGTERM, signal.SIGKILL):  # ours: in the head's session or its folder
-        for pid in _processes_of(head.pid, str(root)):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, sig)
-        time.sleep(5)
-    return left
-
-
-def _start_head(root: Path, env: dict) -> tuple[subprocess.Popen, str] | None:
-    """``ray start --head --block`` with 2 CPUs; it and its address once up, None if it died."""
-    port = _free_port()
-    head = subprocess.Popen(
-        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--port", str(port),
-         "--num-cpus", "2", "--temp-dir", str(root / "ray"), "--include-dashboard", "false",
-         "--disable-usage-stats"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and head.poll() is None:
-        if (root / "ray" / "ray_current_cluster").exists():  # written once the node is up
-            return head, f"127.0.0.1:{port}"
-        time.sleep(0.2)
-    _stop(head, root)  # a head that died on startup may leave its agents: killed
-    return None
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    """A 2-CPU Ray head on 127.0.0.1 for this module; no process or file of it is left after."""
-    if not HAVE_RAY:
-        pytest.skip('Ray is not installed: pip install -e ".[ray]"')
-    # Ray reads this when imported: drivers here must see it as the head does.
-    assert "ray" not in sys.modules, "ray was imported before the cluster fixture ran"
-    root = Path(tempfile.mkdtemp(prefix="chid-ray-"))  # short: Ray's socket paths must stay short
-    home_token = Path.home() / ".ray" / "auth_token"
-    had_home_token = home_token.exists()
-    token = root / "auth_token"  # else Ray writes ~/.ray/auth_token
-    token.write_text(secrets.token_hex(32))
-    (root / "tmp").mkdir()
-    # Ray on Windows and macOS is one machine on 127.0.0.1; on Linux it would take the machine's
-    # network address even for one node. The tests' traffic stays on the loopback.
-    env = {"RAY_AUTH_TOKEN_PATH": str(token), "RAY_USAGE_STATS_ENABLED": "0",
-           "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)  # the tests' drivers connect with the same token, on the loopback
-    head = None
-    try:
-        import ray
-
-        # Ray's startup deadlines are fixed (about 20 s for its agents): one more try where a
-        # busy machine made it miss them.
-        head_env = {**os.environ, "TMPDIR": str(root / "tmp")}  # the workers' scratch folders
-        for _ in range(2):
-            started = _start_head(root, head_env)
-            if started:
-                head, address = started
-                break
-        assert head is not None, "ray start --head did not come up in two tries (a busy machine?)"
-        yield Cluster(address, root, ray)
-    finally:
-        left = _stop(head, root) if head is not None else []
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        shutil.rmtree(root, ignore_errors=True)
-        assert not left, f"Ray processes left behind: {left}"
-        assert had_home_token or not home_token.exists(), "Ray wrote ~/.ray/auth_token"
-
-
 def _pairs(path) -> list[tuple[int, int]]:
     with open_pairs(path) as f:
         return list(zip(f["scene/id"][...].tolist(), f["scene/push_index"][...].tolist()))
@@ -198,11 +68,11 @@ def _pairs(path) -> list[tuple[int, int]]:
 
 @needs_ray
 @pytest.mark.slow
-def test_cli_on_a_running_cluster_writes_the_local_backends_file(cluster, small_file, tmp_path,
+def test_cli_on_a_running_cluster_writes_the_local_backends_file(ray_cluster, small_file, tmp_path,
                                                                  run_cli):
     out = tmp_path / "ray.h5"
     r = run_cli(generate_main, *SMALL_ARGS, "--out", out, "--quiet", "--backend", "ray",
-                "--address", cluster.address)
+                "--address", ray_cluster.address)
     assert r.returncode == 0, r.stderr
     assert "24 pairs from 7 scenes" in r.stdout and "on the Ray cluster" in r.stdout
     assert out.read_bytes() == small_file.read_bytes()
@@ -241,7 +111,7 @@ def _faulty_workers(marks: str, die_before: tuple[int, ...], die_after: tuple[in
 
 @needs_ray
 @pytest.mark.slow
-def test_dead_workers_are_retried_and_resume_skips_finished_shards(cluster, small_file,
+def test_dead_workers_are_retried_and_resume_skips_finished_shards(ray_cluster, small_file,
                                                                   small_config, tmp_path):
     # shared-fs: shard 1's part is complete under its final name when its worker dies, the
     # hardest case for duplicates; the CLI test above covers the object store.
@@ -255,13 +125,13 @@ def test_dead_workers_are_retried_and_resume_skips_finished_shards(cluster, smal
     marks = tmp_path / "marks"
     marks.mkdir()
     hook = _faulty_workers(str(marks), die_before=(0,), die_after=(1,))
-    cluster.ray.init(address=cluster.address, runtime_env={"worker_process_setup_hook": hook},
-                     log_to_driver=False)
+    ray_cluster.ray.init(address=ray_cluster.address,
+                         runtime_env={"worker_process_setup_hook": hook}, log_to_driver=False)
     try:
         generate(small_config, out, resume=True, progress=False,
                  backend=RayCluster(transfer="shared-fs", max_retries=2))
     finally:
-        cluster.ray.shutdown()
+        ray_cluster.ray.shutdown()
     assert (marks / "died-1-with-its-part-written").exists()
     attempts = sorted(p.name.split("-")[1] for p in marks.glob("shard-*"))
     assert attempts == ["0", "0", "1", "1"]  # each died once and ran again; 2 never ran
@@ -273,7 +143,8 @@ def test_dead_workers_are_retried_and_resume_skips_finished_shards(cluster, smal
 
 @needs_ray
 @pytest.mark.slow
-def test_a_shard_that_keeps_killing_its_worker_fails_in_one_line(cluster, small_config, tmp_path):
+def test_a_shard_that_keeps_killing_its_worker_fails_in_one_line(ray_cluster, small_config,
+                                                                 tmp_path):
     from chid.ray_backend import RayCluster
 
     out = tmp_path / "failed.h5"
@@ -281,13 +152,13 @@ def test_a_shard_that_keeps_killing_its_worker_fails_in_one_line(cluster, small_
     marks.mkdir()
     config = dataclasses.replace(small_config, pairs=8)  # one shard
     hook = _faulty_workers(str(marks), die_before=(0,), die_after=())
-    cluster.ray.init(address=cluster.address, runtime_env={"worker_process_setup_hook": hook},
-                     log_to_driver=False)
+    ray_cluster.ray.init(address=ray_cluster.address,
+                         runtime_env={"worker_process_setup_hook": hook}, log_to_driver=False)
     try:
         with pytest.raises(GenerateError) as e:
             generate(config, out, progress=False, backend=RayCluster(max_retries=0))
     finally:
-        cluster.ray.shutdown()
+        ray_cluster.ray.shutdown()
     message = str(e.value)
     assert message.startswith("shard 0 failed on the Ray cluster (") and "\n" not in message
     assert message.endswith("rerun with --resume")
