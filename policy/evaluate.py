@@ -265,7 +265,7 @@ def plot_pushes(summary: list[dict], path: Path) -> None:
 
 # --- running episodes, in this process or a pool ------------------------------------------------
 
-_worker: tuple | None = None
+_worker: tuple | None = None   # (config, (env, policy)) of this worker process
 
 
 def _make_runner(config: EvalConfig):
@@ -290,12 +290,14 @@ def policy_arguments(config: EvalConfig) -> dict:
 def _pool_episode(config: EvalConfig, n: int, scene: int, start: BenchmarkScene | None
                   ) -> tuple[dict, BenchmarkScene]:
     global _worker  # one simulation and policy per worker process, reused across episodes
-    if _worker is None:
+    if _worker is None or _worker[0] != config:   # a Ray worker may serve several runs
+        if _worker is not None:
+            _worker[1][0].sim.close()
         if config.reward == "prnet" or config.checkpoint is not None:
             import torch
             torch.set_num_threads(1)
-        _worker = _make_runner(config)
-    return play_episode(*_worker, config, n, scene, start)
+        _worker = (config, _make_runner(config))
+    return play_episode(*_worker[1], config, n, scene, start)
 
 
 def episode_plan(config: EvalConfig, scenes: ScenesFile | None = None
@@ -323,15 +325,21 @@ def config_for_scenes(config: EvalConfig, path: str, scenes: ScenesFile) -> Eval
 
 
 def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = True,
-                      scenes: ScenesFile | None = None) -> list[tuple[dict, BenchmarkScene]]:
+                      scenes: ScenesFile | None = None, backend=None
+                      ) -> list[tuple[dict, BenchmarkScene]]:
     """Every episode's row and its scene after the initial settle, in :func:`episode_plan`'s
-    order. ``scenes``: the loaded ``config.scenes`` (read here when not given)."""
+    order. ``scenes``: the loaded ``config.scenes`` (read here when not given). ``backend``:
+    None for this process (``workers`` 1) or a pool of ``workers`` processes, or a
+    :class:`chid.ray_tasks.RayTasks`, each episode a task on a Ray cluster. The rows do not
+    depend on which, apart from their ``wall_s``."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
     from policy.baselines import make_policy
     from policy.scenes_file import load_scenes
 
+    if backend is not None and workers != 1:
+        raise ValueError("workers is the local pool's; a Ray backend runs an episode per CPU")
     if config.scenes is not None and scenes is None:
         scenes = load_scenes(config.scenes)
     if scenes is not None and (config.scenes is None or scenes.catalogue != config.env.catalogue):
@@ -343,7 +351,9 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
     bar = tqdm(total=len(todo), unit="scene", disable=not progress, desc=f"policy-eval {config.policy}")
     results = []
     try:
-        if workers == 1:
+        if backend is not None:
+            results = _ray_episodes(backend, config, todo, bar)
+        elif workers == 1:
             env, policy = _make_runner(config)
             try:
                 for n, k, start in todo:
@@ -367,10 +377,32 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
     return results
 
 
+def _ray_episodes(backend, config: EvalConfig, todo: list, bar) -> list[tuple[dict, BenchmarkScene]]:
+    """``todo``'s episodes as tasks of ``backend`` (a :class:`chid.ray_tasks.RayTasks`), in
+    ``todo``'s order. Each worker keeps one simulation and policy (:func:`_pool_episode`); an
+    episode whose worker died runs again from its seeds, and only its one result is kept."""
+    from chid.ray_tasks import ClusterError, TaskFailed
+
+    results = [None] * len(todo)
+    with backend.connect() as tasks:
+        try:
+            for i, result in tasks.run(_pool_episode, {i: (config, n, k, start)
+                                                       for i, (n, k, start) in enumerate(todo)}):
+                results[i] = result
+                bar.update()
+        except TaskFailed as e:
+            if e.cause is not None:
+                raise e.cause from e             # the episode's own error, as the local pool's
+            n, k, _ = todo[e.key]
+            raise ClusterError(f"episode n = {n}, scene {k} failed on the Ray cluster "
+                               f"({e.reason})") from None
+    return results
+
+
 def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True,
-             scenes: ScenesFile | None = None) -> list[dict]:
+             scenes: ScenesFile | None = None, backend=None) -> list[dict]:
     """Every episode's row, in :func:`episode_plan`'s order ((n, scene) for seeded scenes)."""
-    return [row for row, _ in evaluate_episodes(config, workers, progress, scenes)]
+    return [row for row, _ in evaluate_episodes(config, workers, progress, scenes, backend)]
 
 
 def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
@@ -437,7 +469,15 @@ def get_args_parser():
     p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
                    "separation check (oracle) or the policy (learned); default: learned for "
                    "learned policies (dqn), oracle for the scripted ones")
-    p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
+    p.add_argument("--workers", type=int, help="processes of the local backend (default 1)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="this machine's processes (--workers) or an episode per task on a Ray "
+                        "cluster (pip install -e \".[ray]\"); the results are the same "
+                        "(default %(default)s)")
+    p.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="--backend ray's cluster: auto (the one this machine belongs to) or a "
+                        "head's HOST:PORT (default: RAY_ADDRESS, else a cluster on this machine, "
+                        "else a new local one)")
     p.add_argument("--out", required=True, type=Path, help="new directory for the results")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -450,8 +490,13 @@ def cli(argv=None) -> int:
     prog = "policy-eval"
     argv = sys.argv[1:] if argv is None else list(argv)
     args = get_args_parser().parse_args(argv)
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
+    if args.backend == "ray" and args.workers is not None:
+        return usage_error(prog, "--workers is for --backend local; on Ray every CPU of the "
+                                 "cluster runs an episode")
+    if args.backend != "ray" and args.address is not None:
+        return usage_error(prog, "--address needs --backend ray")
     if args.seed < 0:
         return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
     from policy.baselines import ALL_POLICIES
@@ -505,12 +550,22 @@ def cli(argv=None) -> int:
             return fail(prog, f"--scenes {e}")
         config = config_for_scenes(config, str(args.scenes), scenes)
         provenance["scenes_sha256"] = scenes.sha256
+    from chid.ray_tasks import ClusterError, RayTasks, import_ray
+    backend, ran_on = None, f"{args.workers or 1} workers"
+    if args.backend == "ray":
+        try:
+            import_ray()
+        except ClusterError as e:
+            return fail(prog, str(e))
+        backend, ran_on = RayTasks(address=args.address), "on the Ray cluster"
     t0 = time.perf_counter()
     try:
-        results = evaluate_episodes(config, args.workers, progress=not args.no_progress,
-                                    scenes=scenes)
+        results = evaluate_episodes(config, args.workers or 1, progress=not args.no_progress,
+                                    scenes=scenes, backend=backend)
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
         return fail(prog, f"--scenes {e}")
+    except ClusterError as e:                    # no cluster at --address, a task Ray gave up on
+        return fail(prog, str(e))
     rows = [row for row, _ in results]
     if save is not None:
         from policy.scenes_file import write_scenes
@@ -527,7 +582,7 @@ def cli(argv=None) -> int:
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")
     print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "
-          f"{args.workers} workers) -> {args.out}"
+          f"{ran_on}) -> {args.out}"
           + (f", scenes -> {save}" if save is not None else ""), file=sys.stderr)
     return 0
 
