@@ -4,6 +4,7 @@ The scripts are imported by nothing else, so without this they would break silen
 runs as a script (``python bench/NAME.py``), as its users run it; its numbers are not asserted
 (timings are noise here), only that it finishes and reports what its docstring promises.
 """
+import importlib.util
 import os
 import subprocess
 import sys
@@ -33,11 +34,14 @@ CASES = {
     "label_noise.py": (["--file", "{file}", "--pairs", 3, "--repeats", 2, "--png", "{tmp}/noise.png",
                         "--json", "{tmp}/noise.json"],
                        "implied accuracy ceiling"),
-    "loading.py": (["--file", "{file}", "--workers", 0, "--epochs", 1, "--batch-size", 8], "pairs/s"),
+    "loading.py": (["--file", "{file}", "--workers", 0, "--epochs", 1, "--batch-size", 8, "--lz4",
+                    "--parts"], "lz4"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
     "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
                       "reward latency"),
+    "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
+                         "--repeats", 1], "ray / local"),
     "storage.py": (["--file", "{file}"], "identical"),
 }
 
@@ -49,6 +53,8 @@ def test_every_script_has_a_case():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_bench_script_runs(name, small_file, tmp_path):
+    if name == "ray_overhead.py" and importlib.util.find_spec("ray") is None:
+        pytest.skip('Ray is not installed: pip install -e ".[ray]"')
     args, phrase = CASES[name]
     out = run_bench(name, *(str(a).format(file=small_file, tmp=tmp_path) for a in args))
     assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"
