@@ -26,13 +26,22 @@ the bench did before block reads), with ``--threads`` intra-op threads
 loader is timed R times, round robin, and the best pairs/s and least CPU per pair are kept.
 
 It prints pairs/s, MB/s of depth maps delivered, the CPU time per pair of the process and its
-workers (the figure to compare on a machine whose cores are shared), the ratios blocks / per
-pair, and what the blocks cost in randomness: the mean number of distinct scenes in a batch of
-each loader's order. The target is 4000 pairs/s with W=2. One run on a noisy machine; nothing
-is asserted.
+workers (the figure to compare on a machine whose cores are shared) and of this process alone,
+the ratios blocks / per pair, and what the blocks cost in randomness: the mean number of
+distinct scenes in a batch of each loader's order. The target is 4000 pairs/s with W=2. One run
+on a noisy machine; nothing is asserted.
+
+``--lz4`` also times the uint16 batch loader on a copy of the pairs read (``--limit``) whose
+image fields are re-encoded with HDF5's LZ4 filter (``hdf5plugin.LZ4``, lossless: the same
+bytes read back, checked) instead of the schema's Blosc-Zstd, in the same round robin, and
+prints both files' bytes per pair. ``--parts`` first splits a pair's cost in this process, CPU ms per pair
+over the same batches of blocks: reading its two depth maps into reused buffers (HDF5 and
+decompression), the same into fresh shared memory (as a worker does), and filling fresh shared
+memory of that size without reading (the page cost alone); for the LZ4 copy too with ``--lz4``.
 
 Run:  python bench/loading.py [--pairs 1000] [--file PATH] [--workers 0 2] [--epochs 2]
       [--batch-size 64] [--block-size 8] [--limit N] [--repeats 1] [--no-stage] [--threads 1]
+      [--lz4] [--parts]
 """
 from __future__ import annotations
 
@@ -42,11 +51,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import h5py
+import hdf5plugin
 import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Subset
 
 import chid
+from chid import schema
 from chid.config import GenerateConfig
 from chid.generate import generate
 from chid.sampler import BlockShuffleSampler
@@ -78,9 +90,9 @@ def cpu_seconds() -> float:
 
 
 def rate(loader: DataLoader, epochs: int, scale_m: float | None = None,
-         stage: bool = True) -> tuple[float, float, float]:
+         stage: bool = True) -> tuple[float, float, float, float]:
     """(pairs/s, MB/s of depth maps delivered as float32, CPU ms per pair of the process and its
-    workers) over ``epochs`` after one warm-up batch.
+    workers, CPU ms per pair of the process alone) over ``epochs`` after one warm-up batch.
 
     With ``stage``, each batch's before and after maps are copied into float32 buffers of this
     process that are reused from batch to batch, as ``pin_memory`` stages a batch for the GPU,
@@ -91,7 +103,7 @@ def rate(loader: DataLoader, epochs: int, scale_m: float | None = None,
     next(iter(loader))  # warm-up
     pairs = nbytes = 0
     buffers, scale = {}, torch.tensor(scale_m or 1.0, dtype=torch.float32)
-    t, cpu = time.perf_counter(), cpu_seconds()
+    t, cpu, own = time.perf_counter(), cpu_seconds(), own_cpu_seconds()
     for _ in range(epochs):
         for batch in loader:
             for key in ("before", "after"):
@@ -107,7 +119,77 @@ def rate(loader: DataLoader, epochs: int, scale_m: float | None = None,
                     buf.mul_(scale)
             pairs += batch["label"].shape[0]
     seconds, cpu = time.perf_counter() - t, cpu_seconds() - cpu   # the workers have exited
-    return pairs / seconds, nbytes / seconds / 1e6, cpu / pairs * 1e3
+    own = own_cpu_seconds() - own
+    return pairs / seconds, nbytes / seconds / 1e6, cpu / pairs * 1e3, own / pairs * 1e3
+
+
+def own_cpu_seconds() -> float:
+    """CPU time (user + system) of this process alone."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    return me.ru_utime + me.ru_stime
+
+
+def lz4_copy(src: Path, dst: Path, n: int) -> None:
+    """The first ``n`` pairs of ``src`` into a new ``dst``, image fields (one pair per chunk)
+    re-encoded with HDF5's LZ4 filter, the rest as stored; the root attributes but ``checksums``
+    (of the stored chunks, which change). Lossless: every field reads back the same bytes
+    (checked)."""
+    with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
+        g.attrs.update({k: v for k, v in f.attrs.items() if k != "checksums"})
+        g.attrs["num_pairs"] = n
+
+        def copy(name, ds):
+            if not isinstance(ds, h5py.Dataset):
+                return
+            image = ds.chunks[0] == 1
+            chunks = ds.chunks if image else (min(n, ds.chunks[0]), *ds.chunks[1:])
+            out = g.create_dataset(name, shape=(n, *ds.shape[1:]), dtype=ds.dtype, chunks=chunks,
+                                   **(dict(hdf5plugin.LZ4()) if image else schema.COMPRESSION))
+            out.attrs.update(dict(ds.attrs))
+            for a in range(0, n, 1024):        # a slice at a time: the color maps are GBs
+                out[a:a + 1024] = ds[a:min(a + 1024, n)]
+            for a in range(0, n, 1024):
+                assert out[a:a + 1024].tobytes() == ds[a:min(a + 1024, n)].tobytes(), name
+
+        f.visititems(copy)
+
+
+def stored_kb_per_pair(path: Path) -> tuple[float, float]:
+    """KB per pair stored (compressed) of the two depth maps, and of every field."""
+    with h5py.File(path, "r") as f:
+        sizes = {}
+        f.visititems(lambda name, ds: sizes.__setitem__(name, ds.id.get_storage_size())
+                     if isinstance(ds, h5py.Dataset) else None)
+        n = len(f["label"])
+    return (sizes["before/depth"] + sizes["after/depth"]) / n / 1e3, sum(sizes.values()) / n / 1e3
+
+
+def cost_parts(pairs: chid.PushPairs, batches: list[list[int]]) -> tuple[float, float, float]:
+    """CPU ms per pair, in this process, over ``batches`` of positions: reading the two depth
+    maps into reused buffers; reading them into fresh shared memory (``pairs[positions]`` as in a
+    worker); filling fresh shared memory of that size without reading."""
+    n = sum(len(b) for b in batches)
+    pairs[batches[0]]   # open the file
+    out = np.empty((max(len(b) for b in batches), *pairs._dataset("before/depth").shape[1:]),
+                   np.uint16)
+    t = own_cpu_seconds()
+    for b in batches:
+        _, rows, runs = pairs._locate(b)
+        for name in ("before/depth", "after/depth"):
+            pairs._read_rows(name, rows, runs, out=out[:len(rows)])
+    reused = own_cpu_seconds() - t
+    t = own_cpu_seconds()
+    for b in batches:
+        _, rows, runs = pairs._locate(b)
+        pairs._columns(rows, runs, shared=True)
+    shared = own_cpu_seconds() - t
+    t = own_cpu_seconds()
+    for b in batches:
+        for _ in range(2):
+            x = torch.empty(0, dtype=torch.uint16)
+            x.new(x._typed_storage()._new_shared(len(b) * out[0].size)).numpy().fill(1)
+    pages = own_cpu_seconds() - t
+    return reused / n * 1e3, shared / n * 1e3, pages / n * 1e3
 
 
 def scenes_per_batch(order: list[int], scene: np.ndarray, batch_size: int) -> float:
@@ -134,6 +216,10 @@ def main():
                         "leaves the batches untouched, as the bench did before block reads")
     p.add_argument("--threads", type=int, default=1,
                    help="intra-op threads of this process (default 1: the workers have the cores)")
+    p.add_argument("--lz4", action="store_true",
+                   help="also time the uint16 batches on an LZ4 copy of the pairs read")
+    p.add_argument("--parts", action="store_true",
+                   help="first split a pair's cost in this process (read, shared memory)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -161,6 +247,24 @@ def main():
             order = BlockShuffleSampler(range(n), b).epoch_order(0)
             print(f"blocks of {b}: {scenes_per_batch(order, scene, args.batch_size):.1f} distinct "
                   f"scenes per batch of {args.batch_size}")
+        files = {"": path}
+        if args.lz4:
+            files[", LZ4 copy"] = Path(tmp) / "lz4.h5"
+            t = time.perf_counter()
+            lz4_copy(path, files[", LZ4 copy"], n)
+            print(f"LZ4 copy of {n} pairs made and checked in {time.perf_counter() - t:.1f} s")
+            for tag, f in files.items():
+                depth, total = stored_kb_per_pair(f)
+                print(f"{'LZ4 copy' if tag else 'the file (Blosc-Zstd)'}: {depth:.1f} KB of depth "
+                      f"maps per pair stored, {total:.1f} KB in all")
+        if args.parts:
+            order = BlockShuffleSampler(range(n), args.block_size[0]).epoch_order(0)
+            batches = [order[k:k + args.batch_size] for k in range(0, n, args.batch_size)]
+            for tag, f in files.items():
+                reused, shared, pages = cost_parts(chid.PushPairs(f, depth_units=True), batches)
+                print(f"a pair's two uint16 depth maps{tag}, CPU ms per pair in this process: "
+                      f"read into reused buffers {reused:.3f}, read into fresh shared memory "
+                      f"{shared:.3f}, fresh shared memory filled without reading {pages:.3f}")
         for w in args.workers:
             loaders = {"per pair": (DataLoader(pairs(PerPairReads)[0], batch_size=args.batch_size,
                                                num_workers=w, shuffle=True), None)}
@@ -173,16 +277,23 @@ def main():
                     loader = DataLoader(ds, batch_size=None, num_workers=w,
                                         sampler=BatchSampler(blocks, args.batch_size, drop_last=False))
                 loaders[f"blocks of {b}, {how}"] = (loader, base.scale_m if base.depth_units else None)
-            best = {}   # name -> (best pairs/s, its MB/s, least CPU ms per pair) over the repeats
+            for b in args.block_size if args.lz4 else ():
+                ds = chid.PushPairs(files[", LZ4 copy"], depth_units=True)   # its first n pairs
+                loader = DataLoader(ds, batch_size=None, num_workers=w, sampler=BatchSampler(
+                    BlockShuffleSampler(ds, b), args.batch_size, drop_last=False))
+                loaders[f"blocks of {b}, batches, units, LZ4"] = (loader, ds.scale_m)
+            best = {}   # name -> (best pairs/s, its MB/s, least CPU ms per pair: all, this
+            # process) over the repeats
             for _ in range(args.repeats):      # round robin, so that drifting load hits all alike
                 for name, (loader, scale) in loaders.items():
-                    r, mb, cpu = rate(loader, args.epochs, scale, args.stage)
-                    old = best.get(name, (0.0, 0.0, float("inf")))
-                    best[name] = (max(old[0], r), mb if r > old[0] else old[1], min(old[2], cpu))
-            old_rate, _, old_cpu = best["per pair"]
-            for name, (r, mb, cpu) in best.items():
-                line = (f"num_workers={w}, {name + ':':<28} {r:7.0f} pairs/s, {mb:6.1f} MB/s of "
-                        f"depth maps, {cpu:.2f} CPU ms per pair")
+                    r, mb, cpu, own = rate(loader, args.epochs, scale, args.stage)
+                    old = best.get(name, (0.0, 0.0, float("inf"), float("inf")))
+                    best[name] = (max(old[0], r), mb if r > old[0] else old[1], min(old[2], cpu),
+                                  min(old[3], own))
+            old_rate, _, old_cpu, _ = best["per pair"]
+            for name, (r, mb, cpu, own) in best.items():
+                line = (f"num_workers={w}, {name + ':':<33} {r:7.0f} pairs/s, {mb:6.1f} MB/s of "
+                        f"depth maps, {cpu:.2f} CPU ms per pair ({own:.2f} in this process)")
                 if name != "per pair":
                     line += f"; {r / old_rate:.2f}x the pairs/s, {old_cpu / cpu:.2f}x less CPU per pair"
                     if w == 2:
