@@ -89,7 +89,8 @@ def main():
     print(f"update of batch {preset.dqn.batch_size} (median of 10), ms: "
           + ", ".join(f"{k} {statistics.median(v) * 1e3:.0f}" for k, v in times.items()))
     print(f"overall: {total:.2f} training steps/s ({args.threads} torch thread(s)); "
-          f"20,000 push steps would take {20_000 / max(total, 1e-9) / 60:.0f} min at this rate")
+          f"the preset's {preset.dqn.push_steps:,} push steps would take "
+          f"{preset.dqn.push_steps / max(total, 1e-9) / 60:.0f} min at this rate")
 
 
 if __name__ == "__main__":

@@ -232,7 +232,7 @@ class TrainConfig:
     train_scenes: int = 0
     checkpoint_every: int = 250            # steps between last.pt writes (at an episode's end)
     eval_every: int = 500                  # steps between evaluations on held-out scenes (best.pt)
-    eval_scenes: int = 3                   # held-out training scenes per evaluation ...
+    eval_scenes: int = 5                   # held-out training scenes per evaluation ...
     eval_objects: int = 4                  # ... of this many difficult objects
     seed: int = 0
 

@@ -114,17 +114,28 @@ def plot_fit(q: np.ndarray, separated: np.ndarray, fit: dict, path: Path) -> Non
 
 
 def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = None,
-              command: str = "") -> dict:
+              command: str = "", push_net=None) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
-    checkpoint with it to ``out``; returns the fit."""
+    checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
+    other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
+    run's later ones push worse on held-out scenes); the fit records which."""
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
-    from policy.checkpoint import KINDS, load_nets, save_checkpoint
+    from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
     from policy.env import EnvConfig, PushGraspEnv
     from policy.rewards import make_push_reward
 
     config, nets = load_nets(checkpoint)
+    source = None
+    if push_net is not None:
+        other, other_nets = load_nets(push_net)
+        if other != config:
+            raise ValueError(f"--push-net {push_net} is not a checkpoint of the run of {checkpoint} "
+                             f"(its config differs)")
+        nets = {**nets, PUSH: other_nets[PUSH]}
+        source = {"checkpoint": Path(push_net).name,
+                  "step": read_checkpoint(push_net).get("run", {}).get("step")}
     seed = config.seed if seed is None else seed
     env_config = EnvConfig(split="train", difficulty="difficult",
                            max_actions=config.objects[1] * config.pushes_per_object + 2)
@@ -137,7 +148,8 @@ def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = No
                                     config.pushes_per_object, config.after_separation)
     finally:
         sim.close()
-    fit = {**fit_threshold(q, separated), "scenes": scenes, "seed": seed, "command": command}
+    fit = {**fit_threshold(q, separated), "scenes": scenes, "seed": seed, "command": command,
+           "push_net": source}
     dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
     config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
     save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit)
@@ -156,6 +168,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="the checkpoint with the fitted stop_q")
     p.add_argument("--scenes", type=int, default=30, help="greedy push episodes (default 30)")
     p.add_argument("--png", help="histogram of the fit (default: OUT with .png)")
+    p.add_argument("--push-net", metavar="CHECKPOINT",
+                   help="take Action-PNet from this checkpoint of the same run")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
@@ -164,12 +178,13 @@ def main(argv=None) -> int:
         return fail(prog, f"--out {out} exists; choose a new file name")
     try:
         fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"),
-                        command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}")
+                        command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}",
+                        push_net=args.push_net)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     print(f"stop below q = {fit['threshold']:.4f}: balanced accuracy "
-          f"{fit['balanced_accuracy']:.3f} on {fit['states']} states of {fit['scenes']} scenes "
-          f"({fit['separated_states']} separated) -> {out}")
+          f"{fit['balanced_accuracy']:.3f} on {fit['states']} states of {fit['scenes']} scenes; "
+          f"{fit['separated_states']} of the {fit['scenes']} greedy episodes separated -> {out}")
     return 0
 
 

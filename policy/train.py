@@ -16,7 +16,8 @@ action mask. Scenes: n in [3, 6] training objects, easy scenes first, then diffi
 Files in ``--out``: ``config.json`` (the command line and the config), ``metrics.csv`` (a row per
 episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomically every
 ``checkpoint_every`` steps, at the end of an episode, and at the end) and ``best.pt`` (the nets
-of the best held-out evaluation). Checkpoints load with ``torch.load(weights_only=True)``
+of each phase's best held-out evaluation: Action-PNet by separation success, Action-GNet by
+grasp success). Checkpoints load with ``torch.load(weights_only=True)``
 (:mod:`policy.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
 both nets, their target nets and optimizers, the replay buffer of the current phase (saved, not
 refilled), the counters, the metrics rows and the numpy and torch RNG states. A run killed
@@ -25,6 +26,7 @@ scenes, so the resumed run is the uninterrupted one.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -66,7 +68,9 @@ class RunState:
     phase_step: int = 0
     episode: int = 0               # episodes started, both phases: the training scene index
     updates: dict = field(default_factory=lambda: {k: 0 for k in KINDS})
-    best: float = -math.inf        # the best held-out score so far
+    # the best held-out score so far of each phase's net (push: separation success - 1% per
+    # push; grasp: grasp success)
+    best: dict = field(default_factory=lambda: {k: -math.inf for k in KINDS})
     next_checkpoint: int = 0
     next_eval: int = 0
     rows: list = field(default_factory=list)
@@ -94,6 +98,7 @@ class Trainer:
         self.replay = PrioritizedReplay(preset.replay)
         self.angles = {k: action_angle(k, np.arange(preset.qnet.rotations)) for k in KINDS}
         self.state = RunState()
+        self.best_nets: dict = {}      # {kind: state dict} of each net's best evaluation
         self.timings = dict.fromkeys(TIMED, 0.0)
         self._mask = (None, None, None)
         base = EnvConfig(split="train")
@@ -245,16 +250,17 @@ class Trainer:
                 "steps_per_s": round(actions / wall, 3) if wall > 0 else ""}
 
     def evaluate(self) -> dict:
-        """The greedy policy with its learned stop on ``eval_scenes`` held-out difficult
-        training scenes of ``eval_objects`` objects (the protocol's episode,
-        :func:`policy.evaluate.run_episode`); score = separation success + grasp success - 1%
-        per push."""
+        """The greedy policy on ``eval_scenes`` held-out difficult training scenes of
+        ``eval_objects`` objects (the protocol's episode, :func:`policy.evaluate.run_episode`),
+        its push phase ended by the simulator's separation check: the stop threshold is fitted
+        to the trained nets afterwards (:mod:`policy.stop`), so the preset's level says nothing
+        yet. score = separation success + grasp success - 1% per push."""
         from policy.evaluate import EvalConfig, run_episode
 
         cfg = self.config
         n = cfg.eval_objects
         protocol = EvalConfig(policy="dqn", objects=(n, n), scenes_per_n=cfg.eval_scenes,
-                              seed=cfg.seed, stop="learned", max_pushes=cfg.pushes_per_object * n,
+                              seed=cfg.seed, stop="oracle", max_pushes=cfg.pushes_per_object * n,
                               grasps_per_object=cfg.grasps_per_object)
         env = self.envs["difficult"]
         rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
@@ -282,9 +288,20 @@ class Trainer:
             optimizers={k: o.state_dict() for k, o in self.optimizers.items()},
             replay=self.replay.state_dict(),
             run={"step": s.step, "phase": s.phase, "phase_step": s.phase_step,
-                 "episode": s.episode, "updates": dict(s.updates), "best": s.best,
+                 "episode": s.episode, "updates": dict(s.updates), "best": dict(s.best),
                  "next_checkpoint": s.next_checkpoint, "next_eval": s.next_eval},
             rows=s.rows, rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state())
+
+    def save_best(self) -> None:
+        """``best.pt``: each net as it was at its own phase's best held-out evaluation (a net
+        not yet evaluated in its phase: as it is now)."""
+        nets = {}
+        for k in KINDS:
+            nets[k] = self.nets[k]
+            if k in self.best_nets:
+                nets[k] = QNet(self.config.preset.qnet)
+                nets[k].load_state_dict(self.best_nets[k])
+        save_checkpoint(self.out / "best.pt", self.config, nets)
 
     def restore(self, state: dict) -> None:
         """Continue from a full checkpoint dict (:meth:`save`)."""
@@ -296,10 +313,14 @@ class Trainer:
         run = state["run"]
         self.state = RunState(step=run["step"], phase=run["phase"], phase_step=run["phase_step"],
                               episode=run["episode"], updates=dict(run["updates"]),
-                              best=run["best"], next_checkpoint=run["next_checkpoint"],
+                              best=_best_scores(run["best"]), next_checkpoint=run["next_checkpoint"],
                               next_eval=run["next_eval"], rows=list(state["rows"]))
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
+        best = self.out / "best.pt"
+        if best.is_file():           # the best nets so far, for the next best.pt
+            saved = read_checkpoint(best)["nets"]
+            self.best_nets = {k: saved[k] for k in KINDS if self.state.best[k] > -math.inf}
 
     def write_outputs(self) -> None:
         write_csv(self.out / "metrics.csv", self.state.rows, METRIC_FIELDS)
@@ -334,9 +355,12 @@ class Trainer:
                     ev = self.evaluate()
                     s.rows.append(ev)
                     s.next_eval = s.step + cfg.eval_every
-                    if ev["eval_score"] > s.best:
-                        s.best = ev["eval_score"]
-                        self.save(self.out / "best.pt", full=False)
+                    score = (ev["eval_success"] - 0.01 * ev["eval_pushes"] if kind == PUSH
+                             else ev["eval_grasp_success"])
+                    if score > s.best[kind]:
+                        s.best[kind] = score
+                        self.best_nets[kind] = copy.deepcopy(self.nets[kind].state_dict())
+                        self.save_best()
                 if s.step >= s.next_checkpoint:
                     s.next_checkpoint = s.step + cfg.checkpoint_every
                     self.checkpoint()
@@ -350,6 +374,14 @@ class Trainer:
     def checkpoint(self) -> None:
         self.save(self.out / "last.pt")
         self.write_outputs()
+
+
+def _best_scores(saved) -> dict:
+    """RunState.best from a checkpoint's run entry (a float before the per-phase scores: the
+    push phase's)."""
+    if isinstance(saved, dict):
+        return {k: float(saved.get(k, -math.inf)) for k in KINDS}
+    return {PUSH: float(saved), GRASP: -math.inf}
 
 
 def recent_success(rows: list[dict], kind: str, last: int = 10) -> float:
@@ -503,8 +535,8 @@ def cli(argv=None) -> int:
     torch.set_num_threads(1)    # measured faster than 2 on the 2-core machine (bench/dqn_step.py)
     t0 = time.perf_counter()
     state = train(config, out, resume=args.resume, progress=not args.no_progress).state
-    print(f"{state.step} steps in {time.perf_counter() - t0:.1f} s; best held-out score "
-          f"{state.best:.3f} -> {out}", file=sys.stderr)
+    print(f"{state.step} steps in {time.perf_counter() - t0:.1f} s; best held-out scores "
+          + ", ".join(f"{k} {v:.3f}" for k, v in state.best.items()) + f" -> {out}", file=sys.stderr)
     return 0
 
 

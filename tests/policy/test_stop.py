@@ -74,3 +74,20 @@ def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path
     # an existing --out is refused and kept
     assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out)]) == 1
     assert "exists" in capsys.readouterr().err
+
+
+def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
+    from policy.checkpoint import save_checkpoint
+    from policy.dqn_config import PRESETS, TrainConfig
+    from policy.qnet import QNet
+    from policy.stop import main
+
+    p = PRESETS["cpu"]
+    nets = {k: QNet(p.qnet) for k in ("push", "grasp")}
+    save_checkpoint(tmp_path / "a.pt", TrainConfig(preset=p, seed=0), nets)
+    save_checkpoint(tmp_path / "b.pt", TrainConfig(preset=p, seed=1), nets)
+    assert main(["--checkpoint", str(tmp_path / "a.pt"), "--push-net", str(tmp_path / "b.pt"),
+                 "--out", str(tmp_path / "out.pt")]) == 1
+    err = capsys.readouterr().err
+    assert "not a checkpoint of the run" in err and err.count("\n") == 1
+    assert not (tmp_path / "out.pt").exists()

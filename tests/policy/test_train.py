@@ -297,3 +297,25 @@ def test_the_supervised_method_trains_the_push_net_by_cross_entropy(tmp_path):
     assert losses and all(0 < v < 5 for v in losses)          # cross-entropies of logits near 0
     saved, _ = load_nets(tmp_path / "run" / "last.pt")
     assert saved.method == "supervised"
+
+
+def test_best_pt_holds_each_net_at_its_own_phases_best_evaluation(tmp_path):
+    import math
+
+    from policy.train import _best_scores
+
+    assert _best_scores(0.5) == {PUSH: 0.5, GRASP: -math.inf}     # a checkpoint's old float
+    assert _best_scores({PUSH: 0.2, GRASP: 0.9}) == {PUSH: 0.2, GRASP: 0.9}
+    trainer = Trainer(tiny(2, 2), tmp_path)
+    try:
+        best_push = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v
+                     for k, v in trainer.nets[PUSH].state_dict().items()}
+        trainer.best_nets[PUSH] = best_push
+        trainer.save_best()
+        saved = read_checkpoint(tmp_path / "best.pt")["nets"]
+        assert all(torch.equal(saved[PUSH][k], v) for k, v in best_push.items())
+        # the grasp net has no best yet: it is saved as it is now
+        assert all(torch.equal(saved[GRASP][k], v)
+                   for k, v in trainer.nets[GRASP].state_dict().items())
+    finally:
+        trainer.close()
