@@ -90,7 +90,13 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   f"greedy episodes on held-out training scenes ({fit['separated_states']} "
                   f"separated): balanced accuracy {fit['balanced_accuracy']:.3f}, separated states "
                   f"recognised {fit['separated_recall']:.1%}, unseparated ones "
-                  f"{fit['unseparated_recall']:.1%}.", ""]
+                  f"{fit['unseparated_recall']:.1%}. {fit['separated_states']} of those "
+                  f"{fit['scenes']} greedy episodes separated the scene within 2n pushes.", ""]
+        if fit.get("push_net"):
+            src = fit["push_net"]
+            lines += [f"Action-PNet comes from the run's checkpoint `{src['checkpoint']}` (step "
+                      f"{src['step']}), Action-GNet from the checkpoint the fit was given "
+                      "([docs/policy.md](../docs/policy.md#the-shipped-policy) says why).", ""]
     else:
         lines += [f"The preset's threshold, {dqn['stop_q']}, not fitted to these nets.", ""]
     lines += ["## Evaluation", ""]
@@ -123,5 +129,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
               f"{0.784 / qnet['input_size'] * 100:.1f} cm per pixel, so small gaps between "
               "objects are below what the nets see.",
               "- The push reward is PR-Net's judgement, with PR-Net's errors "
-              "([its card](prnet-cpu.md)).", ""]
+              "([its card](prnet-cpu.md)).",
+              "- [docs/policy.md](../docs/policy.md#the-shipped-policy) compares this policy with "
+              "the oracle stop and the scripted baselines, and says what would improve it.", ""]
     return "\n".join(lines)

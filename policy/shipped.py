@@ -188,6 +188,11 @@ def main(argv=None) -> int:
     p.add_argument("--card", help="also write the model card here (e.g. data_cards/dqn-cpu.md), "
                                   "with the run's curves.png beside it as <card>-curves.png")
     args = p.parse_args(argv)
+    if args.out == p.get_default("out"):
+        Path(args.out).parent.mkdir(exist_ok=True)         # the package's weights/ folder
+    for flag, path in (("--out", args.out), ("--card", args.card)):
+        if path and not Path(path).resolve().parent.is_dir():
+            return fail(prog, f"{flag} {path}: its folder does not exist")
     try:
         export(args.checkpoint, args.out, args.run, args.eval)
         if args.card:

@@ -111,11 +111,16 @@ def test_bad_inputs_give_one_line(tmp_path, capsys):
     ckpt = tiny_checkpoint(tmp_path / "last.pt")
     (tmp_path / "not-eval").mkdir()
     bad = eval_folder(tmp_path / "bad", rows=0)
+    (tmp_path / "no-dir").mkdir()
+    assert main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "none" / "out.pt")]) == 1
+    assert "folder does not exist" in capsys.readouterr().err
     for argv, message in (
             (["--checkpoint", str(tmp_path / "missing.pt")], "no such checkpoint"),
             (["--checkpoint", str(ckpt), "--eval", str(tmp_path / "not-eval")], "no results.csv"),
             (["--checkpoint", str(ckpt), "--eval", str(bad)], "no rows"),
-            (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-eval")], "no metrics.csv")):
+            (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-eval")], "no metrics.csv"),
+            (["--checkpoint", str(ckpt), "--card", str(tmp_path / "no" / "card.md")],
+             "folder does not exist")):
         assert main(argv + ["--out", str(tmp_path / "out.pt")]) == 1
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
