@@ -212,6 +212,9 @@ class TrainConfig:
     # reward once the scene is separated (the paper's Model 1 of Fig. 9), or the local reward of
     # [16] (the rise of Action-PNet's largest Q near the push point, policy.rewards.local_q_reward).
     reward: str = "prnet"
+    # Local torchvision ImageNet weights for the DenseNet-121 trunks of both nets (the paper
+    # initialises them so); None: random initialisation. Loaded once, never downloaded.
+    pretrained: str | None = None
     prnet: str | None = None               # PR-Net checkpoint for reward "prnet"; None: the
                                            # package's shipped weights (prnet.shipped)
     nms: bool = True                       # PolicyNMS on the greedy action (Model 1: off)

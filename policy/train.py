@@ -92,7 +92,12 @@ class Trainer:
         self.config, self.out, self.device = config, Path(out), torch.device(device)
         preset = config.preset
         self.rng = seed_everything(config.seed)
-        self.nets = {k: QNet(preset.qnet).to(self.device).eval() for k in KINDS}
+        self.nets = {k: QNet(preset.qnet).eval() for k in KINDS}
+        if config.pretrained is not None:
+            from policy.qnet import load_pretrained
+            for net in self.nets.values():
+                load_pretrained(net, config.pretrained)
+        self.nets = {k: net.to(self.device) for k, net in self.nets.items()}
         self.targets = {k: make_target(self.nets[k]) for k in KINDS}
         self.optimizers = {k: make_optimizer(self.nets[k], preset.dqn) for k in KINDS}
         self.replay = PrioritizedReplay(preset.replay)
@@ -458,6 +463,8 @@ def get_args_parser():
                    help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
                         f"ablations of Figs. 9-10: 6 6)")
     p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
+    p.add_argument("--pretrained", metavar="PTH", help="local torchvision DenseNet-121 ImageNet "
+                   "weights for the paper preset's trunks (e.g. densenet121-a639ec97.pth)")
     p.add_argument("--no-nms", action="store_true", help="greedy actions without PolicyNMS")
     p.add_argument("--no-angle-reward", action="store_true", help="eq. (9) without -lambda dTheta")
     p.add_argument("--seed", type=int, default=field_default(TrainConfig, "seed"),
@@ -478,7 +485,8 @@ def config_from_args(args) -> TrainConfig:
             dqn = dataclasses.replace(dqn, **{name: value})
     preset = dataclasses.replace(preset, dqn=dqn)
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
-                       reward=args.reward, prnet=args.prnet, nms=not args.no_nms,
+                       reward=args.reward, prnet=args.prnet, pretrained=args.pretrained,
+                       nms=not args.no_nms,
                        angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
                        seed=args.seed)
 
@@ -496,6 +504,14 @@ def cli(argv=None) -> int:
         return usage_error(prog, str(e))
     if config.reward != "prnet" and config.prnet is not None:
         return usage_error(prog, f"--prnet is for --reward prnet, not {config.reward}")
+    if config.pretrained is not None:
+        from policy.qnet import QNet, load_pretrained
+        try:        # checked on a throwaway net before anything is written
+            load_pretrained(QNet(config.preset.qnet), config.pretrained)
+        except FileNotFoundError as e:
+            return fail(prog, f"--pretrained {e}")
+        except ValueError as e:
+            return usage_error(prog, f"--pretrained: {e}")
     reward_weights = None
     if config.reward == "prnet":
         from prnet.checkpoint import CheckpointError as PRNetCheckpointError

@@ -185,6 +185,10 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
+        (["--out", out, "--preset", "paper", "--reward", "final", "--pretrained",
+          str(tmp_path / "none.pth")], 1, "do not exist"),
+        (["--out", out, "--reward", "final", "--pretrained", str(tmp_path / "prnet.pt")], 2,
+         "no ImageNet weights"),          # the cpu preset's compact trunk
         (["--out", str(tmp_path / "full"), "--reward", "final"], 1, "choose a new one"),
         (["--out", str(tmp_path / "file" / "run"), "--reward", "final"], 1, "cannot write"),
     ]
