@@ -11,6 +11,7 @@ import contextlib
 import csv
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -33,6 +34,25 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a new temporary folder beside ``path`` (``.NAME.PID.tmp``); rename it onto ``path``
+    when the block succeeds, remove it with its contents when the block raises. ``path`` must
+    not exist, or be an empty directory (the caller checks)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        if path.exists():
+            path.rmdir()
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

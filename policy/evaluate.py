@@ -33,9 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
-import os
 import shlex
-import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -45,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from chid.config import PAPER_OBJECTS, to_dict
-from chid.files import markdown_table, write_csv, write_json, write_text
+from chid.files import atomic_dir, markdown_table, write_csv, write_json, write_text
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import BenchmarkScene, ScenesFile, ScenesFileError, scene_from_sim
@@ -411,22 +409,13 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
     ``command`` line and any ``provenance`` entries, e.g. the scene file's SHA-256) into a new
     directory ``out``, atomically (written beside it, then renamed)."""
     summary = summarize(rows)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_dir(out) as tmp:             # out: new or empty, checked by the caller
         write_json(tmp / "config.json", {"command": command, "config": to_dict(config),
                                          **(provenance or {})})
         write_csv(tmp / "episodes.csv", rows, EPISODE_FIELDS)
         write_csv(tmp / "results.csv", summary)
         write_text(tmp / "table.md", results_title(config) + "\n\n" + results_table(summary))
         plot_pushes(summary, tmp / "pushes.png")
-        if out.exists():
-            out.rmdir()                              # empty: checked by the caller
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
 
 

@@ -30,15 +30,13 @@ nothing behind):
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from chid.files import markdown_table, write_csv, write_json, write_text
+from chid.files import atomic_dir, markdown_table, write_csv, write_json, write_text
 from policy import paper_tables
 from policy.actions import GRASP, PUSH
 from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, running_mean
@@ -395,10 +393,7 @@ def write_outputs(out: Path, evals: list[EvalRun], trains: list[TrainRun],
                   window: int = CURVE_WINDOW) -> None:
     """Every file of the module docstring into the new directory ``out``, atomically (written
     beside it, then renamed)."""
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_dir(out) as tmp:             # out: new or empty, checked by the caller
         sources = {"evaluations": [{"row": r.label, "folder": str(r.folder), "command": r.command,
                                     "policy": r.policy, "stop": r.stop,
                                     "privileged": r.privileged} for r in evals],
@@ -414,12 +409,6 @@ def write_outputs(out: Path, evals: list[EvalRun], trains: list[TrainRun],
                       ("row", "phase", "step", "value", "running_mean"))
             write_text(tmp / "curves.md", curves_markdown(trains, window))
             plot_training_curves(trains, tmp, window)
-        if out.exists():
-            out.rmdir()                              # empty: checked by the caller
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 # --- policy-results -------------------------------------------------------------------------------
