@@ -2,7 +2,8 @@
 policy-train run's replay buffer, and rank held-out transitions.
 
 A policy-train ``last.pt`` holds the current phase's replay buffer (2,000 transitions for the cpu
-preset). This script trains fresh push nets of several settings on its rewards alone (gamma 0:
+preset): give one written during the push phase (a run stopped in it, or a copy of ``last.pt``
+taken while it ran; a finished run's holds the grasp phase's). This script trains fresh push nets of several settings on its rewards alone (gamma 0:
 Q(s, a) -> r, Huber loss on the executed pixel, as the DQN update with no bootstrap), and prints
 for each after every quarter of its steps the held-out ROC-AUC of Q at the executed pixel for the
 separating pushes (r > 0) against the rest. A setting that cannot rank the rewards it is given
@@ -46,8 +47,10 @@ def roc_auc(score: np.ndarray, positive: np.ndarray) -> float:
     return float((pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean())
 
 
-def fit(name, data, train, test, seed: int) -> list[tuple[int, float, float]]:
-    qnet, optimizer_name, lr, batch, steps = SETTINGS[name]
+def fit(name, data, train, test, seed: int, steps: int | None = None
+        ) -> list[tuple[int, float, float]]:
+    qnet, optimizer_name, lr, batch, default_steps = SETTINGS[name]
+    steps = steps or default_steps
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = QNet(dataclasses.replace(qnet, input_size=data["depth"].shape[-1]))
@@ -106,6 +109,8 @@ def main(argv=None) -> int:
     p.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS))
     p.add_argument("--held-out", type=int, default=300, help="transitions held out (default 300)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, help="steps of every setting (default: each its own, "
+                                             "so that each sees the same 4,000-8,000 transitions)")
     p.add_argument("--trained", action="store_true",
                    help="only score the run's own push net on its replay (no fitting)")
     args = p.parse_args(argv)
@@ -119,6 +124,9 @@ def main(argv=None) -> int:
     data["depth"] = data["depth"].astype(np.float32) * DEPTH_SCALE_M     # stored units -> m
     data["action"] = data["action"].astype(np.int64)
     n = len(data["reward"])
+    if args.steps is not None and args.steps < 4:
+        print("replay_fit.py: error: --steps must be at least 4", file=sys.stderr)
+        return 2
     if n <= args.held_out + 10:
         print(f"replay_fit.py: error: {n} transitions; need more than --held-out + 10", file=sys.stderr)
         return 1
@@ -132,7 +140,7 @@ def main(argv=None) -> int:
           + ", ".join(f"{v:+g}: {c}" for v, c in zip(values, counts)))
     print("setting      step   held-out ROC-AUC (r > 0 vs the rest)   seconds")
     for name in args.settings:
-        for step, auc, seconds in fit(name, data, train, test, args.seed):
+        for step, auc, seconds in fit(name, data, train, test, args.seed, args.steps):
             print(f"{name:<12} {step:>5}   {auc:.3f}                                 {seconds:.0f}",
                   flush=True)
     return 0

@@ -40,10 +40,35 @@ CASES = {
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
     "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
                       "reward latency"),
+    "replay_fit.py": (["--checkpoint", "{tmp}/last.pt", "--held-out", 12, "--steps", 4,
+                       "--settings", "adam-s4"], "roc-auc"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
                          "--repeats", 1], "ray / local"),
     "storage.py": (["--file", "{file}"], "identical"),
 }
+
+
+def replay_checkpoint(path):
+    """A DQN checkpoint whose push replay holds 40 random transitions, half of them paid +0.5."""
+    import numpy as np
+    import torch
+
+    from policy.checkpoint import save_checkpoint
+    from policy.dqn_config import PRESETS, TrainConfig
+    from policy.qnet import QNet
+    from policy.replay import PrioritizedReplay
+
+    p = PRESETS["cpu"]
+    replay = PrioritizedReplay(p.replay)
+    rng = np.random.default_rng(0)
+    s = p.replay.size
+    for i in range(40):
+        color = rng.integers(0, 255, (s, s, 3), dtype=np.uint8)
+        depth = rng.uniform(0, 0.1, (s, s)).astype(np.float32)
+        replay.add(color, depth, (i % 16, 30, 30), 0.5 if i % 2 else -0.5, False, color, depth)
+    torch.manual_seed(0)
+    save_checkpoint(path, TrainConfig(preset=p), {k: QNet(p.qnet) for k in ("push", "grasp")},
+                    replay=replay.state_dict())
 
 
 def test_every_script_has_a_case():
@@ -55,6 +80,8 @@ def test_every_script_has_a_case():
 def test_bench_script_runs(name, small_file, tmp_path):
     if name == "ray_overhead.py" and importlib.util.find_spec("ray") is None:
         pytest.skip('Ray is not installed: pip install -e ".[ray]"')
+    if name == "replay_fit.py":
+        replay_checkpoint(tmp_path / "last.pt")
     args, phrase = CASES[name]
     out = run_bench(name, *(str(a).format(file=small_file, tmp=tmp_path) for a in args))
     assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"
