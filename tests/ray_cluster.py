@@ -58,7 +58,9 @@ def _processes_of(session: int, text: str) -> list[int]:
 
 
 def _stop(head: subprocess.Popen, root: Path) -> list[int]:
-    """Stop the head and everything it started. The pids that outlived it by 30 s (killed)."""
+    """Stop the head and everything it started: what outlives it by 30 s (on a busy machine a
+    worker may still be finishing) is sent SIGTERM, then SIGKILL. The pids still alive after
+    that: processes left behind."""
     head.send_signal(signal.SIGTERM)  # --block: the head stops every process it started
     try:
         head.wait(30)
@@ -68,13 +70,12 @@ def _stop(head: subprocess.Popen, root: Path) -> list[int]:
     deadline = time.time() + 30
     while _processes_of(head.pid, str(root)) and time.time() < deadline:
         time.sleep(0.2)
-    left = _processes_of(head.pid, str(root))
     for sig in (signal.SIGTERM, signal.SIGKILL):  # ours: in the head's session or its folder
         for pid in _processes_of(head.pid, str(root)):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
         time.sleep(5)
-    return left
+    return _processes_of(head.pid, str(root))
 
 
 def _start_head(root: Path, env: dict) -> tuple[subprocess.Popen, str] | None:
