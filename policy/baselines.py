@@ -87,18 +87,19 @@ class QMapPolicy(Policy):
     def direction_mask(self, mask: np.ndarray, kind: str) -> np.ndarray:
         """The actions eq. (2) chooses from: for pushes (16, S, S), ``mask`` per direction less
         the pushes whose pusher would end within ``MaskConfig.push_edge_margin`` of the map's
-        edge (:func:`policy.masks.push_edge_mask`); otherwise ``mask`` itself."""
+        edge (:func:`policy.masks.push_edge_mask`), or ``mask`` itself when that leaves none;
+        for grasps ``mask`` itself."""
         if kind != PUSH or self.masks.push_edge_margin <= 0:
             return mask
-        return push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
-                              self.workspace)
+        allowed = push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
+                                 self.workspace)
+        return allowed if allowed.any() else mask
 
-    def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray) -> Action:
+    def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray,
+               allowed: np.ndarray | None = None) -> Action:
         """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask`` ((S, S)), less the
-        :meth:`direction_mask` exclusions (none left: ``mask`` as it is)."""
-        allowed = self.direction_mask(mask, kind)
-        if not allowed.any():
-            allowed = mask
+        :meth:`direction_mask` exclusions (``allowed``: that mask, if already computed)."""
+        allowed = self.direction_mask(mask, kind) if allowed is None else allowed
         if not self.use_nms:
             full = np.broadcast_to(allowed, q.shape)
             d, r, c = np.unravel_index(int(np.where(full, q, -np.inf).argmax()), q.shape)
@@ -277,10 +278,10 @@ class DQNPolicy(QMapPolicy):
             return None
         q = self.q_maps(obs, kind)
         allowed = self.direction_mask(mask, kind)
-        self.last_q_max = float(q[np.broadcast_to(allowed if allowed.any() else mask, q.shape)].max())
+        self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())
         if kind == PUSH and self.last_q_max < self.stop_q:
             return None
-        return self.choose(obs, kind, q, mask)
+        return self.choose(obs, kind, q, mask, allowed)
 
 
 POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}   # scripted
