@@ -18,8 +18,6 @@ Made by (data_cards/dqn-cpu.md gives the whole sequence)::
 """
 from __future__ import annotations
 
-import csv
-import json
 import os
 import shlex
 import shutil
@@ -83,42 +81,40 @@ def check_values(nets: dict) -> dict:
     return out
 
 
-def read_eval(folder: str | os.PathLike) -> list[dict]:
-    """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, as numbers."""
-    path = Path(folder) / "results.csv"
-    if not path.is_file():
-        raise CheckpointError(f"{folder}: no results.csv (not a policy-eval folder)")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    missing = [c for c in EVAL_COLUMNS if rows and c not in rows[0]]
-    if not rows or missing:
-        raise CheckpointError(f"{path}: not a policy-eval results table "
-                              f"({'missing ' + ', '.join(missing) if missing else 'no rows'})")
-    return [{c: (int(r[c]) if c in ("n", "scenes", "push_outs") else float(r[c]))
-             for c in EVAL_COLUMNS} for r in rows]
+def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
+    """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, a dict of numbers per n,
+    and its command line (read by :func:`policy.results.read_eval_run`)."""
+    from policy.results import ResultsError, read_eval_run
+
+    run = read_eval_run(Path(folder), "")
+    rows = [row for _, row in sorted(run.by_n.items())]
+    missing = [c for c in EVAL_COLUMNS if c not in rows[0]]
+    if missing:
+        raise ResultsError(f"{folder}/results.csv: missing columns {', '.join(missing)}")
+    return [{c: int(r[c]) if c in ("n", "scenes", "push_outs") else float(r[c])
+             for c in EVAL_COLUMNS} for r in rows], run.command
 
 
 def training_summary(run: str | os.PathLike) -> dict:
     """The totals of a policy-train run folder's metrics.csv (steps per phase, episodes, and the
     wall time those steps took, from the episodes' steps/s), and its config.json's command line
-    and PR-Net weights."""
-    path = Path(run) / "metrics.csv"
-    if not path.is_file():
-        raise CheckpointError(f"{run}: no metrics.csv (not a policy-train folder)")
-    with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["row"] == "episode"]
+    and PR-Net weights (read as :mod:`policy.results` reads a run)."""
+    from policy.results import read_csv_columns, read_run_config
+
+    folder = Path(run)
+    data = read_run_config(folder, "policy-train")
+    frame = read_csv_columns(folder / "metrics.csv", ("row", "phase", "actions", "steps_per_s"),
+                             folder, "policy-train")
+    episodes = frame[frame["row"] == "episode"]
     out = {}
     for kind in (PUSH, GRASP):
-        rs = [r for r in rows if r["phase"] == kind]
-        steps = sum(int(r["actions"]) for r in rs)
-        seconds = sum(int(r["actions"]) / float(r["steps_per_s"]) for r in rs
-                      if r["steps_per_s"] and float(r["steps_per_s"]) > 0)
-        out[kind] = {"episodes": len(rs), "steps": steps, "episode_seconds": round(seconds, 1)}
-    config = Path(run) / "config.json"
-    if config.is_file():
-        saved = json.loads(config.read_text())
-        out["command"] = saved.get("command", "")
-        out["prnet_weights"] = saved.get("prnet_weights")
+        rs = episodes[episodes["phase"] == kind]
+        rate = rs["steps_per_s"].astype(float)
+        seconds = (rs["actions"] / rate)[rate > 0].sum()
+        out[kind] = {"episodes": len(rs), "steps": int(rs["actions"].sum()),
+                     "episode_seconds": round(float(seconds), 1)}
+    out["command"] = data["command"]
+    out["prnet_weights"] = data.get("prnet_weights")
     return out
 
 
@@ -132,8 +128,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     if run is not None:
         extra["training"] = training_summary(run)
     if evaluation is not None:
-        extra["evaluation"] = read_eval(evaluation)
-        extra["evaluation_command"] = _eval_command(evaluation)
+        extra["evaluation"], extra["evaluation_command"] = read_eval(evaluation)
     if "stop_fit" in state:
         extra["stop_fit"] = state["stop_fit"]
     save_checkpoint(out, config, nets, **extra)
@@ -167,11 +162,6 @@ def paper_rows() -> dict:
     row = "The proposed method"
     return {n: (TABLE_I_SEPARATION[row][n], TABLE_I_PUSHES[row][n][0], TABLE_II_GRASP[row][n])
             for n in OBJECTS}
-
-
-def _eval_command(folder) -> str:
-    path = Path(folder) / "config.json"
-    return json.loads(path.read_text()).get("command", "") if path.is_file() else ""
 
 
 def main(argv=None) -> int:

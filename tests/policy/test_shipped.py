@@ -76,7 +76,8 @@ def eval_folder(folder, rows=2):
             w.writerow({"policy": "dqn", "n": n, "scenes": 25, "separation_success_pct": 96.0,
                         "pushes_mean": 2.5, "pushes_std": 1.0, "grasp_success_pct": 97.5,
                         "grasp_success_pooled_pct": 98.0, "push_outs": 1})
-    (folder / "config.json").write_text('{"command": "policy-eval --policy dqn --out eval"}')
+    (folder / "config.json").write_text('{"command": "policy-eval --policy dqn --out eval", '
+                                        '"config": {"policy": "dqn", "stop": "learned"}}')
     return folder
 
 
@@ -90,7 +91,7 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
     state = read_checkpoint(out)
     assert not {"replay", "rng"} & set(state)
-    assert state["evaluation"] == read_eval(evaluation)
+    assert (state["evaluation"], state["evaluation_command"]) == read_eval(evaluation)
     assert state["evaluation_command"] == "policy-eval --policy dqn --out eval"
     for kind in KINDS:       # the same nets: the same Q on the check observation
         assert state["check"][kind] == check_values(load_nets(ckpt)[1])[kind]
@@ -109,7 +110,10 @@ def test_the_check_observation_is_fixed_and_shows_four_objects():
 
 def test_bad_inputs_give_one_line(tmp_path, capsys):
     ckpt = tiny_checkpoint(tmp_path / "last.pt")
-    (tmp_path / "not-eval").mkdir()
+    for name, program in (("not-eval", "policy-eval"), ("not-run", "policy-train")):
+        (tmp_path / name).mkdir()      # a run that did not finish: config.json, no table
+        (tmp_path / name / "config.json").write_text(f'{{"command": "{program} --out x", '
+                                                     f'"config": {{"policy": "dqn", "stop": "oracle"}}}}')
     bad = eval_folder(tmp_path / "bad", rows=0)
     (tmp_path / "no-dir").mkdir()
     assert main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "none" / "out.pt")]) == 1
@@ -118,7 +122,7 @@ def test_bad_inputs_give_one_line(tmp_path, capsys):
             (["--checkpoint", str(tmp_path / "missing.pt")], "no such checkpoint"),
             (["--checkpoint", str(ckpt), "--eval", str(tmp_path / "not-eval")], "no results.csv"),
             (["--checkpoint", str(ckpt), "--eval", str(bad)], "no rows"),
-            (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-eval")], "no metrics.csv"),
+            (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-run")], "no metrics.csv"),
             (["--checkpoint", str(ckpt), "--card", str(tmp_path / "no" / "card.md")],
              "folder does not exist")):
         assert main(argv + ["--out", str(tmp_path / "out.pt")]) == 1
