@@ -16,7 +16,10 @@ For each W in ``--workers`` (default 0 and 2) it builds these loaders of ``batch
   no per-item tensors and no stacking;
 - blocks, batches, units: the same with ``PushPairs(path, depth_units=True)``: the workers send
   the stored uint16 depth, half the bytes of float32, and this process turns each batch into
-  float32 meters inside the timing (on a GPU that conversion would run on the device).
+  float32 meters inside the timing (on a GPU that conversion would run on the device);
+- threads (for W >= 1): ``chid.PairBatches(pairs, 64, threads=W)``, a plain shuffle read by W
+  threads of this process, no worker processes; "threads, units" the same with
+  ``depth_units=True``.
 
 Each loader takes one warm-up batch (worker start, file open), then ``--epochs`` full epochs are
 timed (each epoch starts its workers anew, as in training); this process copies every batch's
@@ -65,6 +68,7 @@ from chid.sampler import BlockShuffleSampler
 
 TARGET = 4000  # pairs/s with 2 workers
 LOADERS = ("items", "batches", "batches, units")
+THREADED = ("threads", "threads, units")
 
 
 class PerPairReads(chid.PushPairs):
@@ -277,6 +281,10 @@ def main():
                     loader = DataLoader(ds, batch_size=None, num_workers=w,
                                         sampler=BatchSampler(blocks, args.batch_size, drop_last=False))
                 loaders[f"blocks of {b}, {how}"] = (loader, base.scale_m if base.depth_units else None)
+            for how in THREADED if w >= 1 else ():
+                ds, base = pairs(chid.PushPairs, depth_units=how == "threads, units")
+                loaders[how] = (chid.PairBatches(ds, args.batch_size, threads=w),
+                                base.scale_m if base.depth_units else None)
             for b in args.block_size if args.lz4 else ():
                 ds = chid.PushPairs(files[", LZ4 copy"], depth_units=True)   # its first n pairs
                 loader = DataLoader(ds, batch_size=None, num_workers=w, sampler=BatchSampler(
@@ -292,7 +300,7 @@ def main():
                                   min(old[3], own))
             old_rate, _, old_cpu, _ = best["per pair"]
             for name, (r, mb, cpu, own) in best.items():
-                line = (f"num_workers={w}, {name + ':':<33} {r:7.0f} pairs/s, {mb:6.1f} MB/s of "
+                line = (f"{'threads' if name in THREADED else 'num_workers'}={w}, {name + ':':<33} {r:7.0f} pairs/s, {mb:6.1f} MB/s of "
                         f"depth maps, {cpu:.2f} CPU ms per pair ({own:.2f} in this process)")
                 if name != "per pair":
                     line += f"; {r / old_rate:.2f}x the pairs/s, {old_cpu / cpu:.2f}x less CPU per pair"

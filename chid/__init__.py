@@ -1,16 +1,17 @@
 """CHID: the Common Household Item Dataset of before/after push pairs, made in PyBullet.
 
-``import chid`` is light; ``chid.PushPairs`` (which needs torch) is imported on first use.
+``import chid`` is light; ``chid.PushPairs`` and ``chid.PairBatches`` (which need torch) are
+imported on first use.
 """
 __version__ = "0.1.0"
 
-__all__ = ["PushPairs", "pair_metadata", "Workspace", "GenerateConfig"]
+__all__ = ["PushPairs", "PairBatches", "pair_metadata", "Workspace", "GenerateConfig"]
 
 
 def __getattr__(name):
-    if name == "PushPairs":
-        from chid.dataset import PushPairs
-        return PushPairs
+    if name in ("PushPairs", "PairBatches"):
+        from chid import dataset
+        return getattr(dataset, name)
     if name == "pair_metadata":
         from chid.metadata import pair_metadata
         return pair_metadata

@@ -1,24 +1,36 @@
-"""Serving CHID to PyTorch: :class:`PushPairs` (its metadata table is :mod:`chid.metadata`).
+"""Serving CHID to PyTorch: :class:`PushPairs` (its metadata table is :mod:`chid.metadata`) and
+:class:`PairBatches`, its batches read by threads.
 
 The HDF5 handle is opened lazily, once per process, on first item access; a ``DataLoader`` with
 ``num_workers > 0`` therefore gives every worker its own handle. Reading an item reads only that
-pair's chunks. A ``DataLoader`` reads each batch through :meth:`PushPairs.__getitems__`, one h5py
-call per run of consecutive pairs and field: with :class:`chid.sampler.BlockShuffleSampler`
-a batch is a few such runs.
+pair's chunks: the maps' chunks as stored, at their place in the file, decompressed outside the
+GIL; the per-pair scalars through h5py. A ``DataLoader`` reads each batch through
+:meth:`PushPairs.__getitems__`, with one h5py call per run of consecutive pairs and scalar field.
 """
 from __future__ import annotations
 
 import json
 import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable
 
+import blosc
 import numpy as np
 import torch
-from torch.utils.data import Dataset, default_collate, get_worker_info
+from torch.utils.data import BatchSampler, Dataset, Subset, default_collate, get_worker_info
 
 from chid import schema
 from chid.config import DIFFICULTIES
 from chid.metadata import pair_metadata
+from chid.sampler import BlockShuffleSampler
+
+WHEN = ("before", "after")
+BLOSC_FILTER = 32001    # HDF5's registered id of the Blosc filter (schema.COMPRESSION)
+# python-blosc then decompresses without holding the GIL, so threads decompress in parallel;
+# one blosc thread per call, since it would start and stop its own threads on every call
+blosc.set_releasegil(True)
+blosc.set_nthreads(1)
 
 
 class PushPairs(Dataset):
@@ -73,7 +85,7 @@ class PushPairs(Dataset):
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
-        self._file, self._pid, self._ds, self._scratch = None, None, {}, {}
+        self._file, self._fd, self._pid, self._ds = None, None, None, {}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -86,27 +98,40 @@ class PushPairs(Dataset):
 
     def _dataset(self, name: str):
         """Dataset ``name`` of this process's own file handle (opened on first use)."""
+        return self._entry(name)[0]
+
+    def _entry(self, name: str):
+        """(dataset ``name`` of this process's handle, the byte ranges of its chunks in the file
+        when they are read as stored and decompressed here, else None: see :meth:`_read_rows`)."""
         if self._pid != os.getpid():
-            self._file, self._pid, self._ds = schema.open_pairs(self.path), os.getpid(), {}
-            self._scratch = {}
-        ds = self._ds.get(name)
-        if ds is None:
-            ds = self._ds[name] = self._file[name]
-        return ds
+            self.close()
+            self._file, self._pid = schema.open_pairs(self.path), os.getpid()
+            self._fd = os.open(self.path, os.O_RDONLY)
+        entry = self._ds.get(name)
+        if entry is None:
+            ds = self._file[name]
+            entry = self._ds[name] = (ds, _chunk_ranges(ds))
+        return entry
 
     def _read_rows(self, name: str, rows: np.ndarray, runs: list[tuple[int, int]],
                    out: np.ndarray | None = None) -> np.ndarray:
-        """Rows ``rows`` of dataset ``name`` stacked in that order into ``out`` (default: a
-        buffer of this process that the next call overwrites, for data converted at once),
-        with one h5py call per run of consecutive rows (``runs``: (start, stop) in ``rows``)."""
-        ds = self._dataset(name)
-        if out is None and len(runs) == 1:     # one run: h5py's own array, no copy
+        """Rows ``rows`` of dataset ``name`` stacked in that order into ``out`` (default: a new
+        array, or h5py's own for one run).
+
+        The maps (one row per chunk, the schema's Blosc filter) are read chunk by chunk as
+        stored, with ``os.pread`` at the chunk's place in the file, and decompressed by
+        python-blosc; both release the GIL, so threads of one process read in parallel
+        (:class:`PairBatches`). Other datasets are read through h5py, one call per run of
+        consecutive rows (``runs``: (start, stop) in ``rows``).
+        """
+        ds, ranges = self._entry(name)
+        if out is None and len(runs) == 1 and ranges is None:   # h5py's own array, no copy
             return ds[int(rows[0]):int(rows[0]) + len(rows)]
         if out is None:
-            out = self._scratch.get(name)
-            if out is None or len(out) < len(rows):
-                out = self._scratch[name] = np.empty((len(rows), *ds.shape[1:]), ds.dtype)
-            out = out[:len(rows)]
+            out = np.empty((len(rows), *ds.shape[1:]), ds.dtype)
+        if ranges is not None and out.flags.c_contiguous:
+            _decompress_rows(self._fd, ranges, rows, out, f"{self.path}: {name}")
+            return out
         for a, b in runs:   # a slice and a copy: faster than read_direct's selections
             out[a:b] = ds[int(rows[a]):int(rows[a]) + b - a]
         return out
@@ -114,7 +139,7 @@ class PushPairs(Dataset):
     def __getstate__(self):
         state = self.__dict__.copy()
         # Never ship an open handle to a DataLoader worker: each process opens its own.
-        state["_file"], state["_pid"], state["_ds"], state["_scratch"] = None, None, {}, {}
+        state["_file"], state["_fd"], state["_pid"], state["_ds"] = None, None, None, {}
         return state
 
     def __getitem__(self, i):
@@ -158,44 +183,56 @@ class PushPairs(Dataset):
         cut = (np.flatnonzero(np.diff(rows) != 1) + 1).tolist()
         return pos, rows, list(zip([0, *cut], [*cut, len(rows)]))
 
-    def _columns(self, rows: np.ndarray, runs, shared: bool) -> dict[str, torch.Tensor]:
-        """The map fields of ``rows`` as (K, ...) tensors in the items' key order; with
-        ``shared`` allocated in shared memory, as ``default_collate`` does in a worker, so that
+    def _fields(self) -> list[tuple[str, str, torch.dtype]]:
+        """(item key, dataset, item dtype) of the map fields these items carry, in key order."""
+        depth = torch.uint16 if self.depth_units else torch.float32
+        fields = [(w, f"{w}/depth", depth) for w in WHEN]
+        fields += [(f"{w}_color", f"{w}/color", torch.uint8) for w in WHEN if self.color]
+        fields += [(f"{w}_seg", f"{w}/seg", torch.int64) for w in WHEN if self.seg]
+        fields += [(f"{w}_clearance", f"objects/clearance_{w}", torch.float32)
+                   for w in WHEN if self.clearance]
+        return fields
+
+    def _empty(self, k: int, shared: bool) -> dict[str, torch.Tensor]:
+        """Uninitialised (K, *stored row shape) tensors of every field, in the items' dtypes;
+        with ``shared`` in shared memory, as ``default_collate`` allocates in a worker, so that
         the file's rows land where the loader sends them from."""
-        k = len(rows)
-
-        def empty(name: str, dtype: torch.dtype, shape=None) -> torch.Tensor:
-            shape = (k, *(shape or self._dataset(name).shape[1:]))
+        buffers = {}
+        for key, name, dtype in self._fields():
+            shape = (k, *self._dataset(name).shape[1:])
             if not shared:   # numpy's memory: freed pages come back without new page faults
-                return torch.from_numpy(np.empty(shape, _NUMPY[dtype]))
+                buffers[key] = torch.from_numpy(np.empty(shape, _NUMPY[dtype]))
+                continue
             t = torch.empty(0, dtype=dtype)   # default_collate's way to a shared tensor
-            return t.new(t._typed_storage()._new_shared(int(np.prod(shape)))).resize_(shape)
+            buffers[key] = t.new(t._typed_storage()._new_shared(int(np.prod(shape)))).resize_(shape)
+        return buffers
 
-        columns = {}
-        for when in ("before", "after"):
-            name = f"{when}/depth"
-            if self.depth_units:            # uint16 as stored, read in place
-                depth = empty(name, torch.uint16)
-                self._read_rows(name, rows, runs, out=depth.numpy())
-            else:                           # float32 meters: one multiplication
-                depth = empty(name, torch.float32)
+    def _fill(self, rows: np.ndarray, runs, buffers: dict[str, torch.Tensor]) -> None:
+        """Read the fields of file rows ``rows`` into ``buffers`` (of :meth:`_empty`)."""
+        for key, name, dtype in self._fields():
+            out = buffers[key].numpy()
+            if out.dtype == self._dataset(name).dtype:     # as stored, read in place
+                self._read_rows(name, rows, runs, out=out)
+            elif key in WHEN:                              # float32 meters: one multiplication
                 np.multiply(self._read_rows(name, rows, runs), np.float32(self.scale_m),
-                            out=depth.numpy(), dtype=np.float32)
-            columns[when] = depth[:, None]
-        for when in ("before", "after") if self.color else ():
-            color = empty(f"{when}/color", torch.uint8)
-            self._read_rows(f"{when}/color", rows, runs, out=color.numpy())
-            columns[f"{when}_color"] = color.permute(0, 3, 1, 2)
-        for when in ("before", "after") if self.seg else ():
-            seg = empty(f"{when}/seg", torch.int64)
-            np.copyto(seg.numpy(), self._read_rows(f"{when}/seg", rows, runs))
-            columns[f"{when}_seg"] = seg
-        for when in ("before", "after") if self.clearance else ():
-            name = f"objects/clearance_{when}"
-            clearance = empty(name, torch.float32)
-            self._read_rows(name, rows, runs, out=clearance.numpy())
-            columns[f"{when}_clearance"] = clearance
-        return columns
+                            out=out, dtype=np.float32)
+            else:
+                np.copyto(out, self._read_rows(name, rows, runs))
+
+    @staticmethod
+    def _layout(buffers: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The buffers of :meth:`_empty` in the items' layout: depth (K, 1, S, S), color
+        (K, 3, S, S) views of the stored (K, S, S, 3)."""
+        return {key: (values[:, None] if key in WHEN else
+                      values.permute(0, 3, 1, 2) if key.endswith("_color") else values)
+                for key, values in buffers.items()}
+
+    def _columns(self, rows: np.ndarray, runs, shared: bool) -> dict[str, torch.Tensor]:
+        """The map fields of ``rows`` as (K, ...) tensors in the items' key order and layout;
+        with ``shared`` in shared memory (:meth:`_empty`)."""
+        buffers = self._empty(len(rows), shared)
+        self._fill(rows, runs, buffers)
+        return self._layout(buffers)
 
     def _items(self, positions) -> list[dict]:
         pos, rows, runs = self._locate(positions)
@@ -214,14 +251,144 @@ class PushPairs(Dataset):
         return items
 
     def close(self) -> None:
-        if self._file is not None:
+        if self._file is not None and self._pid == os.getpid():
             self._file.close()
-        self._file, self._pid, self._ds, self._scratch = None, None, {}, {}
+            os.close(self._fd)
+        self._file, self._fd, self._pid, self._ds = None, None, None, {}
 
 
 _NUMPY = {torch.uint16: np.uint16, torch.float32: np.float32, torch.uint8: np.uint8,
           torch.int64: np.int64}
 
 
+def _chunk_ranges(ds) -> np.ndarray | None:
+    """(N, 3) int64 (byte offset, stored size, HDF5 filter mask) of each row's chunk of ``ds``
+    when its rows can be read as stored and decompressed here: one row per chunk, every chunk
+    written, the schema's Blosc filter alone, a plain file without a user block; else None."""
+    plist, f = ds.id.get_create_plist(), ds.file
+    if (ds.chunks != (1, *ds.shape[1:]) or plist.get_nfilters() != 1
+            or plist.get_filter(0)[0] != BLOSC_FILTER or f.driver != "sec2"
+            or f.userblock_size != 0 or not hasattr(ds.id, "chunk_iter")):
+        return None
+    ranges = np.full((ds.shape[0], 3), -1, np.int64)
+
+    def visit(info):
+        ranges[info.chunk_offset[0]] = (info.byte_offset, info.size, info.filter_mask)
+
+    ds.id.chunk_iter(visit)
+    return ranges if (ranges[:, 0] >= 0).all() else None
+
+
+def _decompress_rows(fd: int, ranges: np.ndarray, rows: np.ndarray, out: np.ndarray,
+                     what: str) -> None:
+    """File rows ``rows`` into the C-contiguous ``out``: each row's chunk read as stored from
+    the file ``fd`` at its ``ranges`` entry (:func:`_chunk_ranges`) and decompressed by
+    python-blosc straight into its row of ``out``, both outside the GIL. A chunk whose header
+    does not describe exactly one row is refused before anything is written."""
+    size, stride = (out[0].nbytes, out.strides[0]) if len(out) else (0, 0)
+    address = out.ctypes.data
+    for k, (offset, stored, mask) in enumerate(ranges[rows].tolist()):
+        raw = os.pread(fd, stored, offset)
+        if mask & 1:          # HDF5 stored this chunk unfiltered (the filter is optional)
+            if len(raw) != size:
+                raise OSError(f"{what}: chunk {int(rows[k])} holds {len(raw)} bytes, not one "
+                              f"row of {size}")
+            out[k] = np.frombuffer(raw, out.dtype).reshape(out.shape[1:])
+            continue
+        nbytes, cbytes, _ = blosc.get_cbuffer_sizes(raw)
+        if nbytes != size or cbytes != len(raw):
+            raise OSError(f"{what}: chunk {int(rows[k])} is not one Blosc-compressed row of "
+                          f"{size} bytes")
+        blosc.decompress_ptr(raw, address + k * stride)
+
+
 def _as_list(x) -> list:
     return [x] if isinstance(x, (str, int, np.integer)) else list(x)
+
+
+class PairBatches:
+    """Batches of a :class:`PushPairs` (or a ``Subset`` of one) read by threads of this
+    process: the loader that keeps a GPU fed (docs/benchmarks.md#loading).
+
+    Each batch is ``pairs[positions]`` for the next ``batch_size`` positions of ``sampler``,
+    with ``position`` (int64) beside ``index``: the positions in ``pairs``
+    (default: a plain shuffle, :class:`chid.sampler.BlockShuffleSampler` of blocks of 1 with
+    ``seed``, which also splits the epoch between the ranks of an initialised process group).
+    The batch's pairs are shared out among ``threads`` threads, which read the maps' chunks as
+    stored and decompress them outside the GIL straight into the batch's tensors; up to
+    ``prefetch`` batches are read ahead while the caller works on the last.
+
+    Unlike ``DataLoader(num_workers=W)``, nothing crosses a process boundary: a worker process
+    writes every batch into fresh shared memory, whose pages cost this machine about as much as
+    the read itself. Since a pair costs one read per map however the batch is drawn, a plain
+    shuffle costs nothing here, where runs of consecutive pairs helped the workers a little.
+    Items with per-item work (``transform``, ``metadata``) need a ``DataLoader``.
+    """
+
+    def __init__(self, pairs, batch_size: int = 64, *, sampler=None, shuffle: bool = True,
+                 seed: int = 0, drop_last: bool = False, threads: int = 2, prefetch: int = 2):
+        self.base, self.positions = _base_pairs(pairs)
+        if self.base.transform is not None or self.base.metadata:
+            raise ValueError("PairBatches reads whole batches; items with a transform or "
+                             "metadata need a DataLoader")
+        if batch_size < 1 or threads < 1 or prefetch < 1:
+            raise ValueError(f"batch_size, threads and prefetch must be at least 1, got "
+                             f"{batch_size}, {threads}, {prefetch}")
+        self.sampler = sampler if sampler is not None else BlockShuffleSampler(
+            range(len(self.positions)), 1, shuffle=shuffle, seed=seed)
+        self.batch_size, self.drop_last = batch_size, drop_last
+        self.threads, self.prefetch = threads, prefetch
+
+    def __len__(self) -> int:
+        return len(BatchSampler(self.sampler, self.batch_size, self.drop_last))
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose order the sampler serves next (as ``DistributedSampler.set_epoch``)."""
+        if hasattr(self.sampler, "set_epoch"):
+            self.sampler.set_epoch(epoch)
+
+    def __iter__(self):
+        base = self.base
+        for _, name, _ in base._fields():   # open the file and its datasets in this thread
+            base._entry(name)
+        batches = iter(BatchSampler(self.sampler, self.batch_size, self.drop_last))
+        with ThreadPoolExecutor(self.threads, thread_name_prefix="chid-read") as pool:
+            pending = deque()
+            for positions in batches:
+                pending.append(self._submit(pool, positions))
+                if len(pending) > self.prefetch:
+                    yield self._finish(*pending.popleft())
+            while pending:
+                yield self._finish(*pending.popleft())
+
+    def _submit(self, pool: ThreadPoolExecutor, positions):
+        positions = np.asarray(positions, np.int64)
+        pos, rows, _ = self.base._locate(self.positions[positions])
+        buffers = self.base._empty(len(rows), shared=False)
+        futures = []
+        for part in np.array_split(np.arange(len(rows)), min(self.threads, len(rows))):
+            a, b = int(part[0]), int(part[-1]) + 1
+            _, _, runs = self.base._locate(pos[a:b])
+            futures.append(pool.submit(self.base._fill, rows[a:b], runs,
+                                       {key: values[a:b] for key, values in buffers.items()}))
+        return positions, pos, rows, buffers, futures
+
+    def _finish(self, positions, pos, rows, buffers, futures) -> dict[str, torch.Tensor]:
+        for future in futures:
+            future.result()
+        columns = self.base._layout(buffers)
+        return {"before": columns.pop("before"), "after": columns.pop("after"),
+                "label": self.base._labels[pos], "index": torch.from_numpy(rows.astype(np.int64)),
+                "position": torch.from_numpy(positions), **columns}
+
+
+def _base_pairs(pairs) -> tuple[PushPairs, np.ndarray]:
+    """(the PushPairs under ``pairs``, the positions in it of ``pairs``' items), through any
+    nesting of ``Subset``."""
+    if isinstance(pairs, PushPairs):
+        return pairs, np.arange(len(pairs))
+    if isinstance(pairs, Subset):
+        base, positions = _base_pairs(pairs.dataset)
+        return base, positions[np.asarray(pairs.indices, np.int64)]
+    raise TypeError(f"PairBatches reads a chid.PushPairs or a Subset of one, not "
+                    f"{type(pairs).__name__}")

@@ -1,18 +1,19 @@
 """Block-shuffled sampling: an epoch order made of runs of consecutive pairs, for fast reads.
 
-A CHID file stores pair i's maps in chunk i, and every h5py call has a cost of its own on top of
-decompressing its chunks; a shuffled DataLoader pays it once per pair and field.
-:class:`BlockShuffleSampler` shuffles *blocks* of ``block_size`` consecutive indices instead of
-single indices, so a batch of ``batch_size`` pairs is about ``batch_size / block_size`` runs that
-:meth:`chid.PushPairs.__getitems__` reads with one call per run and field. (On the machine of
-docs/benchmarks.md the call costs about 0.015 ms against 0.09 ms to decompress a depth map, so
-small blocks already get what there is to get.)
+A CHID file stores pair i's maps in chunk i, and every h5py call has a cost of its own; a
+shuffled DataLoader pays it once per pair and field. :class:`BlockShuffleSampler` shuffles
+*blocks* of ``block_size`` consecutive indices instead of single indices, so a batch of
+``batch_size`` pairs is about ``batch_size / block_size`` runs that
+:meth:`chid.PushPairs.__getitems__` reads with one call per run and field. Since the maps are
+read chunk by chunk without h5py (:mod:`chid.dataset`), blocks now save only the calls of the
+per-pair scalars, little (docs/benchmarks.md#loading); ``block_size=1`` is a plain shuffle,
+with the epoch seeding and rank split below, which :class:`chid.PairBatches` uses by default.
 
 The cost is randomness. A batch holds ``batch_size / block_size`` blocks (one more when a block
 straddles two batches) instead of ``batch_size`` independent draws, and consecutive pairs are
 consecutive pushes of one scene: up to ``pushes_per_scene`` (5) pairs share a scene, and pair
 i's after map is pair i + 1's before map. Block boundaries move by a random offset every epoch,
-so the same pairs are not grouped together every epoch. ``block_size=1`` is a plain shuffle.
+so the same pairs are not grouped together every epoch.
 
 The sampler is :class:`torch.utils.data.DistributedSampler` with the block order: the same
 ``num_replicas``/``rank`` split into equal parts (padded or, with ``drop_last``, truncated the

@@ -1,7 +1,8 @@
 """PR-Net's training data: CHID depth pairs as a dataset, decoded into memory, augmented.
 
 :class:`PairDataset` serves (before, after, label, reversed, dense target) items from CHID pairs,
-with the time-reversed copies; :class:`InMemoryBatches` serves the same batches from pairs
+with the time-reversed copies, and :class:`ThreadedBatches` the same batches read by threads;
+:class:`InMemoryBatches` serves the same batches from pairs
 decoded into memory once; :func:`augment` applies the reversal and the paper's random flips to
 whole batches; :func:`scene_split` holds out whole scenes for validation.
 """
@@ -12,7 +13,7 @@ import json
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from chid.separation import clearance_map
 
@@ -27,7 +28,7 @@ def state_maps(item: dict, when: str, color: bool) -> torch.Tensor:
     depth = item[when]
     if not color:
         return depth
-    return torch.cat([depth, item[f"{when}_color"].float() / 255.0])
+    return torch.cat([depth, item[f"{when}_color"].float() / 255.0], dim=-3)   # also batches
 
 
 class PairDataset(Dataset):
@@ -87,6 +88,32 @@ def augment(before, after, label, reversed_, target, flips: bool, generator: tor
             if dense:
                 target = torch.where(flip, target.flip(dim), target)
     return before, after, label, target
+
+
+class ThreadedBatches:
+    """:class:`PairDataset`'s (before, after, label, reversed, target) batches, without dense
+    targets, read by ``threads`` threads of this process (:class:`chid.PairBatches`) instead of
+    DataLoader worker processes, which pay for fresh shared memory on every batch
+    (docs/benchmarks.md#loading). ``sampler`` orders the positions of the pairs, then of their
+    time-reversed copies with ``reverse_negatives``, as it would a PairDataset's."""
+
+    def __init__(self, pairs, batch_size: int, sampler, drop_last: bool, reverse_negatives: bool,
+                 color: bool, threads: int):
+        import chid
+
+        self.n, self.color, self.sampler = len(pairs), color, sampler
+        both = Subset(pairs, np.tile(np.arange(self.n), 2)) if reverse_negatives else pairs
+        self.batches = chid.PairBatches(both, batch_size, sampler=sampler, drop_last=drop_last,
+                                        threads=threads)
+        self.dataset = PairDataset(pairs, reverse_negatives, color=color)   # as a DataLoader's
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __iter__(self):
+        for b in self.batches:
+            yield (state_maps(b, "before", self.color), state_maps(b, "after", self.color),
+                   b["label"], b["position"] >= self.n, NO_TARGET)
 
 
 class InMemoryBatches:

@@ -31,12 +31,12 @@ import numpy as np
 import pandas as pd
 import torch
 from sklearn import metrics as skm
-from torch.utils.data import DataLoader
+from torch.utils.data import SequentialSampler
 
 from chid.config import field_default, to_dict
 from chid.files import atomic_path, markdown_table, write_json, write_text
 from prnet.checkpoint import default_device, load_model, read_checkpoint
-from prnet.data import PairDataset
+from prnet.data import ThreadedBatches
 from prnet.model import DECISION_THRESHOLD
 from prnet.train import forward
 
@@ -49,7 +49,7 @@ class EvalConfig:
     data: str                      # a CHID file, e.g. the test split
     out: str                       # folder for the results
     batch_size: int = 64
-    workers: int = 2               # data loading processes
+    workers: int = 2               # data loading threads (chid.PairBatches)
     data_card: str | None = None   # path or URL of the training data's card, for MODEL_CARD.md
 
     def __post_init__(self):
@@ -148,7 +148,8 @@ def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
 
     color = model.config.color
     pairs = chid.PushPairs(path, color=color)
-    loader = DataLoader(PairDataset(pairs, color=color), batch_size=batch_size, num_workers=workers)
+    loader = ThreadedBatches(pairs, batch_size, SequentialSampler(pairs), False, False, color,
+                             max(workers, 1))
     frame = pairs.frame.copy()
     frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device)
     return frame
@@ -280,7 +281,7 @@ def cli(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=default("batch_size"),
                    help="default %(default)s")
     p.add_argument("--workers", type=int, default=default("workers"),
-                   help="data loading processes (default %(default)s)")
+                   help="data loading threads (default %(default)s)")
     p.add_argument("--data-card", default=default("data_card"),
                    help="the training data's card (e.g. data_cards/chid-default.md), linked from "
                         "MODEL_CARD.md")

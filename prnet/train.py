@@ -31,18 +31,20 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler, Subset
+from torch.utils.data import DataLoader, DistributedSampler, SequentialSampler, Subset
 
 from chid.config import field_default, from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
 from chid.sampler import BlockShuffleSampler
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
-from prnet.data import InMemoryBatches, PairDataset, augment, clearance_cap, scene_split
+from prnet.data import (InMemoryBatches, PairDataset, ThreadedBatches, augment, clearance_cap,
+                        scene_split)
 from prnet.model import DECISION_THRESHOLD, PRNet, PRNetConfig, prepare
 
 OPTIMIZERS = ("sgd", "adam")            # adam: AdamW
 SCHEDULES = ("constant", "cosine")
+LOADERS = ("threads", "processes")     # TrainConfig.loader
 
 
 @dataclass(frozen=True)
@@ -72,11 +74,16 @@ class TrainConfig:
     # from the file every epoch (see InMemoryBatches); for the CPU presets.
     in_memory: bool = False
     # Not in the paper: when streaming from the file, shuffle blocks of this many consecutive pairs
-    # (chid.sampler.BlockShuffleSampler) and read each block with one h5py call per field; a batch
-    # of 32 then holds 32 / read_block runs of consecutive pushes, often of one scene. 1 = the
-    # paper's shuffle of single pairs. bench/loading.py measures the rate and the cost: on 2
-    # CPU cores blocks of 8 read 1.2x faster as items, and blocks of 4 read as fast as 16.
+    # (chid.sampler.BlockShuffleSampler); a batch of 32 then holds 32 / read_block runs of
+    # consecutive pushes, often of one scene. 1 = the paper's shuffle of single pairs. Since the
+    # maps are read chunk by chunk (chid.dataset), blocks save little (bench/loading.py).
     read_block: int = 1
+    # Not in the paper: how batches stream from the file (not with in_memory): "threads", that
+    # many reader threads of the training process (chid.PairBatches: 4,869 uint16 depth pairs/s
+    # with 2 threads on 2 CPU cores against 2,224 for 2 DataLoader workers, bench/loading.py), or
+    # "processes", DataLoader workers. A dense head's targets are computed per item and always
+    # come through DataLoader workers.
+    loader: str = "threads"
     # BatchNorm over the global batch in a distributed run on GPUs (SyncBatchNorm): the paper's
     # BN layers (eqs. 5-6) normalised over its batch of 32, which 8 GPUs would otherwise cut into
     # batches of 4. torch has no SyncBatchNorm on CPUs, so gloo runs normalise per process.
@@ -95,6 +102,8 @@ class TrainConfig:
             raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
         if self.read_block < 1:
             raise ValueError(f"--read-block must be at least 1, got {self.read_block}")
+        if self.loader not in LOADERS:
+            raise ValueError(f"--loader must be one of {LOADERS}, got {self.loader!r}")
         if self.val is None and not 0 < self.val_fraction < 1:
             raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
         if self.dense_weight < 0 or (self.dense_weight > 0) != self.model.dense_head:
@@ -170,8 +179,9 @@ def seed_everything(seed: int) -> torch.Generator:
 
 def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = False,
               procs: Processes = SINGLE):
-    """(train batches, val batches, description) from the CHID files of ``cfg``: DataLoaders
-    streaming from the file, or :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
+    """(train batches, val batches, description) from the CHID files of ``cfg``: batches
+    streaming from the file (:class:`ThreadedBatches` or DataLoaders, ``cfg.loader``), or
+    :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
     (before, after, label, reversed, target) batches; targets only for training, and only with a
     dense head. In a distributed run (``procs``) the training batches are this process's part
     of each epoch (:func:`per_process_batch` pairs each; set the epoch with :func:`set_epoch`),
@@ -208,6 +218,15 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
                               **kw) if procs.main else None
         return train, val, what + " in memory"
     train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color)
+    if cfg.loader == "threads" and cap is None:
+        sampler = BlockShuffleSampler(train_set, cfg.read_block, seed=cfg.seed,
+                                      num_replicas=procs.world_size, rank=procs.rank)
+        share = len(sampler)
+        train_loader = ThreadedBatches(train_subset, batch, sampler, share > batch,
+                                       cfg.reverse_negatives, color, max(cfg.workers, 1))
+        val_loader = ThreadedBatches(val_pairs, batch, SequentialSampler(val_pairs), False, False,
+                                     color, max(cfg.workers, 1)) if procs.main else None
+        return train_loader, val_loader, what
     val_set = PairDataset(val_pairs, color=color)
     kw = dict(batch_size=batch, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
@@ -625,7 +644,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-pairs", type=int, default=default("max_pairs"),
                    help="use only the first N pairs")
     p.add_argument("--workers", type=int, default=default("workers"),
-                   help="data loading processes (default %(default)s)")
+                   help="data loading threads or processes (--loader; default %(default)s)")
+    p.add_argument("--loader", choices=LOADERS, default=default("loader"),
+                   help="when streaming: reader threads of this process (default) or "
+                        "DataLoader worker processes")
     p.add_argument("--in-memory", action=argparse.BooleanOptionalAction, default=None,
                    help=_preset_help("decode all depth pairs into memory once at the input size",
                                      "in_memory"))
@@ -658,7 +680,7 @@ def config_from_args(args) -> TrainConfig:
     return TrainConfig(train=args.train, val=args.val, val_fraction=args.val_fraction, out=args.out,
                        model=model, flips=not args.no_flips, reverse_negatives=args.reverse_negatives,
                        pretrained=args.pretrained, max_pairs=args.max_pairs, seed=args.seed,
-                       workers=args.workers, read_block=args.read_block,
+                       workers=args.workers, read_block=args.read_block, loader=args.loader,
                        sync_batchnorm=args.sync_batchnorm, **{**base, **over})
 
 

@@ -171,19 +171,95 @@ def test_batched_reads_equal_per_item_reads_and_the_file(small_file):
         ds.__getitems__([0, len(ds)])
 
 
-def test_a_run_of_pairs_is_one_h5py_call_per_field(small_file, monkeypatch):
+def test_maps_are_read_as_stored_chunks_and_the_rest_one_h5py_call_per_run(small_file,
+                                                                            monkeypatch):
     import h5py
 
-    ds = chid.PushPairs(small_file)
+    ds = chid.PushPairs(small_file, color=True, seg=True, clearance=True)
+    assert all(ds._entry(f"{w}/{m}")[1] is not None for w in ("before", "after")
+               for m in ("depth", "color", "seg"))
     calls = []
     getitem = h5py.Dataset.__getitem__
     monkeypatch.setattr(h5py.Dataset, "__getitem__",
                         lambda self, *a, **k: calls.append(self.name) or getitem(self, *a, **k))
     assert len(ds.__getitems__(list(range(4, 20)))) == 16
-    assert sorted(calls) == ["/after/depth", "/before/depth"]
+    assert sorted(calls) == ["/objects/clearance_after", "/objects/clearance_before"]
     calls.clear()
     ds.__getitems__([3, 4, 5, 10, 11, 0])                    # three runs
     assert len(calls) == 6
+
+
+def _copy_with_gzip_depth(src, dst) -> None:
+    import h5py
+
+    with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
+        for key in f:
+            f.copy(key, g)
+        g.attrs.update(f.attrs)
+        depth = f["before/depth"]
+        del g["before/depth"]
+        out = g.create_dataset("before/depth", data=depth[:], chunks=depth.chunks,
+                               compression="gzip")
+        out.attrs.update(depth.attrs)
+
+
+def test_maps_of_another_filter_read_through_h5py_alike(small_file, tmp_path):
+    other = tmp_path / "gzip.h5"
+    _copy_with_gzip_depth(small_file, other)
+    ds, ref = chid.PushPairs(other), chid.PushPairs(small_file)
+    assert ds._entry("before/depth")[1] is None and ds._entry("after/depth")[1] is not None
+    positions = [7, 8, 9, 2, 0]
+    got, expected = ds[positions], ref[positions]
+    assert all(_identical(got[key], expected[key]) for key in expected)
+
+
+def test_a_chunk_whose_header_lies_is_refused_before_it_is_written(small_file, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad.h5"
+    shutil.copy(small_file, bad)
+    ranges = chid.PushPairs(small_file)._entry("after/depth")[1]
+    offset = int(ranges[2, 0])
+    with open(bad, "r+b") as f:           # Blosc header bytes 4-7: the uncompressed size
+        f.seek(offset + 4)
+        f.write((2 * 224 * 224 * 2).to_bytes(4, "little"))
+    ds = chid.PushPairs(bad)
+    ds[1]
+    with pytest.raises(OSError, match=r"after/depth: chunk 2 is not one Blosc-compressed row"):
+        ds[2]
+
+
+@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True)])
+def test_pair_batches_are_the_batched_reads_and_cover_the_epoch_once(small_file, options):
+    from torch.utils.data import Subset
+
+    ds = chid.PushPairs(small_file, **options)
+    rows = np.random.default_rng(0).permutation(24)[:19]
+    pairs = Subset(Subset(ds, rows), range(1, 19))             # 18 pairs, nested subsets
+    batches = chid.PairBatches(pairs, 5, threads=3, seed=4, prefetch=1)
+    assert len(batches) == 4
+    epoch = list(batches)
+    positions = torch.cat([b["position"] for b in epoch]).tolist()
+    assert sorted(positions) == list(range(18)) and positions != list(range(18))
+    for b in epoch:
+        expected = ds[rows[1:][b["position"].numpy()].tolist()]
+        assert list(b) == ["before", "after", "label", "index", "position", *list(expected)[4:]]
+        assert all(_identical(b[key], expected[key]) for key in expected)
+    again = torch.cat([b["position"] for b in batches]).tolist()
+    assert sorted(again) == list(range(18)) and again != positions    # the next epoch's order
+    batches.set_epoch(0)
+    assert torch.cat([b["position"] for b in batches]).tolist() == positions
+    dropped = chid.PairBatches(pairs, 5, shuffle=False, drop_last=True, threads=1)
+    assert [b["position"].tolist() for b in dropped] == [list(range(k, k + 5)) for k in (0, 5, 10)]
+
+
+def test_pair_batches_refuse_what_they_cannot_read(small_file):
+    with pytest.raises(ValueError, match="need a DataLoader"):
+        chid.PairBatches(chid.PushPairs(small_file, metadata=True))
+    with pytest.raises(ValueError, match="at least 1"):
+        chid.PairBatches(chid.PushPairs(small_file), threads=0)
+    with pytest.raises(TypeError, match="PushPairs or a Subset"):
+        chid.PairBatches(list(range(4)))
 
 
 def test_block_shuffled_dataloader_with_workers_sees_every_pair_once(small_file):

@@ -191,3 +191,34 @@ def test_dense_targets_are_the_pooled_clearance_maps_and_training_uses_them(toy_
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
     with pytest.raises(ValueError, match="dense head"):
         _cfg(toy_file, tmp_path, dense_weight=1.0)
+
+
+def test_threaded_batches_are_the_dataloader_batches_with_reversed_copies(color_toy_file):
+    import chid
+    from torch.utils.data import DataLoader, SequentialSampler
+
+    from prnet.data import NO_TARGET, PairDataset, ThreadedBatches
+
+    pairs = chid.PushPairs(color_toy_file, color=True)
+    order = torch.randperm(2 * len(pairs), generator=torch.Generator().manual_seed(0)).tolist()
+    threaded = ThreadedBatches(pairs, 32, order, False, True, True, threads=2)
+    loader = DataLoader(PairDataset(pairs, reverse_negatives=True, color=True), batch_size=32,
+                        sampler=order)
+    assert len(threaded) == len(loader) == 12
+    for mine, theirs in zip(threaded, loader):
+        for a, b in zip(mine[:4], theirs[:4]):
+            assert a.dtype == b.dtype and torch.equal(a, b)
+        assert mine[0].shape == (32, 4, 224, 224) and mine[4] is NO_TARGET
+    assert torch.cat([b[3] for b in threaded]).sum() == len(pairs)   # each reversed copy once
+    sequential = ThreadedBatches(pairs, 50, SequentialSampler(pairs), False, False, True, 1)
+    assert torch.equal(torch.cat([b[2] for b in sequential]), pairs._labels)
+
+
+def test_the_threaded_and_the_process_loader_serve_the_same_validation(toy_file, tmp_path):
+    _, threads, _ = load_data(_cfg(toy_file, tmp_path), seed_everything(0))
+    _, processes, _ = load_data(_cfg(toy_file, tmp_path, loader="processes"), seed_everything(0))
+    assert type(threads).__name__ == "ThreadedBatches" and len(threads) == len(processes)
+    for mine, theirs in zip(threads, processes):
+        assert all(torch.equal(a, b) for a, b in zip(mine[:4], theirs[:4]))
+    with pytest.raises(ValueError, match="--loader must be one of"):
+        _cfg(toy_file, tmp_path, loader="fibers")
