@@ -113,6 +113,8 @@ ROOT_ATTR_DOCS = {
                    "one file were made with different versions, the versions joined by ', '",
     CHECKSUMS_ATTR: "optional (files merged before it existed lack it; chid.schema.add_checksums adds "
                     "it): JSON {field: SHA-256 of the dataset's stored chunks, in chunk order}",
+    "policy_record": "optional, only in files written by policy-record (docs/policy.md): JSON "
+                     "{command, config} of the recording",
 }
 
 

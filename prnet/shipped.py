@@ -101,7 +101,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(Path(__file__).parent / "weights" / SHIPPED_NAME),
                    help="default: the package's prnet/weights/" + SHIPPED_NAME)
     args = p.parse_args(argv)
-
+    if not Path(args.out).parent.is_dir():
+        return fail(prog, f"--out {args.out}: its folder does not exist")
     try:
         metrics = json.loads(Path(args.metrics).read_text())
         read_checkpoint(args.checkpoint)

@@ -98,3 +98,8 @@ def test_export_cli_refuses_bad_files_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("python -m prnet.shipped: error:") and err.count("\n") == 1
         assert not out.exists()
+    (tmp_path / "metrics.json").write_text("{}")
+    assert prnet.shipped.main(["--checkpoint", str(tmp_path / "best.pt"), "--metrics",
+                               str(tmp_path / "metrics.json"), "--out",
+                               str(tmp_path / "none" / "out.pt")]) == 1
+    assert "its folder does not exist" in capsys.readouterr().err
