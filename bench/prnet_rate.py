@@ -3,12 +3,13 @@
 1. For each backbone: training pairs/s (forward, backward, SGD step) on batches of real CHID
    pairs already in memory, at the given input size (default 224, the paper's) and batch size.
 2. For the quick preset: the share of a training step spent waiting for data, with the pairs
-   decoded into memory once (the preset's default) and streamed from the file by 2 DataLoader
-   workers, on 4,000 pairs of the file.
+   decoded into memory once (the preset's default) and streamed from the file by the training's
+   streaming loader (``TrainConfig.loader``: 2 reader threads), on 4,000 pairs of the file.
 3. Reward latency: ``prnet.PushReward()``, the shipped model, scoring 16 candidate pairs in one
    batch, in ms (median of 20 calls).
 
 Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5] [--wait-steps 60]
+      [--latency-only]
 """
 from __future__ import annotations
 
@@ -86,6 +87,7 @@ def main():
     p.add_argument("--steps", type=int, default=5, help="timed steps per backbone")
     p.add_argument("--wait-steps", type=int, default=60,
                    help="timed steps of the data-wait measurement (default 60)")
+    p.add_argument("--latency-only", action="store_true", help="measure the reward latency alone")
     args = p.parse_args()
     torch.manual_seed(0)
     pairs = chid.PushPairs(args.file)
@@ -93,10 +95,17 @@ def main():
     batch = [torch.stack([it["before"] for it in items]), torch.stack([it["after"] for it in items]),
              torch.stack([it["label"] for it in items])]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}")
-    for name in BACKBONES:
+    for name in BACKBONES if not args.latency_only else ():
         cfg = PRNetConfig(backbone=name, input_size=args.size)
         print(f"{name:20s} {args.size} px, two trunks: {train_rate(cfg, batch, args.steps):7.1f} "
               f"training pairs/s")
+    if not args.latency_only:
+        training_and_loading(args, batch)
+    latency(items[:16])
+
+
+def training_and_loading(args, batch) -> None:
+    """Parts 1 (the CPU presets' model) and 2 of the module docstring."""
     cpu = PRESETS["cpu"]
     cfg = cpu["model"]
     print(f"CPU presets' model   {cfg.input_size} px, {cfg.fusion} fusion, with the dense loss: "
@@ -110,11 +119,13 @@ def main():
         setup = time.perf_counter() - t
         share, ms = data_wait(quick, loader, args.wait_steps)
         how = (f"decoded into memory once ({setup / quick.max_pairs * 1e3:.2f} s per 1,000 pairs)" if in_memory
-               else f"streamed from the file by {quick.workers} loader workers")
+               else f"streamed from the file by {quick.workers} loader {quick.loader}")
         print(f"quick preset, pairs {how}: {share:.1%} of the step time waiting for data "
               f"({ms:.0f} ms per batch of {quick.batch_size}, {quick.batch_size / ms * 1e3:.0f} pairs/s)")
 
-    sixteen = items[:16]
+
+def latency(sixteen: list[dict]) -> None:
+    """Part 3 of the module docstring."""
     b = torch.stack([it["before"] for it in sixteen])
     a = torch.stack([it["after"] for it in sixteen])
     reward = PushReward(device="cpu")            # the shipped model (prnet.shipped)

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from chid.separation import clearance_map
+from prnet.model import area_resize
 
 NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no dense head
 TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
@@ -156,8 +157,7 @@ class InMemoryBatches:
                 self.target[i:i + k] = target.half()
             for src, depth, rgb in ((before, self.before, self.before_color),
                                     (after, self.after, self.after_color)):
-                if src.shape[-1] != s:
-                    src = F.interpolate(src, size=(s, s), mode="area")
+                src = area_resize(src, s)
                 depth[i:i + k] = src[:, :1].half()
                 if color:
                     rgb[i:i + k] = (src[:, 1:] * 255.0).round().to(torch.uint8)

@@ -7,10 +7,10 @@ images with the fixed normalisation stored in every checkpoint.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from prnet.backbones import get_backbone, norm_layer
@@ -101,18 +101,42 @@ def prepare(maps: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
     if maps.shape[1] != map_channels(config):
         raise ValueError(f"PR-Net {'with' if config.color else 'without'} the color input takes "
                          f"{map_channels(config)} map channels, got {maps.shape[1]}")
-    x = torch.cat([(maps[:, :1] / config.height_range_m).clamp(0.0, 1.0), maps[:, 1:]], dim=1)
-    if x.shape[-1] != config.input_size or x.shape[-2] != config.input_size:
-        x = F.interpolate(x, size=(config.input_size, config.input_size), mode="area")
-    c = config.input_channels
+    # heights clipped to [0, height_range_m] and scaled to [0, 1]; the resize is linear, so the
+    # scaling and the normalisations run on the smaller map (the full-size ops cost more than
+    # the network's first layers on a CPU)
+    h, c = config.height_range_m, config.input_channels
+    x = area_resize(maps[:, :1].clamp(0.0, h), config.input_size) / h
     mean = x.new_tensor(config.mean[:c]).view(1, c, 1, 1)
     std = x.new_tensor(config.std[:c]).view(1, c, 1, 1)
-    depth = (x[:, :1].expand(-1, c, -1, -1) - mean) / std
+    depth = (x.expand(-1, c, -1, -1) - mean) / std
     if not config.color:
         return depth
-    rgb = (x[:, 1:] - x.new_tensor(config.color_mean).view(1, 3, 1, 1)) \
+    rgb = (area_resize(maps[:, 1:], config.input_size)
+           - x.new_tensor(config.color_mean).view(1, 3, 1, 1)) \
         / x.new_tensor(config.color_std).view(1, 3, 1, 1)
     return torch.cat([depth, rgb], dim=1)
+
+
+def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:
+    """(..., H, W) maps -> (..., size, size), each output pixel the mean of its window of input
+    pixels: ``F.interpolate(x, mode="area")`` (adaptive average pooling, whose window i spans
+    input pixels floor(i H / size) to ceil((i + 1) H / size)) to float rounding, as two matrix
+    products, which run about 5x faster on a CPU for 224 -> 128 px. ``x`` unchanged at that
+    size already."""
+    h, w = x.shape[-2:]
+    if h == size and w == size:
+        return x
+    rows, cols = (_area_weights(n, size).to(x.device, x.dtype) for n in (h, w))
+    return rows @ x @ cols.T
+
+
+@functools.lru_cache(maxsize=16)
+def _area_weights(n: int, size: int) -> torch.Tensor:
+    """(size, n) float32: row i averages input pixels floor(i n / size) to ceil((i + 1) n / size)."""
+    i, j = torch.arange(size), torch.arange(n)
+    start, end = (i * n) // size, -((-(i + 1) * n) // size)
+    window = ((j[None] >= start[:, None]) & (j[None] < end[:, None])).float()
+    return window / window.sum(1, keepdim=True)
 
 
 DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages

@@ -143,3 +143,17 @@ def test_dense_head_sees_the_stride_4_features_and_leaves_the_logits_alone():
         PRNetConfig(backbone="compact", dense_head=True)
     with pytest.raises(ValueError, match="no dense head"):
         plain.forward_dense(before, after)
+
+
+@pytest.mark.parametrize("shape, size", [((3, 1, 224, 224), 128), ((2, 4, 224, 224), 96),
+                                         ((1, 1, 100, 80), 128), ((2, 1, 64, 64), 64)])
+def test_area_resize_is_area_interpolation(shape, size):
+    import torch.nn.functional as F
+
+    from prnet.model import area_resize
+
+    x = torch.rand(shape, generator=torch.Generator().manual_seed(0))
+    expected = F.interpolate(x, size=(size, size), mode="area")
+    got = area_resize(x, size)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
