@@ -85,7 +85,7 @@ class PushPairs(Dataset):
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
-        self._file, self._fd, self._pid, self._ds = None, None, None, {}
+        self._file, self._raw, self._pid, self._ds = None, None, None, {}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -106,7 +106,7 @@ class PushPairs(Dataset):
         if self._pid != os.getpid():
             self.close()
             self._file, self._pid = schema.open_pairs(self.path), os.getpid()
-            self._fd = os.open(self.path, os.O_RDONLY)
+            self._raw = open(self.path, "rb", buffering=0)   # the chunks' bytes (os.pread)
         entry = self._ds.get(name)
         if entry is None:
             ds = self._file[name]
@@ -130,7 +130,7 @@ class PushPairs(Dataset):
         if out is None:
             out = np.empty((len(rows), *ds.shape[1:]), ds.dtype)
         if ranges is not None and out.flags.c_contiguous:
-            _decompress_rows(self._fd, ranges, rows, out, f"{self.path}: {name}")
+            _decompress_rows(self._raw.fileno(), ranges, rows, out, f"{self.path}: {name}")
             return out
         for a, b in runs:   # a slice and a copy: faster than read_direct's selections
             out[a:b] = ds[int(rows[a]):int(rows[a]) + b - a]
@@ -139,7 +139,7 @@ class PushPairs(Dataset):
     def __getstate__(self):
         state = self.__dict__.copy()
         # Never ship an open handle to a DataLoader worker: each process opens its own.
-        state["_file"], state["_fd"], state["_pid"], state["_ds"] = None, None, None, {}
+        state["_file"], state["_raw"], state["_pid"], state["_ds"] = None, None, None, {}
         return state
 
     def __getitem__(self, i):
@@ -253,8 +253,8 @@ class PushPairs(Dataset):
     def close(self) -> None:
         if self._file is not None and self._pid == os.getpid():
             self._file.close()
-            os.close(self._fd)
-        self._file, self._fd, self._pid, self._ds = None, None, None, {}
+            self._raw.close()
+        self._file, self._raw, self._pid, self._ds = None, None, None, {}
 
 
 _NUMPY = {torch.uint16: np.uint16, torch.float32: np.float32, torch.uint8: np.uint8,

@@ -171,8 +171,10 @@ class PushGraspEnv:
         return StepResult(after, float(reward), self.done, info)
 
     # --- primitives --------------------------------------------------------------------------------
-    def _nearest_object(self, pixel, within_px: float) -> int | None:
-        """0-based index of the object nearest ``pixel`` on the seg map, if within ``within_px``."""
+    def nearest_object(self, pixel, within_px: float) -> int | None:
+        """0-based index of the object nearest ``pixel`` (map row, col) on the simulator's
+        segmentation map, if within ``within_px`` pixels; else None. Privileged: for the
+        environment's bookkeeping and recordings, never for a policy's decisions."""
         rows, cols = np.nonzero(self.observation.seg)
         if rows.size == 0:
             return None
@@ -182,7 +184,7 @@ class PushGraspEnv:
 
     def _push(self, action: Action) -> dict:
         ws = self.sim.workspace
-        pushed = self._nearest_object(action.pixel, self.config.push.band_outer_px)
+        pushed = self.nearest_object(action.pixel, self.config.push.band_outer_px)
         start = ws.pixel_to_world(*action.pixel)
         outcome = self.sim.push(start, float(direction_angle(action.direction)), self.config.push.length)
         self.observation = self._observe()
@@ -194,7 +196,7 @@ class PushGraspEnv:
         depth = self.observation.depth
         plan = plan_grasp(depth, object_mask(depth, self.config.masks), action.pixel, angle,
                           ws.resolution, g)
-        target = self._nearest_object(action.pixel, g.open_half_width / ws.resolution)
+        target = self.nearest_object(action.pixel, g.open_half_width / ws.resolution)
         obj_deg = None if target is None else principal_angle(self.observation.seg == target + 1)
         dtheta = 0.0 if obj_deg is None else angle_difference(np.degrees(angle), obj_deg)
         outcome = self.gripper.grasp(ws.pixel_to_world(*action.pixel), angle, plan)

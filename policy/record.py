@@ -160,7 +160,7 @@ def record_episode(env: PushGraspEnv, policy, config: RecordConfig, i: int, n: i
         action = policy.select(env.observation, PUSH)
         if action is None:
             break
-        target = env._nearest_object(action.pixel, np.inf)   # the object the push starts beside
+        target = env.nearest_object(action.pixel, np.inf)   # the object the push starts beside
         step = env.step(action)
         pushes += 1
         outcome = step.info["outcome"]
