@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable
@@ -26,7 +27,8 @@ from chid.metadata import pair_metadata
 from chid.sampler import BlockShuffleSampler
 
 WHEN = ("before", "after")
-BLOSC_FILTER = 32001    # HDF5's registered id of the Blosc filter (schema.COMPRESSION)
+# hdf5-blosc's compressor codes (the filter's 7th option)
+BLOSC_CODECS = {0: "blosclz", 1: "lz4", 2: "lz4hc", 3: "snappy", 4: "zlib", 5: "zstd"}
 # python-blosc then decompresses without holding the GIL, so threads decompress in parallel;
 # one blosc thread per call, since it would start and stop its own threads on every call
 blosc.set_releasegil(True)
@@ -86,6 +88,7 @@ class PushPairs(Dataset):
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
         self._file, self._raw, self._pid, self._ds = None, None, None, {}
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -103,15 +106,17 @@ class PushPairs(Dataset):
     def _entry(self, name: str):
         """(dataset ``name`` of this process's handle, the byte ranges of its chunks in the file
         when they are read as stored and decompressed here, else None: see :meth:`_read_rows`)."""
-        if self._pid != os.getpid():
-            self.close()
-            self._file, self._pid = schema.open_pairs(self.path), os.getpid()
-            self._raw = open(self.path, "rb", buffering=0)   # the chunks' bytes (os.pread)
-        entry = self._ds.get(name)
-        if entry is None:
-            ds = self._file[name]
-            entry = self._ds[name] = (ds, _chunk_ranges(ds))
-        return entry
+        if self._pid != os.getpid() or name not in self._ds:
+            with self._lock:        # threads of one process open the file and datasets once
+                if self._pid != os.getpid():
+                    self.close()
+                    raw = open(self.path, "rb", buffering=0)   # the chunks' bytes (os.pread)
+                    self._file, self._raw = schema.open_pairs(self.path), raw
+                    self._pid = os.getpid()
+                if name not in self._ds:
+                    ds = self._file[name]
+                    self._ds[name] = (ds, _chunk_ranges(ds))
+        return self._ds[name]
 
     def _read_rows(self, name: str, rows: np.ndarray, runs: list[tuple[int, int]],
                    out: np.ndarray | None = None) -> np.ndarray:
@@ -140,7 +145,11 @@ class PushPairs(Dataset):
         state = self.__dict__.copy()
         # Never ship an open handle to a DataLoader worker: each process opens its own.
         state["_file"], state["_raw"], state["_pid"], state["_ds"] = None, None, None, {}
+        del state["_lock"]
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state, _lock=threading.Lock())
 
     def __getitem__(self, i):
         """Item ``i``; or, for a list or array of positions, their batch: the items' fields
@@ -267,8 +276,12 @@ def _chunk_ranges(ds) -> np.ndarray | None:
     written, the schema's Blosc filter alone, a plain file without a user block; else None."""
     plist, f = ds.id.get_create_plist(), ds.file
     if (ds.chunks != (1, *ds.shape[1:]) or plist.get_nfilters() != 1
-            or plist.get_filter(0)[0] != BLOSC_FILTER or f.driver != "sec2"
+            or plist.get_filter(0)[0] != schema.BLOSC_FILTER_ID or f.driver != "sec2"
             or f.userblock_size != 0 or not hasattr(ds.id, "chunk_iter")):
+        return None
+    options = plist.get_filter(0)[2]     # hdf5-blosc: (..., clevel, shuffle, compressor code)
+    codec = BLOSC_CODECS.get(options[6] if len(options) > 6 else 0)
+    if codec not in blosc.compressor_list():      # e.g. snappy, absent from python-blosc's wheel
         return None
     ranges = np.full((ds.shape[0], 3), -1, np.int64)
 
@@ -284,7 +297,8 @@ def _decompress_rows(fd: int, ranges: np.ndarray, rows: np.ndarray, out: np.ndar
     """File rows ``rows`` into the C-contiguous ``out``: each row's chunk read as stored from
     the file ``fd`` at its ``ranges`` entry (:func:`_chunk_ranges`) and decompressed by
     python-blosc straight into its row of ``out``, both outside the GIL. A chunk whose header
-    does not describe exactly one row is refused before anything is written."""
+    (its first 16 bytes) does not describe exactly one row is refused before anything is
+    written."""
     size, stride = (out[0].nbytes, out.strides[0]) if len(out) else (0, 0)
     address = out.ctypes.data
     for k, (offset, stored, mask) in enumerate(ranges[rows].tolist()):
@@ -295,7 +309,7 @@ def _decompress_rows(fd: int, ranges: np.ndarray, rows: np.ndarray, out: np.ndar
                               f"row of {size}")
             out[k] = np.frombuffer(raw, out.dtype).reshape(out.shape[1:])
             continue
-        nbytes, cbytes, _ = blosc.get_cbuffer_sizes(raw)
+        nbytes, cbytes, _ = blosc.get_cbuffer_sizes(raw) if len(raw) >= 16 else (-1, -1, -1)
         if nbytes != size or cbytes != len(raw):
             raise OSError(f"{what}: chunk {int(rows[k])} is not one Blosc-compressed row of "
                           f"{size} bytes")
@@ -352,7 +366,8 @@ class PairBatches:
         for _, name, _ in base._fields():   # open the file and its datasets in this thread
             base._entry(name)
         batches = iter(BatchSampler(self.sampler, self.batch_size, self.drop_last))
-        with ThreadPoolExecutor(self.threads, thread_name_prefix="chid-read") as pool:
+        pool = ThreadPoolExecutor(self.threads, thread_name_prefix="chid-read")
+        try:
             pending = deque()
             for positions in batches:
                 pending.append(self._submit(pool, positions))
@@ -360,6 +375,8 @@ class PairBatches:
                     yield self._finish(*pending.popleft())
             while pending:
                 yield self._finish(*pending.popleft())
+        finally:      # a loop left early: drop the batches not yet begun, wait for the rest
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def _submit(self, pool: ThreadPoolExecutor, positions):
         positions = np.asarray(positions, np.int64)

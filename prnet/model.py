@@ -126,17 +126,20 @@ def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:
     h, w = x.shape[-2:]
     if h == size and w == size:
         return x
-    rows, cols = (_area_weights(n, size).to(x.device, x.dtype) for n in (h, w))
-    return rows @ x @ cols.T
+    rows, cols = (_area_weights(n, size, x.device) for n in (h, w))
+    with torch.autocast(x.device.type, enabled=False):    # float32, as F.interpolate under AMP
+        return (rows @ x.float() @ cols.T).to(x.dtype)
 
 
 @functools.lru_cache(maxsize=16)
-def _area_weights(n: int, size: int) -> torch.Tensor:
-    """(size, n) float32: row i averages input pixels floor(i n / size) to ceil((i + 1) n / size)."""
-    i, j = torch.arange(size), torch.arange(n)
-    start, end = (i * n) // size, -((-(i + 1) * n) // size)
-    window = ((j[None] >= start[:, None]) & (j[None] < end[:, None])).float()
-    return window / window.sum(1, keepdim=True)
+def _area_weights(n: int, size: int, device: torch.device) -> torch.Tensor:
+    """(size, n) float32 on ``device``: row i averages input pixels floor(i n / size) to
+    ceil((i + 1) n / size)."""
+    with torch.inference_mode(False):      # a plain tensor, whatever mode the first call ran in
+        i, j = torch.arange(size), torch.arange(n)
+        start, end = (i * n) // size, -((-(i + 1) * n) // size)
+        window = ((j[None] >= start[:, None]) & (j[None] < end[:, None])).float()
+        return (window / window.sum(1, keepdim=True)).to(device)
 
 
 DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages

@@ -189,7 +189,7 @@ def test_maps_are_read_as_stored_chunks_and_the_rest_one_h5py_call_per_run(small
     assert len(calls) == 6
 
 
-def _copy_with_gzip_depth(src, dst) -> None:
+def _copy_with_depth_filter(src, dst, **filter) -> None:
     import h5py
 
     with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
@@ -198,19 +198,50 @@ def _copy_with_gzip_depth(src, dst) -> None:
         g.attrs.update(f.attrs)
         depth = f["before/depth"]
         del g["before/depth"]
-        out = g.create_dataset("before/depth", data=depth[:], chunks=depth.chunks,
-                               compression="gzip")
+        out = g.create_dataset("before/depth", data=depth[:], chunks=depth.chunks, **filter)
         out.attrs.update(depth.attrs)
 
 
-def test_maps_of_another_filter_read_through_h5py_alike(small_file, tmp_path):
-    other = tmp_path / "gzip.h5"
-    _copy_with_gzip_depth(small_file, other)
+@pytest.mark.parametrize("how", ["gzip", "blosc-snappy"])
+def test_maps_of_another_filter_or_codec_read_through_h5py_alike(small_file, tmp_path, how):
+    import hdf5plugin
+
+    other = tmp_path / "other.h5"
+    _copy_with_depth_filter(small_file, other, **(dict(compression="gzip") if how == "gzip" else
+                                                  hdf5plugin.Blosc(cname="snappy")))
     ds, ref = chid.PushPairs(other), chid.PushPairs(small_file)
     assert ds._entry("before/depth")[1] is None and ds._entry("after/depth")[1] is not None
     positions = [7, 8, 9, 2, 0]
     got, expected = ds[positions], ref[positions]
     assert all(_identical(got[key], expected[key]) for key in expected)
+
+
+def test_chunk_reads_check_sizes_and_copy_unfiltered_chunks(tmp_path):
+    from chid.dataset import _decompress_rows
+
+    row = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    path = tmp_path / "bytes"
+    path.write_bytes(b"\x02\x01\x00\x02" + row.tobytes())
+    out = np.zeros((1, 3, 4), np.uint16)
+    with open(path, "rb") as f:
+        _decompress_rows(f.fileno(), np.array([[4, 24, 1]]), np.array([0]), out, "x")  # unfiltered
+        assert (out[0] == row).all()
+        out[:] = 7
+        for ranges in ([[4, 20, 1]], [[0, 4, 0]], [[0, 28, 0]]):   # short, <16 bytes, not Blosc
+            with pytest.raises(OSError, match="x: chunk 0"):
+                _decompress_rows(f.fileno(), np.array(ranges), np.array([0]), out, "x")
+            assert (out == 7).all()
+
+
+def test_threads_opening_a_fresh_reader_at_once_share_one_handle(small_file):
+    from concurrent.futures import ThreadPoolExecutor
+
+    expected = chid.PushPairs(small_file)[[3, 4, 20]]
+    for _ in range(10):
+        ds = chid.PushPairs(small_file, color=True)
+        with ThreadPoolExecutor(3) as pool:
+            batches = list(pool.map(lambda _: ds[[3, 4, 20]], range(3)))
+        assert all(torch.equal(b["before"], expected["before"]) for b in batches)
 
 
 def test_a_chunk_whose_header_lies_is_refused_before_it_is_written(small_file, tmp_path):
@@ -251,6 +282,14 @@ def test_pair_batches_are_the_batched_reads_and_cover_the_epoch_once(small_file,
     assert torch.cat([b["position"] for b in batches]).tolist() == positions
     dropped = chid.PairBatches(pairs, 5, shuffle=False, drop_last=True, threads=1)
     assert [b["position"].tolist() for b in dropped] == [list(range(k, k + 5)) for k in (0, 5, 10)]
+
+
+def test_leaving_a_pair_batches_loop_early_stops_its_threads(small_file):
+    import threading
+
+    for batch in chid.PairBatches(chid.PushPairs(small_file), 2, threads=2, prefetch=3):
+        break
+    assert not [t for t in threading.enumerate() if t.name.startswith("chid-read")]
 
 
 def test_pair_batches_refuse_what_they_cannot_read(small_file):

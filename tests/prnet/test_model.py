@@ -157,3 +157,21 @@ def test_area_resize_is_area_interpolation(shape, size):
     got = area_resize(x, size)
     assert got.shape == expected.shape
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+def test_area_resize_stays_float32_under_autocast_and_after_inference_mode():
+    import torch.nn.functional as F
+
+    from prnet.model import area_resize
+
+    x = torch.rand(2, 1, 60, 60, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        area_resize(x, 17)                     # the weights of (60, 17) cached in this mode
+    w = torch.ones(1, requires_grad=True)
+    y = area_resize(x * w, 17)
+    y.sum().backward()                         # the cached weights work with autograd
+    assert w.grad is not None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        z = area_resize(x, 17)
+    assert z.dtype == torch.float32
+    torch.testing.assert_close(z, F.interpolate(x, size=(17, 17), mode="area"), rtol=0, atol=1e-6)
