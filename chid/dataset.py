@@ -202,13 +202,17 @@ class PushPairs(Dataset):
                    for w in WHEN if self.clearance]
         return fields
 
-    def _empty(self, k: int, shared: bool) -> dict[str, torch.Tensor]:
+    def _empty(self, k: int, shared: bool, pinned: bool = False) -> dict[str, torch.Tensor]:
         """Uninitialised (K, *stored row shape) tensors of every field, in the items' dtypes;
         with ``shared`` in shared memory, as ``default_collate`` allocates in a worker, so that
-        the file's rows land where the loader sends them from."""
+        the file's rows land where the loader sends them from; with ``pinned`` in page-locked
+        memory, for asynchronous copies to a GPU."""
         buffers = {}
         for key, name, dtype in self._fields():
             shape = (k, *self._dataset(name).shape[1:])
+            if pinned:
+                buffers[key] = torch.empty(shape, dtype=dtype, pin_memory=True)
+                continue
             if not shared:   # numpy's memory: freed pages come back without new page faults
                 buffers[key] = torch.from_numpy(np.empty(shape, _NUMPY[dtype]))
                 continue
@@ -330,7 +334,9 @@ class PairBatches:
     ``seed``, which also splits the epoch between the ranks of an initialised process group).
     The batch's pairs are shared out among ``threads`` threads, which read the maps' chunks as
     stored and decompress them outside the GIL straight into the batch's tensors; up to
-    ``prefetch`` batches are read ahead while the caller works on the last.
+    ``prefetch`` batches are read ahead while the caller works on the last. With ``pin_memory``
+    (needs CUDA) the batches are read straight into page-locked memory, as a DataLoader's
+    ``pin_memory`` would copy them, so that ``.to(device, non_blocking=True)`` is asynchronous.
 
     Unlike ``DataLoader(num_workers=W)``, nothing crosses a process boundary: a worker process
     writes every batch into fresh shared memory, whose pages cost this machine about as much as
@@ -340,7 +346,8 @@ class PairBatches:
     """
 
     def __init__(self, pairs, batch_size: int = 64, *, sampler=None, shuffle: bool = True,
-                 seed: int = 0, drop_last: bool = False, threads: int = 2, prefetch: int = 2):
+                 seed: int = 0, drop_last: bool = False, threads: int = 2, prefetch: int = 2,
+                 pin_memory: bool = False):
         self.base, self.positions = _base_pairs(pairs)
         if self.base.transform is not None or self.base.metadata:
             raise ValueError("PairBatches reads whole batches; items with a transform or "
@@ -351,7 +358,7 @@ class PairBatches:
         self.sampler = sampler if sampler is not None else BlockShuffleSampler(
             range(len(self.positions)), 1, shuffle=shuffle, seed=seed)
         self.batch_size, self.drop_last = batch_size, drop_last
-        self.threads, self.prefetch = threads, prefetch
+        self.threads, self.prefetch, self.pin_memory = threads, prefetch, pin_memory
 
     def __len__(self) -> int:
         return len(BatchSampler(self.sampler, self.batch_size, self.drop_last))
@@ -381,7 +388,7 @@ class PairBatches:
     def _submit(self, pool: ThreadPoolExecutor, positions):
         positions = np.asarray(positions, np.int64)
         pos, rows, _ = self.base._locate(self.positions[positions])
-        buffers = self.base._empty(len(rows), shared=False)
+        buffers = self.base._empty(len(rows), shared=False, pinned=self.pin_memory)
         futures = []
         for part in np.array_split(np.arange(len(rows)), min(self.threads, len(rows))):
             a, b = int(part[0]), int(part[-1]) + 1

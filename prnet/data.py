@@ -105,7 +105,7 @@ class ThreadedBatches:
         self.n, self.color, self.sampler = len(pairs), color, sampler
         both = Subset(pairs, np.tile(np.arange(self.n), 2)) if reverse_negatives else pairs
         self.batches = chid.PairBatches(both, batch_size, sampler=sampler, drop_last=drop_last,
-                                        threads=threads)
+                                        threads=threads, pin_memory=torch.cuda.is_available())
         self.dataset = PairDataset(pairs, reverse_negatives, color=color)   # as a DataLoader's
 
     def __len__(self) -> int:

@@ -284,6 +284,15 @@ def test_pair_batches_are_the_batched_reads_and_cover_the_epoch_once(small_file,
     assert [b["position"].tolist() for b in dropped] == [list(range(k, k + 5)) for k in (0, 5, 10)]
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="pinned memory needs CUDA")
+def test_pinned_pair_batches_are_the_same_batches_in_page_locked_memory(small_file):
+    ds = chid.PushPairs(small_file, color=True, depth_units=True)
+    batch = next(iter(chid.PairBatches(ds, 6, pin_memory=True, shuffle=False)))
+    assert batch["before"].is_pinned() and batch["before_color"].is_pinned()
+    expected = ds[list(range(6))]
+    assert all(_identical(batch[key], expected[key]) for key in expected)
+
+
 def test_leaving_a_pair_batches_loop_early_stops_its_threads(small_file):
     import threading
 
