@@ -79,8 +79,9 @@ class TrainConfig:
     # maps are read chunk by chunk (chid.dataset), blocks save little (bench/loading.py).
     read_block: int = 1
     # Not in the paper: how batches stream from the file (not with in_memory): "threads", that
-    # many reader threads of the training process (chid.PairBatches: 4,869 uint16 depth pairs/s
-    # with 2 threads on 2 CPU cores against 2,224 for 2 DataLoader workers, bench/loading.py), or
+    # many reader threads of the training process (chid.PairBatches: 4,149-4,869 uint16 depth
+    # pairs/s with 2 threads on 2 CPU cores against 1,845-2,224 for 2 DataLoader workers,
+    # bench/loading.py), or
     # "processes", DataLoader workers. A dense head's targets are computed per item and always
     # come through DataLoader workers.
     loader: str = "threads"
