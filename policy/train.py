@@ -268,8 +268,20 @@ class Trainer:
                               seed=cfg.seed, stop="oracle", max_pushes=cfg.pushes_per_object * n,
                               grasps_per_object=cfg.grasps_per_object)
         env = self.envs["difficult"]
-        rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
-                for k in range(cfg.eval_scenes)]
+        select = self.policy.select
+
+        def select_and_tell(obs, kind):     # the local reward reads the push being executed
+            action = select(obs, kind)
+            self.pushing = action if kind == PUSH else None
+            return action
+
+        self.policy.select = select_and_tell
+        try:
+            rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
+                    for k in range(cfg.eval_scenes)]
+        finally:
+            del self.policy.select          # the class's own method again
+            self.pushing = None
         success = float(np.mean([r["success"] for r in rows]))
         pushes = float(np.mean([r["pushes"] for r in rows]))
         attempts = sum(r["grasp_attempts"] for r in rows)
