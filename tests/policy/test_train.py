@@ -269,7 +269,7 @@ def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
     from policy.actions import Action
     from policy.rewards import RewardConfig
 
-    trainer = Trainer(tiny(1, 0, reward="local", eval_objects=6), tmp_path)
+    trainer = Trainer(tiny(1, 0, reward="local"), tmp_path)
     try:
         before, after = observation(), observation()
         q = {id(before): np.zeros((16, S, S), np.float32),
@@ -289,8 +289,8 @@ def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
         assert trainer.state.step == 1 and len(episode) == 1
         assert episode[0]["return"] in (-5.0, -0.1, -0.5, 0.5)
         trainer.state.phase, trainer.pushing = 1, None     # as after a grasp step: the held-out
-        trainer.policy.stop_q = -np.inf         # (the untrained net would not push at all)
         seen, env = [], trainer.envs["difficult"]     # episodes' pushes tell the reward theirs
+        trainer.policy.stop_q, env.separated = -np.inf, lambda: False     # so that they push
         real = env.push_reward_fn
         env.push_reward_fn = lambda *a: seen.append(trainer.pushing) or real(*a)
         assert trainer.evaluate()["row"] == "eval" and trainer.pushing is None
