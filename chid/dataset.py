@@ -163,10 +163,16 @@ class PushPairs(Dataset):
         if self.transform is not None or self.metadata:   # per-item work: collate the items
             return default_collate(self._items(i))
         pos, rows, runs = self._locate(i)
-        columns = self._columns(rows, runs, shared=get_worker_info() is not None)
+        return self._batch(pos, rows, self._columns(rows, runs,
+                                                    shared=get_worker_info() is not None))
+
+    def _batch(self, pos: np.ndarray, rows: np.ndarray, columns: dict[str, torch.Tensor],
+               **extra: torch.Tensor) -> dict[str, torch.Tensor]:
+        """A batch's dict from its positions, file rows and map columns (:meth:`_columns`), in
+        the items' key order, with ``extra`` fields after ``index``."""
         return {"before": columns.pop("before"), "after": columns.pop("after"),
                 "label": self._labels[pos], "index": torch.from_numpy(rows.astype(np.int64)),
-                **columns}
+                **extra, **columns}
 
     def __getitems__(self, positions) -> list[dict]:
         """The items at ``positions``, in that order, equal to ``[self[i] for i in positions]``.
@@ -187,10 +193,7 @@ class PushPairs(Dataset):
             raise IndexError(f"pair {int(bad[0])} out of range for {n} pairs")
         pos = pos % max(n, 1)
         rows = self.indices[pos]
-        if len(rows) < 2:
-            return pos, rows, [(0, len(rows))] if len(rows) else []
-        cut = (np.flatnonzero(np.diff(rows) != 1) + 1).tolist()
-        return pos, rows, list(zip([0, *cut], [*cut, len(rows)]))
+        return pos, rows, _runs(rows)
 
     def _fields(self) -> list[tuple[str, str, torch.dtype]]:
         """(item key, dataset, item dtype) of the map fields these items carry, in key order."""
@@ -272,6 +275,14 @@ class PushPairs(Dataset):
 
 _NUMPY = {torch.uint16: np.uint16, torch.float32: np.float32, torch.uint8: np.uint8,
           torch.int64: np.int64}
+
+
+def _runs(rows: np.ndarray) -> list[tuple[int, int]]:
+    """The runs of consecutive values in ``rows`` as (start, stop) positions in it."""
+    if len(rows) < 2:
+        return [(0, len(rows))] if len(rows) else []
+    cut = (np.flatnonzero(np.diff(rows) != 1) + 1).tolist()
+    return list(zip([0, *cut], [*cut, len(rows)]))
 
 
 def _chunk_ranges(ds) -> np.ndarray | None:
@@ -369,9 +380,6 @@ class PairBatches:
             self.sampler.set_epoch(epoch)
 
     def __iter__(self):
-        base = self.base
-        for _, name, _ in base._fields():   # open the file and its datasets in this thread
-            base._entry(name)
         batches = iter(BatchSampler(self.sampler, self.batch_size, self.drop_last))
         pool = ThreadPoolExecutor(self.threads, thread_name_prefix="chid-read")
         try:
@@ -392,18 +400,15 @@ class PairBatches:
         futures = []
         for part in np.array_split(np.arange(len(rows)), min(self.threads, len(rows))):
             a, b = int(part[0]), int(part[-1]) + 1
-            _, _, runs = self.base._locate(pos[a:b])
-            futures.append(pool.submit(self.base._fill, rows[a:b], runs,
+            futures.append(pool.submit(self.base._fill, rows[a:b], _runs(rows[a:b]),
                                        {key: values[a:b] for key, values in buffers.items()}))
         return positions, pos, rows, buffers, futures
 
     def _finish(self, positions, pos, rows, buffers, futures) -> dict[str, torch.Tensor]:
         for future in futures:
             future.result()
-        columns = self.base._layout(buffers)
-        return {"before": columns.pop("before"), "after": columns.pop("after"),
-                "label": self.base._labels[pos], "index": torch.from_numpy(rows.astype(np.int64)),
-                "position": torch.from_numpy(positions), **columns}
+        return self.base._batch(pos, rows, self.base._layout(buffers),
+                                position=torch.from_numpy(positions))
 
 
 def _base_pairs(pairs) -> tuple[PushPairs, np.ndarray]:

@@ -13,7 +13,8 @@ import json
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import (DataLoader, Dataset, DistributedSampler, SequentialSampler,
+                              Subset)
 
 from chid.separation import clearance_map
 from prnet.model import area_resize
@@ -95,17 +96,20 @@ class ThreadedBatches:
     """:class:`PairDataset`'s (before, after, label, reversed, target) batches, without dense
     targets, read by ``threads`` threads of this process (:class:`chid.PairBatches`) instead of
     DataLoader worker processes, which pay for fresh shared memory on every batch
-    (docs/benchmarks.md#loading). ``sampler`` orders the positions of the pairs, then of their
-    time-reversed copies with ``reverse_negatives``, as it would a PairDataset's."""
+    (docs/benchmarks.md#loading); ``threads=0`` reads with one. ``sampler`` orders the positions
+    of the pairs, then of their time-reversed copies with ``reverse_negatives``, as it would a
+    PairDataset's (default: in order)."""
 
-    def __init__(self, pairs, batch_size: int, sampler, drop_last: bool, reverse_negatives: bool,
-                 color: bool, threads: int):
+    def __init__(self, pairs, batch_size: int, threads: int, *, sampler=None,
+                 drop_last: bool = False, reverse_negatives: bool = False, color: bool = False):
         import chid
 
-        self.n, self.color, self.sampler = len(pairs), color, sampler
+        self.n, self.color = len(pairs), color
         both = Subset(pairs, np.tile(np.arange(self.n), 2)) if reverse_negatives else pairs
-        self.batches = chid.PairBatches(both, batch_size, sampler=sampler, drop_last=drop_last,
-                                        threads=threads, pin_memory=torch.cuda.is_available())
+        self.sampler = sampler if sampler is not None else SequentialSampler(range(len(both)))
+        self.batches = chid.PairBatches(both, batch_size, sampler=self.sampler,
+                                        drop_last=drop_last, threads=max(threads, 1),
+                                        pin_memory=torch.cuda.is_available())
         self.dataset = PairDataset(pairs, reverse_negatives, color=color)   # as a DataLoader's
 
     def __len__(self) -> int:

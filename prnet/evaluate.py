@@ -31,7 +31,6 @@ import numpy as np
 import pandas as pd
 import torch
 from sklearn import metrics as skm
-from torch.utils.data import SequentialSampler
 
 from chid.config import field_default, to_dict
 from chid.files import atomic_path, markdown_table, write_json, write_text
@@ -148,8 +147,7 @@ def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
 
     color = model.config.color
     pairs = chid.PushPairs(path, color=color)
-    loader = ThreadedBatches(pairs, batch_size, SequentialSampler(pairs), False, False, color,
-                             max(workers, 1))
+    loader = ThreadedBatches(pairs, batch_size, workers, color=color)
     frame = pairs.frame.copy()
     frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device)
     return frame

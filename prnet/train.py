@@ -31,7 +31,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler, SequentialSampler, Subset
+from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from chid.config import field_default, from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
@@ -81,9 +81,8 @@ class TrainConfig:
     # Not in the paper: how batches stream from the file (not with in_memory): "threads", that
     # many reader threads of the training process (chid.PairBatches: 4,149-4,869 uint16 depth
     # pairs/s with 2 threads on 2 CPU cores against 1,845-2,224 for 2 DataLoader workers,
-    # bench/loading.py), or
-    # "processes", DataLoader workers. A dense head's targets are computed per item and always
-    # come through DataLoader workers.
+    # bench/loading.py), or "processes", DataLoader workers. A dense head's targets are
+    # computed per item and always come through DataLoader workers.
     loader: str = "threads"
     # BatchNorm over the global batch in a distributed run on GPUs (SyncBatchNorm): the paper's
     # BN layers (eqs. 5-6) normalised over its batch of 32, which 8 GPUs would otherwise cut into
@@ -219,19 +218,8 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
                               **kw) if procs.main else None
         return train, val, what + " in memory"
     train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color)
-    if cfg.loader == "threads" and cap is None:
-        sampler = BlockShuffleSampler(train_set, cfg.read_block, seed=cfg.seed,
-                                      num_replicas=procs.world_size, rank=procs.rank)
-        share = len(sampler)
-        train_loader = ThreadedBatches(train_subset, batch, sampler, share > batch,
-                                       cfg.reverse_negatives, color, max(cfg.workers, 1))
-        val_loader = ThreadedBatches(val_pairs, batch, SequentialSampler(val_pairs), False, False,
-                                     color, max(cfg.workers, 1)) if procs.main else None
-        return train_loader, val_loader, what
-    val_set = PairDataset(val_pairs, color=color)
-    kw = dict(batch_size=batch, num_workers=cfg.workers,
-              persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
-    if cfg.read_block > 1:
+    threads = cfg.loader == "threads" and cap is None
+    if threads or cfg.read_block > 1:
         sampler = BlockShuffleSampler(train_set, cfg.read_block, seed=cfg.seed,
                                       num_replicas=procs.world_size, rank=procs.rank)
     elif split:
@@ -239,6 +227,16 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     else:
         sampler = None     # DataLoader's shuffle with the seeded generator, as before
     share = len(train_set) if sampler is None else len(sampler)
+    if threads:
+        train_loader = ThreadedBatches(train_subset, batch, cfg.workers, sampler=sampler,
+                                       drop_last=share > batch,
+                                       reverse_negatives=cfg.reverse_negatives, color=color)
+        val_loader = ThreadedBatches(val_pairs, batch, cfg.workers,
+                                     color=color) if procs.main else None
+        return train_loader, val_loader, what
+    val_set = PairDataset(val_pairs, color=color)
+    kw = dict(batch_size=batch, num_workers=cfg.workers,
+              persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=sampler is None, sampler=sampler,
                               drop_last=share > batch, generator=generator, **kw)
     val_loader = DataLoader(val_set, shuffle=False, **kw) if procs.main else None

@@ -195,13 +195,13 @@ def test_dense_targets_are_the_pooled_clearance_maps_and_training_uses_them(toy_
 
 def test_threaded_batches_are_the_dataloader_batches_with_reversed_copies(color_toy_file):
     import chid
-    from torch.utils.data import DataLoader, SequentialSampler
+    from torch.utils.data import DataLoader
 
     from prnet.data import NO_TARGET, PairDataset, ThreadedBatches
 
     pairs = chid.PushPairs(color_toy_file, color=True)
     order = torch.randperm(2 * len(pairs), generator=torch.Generator().manual_seed(0)).tolist()
-    threaded = ThreadedBatches(pairs, 32, order, False, True, True, threads=2)
+    threaded = ThreadedBatches(pairs, 32, 2, sampler=order, reverse_negatives=True, color=True)
     loader = DataLoader(PairDataset(pairs, reverse_negatives=True, color=True), batch_size=32,
                         sampler=order)
     assert len(threaded) == len(loader) == 12
@@ -210,7 +210,7 @@ def test_threaded_batches_are_the_dataloader_batches_with_reversed_copies(color_
             assert a.dtype == b.dtype and torch.equal(a, b)
         assert mine[0].shape == (32, 4, 224, 224) and mine[4] is NO_TARGET
     assert torch.cat([b[3] for b in threaded]).sum() == len(pairs)   # each reversed copy once
-    sequential = ThreadedBatches(pairs, 50, SequentialSampler(pairs), False, False, True, 1)
+    sequential = ThreadedBatches(pairs, 50, 1, color=True)                  # in order
     assert torch.equal(torch.cat([b[2] for b in sequential]), pairs._labels)
 
 
