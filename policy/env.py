@@ -157,7 +157,7 @@ class PushGraspEnv:
         changed = scene_changed(before.depth, after.depth, self.config.rewards, self.sim.workspace)
         info["changed"] = changed
         if action.kind == PUSH:
-            reward = push_reward(self.push_reward_fn, before, after, changed, info["pushed"],
+            reward = push_reward(self.push_reward_fn, before, after, changed, action, info["pushed"],
                                  self.config.rewards, self.config.label, self.sim.workspace)
         else:
             reward = grasp_reward(info["success"], info["dtheta"], self.config.rewards)

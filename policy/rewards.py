@@ -100,11 +100,12 @@ def grasp_reward(success: bool, dtheta_deg: float, config: RewardConfig = Reward
     return (config.grasp_success if success else 0.0) - config.angle_weight * float(dtheta_deg)
 
 
-# --- push reward functions: (before, after, pushed, config, label, workspace) -> +0.5 / -0.5 ---
-# before/after are :class:`policy.env.Observation`; pushed is the index of the object the push
-# started beside (None when the push met no object); label and workspace are the environment's.
+# --- push reward functions: (before, after, action, pushed, config, label, workspace) -> +/-0.5 ---
+# before/after are :class:`policy.env.Observation`; action is the executed push
+# (:class:`policy.actions.Action`); pushed is the index of the object the push started beside (None
+# when the push met no object); label and workspace are the environment's.
 
-def ground_truth_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+def ground_truth_reward(before, after, action, pushed, config: RewardConfig, label: LabelConfig,
                         workspace: Workspace) -> float:
     """The simulator's judgement: chid's label rule on the separation scores S before and after."""
     separated = push_label(before.score, after.score, after.out, label.margin)
@@ -128,7 +129,7 @@ def ring_occupancy(seg: np.ndarray, obj: int, ring_px: int) -> float:
     return float(np.count_nonzero(ring & (seg > 0)) / max(1, np.count_nonzero(ring)))
 
 
-def ring_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+def ring_reward(before, after, action, pushed, config: RewardConfig, label: LabelConfig,
                 workspace: Workspace) -> float:
     """A segmentation proxy (privileged: it reads the simulator's instance segmentation): +0.5
     when the ring around the pushed object lost more than ``ring_margin`` of its occupancy by
@@ -140,7 +141,7 @@ def ring_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
     return SEPARATION_REWARD if drop > config.ring_margin else AGGREGATION_REWARD
 
 
-def final_reward(before, after, pushed, config: RewardConfig, label: LabelConfig,
+def final_reward(before, after, action, pushed, config: RewardConfig, label: LabelConfig,
                  workspace: Workspace) -> float:
     """The paper's Model 1: a reward only when the separation is done: +0.5 for the push that
     makes every clearance reach chid's cap (S = 1, :attr:`policy.env.EnvConfig.separated_score`),
@@ -191,7 +192,7 @@ class PRNetPushReward:
 
         self.net = PushReward(checkpoint, device)
 
-    def __call__(self, before, after, pushed, config: RewardConfig, label: LabelConfig,
+    def __call__(self, before, after, action, pushed, config: RewardConfig, label: LabelConfig,
                  workspace: Workspace) -> float:
         return float(self.net(before.depth, after.depth, before.color, after.color).reward[0])
 
@@ -213,11 +214,12 @@ def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
     return PUSH_REWARDS[name]
 
 
-def push_reward(fn, before, after, changed: bool, pushed, config: RewardConfig,
+def push_reward(fn, before, after, changed: bool, action, pushed, config: RewardConfig,
                 label: LabelConfig, workspace: Workspace) -> float:
-    """The full push reward: -5 on a push-out, -0.1 without change, else ``fn``'s +/-0.5."""
+    """The full push reward of the push ``action``: -5 on a push-out, -0.1 without change, else
+    ``fn``'s +/-0.5."""
     if after.out:
         return config.push_out
     if not changed:
         return config.no_change
-    return fn(before, after, pushed, config, label, workspace)
+    return fn(before, after, action, pushed, config, label, workspace)

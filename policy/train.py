@@ -112,7 +112,6 @@ class Trainer:
             angle_weight=base.rewards.angle_weight if config.angle_reward else 0.0)
         fn = push_reward_fn or (self.local_push_reward if config.reward == "local" else
                                 make_push_reward(config.reward, config.prnet, str(self.device)))
-        self.pushing: Action | None = None      # the push being executed (read by the local reward)
         self.sim = Simulation()
         catalogue = load_catalogue(base.catalogue)
         # room for a push and a grasp episode of the largest n (and for an evaluation's both)
@@ -137,17 +136,15 @@ class Trainer:
     def close(self) -> None:
         self.sim.close()
 
-    def local_push_reward(self, before, after, pushed, config, label, workspace) -> float:
+    def local_push_reward(self, before, after, action, pushed, config, label, workspace) -> float:
         """The local reward of [16] (section IV-C): Action-PNet's largest Q within the push's
-        length of the push point, over all headings, after the push against before it
-        (:func:`policy.rewards.local_q_reward`); the online net as it acts now."""
+        length of the push point of ``action``, over all headings, after the push against before
+        it (:func:`policy.rewards.local_q_reward`); the online net as it acts now."""
         from policy.rewards import local_q_reward, local_radius_px
 
-        if self.pushing is None:
-            raise RuntimeError("the local reward needs the push being executed (Trainer.pushing)")
         radius = local_radius_px(self.envs["difficult"].config.push.length, workspace)
         return local_q_reward(self.policy.q_maps(before, PUSH), self.policy.q_maps(after, PUSH),
-                              self.pushing.pixel, radius, config)
+                              action.pixel, radius, config)
 
     # --- acting and learning ----------------------------------------------------------------
 
@@ -225,7 +222,6 @@ class Trainer:
             if action is None:
                 break
             reward_before = self.timings["reward"]
-            self.pushing = action if kind == PUSH else None
             result = env.step(action)
             t2 = time.perf_counter()
             nxt = result.observation
@@ -268,20 +264,8 @@ class Trainer:
                               seed=cfg.seed, stop="oracle", max_pushes=cfg.pushes_per_object * n,
                               grasps_per_object=cfg.grasps_per_object)
         env = self.envs["difficult"]
-        select = self.policy.select
-
-        def select_and_tell(obs, kind):     # the local reward reads the push being executed
-            action = select(obs, kind)
-            self.pushing = action if kind == PUSH else None
-            return action
-
-        self.policy.select = select_and_tell
-        try:
-            rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
-                    for k in range(cfg.eval_scenes)]
-        finally:
-            del self.policy.select          # the class's own method again
-            self.pushing = None
+        rows = [run_episode(env, self.policy, protocol, n, HELD_OUT + k)
+                for k in range(cfg.eval_scenes)]
         success = float(np.mean([r["success"] for r in rows]))
         pushes = float(np.mean([r["pushes"] for r in rows]))
         attempts = sum(r["grasp_attempts"] for r in rows)

@@ -4,6 +4,7 @@ import pytest
 
 from chid.config import LabelConfig
 from chid.workspace import Workspace
+from policy.actions import PUSH, Action
 from policy.env import Observation
 from policy.rewards import (RewardConfig, angle_difference, change_pixels, grasp_reward,
                             ground_truth_reward, local_max_q, local_q_reward, local_radius_px,
@@ -11,6 +12,7 @@ from policy.rewards import (RewardConfig, angle_difference, change_pixels, grasp
                             scene_changed)
 
 LABEL, WS = LabelConfig(), Workspace()
+PUSH_ACTION = Action(PUSH, (112, 112), 0)    # the executed push; only the local reward reads it
 
 S = 224
 
@@ -86,12 +88,12 @@ def test_grasp_reward_is_equation_9():
 
 def test_push_reward_cases():
     cfg, gt = RewardConfig(), ground_truth_reward
-    assert push_reward(gt, obs(0.2), obs(0.9, out=True), True, 0, cfg, LABEL, WS) == -5.0
-    assert push_reward(gt, obs(0.2), obs(0.9), False, 0, cfg, LABEL, WS) == -0.1
-    assert push_reward(gt, obs(0.2), obs(0.5), True, 0, cfg, LABEL, WS) == 0.5
-    assert push_reward(gt, obs(0.5), obs(0.51), True, 0, cfg, LABEL, WS) == -0.5  # within 0.02
+    assert push_reward(gt, obs(0.2), obs(0.9, out=True), True, PUSH_ACTION, 0, cfg, LABEL, WS) == -5.0
+    assert push_reward(gt, obs(0.2), obs(0.9), False, PUSH_ACTION, 0, cfg, LABEL, WS) == -0.1
+    assert push_reward(gt, obs(0.2), obs(0.5), True, PUSH_ACTION, 0, cfg, LABEL, WS) == 0.5
+    assert push_reward(gt, obs(0.5), obs(0.51), True, PUSH_ACTION, 0, cfg, LABEL, WS) == -0.5  # within 0.02
     # the margin is the environment's label config's
-    assert push_reward(gt, obs(0.5), obs(0.51), True, 0, cfg, LabelConfig(margin=0.005), WS) == 0.5
+    assert push_reward(gt, obs(0.5), obs(0.51), True, PUSH_ACTION, 0, cfg, LabelConfig(margin=0.005), WS) == 0.5
 
 
 def test_ring_width_is_the_clearance_cap_in_pixels():
@@ -115,9 +117,9 @@ def test_ring_reward_reads_the_segmentation_around_the_pushed_object():
     assert ring_occupancy(surrounded, 0, 6) == 1.0
     assert ring_occupancy(seg, 2, 6) == 0.0          # no object 2 on the map
     cfg = RewardConfig(push="ring")
-    assert ring_reward(obs(seg=seg), obs(seg=apart), 0, cfg, LABEL, WS) == 0.5
-    assert ring_reward(obs(seg=apart), obs(seg=seg), 0, cfg, LABEL, WS) == -0.5
-    assert ring_reward(obs(seg=seg), obs(seg=apart), None, cfg, LABEL, WS) == -0.5
+    assert ring_reward(obs(seg=seg), obs(seg=apart), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.5
+    assert ring_reward(obs(seg=apart), obs(seg=seg), PUSH_ACTION, 0, cfg, LABEL, WS) == -0.5
+    assert ring_reward(obs(seg=seg), obs(seg=apart), PUSH_ACTION, None, cfg, LABEL, WS) == -0.5
     assert make_push_reward("ring") is ring_reward
 
 
@@ -169,7 +171,7 @@ def test_prnet_push_reward_from_a_tiny_checkpoint(tmp_path):
     before = np.zeros((S, S), np.float32)
     after = before.copy()
     after[100:120, 100:120] = 0.05
-    r = fn(obs(depth=before), obs(depth=after), 0, RewardConfig(push="prnet"), LABEL, WS)
+    r = fn(obs(depth=before), obs(depth=after), PUSH_ACTION, 0, RewardConfig(push="prnet"), LABEL, WS)
     p = float(PushReward(path, "cpu").probability(before, after)[0])
     assert r == (0.5 if p >= 0.5 else -0.5)          # the network's judgement of these maps
     with pytest.raises(ValueError, match="no such checkpoint"):    # prnet.CheckpointError
@@ -207,9 +209,9 @@ print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision
 def test_final_reward_is_model_1():
     from policy.rewards import final_reward
     cfg = RewardConfig()
-    assert final_reward(obs(0.4), obs(1.0), 0, cfg, LABEL, WS) == 0.5     # the separating push
-    assert final_reward(obs(0.4), obs(0.9), 0, cfg, LABEL, WS) == 0.0     # progress: no reward
-    assert final_reward(obs(1.0), obs(1.0), 0, cfg, LABEL, WS) == 0.0     # separated already
+    assert final_reward(obs(0.4), obs(1.0), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.5  # the separating push
+    assert final_reward(obs(0.4), obs(0.9), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.0  # progress: no reward
+    assert final_reward(obs(1.0), obs(1.0), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.0  # separated already
     fn = make_push_reward("final")
-    assert push_reward(fn, obs(0.4), obs(1.0, out=True), True, 0, cfg, LABEL, WS) == -5.0
-    assert push_reward(fn, obs(0.4), obs(0.4), False, 0, cfg, LABEL, WS) == -0.1
+    assert push_reward(fn, obs(0.4), obs(1.0, out=True), True, PUSH_ACTION, 0, cfg, LABEL, WS) == -5.0
+    assert push_reward(fn, obs(0.4), obs(0.4), False, PUSH_ACTION, 0, cfg, LABEL, WS) == -0.1

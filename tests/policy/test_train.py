@@ -276,25 +276,24 @@ def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
              id(after): np.zeros((16, S, S), np.float32)}
         q[id(after)][5, 50, 50 + 43] = 0.3      # 43 px from the push point: the push's 15 cm
         trainer.policy.q_maps = lambda obs, kind: q[id(obs)]
-        trainer.pushing = Action(PUSH, (50, 50), 0)
+        push, farther = Action(PUSH, (50, 50), 0), Action(PUSH, (50, 49), 0)
         args = (None, RewardConfig(), trainer.envs["easy"].config.label, trainer.sim.workspace)
-        assert trainer.local_push_reward(before, after, *args) == 0.5
-        assert trainer.local_push_reward(after, before, *args) == -0.5
-        trainer.pushing = Action(PUSH, (50, 49), 0)                      # 44 px: outside
-        assert trainer.local_push_reward(before, after, *args) == -0.5
+        assert trainer.local_push_reward(before, after, push, *args) == 0.5
+        assert trainer.local_push_reward(after, before, push, *args) == -0.5
+        assert trainer.local_push_reward(before, after, farther, *args) == -0.5   # 44 px: outside
         # the environment calls it: a training step's push reward is one of the push rewards
         trainer.policy.q_maps = DQNPolicy.q_maps.__get__(trainer.policy)
         trainer.run(progress=False)
         episode = [r for r in trainer.state.rows if r["row"] == "episode"]
         assert trainer.state.step == 1 and len(episode) == 1
         assert episode[0]["return"] in (-5.0, -0.1, -0.5, 0.5)
-        trainer.state.phase, trainer.pushing = 1, None     # as after a grasp step: the held-out
-        seen, env = [], trainer.envs["difficult"]     # episodes' pushes tell the reward theirs
+        trainer.state.phase = 1        # as after a grasp step: the held-out episodes' pushes
+        seen, env = [], trainer.envs["difficult"]     # reach the reward with their own action
         trainer.policy.stop_q, env.separated = -np.inf, lambda: False     # so that they push
         real = env.push_reward_fn
-        env.push_reward_fn = lambda *a: seen.append(trainer.pushing) or real(*a)
-        assert trainer.evaluate()["row"] == "eval" and trainer.pushing is None
-        assert seen and all(a is not None and a.kind == PUSH for a in seen)
+        env.push_reward_fn = lambda *a: seen.append(a[2]) or real(*a)
+        assert trainer.evaluate()["row"] == "eval"
+        assert seen and all(isinstance(a, Action) and a.kind == PUSH for a in seen)
     finally:
         trainer.close()
 
