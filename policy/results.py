@@ -17,8 +17,9 @@ nothing behind):
 * ``tables.md``: Table I (separation success within 2n pushes; pushes mean +- spread) and
   Table II (grasp success), the paper's rows first, then ours in the order given, each of ours
   with the stop that ended its push phase (``learned`` or ``oracle``, from its config) and
-  marked *privileged* when its policy reads the simulator's segmentation; then the push-outs
-  and multi-lift grasps behind our numbers;
+  marked *privileged* when its policy reads the simulator's segmentation (a row that never
+  pushes, ``policy-eval --max-pushes 0``, is in Table II only); then the push-outs and
+  multi-lift grasps behind our numbers;
 * ``results.csv``: a row per (row, n) of both sources (:data:`RESULT_FIELDS`);
 * ``separation.png``, ``pushes.png``, ``grasp.png``: each metric against n, a line per row;
 * ``sources.json``: each folder, its label and the command line that made it;
@@ -70,6 +71,7 @@ class EvalRun:
     stop: str
     scenes_file: str | None
     by_n: dict[int, dict]          # results.csv's row of each n
+    pushes: bool = True            # False: it never pushed (policy-eval --max-pushes 0)
 
     @property
     def privileged(self) -> bool:
@@ -154,7 +156,7 @@ def read_eval_run(folder: Path, label: str) -> EvalRun:
         raise ResultsError(f"{folder}/results.csv: more than one row for an n")
     by_n = {int(r["n"]): r for r in frame.to_dict("records")}
     return EvalRun(label, folder, data["command"], config["policy"], config["stop"],
-                   config.get("scenes"), by_n)
+                   config.get("scenes"), by_n, config.get("max_pushes") != 0)
 
 
 def read_train_run(folder: Path, label: str) -> TrainRun:
@@ -229,13 +231,14 @@ def table(title: str, ns: list[int], paper: dict, runs: list[EvalRun], fmt_paper
 def tables_markdown(runs: list[EvalRun]) -> str:
     """tables.md: Tables I and II with the paper's rows beside ours, and the counts behind ours."""
     ns = sorted(set(paper_tables.OBJECTS) | {n for run in runs for n in run.by_n})
+    pushing = [run for run in runs if run.pushes]       # Table I compares pushing methods
     lines = ["# Tables I-II: the paper's rows and ours", ""]
     lines += table("Table I: success of separation, S = 1 within 2n pushes, no push-out (%)",
-                   ns, paper_tables.TABLE_I_SEPARATION, runs, lambda v: f"{v:.0f}",
+                   ns, paper_tables.TABLE_I_SEPARATION, pushing, lambda v: f"{v:.0f}",
                    lambda r: f"{r['separation_success_pct']:.0f}")
     lines += table("Table I: pushes per test, mean +- spread (paper: its \"standard variance\"; "
                    "ours: population standard deviation, ddof 0)", ns,
-                   paper_tables.TABLE_I_PUSHES, runs, lambda v: f"{v[0]:.2f} +- {v[1]:.2f}",
+                   paper_tables.TABLE_I_PUSHES, pushing, lambda v: f"{v[0]:.2f} +- {v[1]:.2f}",
                    lambda r: f"{r['pushes_mean']:.2f} +- {r['pushes_std']:.2f}")
     lines += table("Table II: grasp success, the mean over the tests of objects / attempts (%)",
                    ns, paper_tables.TABLE_II_GRASP, runs, lambda v: f"{v:.2f}",
@@ -258,6 +261,10 @@ def tables_markdown(runs: list[EvalRun]) -> str:
              "rule for every policy (docs/policy.md, \"Evaluation protocol\").",
              "Grasp success charges each object a test did not lift as one failed attempt and "
              "counts every object a grasp lifts (docs/policy.md, \"The statistics\")."]
+    if len(pushing) < len(runs):
+        notes.append("Rows that never push (`--max-pushes 0`: "
+                     + ", ".join(row_name(run) for run in runs if not run.pushes)
+                     + ") are in Table II only.")
     if any(run.privileged for run in runs):
         notes.append("Privileged: the policy " + "; ".join(
             f"`{p}` {why}" for p, why in PRIVILEGED.items()
@@ -280,21 +287,21 @@ def plot_tables(runs: list[EvalRun], out: Path) -> None:
     for i, run in enumerate(runs):
         style[row_name(run)] = dict(color=colours[i % len(colours)], ls="-", marker="o")
 
-    def figure(path, ylabel, paper, ours, errors=False, budget=False):
+    def figure(path, ylabel, paper, rows, ours, errors=False, budget=False):
         fig, ax = plt.subplots(figsize=(6, 4))
         for name, values in paper.items():
             ns = sorted(values)
             y = [values[n][0] if errors else values[n] for n in ns]
             ax.errorbar(ns, y, yerr=[values[n][1] for n in ns] if errors else None, capsize=3,
                         label=f"paper: {name}", **style[name])
-        for run in runs:
+        for run in rows:
             ns = sorted(run.by_n)
             ax.errorbar(ns, [run.by_n[n][ours] for n in ns],
                         yerr=[run.by_n[n]["pushes_std"] for n in ns] if errors else None,
                         capsize=3, label=f"{row_name(run)}, {run.stop} stop",
                         **style[row_name(run)])
         if budget:
-            ns = sorted(set(paper_tables.OBJECTS) | {n for run in runs for n in run.by_n})
+            ns = sorted(set(paper_tables.OBJECTS) | {n for run in rows for n in run.by_n})
             ax.plot(ns, [2 * n for n in ns], "k:", lw=1, label="2n (success budget)")
         ax.set_xlabel("objects n")
         ax.set_ylabel(ylabel)
@@ -303,11 +310,12 @@ def plot_tables(runs: list[EvalRun], out: Path) -> None:
         fig.savefig(path, dpi=120, format="png")
         plt.close(fig)
 
+    pushing = [run for run in runs if run.pushes]       # Table I's rows
     figure(out / "separation.png", "separation success within 2n pushes (%)",
-           paper_tables.TABLE_I_SEPARATION, "separation_success_pct")
+           paper_tables.TABLE_I_SEPARATION, pushing, "separation_success_pct")
     figure(out / "pushes.png", "pushes per test, mean +- spread", paper_tables.TABLE_I_PUSHES,
-           "pushes_mean", errors=True, budget=True)
-    figure(out / "grasp.png", "grasp success (%)", paper_tables.TABLE_II_GRASP,
+           pushing, "pushes_mean", errors=True, budget=True)
+    figure(out / "grasp.png", "grasp success (%)", paper_tables.TABLE_II_GRASP, runs,
            "grasp_success_pct")
 
 

@@ -97,6 +97,23 @@ def test_tables_put_our_rows_beside_the_papers(tmp_path, capsys):
     assert sources["evaluations"][0]["row"] == "Proposed (ours)"
 
 
+def test_a_row_that_never_pushes_is_in_table_ii_only(tmp_path, capsys):
+    folder = tmp_path / "eval-grasp-only"
+    rows = [episode(3, 0, 0, False, 3, 2), episode(3, 1, 0, False, 4, 3)]
+    config = EvalConfig(policy="dqn", objects=(3, 3), scenes_per_n=2, stop="learned",
+                        max_pushes=0)
+    write_results(rows, folder, config, f"policy-eval --policy dqn --max-pushes 0 --out {folder}")
+    proposed = learned_run(tmp_path / "eval-proposed")
+    status, table, _ = run([f"{proposed}=Proposed", f"{folder}=Grasping-only",
+                            "--out", tmp_path / "results"], capsys)
+    assert status == 0
+    table_i, table_ii = table.split("**Table II")
+    assert "| Proposed |" in table_i and "| Grasping-only |" not in table_i
+    # 2 of 3 lifted in 3 attempts (the unlifted one charged: 2 / 4) and 3 in 4: 62.5%
+    assert "| Grasping-only | ours: `dqn`, 2 per n, seeded scenes | learned | 62.50 | - |" in table_ii
+    assert "Rows that never push (`--max-pushes 0`: Grasping-only) are in Table II only." in table
+
+
 def test_curves_from_training_runs(tmp_path, capsys):
     a = train_run(tmp_path / "model3", objects=(6, 6), reward="prnet")
     b = train_run(tmp_path / "model1", objects=(6, 6), reward="final", nms=False)
