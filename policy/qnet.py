@@ -24,6 +24,7 @@ from torch import nn
 from torchvision import models
 
 from policy.dqn_config import QNetConfig
+from prnet.model import stacked
 
 # --- rotations ----------------------------------------------------------------------------------
 
@@ -117,7 +118,7 @@ class FCN(nn.Module):
         if self.config.trunk == "densenet121":
             features = torch.cat([self.color_trunk(color), self.depth_trunk(depth)], dim=1)
         else:
-            features = self.trunk(torch.cat([color, depth], dim=1))
+            features = self.trunk(stacked(color, depth))       # channels-last: faster on a CPU
         return self.head(features)
 
 

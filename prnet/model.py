@@ -142,6 +142,14 @@ def _area_weights(n: int, size: int, device: torch.device) -> torch.Tensor:
         return (window / window.sum(1, keepdim=True)).to(device)
 
 
+def stacked(*maps: torch.Tensor) -> torch.Tensor:
+    """(B, C_i, S, S) maps -> their channels stacked, (B, sum C_i, S, S), in channels-last
+    memory order: oneDNN's CPU convolutions run a few input channels about 1.5x faster so
+    (the compact trunk's 128 px forward for 16 pairs: 23 -> 15 ms; a training step 12% faster;
+    bench/prnet_rate.py), and the values are the same."""
+    return torch.cat(maps, dim=1).contiguous(memory_format=torch.channels_last)
+
+
 DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages
 DENSE_CHANNELS = 4     # occupancy and clearance, before then after (chid.separation.clearance_map)
 
@@ -180,7 +188,7 @@ class PRNet(nn.Module):
 
     def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
         if self.config.fusion == "early":
-            fused = self.trunk_before(torch.cat([before, after], dim=1))
+            fused = self.trunk_before(stacked(before, after))
         else:
             fused = torch.cat([self.trunk_before(before), self.trunk_after(after)], dim=1)
         return self.classifier(self.fuse(fused))
@@ -190,6 +198,6 @@ class PRNet(nn.Module):
         predictions for before (channels 0, 1) and after (2, 3)."""
         if not self.config.dense_head:
             raise ValueError("this PR-Net has no dense head (PRNetConfig.dense_head)")
-        features = self.trunk_before[:DENSE_TAP](torch.cat([before, after], dim=1))
+        features = self.trunk_before[:DENSE_TAP](stacked(before, after))
         logits = self.classifier(self.fuse(self.trunk_before[DENSE_TAP:](features)))
         return logits, self.dense(features)
