@@ -30,12 +30,14 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | os.PathLike, config: TrainConfig, nets: dict, **extra) -> None:
-    """Write ``config``, the ``nets`` ({kind: QNet}) and ``extra`` entries atomically.
+    """Write ``config``, the ``nets`` ({kind: QNet or its state dict}) and ``extra`` entries
+    atomically.
 
     ``extra`` values must be tensors, state dicts or JSON-like (numbers, strings, lists, dicts).
     """
     state = {"format": FORMAT, "version": VERSION, "config": to_dict(config),
-             "nets": {k: nets[k].state_dict() for k in KINDS}, **extra}
+             "nets": {k: nets[k].state_dict() if isinstance(nets[k], torch.nn.Module) else nets[k]
+                      for k in KINDS}, **extra}
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 

@@ -296,13 +296,8 @@ class Trainer:
     def save_best(self) -> None:
         """``best.pt``: each net as it was at its own phase's best held-out evaluation (a net
         not yet evaluated in its phase: as it is now)."""
-        nets = {}
-        for k in KINDS:
-            nets[k] = self.nets[k]
-            if k in self.best_nets:
-                nets[k] = QNet(self.config.preset.qnet)
-                nets[k].load_state_dict(self.best_nets[k])
-        save_checkpoint(self.out / "best.pt", self.config, nets)
+        save_checkpoint(self.out / "best.pt", self.config,
+                        {k: self.best_nets.get(k, self.nets[k]) for k in KINDS})
 
     def restore(self, state: dict) -> None:
         """Continue from a full checkpoint dict (:meth:`save`)."""
