@@ -389,7 +389,7 @@ def plot_training_curves(runs: list[TrainRun], out: Path, window: int) -> None:
             ax.text(0.5, 0.5, f"no {kind} episodes in these runs", ha="center",
                     transform=ax.transAxes)
         ax.set_xlabel(f"{kind} training step")
-        ax.set_ylabel(f"{CURVE_LABELS[kind]} ({window}-episode running mean)")
+        ax.set_ylabel(f"{CURVE_LABELS[kind]}\n({window}-episode running mean)")
         fig.tight_layout()
         fig.savefig(out / name, dpi=120, format="png")
         plt.close(fig)
