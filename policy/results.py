@@ -24,9 +24,10 @@ nothing behind):
 * ``separation.png``, ``pushes.png``, ``grasp.png``: each metric against n, a line per row;
 * ``sources.json``: each folder, its label and the command line that made it;
 * with ``--curves``: ``curves_push.png`` and ``curves_grasp.png`` (pushes per episode and grasp
-  success against the phase's training step, each run's episodes and their running mean,
-  :mod:`policy.curves`), ``curves.csv`` (the points) and ``curves.md`` (each run's settings and
-  the running mean at its end).
+  success against the phase's training step, each run's episodes and their running mean, and
+  the same measure at each of its held-out evaluations, :mod:`policy.curves`), ``curves.csv``
+  (the points, :data:`CURVE_FIELDS`) and ``curves.md`` (each run's settings, the running mean at
+  its end and its held-out evaluations).
 """
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ import numpy as np
 from chid.files import atomic_dir, markdown_table, write_csv, write_json, write_text
 from policy import paper_tables
 from policy.actions import GRASP, PUSH
-from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, running_mean
+from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, eval_points, running_mean
 
 # Policies whose decisions read the simulator's instance segmentation, which neither a real
 # robot nor the learned policies have (policy/baselines.py: the heuristic pushes the most
@@ -86,7 +87,7 @@ class TrainRun:
     folder: Path
     command: str
     config: dict
-    rows: list[dict]               # metrics.csv's episode rows
+    rows: list[dict]               # metrics.csv's episode and held-out evaluation rows
 
 
 def split_label(arg: str) -> tuple[Path, str]:
@@ -163,10 +164,10 @@ def read_train_run(folder: Path, label: str) -> TrainRun:
     """A ``policy-train --out`` folder as one training curve; :class:`ResultsError` otherwise."""
     data = read_run_config(folder, "policy-train")
     frame = read_csv_columns(folder / "metrics.csv", TRAIN_COLUMNS, folder, "policy-train")
-    episodes = frame[frame["row"] == "episode"]
-    if episodes.empty:
+    if not (frame["row"] == "episode").any():
         raise ResultsError(f"{folder}/metrics.csv: no training episodes yet")
-    return TrainRun(label, folder, data["command"], data["config"], episodes.to_dict("records"))
+    rows = frame[frame["row"].isin(["episode", "eval"])]
+    return TrainRun(label, folder, data["command"], data["config"], rows.to_dict("records"))
 
 
 def unique_labels(runs) -> None:
@@ -334,8 +335,12 @@ def train_settings(run: TrainRun) -> dict:
                        "grasp_steps": dqn.get("grasp_steps", "")}
 
 
+CURVE_FIELDS = ("row", "phase", "series", "step", "value", "running_mean")   # curves.csv
+
+
 def curve_rows(runs: list[TrainRun], window: int) -> list[dict]:
-    """curves.csv: every episode of every run with its phase step and the running mean."""
+    """curves.csv: every episode of every run with its phase step and the running mean
+    (series ``training``), then its held-out evaluations (series ``held-out``)."""
     out = []
     for run in runs:
         for kind in (PUSH, GRASP):
@@ -343,9 +348,13 @@ def curve_rows(runs: list[TrainRun], window: int) -> list[dict]:
             mean = np.full(len(y), np.nan)
             if len(y):
                 mean[min(window, len(y)) - 1:] = running_mean(x, y, window)[1]
-            out += [{"row": run.label, "phase": kind, "step": int(a), "value": round(float(b), 4),
+            out += [{"row": run.label, "phase": kind, "series": "training", "step": int(a),
+                     "value": round(float(b), 4),
                      "running_mean": "" if np.isnan(m) else round(float(m), 4)}
                     for a, b, m in zip(x, y, mean)]
+            out += [{"row": run.label, "phase": kind, "series": "held-out", "step": int(a),
+                     "value": round(float(b), 4), "running_mean": ""}
+                    for a, b in zip(*eval_points(run.rows, kind))]
     return out
 
 
@@ -355,10 +364,15 @@ def curves_markdown(runs: list[TrainRun], window: int) -> str:
         x, y = curve_points(run.rows, kind)
         return f"{running_mean(x, y, window)[1][-1]:.2f} at {x[-1]}" if len(y) else "-"
 
+    def held_out(run, kind):
+        x, y = eval_points(run.rows, kind)
+        return ", ".join(f"{b:.2f}" for b in y) if len(y) else "-"
+
     header = ["row", *TRAIN_SETTINGS, "push steps", "grasp steps",
-              f"pushes per episode, last {window} episodes", f"grasp success, last {window}"]
-    rows = [[run.label, *train_settings(run).values(), last(run, PUSH), last(run, GRASP)]
-            for run in runs]
+              f"pushes per episode, last {window} episodes", f"grasp success, last {window}",
+              "held-out pushes per episode, each evaluation", "held-out grasp success, each evaluation"]
+    rows = [[run.label, *train_settings(run).values(), last(run, PUSH), last(run, GRASP),
+             held_out(run, PUSH), held_out(run, GRASP)] for run in runs]
     return "\n".join(["# Training curves (Figs. 9-10)", ""] + markdown_table(header, rows)
                      + ["", "Commands:", ""] + [f"- {run.label}: `{run.command}`" for run in runs]
                      ) + "\n"
@@ -382,9 +396,12 @@ def plot_training_curves(runs: list[TrainRun], out: Path, window: int) -> None:
             c = colours[i % len(colours)]
             ax.plot(x, y, ".", color=c, alpha=0.2, ms=3)
             ax.plot(*running_mean(x, y, window), "-", color=c, label=run.label)
+            ex, ey = eval_points(run.rows, kind)
+            if len(ey):
+                ax.plot(ex, ey, "D--", color=c, ms=4, lw=1, label=f"{run.label}: held-out, greedy")
             drawn += 1
         if drawn:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, f"no {kind} episodes in these runs", ha="center",
                     transform=ax.transAxes)
@@ -413,8 +430,7 @@ def write_outputs(out: Path, evals: list[EvalRun], trains: list[TrainRun],
             write_csv(tmp / "results.csv", result_rows(evals), RESULT_FIELDS)
             plot_tables(evals, tmp)
         if trains:
-            write_csv(tmp / "curves.csv", curve_rows(trains, window),
-                      ("row", "phase", "step", "value", "running_mean"))
+            write_csv(tmp / "curves.csv", curve_rows(trains, window), CURVE_FIELDS)
             write_text(tmp / "curves.md", curves_markdown(trains, window))
             plot_training_curves(trains, tmp, window)
 

@@ -41,16 +41,18 @@ def train_run(folder, **config):
     folder.mkdir()
     write_json(folder / "config.json", {"command": f"policy-train --out {folder}",
                                         "config": to_dict(TrainConfig(**config))})
-    rows = [{"row": "eval", "step": 0, "phase": "push", "eval_success": 0.0}]
+    rows = [{"row": "eval", "step": 0, "phase": "push", "eval_success": 0.0, "eval_pushes": 5.0}]
     step = 0
     for pushes in (6, 4, 2):
         step += pushes
         rows.append({"row": "episode", "step": step, "phase": "push", "actions": pushes,
                      "grasped": 0, "n": 6})
+    rows.append({"row": "eval", "step": step, "phase": "push", "eval_pushes": 3.5})
     for attempts, grasped in ((4, 2), (2, 2)):
         step += attempts
         rows.append({"row": "episode", "step": step, "phase": "grasp", "actions": attempts,
                      "grasped": grasped, "n": 6})
+    rows.append({"row": "eval", "step": step, "phase": "grasp", "eval_grasp_success": 0.8})
     write_csv(folder / "metrics.csv", rows, METRIC_FIELDS)
     return folder
 
@@ -122,16 +124,22 @@ def test_curves_from_training_runs(tmp_path, capsys):
     assert status == 0
     assert sorted(p.name for p in out.iterdir()) == CURVE_FILES + ["sources.json"]
     curves = pd.read_csv(out / "curves.csv")
-    push = curves[(curves["row"] == "Model 3") & (curves["phase"] == "push")]
+    training = curves[curves["series"] == "training"]
+    push = training[(training["row"] == "Model 3") & (training["phase"] == "push")]
     assert push["step"].tolist() == [6, 10, 12] and push["value"].tolist() == [6, 4, 2]
     assert push["running_mean"].tolist()[1:] == [5.0, 3.0] and pd.isna(push["running_mean"].iloc[0])
-    grasp = curves[(curves["row"] == "model1") & (curves["phase"] == "grasp")]
+    grasp = training[(training["row"] == "model1") & (training["phase"] == "grasp")]
     assert grasp["step"].tolist() == [4, 6] and grasp["value"].tolist() == [0.5, 1.0]
+    # the held-out evaluations at the phase's steps: the grasp phase began at run step 12
+    held_out = curves[(curves["series"] == "held-out") & (curves["row"] == "Model 3")]
+    assert held_out[["phase", "step", "value"]].values.tolist() == [["push", 0, 5.0],
+                                                                    ["push", 12, 3.5],
+                                                                    ["grasp", 6, 0.8]]
     table = (out / "curves.md").read_text()
     assert stdout == table
     assert "| Model 3 | dqn | prnet | True | True | [6, 6] | 0 |" in table
     assert "| model1 | dqn | final | False | True | [6, 6] | 0 |" in table
-    assert "| 3.00 at 12 | 0.75 at 6 |" in table
+    assert "| 3.00 at 12 | 0.75 at 6 | 5.00, 3.50 | 0.80 |" in table
     sources = json.loads((out / "sources.json").read_text())
     assert [r["reward"] for r in sources["training_runs"]] == ["prnet", "final"]
 
