@@ -15,6 +15,8 @@ have to supply ``q_maps``. The scripted baselines:
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -244,15 +246,18 @@ class DQNPolicy(QMapPolicy):
     (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
 
     The learned stop (section III-A): a push is declined (None) when the largest push Q inside
-    the mask is below ``config.preset.dqn.stop_q``. PolicyNMS is on unless the run trained
-    without it (``config.nms``).
+    the mask is below ``config.preset.dqn.stop_q``; with ``stop=False`` never (an evaluation
+    whose push phase the simulator ends, ``EvalConfig.stop = "oracle"``, and the training
+    loop's held-out evaluations, made before the threshold is fitted). PolicyNMS is on unless
+    the run trained without it (``config.nms``).
     """
 
     name = "dqn"
     learned_stop = True
 
     def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
-                 nms: NMSConfig = NMSConfig(), checkpoint=None, nets=None, config=None):
+                 nms: NMSConfig = NMSConfig(), checkpoint=None, nets=None, config=None,
+                 stop: bool = True):
         super().__init__(env, workspace, nms)
         from policy.checkpoint import load_nets       # torch: only for the learned policies
 
@@ -263,7 +268,7 @@ class DQNPolicy(QMapPolicy):
             config, nets = load_nets(checkpoint)
         self.config, self.nets = config, nets
         self.use_nms = config.nms
-        self.stop_q = config.preset.dqn.stop_q
+        self.stop_q = config.preset.dqn.stop_q if stop else -math.inf
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
 

@@ -281,8 +281,16 @@ def _make_runner(config: EvalConfig):
 
 
 def policy_arguments(config: EvalConfig) -> dict:
-    """The registry's extra arguments for ``config.policy``: a learned policy's checkpoint."""
-    return {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
+    """The registry's extra arguments for ``config.policy``: a learned policy's checkpoint, and
+    whether its own stop ends the push phase (``config.stop``: with the oracle stop only the
+    simulator's separation check does, as for every policy)."""
+    from policy.baselines import ALL_POLICIES
+
+    policy = ALL_POLICIES.get(config.policy)        # an unknown name: make_policy says so
+    if policy is None or not policy.learned_stop:
+        return {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
+    return {"stop": config.stop == "learned",
+            **({} if config.checkpoint is None else {"checkpoint": config.checkpoint})}
 
 
 def _pool_episode(config: EvalConfig, n: int, scene: int, start: BenchmarkScene | None

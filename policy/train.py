@@ -121,8 +121,9 @@ class Trainer:
         self.envs = {d: PushGraspEnv(self.sim, catalogue, dataclasses.replace(
             base, difficulty=d, rewards=rewards, max_actions=budget), self._timed(fn))
             for d in ("easy", "difficult")}
+        # no learned stop in the held-out evaluations: the threshold is fitted after training
         self.policy = DQNPolicy(self.envs["difficult"].config, self.sim.workspace,
-                                nets=self.nets, config=config)
+                                nets=self.nets, config=config, stop=False)
 
     def _timed(self, fn):
         def timed(*args):

@@ -12,7 +12,7 @@ from chid.config import from_dict
 from policy.actions import Action
 from policy.baselines import LEARNED_POLICIES, POLICIES, make_policy
 from policy.evaluate import (PUSHES_STD_DDOF, EvalConfig, cli, evaluate, grasp_ratio,
-                             results_table, run_episode, summarize)
+                             policy_arguments, results_table, run_episode, summarize)
 
 
 @pytest.mark.slow
@@ -125,6 +125,19 @@ def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsy
     assert "learned stop" in capsys.readouterr().out
     row = next(csv.DictReader(open(out / "episodes.csv")))
     assert row["policy"] == "dqn" and int(row["pushes"]) == 2
+    # a threshold above every Q: the learned stop declines the first push; with the oracle stop
+    # only the simulator ends the push phase, so the same nets push
+    never = TrainConfig(preset=dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, stop_q=1e9)))
+    save_checkpoint(tmp_path / "never.pt", never, {k: QNet(p.qnet) for k in ("push", "grasp")})
+    for stop, pushes in (("learned", {0}), ("oracle", {1, 2})):   # 1: separated by the first
+        out = tmp_path / f"eval-{stop}"
+        assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / "never.pt"), "--stop", stop,
+                    "--objects", "3", "3", "--scenes-per-n", "1", "--max-pushes", "2",
+                    "--grasps-per-object", "1", "--no-progress", "--out", str(out)]) == 0
+        row = next(csv.DictReader(open(out / "episodes.csv")))
+        assert float(row["score_start"]) < 1 and int(row["pushes"]) in pushes, (stop, row)
+    assert policy_arguments(EvalConfig(policy="dqn", stop="oracle")) == {"stop": False}
+    assert policy_arguments(EvalConfig(policy="heuristic")) == {}
 
 
 # --- the protocol's statistics on scripted episodes and constructed rows -------------------------

@@ -153,6 +153,8 @@ def test_dqn_policy_loads_a_checkpoint_and_acts_inside_the_masks(tmp_path):
         assert policy.q_maps(obs, PUSH).shape == (16, S, S)
         push = policy.select(obs, PUSH)
         assert (push is not None) == pushes
+        # without its stop (an oracle-stop evaluation) it pushes whatever the threshold
+        assert DQNPolicy(checkpoint=tmp_path / "p.pt", stop=False).select(obs, PUSH) is not None
         if push is not None:
             assert push_mask(obs.depth)[push.pixel] and 0 <= push.direction < 16
         grasp = policy.select(obs, GRASP)                   # the stop is for pushes only
@@ -289,7 +291,8 @@ def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
         assert episode[0]["return"] in (-5.0, -0.1, -0.5, 0.5)
         trainer.state.phase = 1        # as after a grasp step: the held-out episodes' pushes
         seen, env = [], trainer.envs["difficult"]     # reach the reward with their own action
-        trainer.policy.stop_q, env.separated = -np.inf, lambda: False     # so that they push
+        assert trainer.policy.stop_q == -np.inf      # held-out evaluations: no learned stop
+        env.separated = lambda: False                 # so that they push
         real = env.push_reward_fn
         env.push_reward_fn = lambda *a: seen.append(a[2]) or real(*a)
         assert trainer.evaluate()["row"] == "eval"
