@@ -281,32 +281,35 @@ def plot_tables(runs: list[EvalRun], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    # up to 10 rows: the default colour cycle; more: tab20, so that no two rows share a colour
+    colours = (plt.rcParams["axes.prop_cycle"].by_key()["color"] if len(runs) <= 10
+               else list(plt.get_cmap("tab20").colors))
     names = list(dict.fromkeys([*paper_tables.TABLE_I_SEPARATION, *paper_tables.TABLE_II_GRASP]))
-    style = {name: dict(color="0.5", ls="--", marker=m)
-             for name, m in zip(names, "sxD^v")}
-    for i, run in enumerate(runs):
-        style[row_name(run)] = dict(color=colours[i % len(colours)], ls="-", marker="o")
+    paper_style = {name: dict(color="0.5", ls="--", marker=m) for name, m in zip(names, "sxD^v")}
+    style = {row_name(run): dict(color=colours[i % len(colours)], ls="-", marker="o")
+             for i, run in enumerate(runs)}     # apart from the paper's: the names may match
+
+    def label(run):      # the stop, unless the row's label says it already
+        return row_name(run) + ("" if f"{run.stop} stop" in run.label else f", {run.stop} stop")
 
     def figure(path, ylabel, paper, rows, ours, errors=False, budget=False):
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(9, 4.5))
         for name, values in paper.items():
             ns = sorted(values)
             y = [values[n][0] if errors else values[n] for n in ns]
             ax.errorbar(ns, y, yerr=[values[n][1] for n in ns] if errors else None, capsize=3,
-                        label=f"paper: {name}", **style[name])
+                        label=f"paper: {name}", **paper_style[name])
         for run in rows:
             ns = sorted(run.by_n)
             ax.errorbar(ns, [run.by_n[n][ours] for n in ns],
                         yerr=[run.by_n[n]["pushes_std"] for n in ns] if errors else None,
-                        capsize=3, label=f"{row_name(run)}, {run.stop} stop",
-                        **style[row_name(run)])
+                        capsize=3, label=label(run), **style[row_name(run)])
         if budget:
             ns = sorted(set(paper_tables.OBJECTS) | {n for run in rows for n in run.by_n})
             ax.plot(ns, [2 * n for n in ns], "k:", lw=1, label="2n (success budget)")
         ax.set_xlabel("objects n")
         ax.set_ylabel(ylabel)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # beside the axes
         fig.tight_layout()
         fig.savefig(path, dpi=120, format="png")
         plt.close(fig)
