@@ -57,24 +57,34 @@ def _processes_of(session: int, text: str) -> list[int]:
     return pids
 
 
+def _gone(head: subprocess.Popen, root: Path, seconds: float) -> bool:
+    """Wait up to ``seconds`` for the head's processes to exit; True once none is left."""
+    deadline = time.time() + seconds
+    while _processes_of(head.pid, str(root)):
+        if time.time() >= deadline:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 def _stop(head: subprocess.Popen, root: Path) -> list[int]:
-    """Stop the head and everything it started: what outlives it by 30 s (on a busy machine a
-    worker may still be finishing) is sent SIGTERM, then SIGKILL. The pids still alive after
-    that: processes left behind."""
+    """Stop the head and everything it started: what outlives it by 10 s (a worker may still be
+    finishing) is sent SIGTERM, then, 5 s later, SIGKILL; each step only while some process is
+    left. The pids still alive after that: processes left behind."""
     head.send_signal(signal.SIGTERM)  # --block: the head stops every process it started
     try:
         head.wait(30)
     except subprocess.TimeoutExpired:
         head.kill()
         head.wait()
-    deadline = time.time() + 30
-    while _processes_of(head.pid, str(root)) and time.time() < deadline:
-        time.sleep(0.2)
+    if _gone(head, root, 10):
+        return []
     for sig in (signal.SIGTERM, signal.SIGKILL):  # ours: in the head's session or its folder
         for pid in _processes_of(head.pid, str(root)):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
-        time.sleep(5)
+        if _gone(head, root, 5):
+            return []
     return _processes_of(head.pid, str(root))
 
 
