@@ -31,10 +31,10 @@ def curve_points(rows: list[dict], kind: str) -> tuple[np.ndarray, np.ndarray]:
     episode's end (steps since the phase began, so a grasp curve starts at 0 whatever the push
     budget), y the episode's pushes (push phase, the paper's Fig. 9) or its objects lifted per
     grasp attempt (grasp phase, Fig. 10)."""
-    start = phase_start(rows, kind)
     rs = [r for r in rows if r["row"] == "episode" and r["phase"] == kind]
-    if start is None:
+    if not rs:
         return np.zeros(0), np.zeros(0)
+    start = phase_start(rs, kind)
     x = np.array([int(r["step"]) - start for r in rs])
     y = np.array([r["actions"] if kind == PUSH else r["grasped"] / max(1, r["actions"])
                   for r in rs], float)

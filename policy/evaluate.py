@@ -286,11 +286,11 @@ def policy_arguments(config: EvalConfig) -> dict:
     simulator's separation check does, as for every policy)."""
     from policy.baselines import ALL_POLICIES
 
+    arguments = {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
     policy = ALL_POLICIES.get(config.policy)        # an unknown name: make_policy says so
-    if policy is None or not policy.learned_stop:
-        return {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
-    return {"stop": config.stop == "learned",
-            **({} if config.checkpoint is None else {"checkpoint": config.checkpoint})}
+    if policy is not None and policy.learned_stop:
+        arguments["stop"] = config.stop == "learned"
+    return arguments
 
 
 def _pool_episode(config: EvalConfig, n: int, scene: int, start: BenchmarkScene | None

@@ -19,7 +19,6 @@ a histogram PNG of q(s) by class with t.
 from __future__ import annotations
 
 import dataclasses
-import math
 import shlex
 import sys
 from pathlib import Path
@@ -61,31 +60,28 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
     (indices :data:`STOP_SCENES` + k, n drawn per scene from ``objects``), for at most
     ``pushes_per_object`` * n pushes and ``after_separation`` pushes past separation.
 
-    ``policy`` is a :class:`policy.baselines.DQNPolicy`; its stop is off while it plays."""
+    ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
+    (``stop=False``), so that only an empty push mask ends a push phase early."""
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STOP_SCENES,)))
-    stop_q, policy.stop_q = policy.stop_q, -math.inf
     q, separated = [], []
-    try:
-        for k in range(scenes):
-            n = int(rng.integers(objects[0], objects[1] + 1))
-            env.reset(seed, n, STOP_SCENES + k)
-            policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
-            pushes = after = 0
-            while pushes < pushes_per_object * n and not env.done:
-                sep = env.separated()
-                if sep:
-                    if after >= after_separation:
-                        break
-                    after += 1
-                action = policy.select(env.observation, PUSH)
-                if action is None:            # an empty push mask: nothing to record
+    for k in range(scenes):
+        n = int(rng.integers(objects[0], objects[1] + 1))
+        env.reset(seed, n, STOP_SCENES + k)
+        policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
+        pushes = after = 0
+        while pushes < pushes_per_object * n and not env.done:
+            sep = env.separated()
+            if sep:
+                if after >= after_separation:
                     break
-                q.append(policy.last_q_max)
-                separated.append(sep)
-                env.step(action)
-                pushes += 1
-    finally:
-        policy.stop_q = stop_q
+                after += 1
+            action = policy.select(env.observation, PUSH)
+            if action is None:            # an empty push mask: nothing to record
+                break
+            q.append(policy.last_q_max)
+            separated.append(sep)
+            env.step(action)
+            pushes += 1
     return np.array(q), np.array(separated, bool)
 
 
@@ -143,7 +139,7 @@ def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = No
     try:
         env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config,
                            make_push_reward("ground_truth"))    # the reward plays no part here
-        policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config)
+        policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         q, separated = stop_samples(env, policy, seed, scenes, config.objects,
                                     config.pushes_per_object, config.after_separation)
     finally:
