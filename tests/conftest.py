@@ -11,6 +11,10 @@ def pytest_configure(config):
     # (some test modules build the catalogue at import), and are removed at the end.
     config._chid_cache = tempfile.mkdtemp(prefix="chid-test-cache-")
     os.environ["CHID_CACHE_DIR"] = config._chid_cache
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        # One of several test processes (pyproject's addopts): one torch thread each, so that
+        # the processes share the cores instead of each spreading over all of them.
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def pytest_unconfigure(config):

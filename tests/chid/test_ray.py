@@ -14,6 +14,10 @@ from chid.schema import open_pairs
 from tests.chid.test_generate import SMALL_FILE_DIGEST, content_digest
 from tests.ray_cluster import needs_ray
 
+# The suite runs on several workers (pyproject's addopts): these tests share one worker, so one
+# Ray cluster serves them all.
+pytestmark = pytest.mark.xdist_group("ray")
+
 SMALL_ARGS = ["--split", "train", "--pairs", "24", "--shard-size", "8", "--seed", "3"]  # small_config
 
 

@@ -8,6 +8,10 @@ import pytest
 from policy.evaluate import EvalConfig, cli, evaluate_episodes, write_results
 from tests.ray_cluster import needs_ray
 
+# The suite runs on several workers (pyproject's addopts): these tests share one worker, so one
+# Ray cluster serves them all.
+pytestmark = pytest.mark.xdist_group("ray")
+
 # Three episodes of n = 3 on a tiny budget: on 2 CPUs one worker plays two of them.
 ARGS = ["--policy", "random", "--objects", "3", "3", "--scenes-per-n", "3", "--max-pushes", "2",
         "--grasps-per-object", "1", "--no-progress"]
