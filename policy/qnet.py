@@ -14,6 +14,7 @@ only, never the simulator's segmentation.
 """
 from __future__ import annotations
 
+import functools
 import os
 import re
 
@@ -29,18 +30,29 @@ from prnet.model import stacked
 # --- rotations ----------------------------------------------------------------------------------
 
 
-def _rotation_grid(angles: torch.Tensor, size: int, inverse: bool) -> torch.Tensor:
-    """(N, size, size, 2) sampling grid for ``grid_sample`` rotating about the image centre.
+@functools.lru_cache(maxsize=128)
+def _one_rotation_grid(angle: float, size: int, inverse: bool, device: str) -> torch.Tensor:
+    """(1, size, size, 2) sampling grid for ``grid_sample`` rotating by ``angle`` (rad) about the
+    image centre, computed once per (angle, size, direction, device): a net turns the same 16
+    headings on every call.
 
     Forward (``inverse=False``): output pixel q samples the input at R(theta) q, so a feature at
     heading theta from a pixel ends up along +x (to its right) in the output. Inverse: R(-theta).
     Normalised coordinates are isotropic because the images are square.
     """
-    c, s = torch.cos(angles), torch.sin(angles)
+    a = torch.tensor([angle], dtype=torch.float32)
+    c, s = torch.cos(a), torch.sin(a)
     s = -s if inverse else s
     theta = torch.stack([torch.stack([c, -s, torch.zeros_like(c)], -1),
-                         torch.stack([s, c, torch.zeros_like(c)], -1)], -2)      # (N, 2, 3)
-    return F.affine_grid(theta, [len(angles), 1, size, size], align_corners=False)
+                         torch.stack([s, c, torch.zeros_like(c)], -1)], -2)      # (1, 2, 3)
+    return F.affine_grid(theta, [1, 1, size, size], align_corners=False).to(device)
+
+
+def _rotation_grid(angles: torch.Tensor, size: int, inverse: bool) -> torch.Tensor:
+    """(N, size, size, 2) sampling grids of the N ``angles`` (:func:`_one_rotation_grid`)."""
+    device = str(angles.device)
+    grids = [_one_rotation_grid(a, size, inverse, device) for a in angles.float().tolist()]
+    return torch.cat(grids).to(angles.dtype)
 
 
 def rotate_to_axis(maps: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:

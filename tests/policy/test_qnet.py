@@ -35,6 +35,24 @@ def test_rotating_and_rotating_back_keeps_a_map_within_interpolation_error():
     assert error.max() < 0.03                   # two bilinear resamplings of a 4 px blob
 
 
+def test_the_cached_rotation_grids_are_affine_grid_of_the_headings_in_any_order():
+    import torch.nn.functional as F
+
+    from policy.qnet import _rotation_grid
+
+    def direct(angles, inverse):
+        c, s = torch.cos(angles), torch.sin(angles)
+        s = -s if inverse else s
+        zero = torch.zeros_like(c)
+        theta = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], -2)
+        return F.affine_grid(theta, [len(angles), 1, 40, 40], align_corners=False)
+
+    for angles in (HEADINGS, HEADINGS.flip(0), HEADINGS[[3, 3, 0]], torch.tensor([0.123])):
+        for inverse in (False, True):
+            assert torch.equal(_rotation_grid(angles, 40, inverse), direct(angles, inverse))
+    assert _rotation_grid(HEADINGS.double(), 40, False).dtype == torch.float64
+
+
 @pytest.mark.parametrize("k", [0, 1, 4, 7, 10, 13])
 def test_rotation_k_brings_push_heading_k_onto_the_plus_x_axis(k):
     size, d, centre = 64, 15, 31.5              # pixel centres: the image centre is at 31.5
