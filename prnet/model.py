@@ -8,6 +8,7 @@ images with the fixed normalisation stored in every checkpoint.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -120,15 +121,28 @@ def prepare(maps: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
 def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:
     """(..., H, W) maps -> (..., size, size), each output pixel the mean of its window of input
     pixels: ``F.interpolate(x, mode="area")`` (adaptive average pooling, whose window i spans
-    input pixels floor(i H / size) to ceil((i + 1) H / size)) to float rounding, as two matrix
-    products, which run about 5x faster on a CPU for 224 -> 128 px. ``x`` unchanged at that
-    size already."""
+    input pixels floor(i H / size) to ceil((i + 1) H / size)) to float rounding. With g =
+    gcd(H, size), the windows fall in g groups of H / g inputs each (224 -> 128 px: 32 groups of
+    7 inputs for 4 outputs), so each axis is one small matrix product per group, about 2x
+    faster on a CPU than two full ones and 4x faster than ``F.interpolate``. ``x`` unchanged at
+    that size already."""
     h, w = x.shape[-2:]
     if h == size and w == size:
         return x
-    rows, cols = (_area_weights(n, size, x.device) for n in (h, w))
     with torch.autocast(x.device.type, enabled=False):    # float32, as F.interpolate under AMP
-        return (rows @ x.float() @ cols.T).to(x.dtype)
+        y = _area_columns(x.float(), size)                                  # (..., H, size)
+        g = math.gcd(h, size)
+        rows = _area_weights(h // g, size // g, x.device)                  # (size/g, H/g)
+        y = torch.einsum("qp,...gpw->...gqw", rows, y.reshape(*y.shape[:-2], g, h // g, size))
+        return y.reshape(*x.shape[:-2], size, size).to(x.dtype)
+
+
+def _area_columns(x: torch.Tensor, size: int) -> torch.Tensor:
+    """:func:`area_resize` along the last axis only: (..., W) -> (..., size)."""
+    n = x.shape[-1]
+    g = math.gcd(n, size)
+    cols = _area_weights(n // g, size // g, x.device)                      # (size/g, W/g)
+    return (x.reshape(*x.shape[:-1], g, n // g) @ cols.T).reshape(*x.shape[:-1], size)
 
 
 @functools.lru_cache(maxsize=16)

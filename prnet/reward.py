@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.fx.experimental.optimization import fuse
 
 from prnet.checkpoint import default_device, load_model
 from prnet.model import DECISION_THRESHOLD, prepare
@@ -34,6 +35,12 @@ class PushReward:
         self.checkpoint = checkpoint if checkpoint is not None else shipped_checkpoint()
         self.device = torch.device(device or default_device())
         self.model = load_model(self.checkpoint, self.device)
+        # For scoring only: every Conv-BN pair of the eval-mode model folded into one
+        # convolution (torch.fx's fuse). The CPU presets' model scores 16 pairs about 1.4x
+        # faster so; P(separation) moves by float32 rounding (on 2,000 test pairs at most
+        # 4.5e-4, one decision of the 2,000 changed, and closer to the float64 model than the
+        # unfolded one: docs/benchmarks.md, "PR-Net training and reward").
+        self.net = fuse(self.model)
 
     @staticmethod
     def _batch(x) -> torch.Tensor:
@@ -71,7 +78,7 @@ class PushReward:
         if b.shape != a.shape:
             raise ValueError(f"before {tuple(b.shape)} and after {tuple(a.shape)} differ")
         cfg = self.model.config
-        logits = self.model(prepare(b, cfg), prepare(a, cfg))
+        logits = self.net(prepare(b, cfg), prepare(a, cfg))
         return torch.softmax(logits.float(), dim=1)[:, 1].cpu().numpy()
 
     def __call__(self, before, after, before_color=None, after_color=None) -> Reward:

@@ -54,6 +54,23 @@ def test_push_reward_without_a_path_is_the_shipped_model(small_file):
     np.testing.assert_allclose(r.probability, recorded_check()[1], atol=1e-3)
 
 
+def test_push_reward_scores_with_batchnorm_folded_into_the_convolutions(small_file):
+    import chid
+    from prnet.model import prepare
+
+    reward = PushReward(device="cpu")
+    has_bn = [any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+              for net in (reward.model, reward.net)]
+    assert has_bn == [True, False]
+    pairs = chid.PushPairs(small_file)
+    before = torch.stack([pairs[i]["before"] for i in range(len(pairs))])
+    after = torch.stack([pairs[i]["after"] for i in range(len(pairs))])
+    cfg = reward.model.config
+    with torch.no_grad():
+        unfolded = torch.softmax(reward.model(prepare(before, cfg), prepare(after, cfg)), 1)[:, 1]
+    np.testing.assert_allclose(reward.probability(before, after), unfolded.numpy(), atol=1e-3)
+
+
 def test_the_policy_push_reward_defaults_to_the_shipped_model():
     from policy.rewards import PRNetPushReward, RewardConfig, make_push_reward
 
