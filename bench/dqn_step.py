@@ -1,6 +1,6 @@
 """The cost of one DQN training step of a preset, broken down (environment, push reward, acting
 forward, update: target forward, online forward, backward; replay), and training steps/s, on
-this machine, one process, one torch thread (what policy-train uses).
+this machine, one process, policy-train's torch threads (``--threads``, default 2).
 
     python bench/dqn_step.py --push-steps 100 --grasp-steps 40             # cpu preset
     python bench/dqn_step.py --push-steps 100 --grasp-steps 0 --reward prnet
@@ -20,7 +20,7 @@ import torch
 
 from policy.dqn import batch_target, executed_q, to_tensors
 from policy.dqn_config import PRESETS, TrainConfig
-from policy.train import KINDS, Trainer
+from policy.train import DEFAULT_THREADS, KINDS, Trainer
 
 
 def main():
@@ -29,7 +29,8 @@ def main():
     p.add_argument("--push-steps", type=int, default=100)
     p.add_argument("--grasp-steps", type=int, default=40)
     p.add_argument("--reward", choices=("ground_truth", "prnet"), default="ground_truth")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                   help=f"torch threads (default {DEFAULT_THREADS}, policy-train's)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     preset = PRESETS[args.preset]

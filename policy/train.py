@@ -462,8 +462,15 @@ def get_args_parser():
     p.add_argument("--seed", type=int, default=field_default(TrainConfig, "seed"),
                    help="root seed (default %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                   help=f"torch threads (default {DEFAULT_THREADS}, at most the machine's cores)")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+# The cpu preset's step on the 2-core machine: 5.4-5.6 push steps/s with 2 torch threads against
+# 4.5-5.1 with 1, alternating runs of bench/dqn_step.py (docs/policy.md, "The cpu preset").
+DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 
 
 def config_from_args(args) -> TrainConfig:
@@ -490,6 +497,8 @@ def cli(argv=None) -> int:
     prog = "policy-train"
     argv = sys.argv[1:] if argv is None else list(argv)
     args = get_args_parser().parse_args(argv)
+    if args.threads < 1:
+        return usage_error(prog, f"--threads must be at least 1, got {args.threads}")
     try:
         config = config_from_args(args)
     except ValueError as e:
@@ -540,7 +549,7 @@ def cli(argv=None) -> int:
             return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
     if not os.access(out, os.W_OK):
         return fail(prog, f"cannot write to --out {out}: permission denied")
-    torch.set_num_threads(1)    # measured faster than 2 on the 2-core machine (bench/dqn_step.py)
+    torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     state = train(config, out, resume=args.resume, progress=not args.no_progress).state
     print(f"{state.step} steps in {time.perf_counter() - t0:.1f} s; best held-out scores "

@@ -184,6 +184,7 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
          "--prnet is for --reward prnet"),
         (["--out", out, "--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
         (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
+        (["--out", out, "--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
@@ -237,7 +238,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     import sys
     import time
 
-    from policy.train import config_from_args, get_args_parser
+    from policy.train import DEFAULT_THREADS, config_from_args, get_args_parser
 
     out = tmp_path / "killed"
     argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
@@ -257,9 +258,13 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     resumed = read_checkpoint(out / "last.pt")
-    torch.set_num_threads(1)                   # as the command runs
-    whole = train(config_from_args(get_args_parser().parse_args(argv)), tmp_path / "whole",
-                  progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(DEFAULT_THREADS)     # as the command runs: the sums' order depends on it
+    try:
+        whole = train(config_from_args(get_args_parser().parse_args(argv)), tmp_path / "whole",
+                      progress=False)
+    finally:
+        torch.set_num_threads(threads)
     assert resumed["run"]["step"] == whole.state.step == 12
     for k in (PUSH, GRASP):
         for name, x in whole.nets[k].state_dict().items():
