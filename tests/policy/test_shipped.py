@@ -46,9 +46,8 @@ def test_the_shipped_policy_acts_inside_its_masks():
     sim = Simulation()
     try:
         env = PushGraspEnv(sim, load_catalogue(), EnvConfig(), make_push_reward("ground_truth"))
-        policy = make_policy("dqn", env=env.config, workspace=sim.workspace)
-        assert isinstance(policy, DQNPolicy)
-        policy.stop_q = -np.inf                       # act, whatever Q says
+        policy = make_policy("dqn", env=env.config, workspace=sim.workspace, stop=False)
+        assert isinstance(policy, DQNPolicy)          # stop=False: act, whatever Q says
         policy.reset(np.random.default_rng(0))
         obs = env.reset(0, 4, 0)
         for kind in ("push", "grasp"):
