@@ -12,11 +12,19 @@ cannot learn from them by Q-learning either. docs/policy.md "The cpu preset" quo
     python bench/replay_fit.py --checkpoint runs/dqn/last.pt
     python bench/replay_fit.py --checkpoint runs/dqn/last.pt --settings sgd-s8 adam-s4
     python bench/replay_fit.py --checkpoint runs/dqn/last.pt --trained   # the run's own net
+
+``--chid FILE`` takes the pushes of a CHID file instead of a replay (their before-state maps
+resized to ``--size`` px, the push's start pixel and direction as the action, +0.5 for a label
+1 and -0.5 for a label 0), e.g. to ask whether a larger input would rank pushes better:
+
+    python bench/replay_fit.py --chid chid-train.h5 --size 64 --settings adam-s4 --steps 1200
+    python bench/replay_fit.py --chid chid-train.h5 --size 112 --settings adam-s4 --steps 1200
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 
@@ -103,9 +111,45 @@ def trained_q(checkpoint, data) -> None:
               f"+- {q[sel].std():.3f}")
 
 
+def chid_pushes(path: str, pairs: int, size: int, seed: int) -> dict:
+    """``pairs`` pushes drawn at random from a CHID file as replay-like transitions at ``size``
+    px: before-state color and depth (m), action (direction, row, col), reward +-0.5."""
+    import h5py
+
+    from chid.config import from_dict
+    from chid.schema import COMPRESSION  # noqa: F401  (registers the Blosc filter)
+    from chid.workspace import Workspace
+    from prnet.model import area_resize
+
+    with h5py.File(path, "r") as f:
+        n = len(f["label"])
+        idx = np.sort(np.random.default_rng(seed).choice(n, min(pairs, n), replace=False))
+        # one read per pair: h5py's fancy indexing of thousands of chunks is far slower
+        color = np.stack([f["before/color"][i] for i in idx])
+        depth = np.stack([f["before/depth"][i] for i in idx]).astype(np.float32) * DEPTH_SCALE_M
+        start, k = f["push/start"][idx], f["push/direction"][idx].astype(np.int64)
+        label = f["label"][idx]
+        workspace = from_dict(Workspace, json.loads(f.attrs["workspace"]))
+    pixel = workspace.world_to_pixel(start)
+    inside = ((pixel >= 0) & (pixel < workspace.size)).all(1)
+    scale = size / workspace.size
+    with torch.no_grad():
+        depth = area_resize(torch.as_tensor(depth[inside]), size).numpy()
+        color = area_resize(torch.as_tensor(color[inside]).permute(0, 3, 1, 2).float(), size)
+        color = color.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    action = np.column_stack([k[inside], np.floor(pixel[inside] * scale).astype(np.int64)])
+    reward = np.where(label[inside] == 1, 0.5, -0.5).astype(np.float32)
+    return {"color": np.ascontiguousarray(color), "depth": depth, "action": action,
+            "reward": reward}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", required=True, help="a policy-train last.pt (push phase)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="a policy-train last.pt (push phase)")
+    source.add_argument("--chid", metavar="FILE", help="the pushes of a CHID file instead")
+    p.add_argument("--pairs", type=int, default=6000, help="--chid: pushes drawn (default 6000)")
+    p.add_argument("--size", type=int, default=64, help="--chid: map size in px (default 64)")
     p.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS))
     p.add_argument("--held-out", type=int, default=300, help="transitions held out (default 300)")
     p.add_argument("--seed", type=int, default=0)
@@ -115,14 +159,29 @@ def main(argv=None) -> int:
                    help="only score the run's own push net on its replay (no fitting)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    try:
-        fields = read_checkpoint(args.checkpoint)["replay"]["fields"]
-    except (ValueError, KeyError) as e:
-        print(f"replay_fit.py: error: {args.checkpoint}: {e}", file=sys.stderr)
-        return 1
-    data = {k: fields[k].numpy() for k in ("color", "depth", "action", "reward")}
-    data["depth"] = data["depth"].astype(np.float32) * DEPTH_SCALE_M     # stored units -> m
-    data["action"] = data["action"].astype(np.int64)
+    if args.chid is not None:
+        if args.trained:
+            print("replay_fit.py: error: --trained scores a run's replay: give --checkpoint",
+                  file=sys.stderr)
+            return 2
+        if args.size < 16 or args.size % 8 or args.pairs < 1:
+            print("replay_fit.py: error: need --size a multiple of 8, at least 16, and --pairs "
+                  ">= 1", file=sys.stderr)
+            return 2
+        try:
+            data = chid_pushes(args.chid, args.pairs, args.size, args.seed)
+        except (OSError, KeyError) as e:
+            print(f"replay_fit.py: error: {args.chid}: {e}", file=sys.stderr)
+            return 1
+    else:
+        try:
+            fields = read_checkpoint(args.checkpoint)["replay"]["fields"]
+        except (ValueError, KeyError) as e:
+            print(f"replay_fit.py: error: {args.checkpoint}: {e}", file=sys.stderr)
+            return 1
+        data = {k: fields[k].numpy() for k in ("color", "depth", "action", "reward")}
+        data["depth"] = data["depth"].astype(np.float32) * DEPTH_SCALE_M  # stored units -> m
+        data["action"] = data["action"].astype(np.int64)
     n = len(data["reward"])
     if args.steps is not None and args.steps < 4:
         print("replay_fit.py: error: --steps must be at least 4", file=sys.stderr)

@@ -85,3 +85,10 @@ def test_bench_script_runs(name, small_file, tmp_path):
     args, phrase = CASES[name]
     out = run_bench(name, *(str(a).format(file=small_file, tmp=tmp_path) for a in args))
     assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"
+
+
+@pytest.mark.slow
+def test_replay_fit_takes_the_pushes_of_a_chid_file(small_file):
+    out = run_bench("replay_fit.py", "--chid", small_file, "--pairs", 24, "--size", 32,
+                    "--held-out", 8, "--steps", 4, "--settings", "adam-s4")
+    assert "24 transitions (8 held out)" in out and "roc-auc" in out.lower()
