@@ -238,11 +238,11 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     import sys
     import time
 
-    from policy.train import DEFAULT_THREADS, config_from_args, get_args_parser
+    from policy.train import config_from_args, get_args_parser
 
     out = tmp_path / "killed"
     argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
-            "--grasp-steps", "2", "--no-progress"]
+            "--grasp-steps", "2", "--no-progress", "--threads", "1"]
     cmd = [sys.executable, "-m", "policy.train", *argv]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -259,7 +259,7 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     assert done.returncode == 0, done.stderr
     resumed = read_checkpoint(out / "last.pt")
     threads = torch.get_num_threads()
-    torch.set_num_threads(DEFAULT_THREADS)     # as the command runs: the sums' order depends on it
+    torch.set_num_threads(1)                   # as the command runs: the sums' order depends on it
     try:
         whole = train(config_from_args(get_args_parser().parse_args(argv)), tmp_path / "whole",
                       progress=False)
