@@ -454,6 +454,10 @@ def get_args_parser():
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=(lo, hi),
                    help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
                         f"ablations of Figs. 9-10: 6 6)")
+    n_eval = field_default(TrainConfig, "eval_objects")
+    p.add_argument("--eval-objects", type=int, default=n_eval, metavar="N",
+                   help=f"objects in the held-out evaluation scenes that choose best.pt "
+                        f"(default {n_eval})")
     p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
     p.add_argument("--pretrained", metavar="PTH", help="local torchvision DenseNet-121 ImageNet "
                    "weights for the paper preset's trunks (e.g. densenet121-a639ec97.pth)")
@@ -483,11 +487,13 @@ def config_from_args(args) -> TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {value}")
             dqn = dataclasses.replace(dqn, **{name: value})
     preset = dataclasses.replace(preset, dqn=dqn)
+    if args.eval_objects < 1:
+        raise ValueError(f"--eval-objects must be at least 1, got {args.eval_objects}")
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
                        reward=args.reward, prnet=args.prnet, pretrained=args.pretrained,
                        nms=not args.no_nms,
                        angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
-                       seed=args.seed)
+                       eval_objects=args.eval_objects, seed=args.seed)
 
 
 def cli(argv=None) -> int:

@@ -185,6 +185,7 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
         (["--out", out, "--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
         (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
         (["--out", out, "--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
+        (["--out", out, "--reward", "final", "--eval-objects", "0"], 2, "--eval-objects"),
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
@@ -216,13 +217,14 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
 def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["--out", str(out), "--reward", "final", "--push-steps", "4", "--grasp-steps", "2",
-            "--no-nms", "--no-angle-reward", "--no-progress"]
+            "--no-nms", "--no-angle-reward", "--eval-objects", "3", "--no-progress"]
     assert cli(argv) == 0
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "curves.png",
                                                      "last.pt", "metrics.csv"]
     written = json.loads((out / "config.json").read_text())
     config = from_dict(TrainConfig, written["config"])
     assert config.reward == "final" and not config.nms and not config.angle_reward
+    assert config.eval_objects == 3
     assert config.preset.dqn.push_steps == 4 and written["command"].startswith("policy-train --out")
     capsys.readouterr()
     assert cli(argv[:-1] + ["--seed", "5", "--resume"]) == 1
