@@ -123,9 +123,9 @@ def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:
     pixels: ``F.interpolate(x, mode="area")`` (adaptive average pooling, whose window i spans
     input pixels floor(i H / size) to ceil((i + 1) H / size)) to float rounding. With g =
     gcd(H, size), the windows fall in g groups of H / g inputs each (224 -> 128 px: 32 groups of
-    7 inputs for 4 outputs), so each axis is one small matrix product per group, about 2x
-    faster on a CPU than two full ones and 4x faster than ``F.interpolate``. ``x`` unchanged at
-    that size already."""
+    7 inputs for 4 outputs), so each axis is one small matrix product per group: on a CPU about
+    2x faster than two full products and 5x faster than ``F.interpolate``
+    (docs/benchmarks.md). ``x`` unchanged at that size already."""
     h, w = x.shape[-2:]
     if h == size and w == size:
         return x
