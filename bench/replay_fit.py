@@ -114,33 +114,32 @@ def trained_q(checkpoint, data) -> None:
 def chid_pushes(path: str, pairs: int, size: int, seed: int) -> dict:
     """``pairs`` pushes drawn at random from a CHID file as replay-like transitions at ``size``
     px: before-state color and depth (m), action (direction, row, col), reward +-0.5."""
-    import h5py
-
+    from chid import PushPairs, schema
     from chid.config import from_dict
-    from chid.schema import COMPRESSION  # noqa: F401  (registers the Blosc filter)
     from chid.workspace import Workspace
     from prnet.model import area_resize
 
-    with h5py.File(path, "r") as f:
-        n = len(f["label"])
-        idx = np.sort(np.random.default_rng(seed).choice(n, min(pairs, n), replace=False))
-        # one read per pair: h5py's fancy indexing of thousands of chunks is far slower
-        color = np.stack([f["before/color"][i] for i in idx])
-        depth = np.stack([f["before/depth"][i] for i in idx]).astype(np.float32) * DEPTH_SCALE_M
-        start, k = f["push/start"][idx], f["push/direction"][idx].astype(np.int64)
-        label = f["label"][idx]
+    with schema.open_pairs(path) as f:
         workspace = from_dict(Workspace, json.loads(f.attrs["workspace"]))
-    pixel = workspace.world_to_pixel(start)
-    inside = ((pixel >= 0) & (pixel < workspace.size)).all(1)
-    scale = size / workspace.size
+    data = PushPairs(path, color=True)
+    frame = data.frame
+    pixel = workspace.world_to_pixel(frame[["push_start_x", "push_start_y"]].to_numpy())
+    inside = np.flatnonzero(((pixel >= 0) & (pixel < workspace.size)).all(1))
+    idx = np.sort(np.random.default_rng(seed).choice(inside, min(pairs, len(inside)),
+                                                     replace=False))
+    color, depth = [], []
     with torch.no_grad():
-        depth = area_resize(torch.as_tensor(depth[inside]), size).numpy()
-        color = area_resize(torch.as_tensor(color[inside]).permute(0, 3, 1, 2).float(), size)
-        color = color.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
-    action = np.column_stack([k[inside], np.floor(pixel[inside] * scale).astype(np.int64)])
-    reward = np.where(label[inside] == 1, 0.5, -0.5).astype(np.float32)
-    return {"color": np.ascontiguousarray(color), "depth": depth, "action": action,
-            "reward": reward}
+        for i in range(0, len(idx), 500):        # read and resized in parts: a few 100 MB
+            batch = data[idx[i:i + 500]]
+            depth.append(area_resize(batch["before"][:, 0], size).numpy())
+            c = area_resize(batch["before_color"].float(), size)
+            color.append(c.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy())
+    scale = size / workspace.size
+    action = np.column_stack([frame["push_direction"].to_numpy()[idx].astype(np.int64),
+                              np.floor(pixel[idx] * scale).astype(np.int64)])
+    reward = np.where(frame["label"].to_numpy()[idx] == 1, 0.5, -0.5).astype(np.float32)
+    return {"color": np.ascontiguousarray(np.concatenate(color)), "depth": np.concatenate(depth),
+            "action": action, "reward": reward}
 
 
 def main(argv=None) -> int:
@@ -170,8 +169,8 @@ def main(argv=None) -> int:
             return 2
         try:
             data = chid_pushes(args.chid, args.pairs, args.size, args.seed)
-        except (OSError, KeyError) as e:
-            print(f"replay_fit.py: error: {args.chid}: {e}", file=sys.stderr)
+        except (OSError, ValueError) as e:         # chid.schema.SchemaError is a ValueError
+            print(f"replay_fit.py: error: {e}", file=sys.stderr)
             return 1
     else:
         try:
