@@ -129,26 +129,22 @@ def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:
     h, w = x.shape[-2:]
     if h == size and w == size:
         return x
+    rows, cols = (_area_weights(n, size, x.device) for n in (h, w))   # (size/g, n/g) each
     with torch.autocast(x.device.type, enabled=False):    # float32, as F.interpolate under AMP
-        y = _area_columns(x.float(), size)                                  # (..., H, size)
-        g = math.gcd(h, size)
-        rows = _area_weights(h // g, size // g, x.device)                  # (size/g, H/g)
-        y = torch.einsum("qp,...gpw->...gqw", rows, y.reshape(*y.shape[:-2], g, h // g, size))
+        y = x.float()
+        y = y.reshape(*y.shape[:-1], -1, cols.shape[1]) @ cols.T          # (..., H, g, size/g)
+        y = torch.einsum("qp,...gpw->...gqw", rows,
+                         y.reshape(*y.shape[:-3], -1, rows.shape[1], size))
         return y.reshape(*x.shape[:-2], size, size).to(x.dtype)
-
-
-def _area_columns(x: torch.Tensor, size: int) -> torch.Tensor:
-    """:func:`area_resize` along the last axis only: (..., W) -> (..., size)."""
-    n = x.shape[-1]
-    g = math.gcd(n, size)
-    cols = _area_weights(n // g, size // g, x.device)                      # (size/g, W/g)
-    return (x.reshape(*x.shape[:-1], g, n // g) @ cols.T).reshape(*x.shape[:-1], size)
 
 
 @functools.lru_cache(maxsize=16)
 def _area_weights(n: int, size: int, device: torch.device) -> torch.Tensor:
-    """(size, n) float32 on ``device``: row i averages input pixels floor(i n / size) to
-    ceil((i + 1) n / size)."""
+    """(size / g, n / g) float32 on ``device``, g = gcd(n, size): the weights of one of the g
+    groups of n / g inputs and size / g outputs, row i averaging the group's inputs
+    floor(i n / size) to ceil((i + 1) n / size) (no window crosses a group)."""
+    g = math.gcd(n, size)
+    n, size = n // g, size // g
     with torch.inference_mode(False):      # a plain tensor, whatever mode the first call ran in
         i, j = torch.arange(size), torch.arange(n)
         start, end = (i * n) // size, -((-(i + 1) * n) // size)
