@@ -17,10 +17,11 @@ from torch.utils.data import (DataLoader, Dataset, DistributedSampler, Sequentia
                               Subset)
 
 from chid.separation import clearance_map
-from prnet.model import area_resize
+from prnet.model import WINDOW_STEP, PRNetConfig, area_resize, crop_windows, object_windows
 
 NO_TARGET = torch.zeros(0)   # the dense target of a batch item when there is no dense head
-TARGET_POOL = 4              # dense targets are kept at 1/4 of the map size
+# dense targets are kept at 1/4 of the map size: the grid of the crop windows' corners
+TARGET_POOL = WINDOW_STEP
 
 
 def state_maps(item: dict, when: str, color: bool) -> torch.Tensor:
@@ -124,8 +125,9 @@ class ThreadedBatches:
 class InMemoryBatches:
     """Batches of (before, after, label, reversed, target) from pairs decoded once into memory.
 
-    The maps are read through a DataLoader once, resized to the network's input size (area
-    averaging, as :func:`prnet.model.prepare`) and kept as float16 meters: 31,628 pairs at 128 px
+    The maps are read through a DataLoader once, cut to their crop windows and resized to the
+    network's input size (``config``'s, as :func:`prnet.model.frame` and
+    :func:`prnet.model.prepare` do; area averaging) and kept as float16 meters: 31,628 pairs at 128 px
     take 2 GB; dense targets (``clearance_cap``, see :class:`PairDataset`) another 0.8 GB at
     224 px maps; the color-state-maps (``color``) 3.1 GB more as uint8. Training then costs no decoding at all, which on a 2-core machine is the
     difference between the loader competing with the model for the cores and not.
@@ -136,13 +138,13 @@ class InMemoryBatches:
     them out anew.
     """
 
-    def __init__(self, pairs, input_size: int, batch_size: int, shuffle: bool, drop_last: bool,
+    def __init__(self, pairs, config: PRNetConfig, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
                  progress: bool = False, desc: str = "loading", clearance_cap: float | None = None,
                  color: bool = False, num_replicas: int = 1, rank: int = 0, seed: int = 0):
         from tqdm import tqdm
 
-        n, s = len(pairs), input_size
+        n, s = len(pairs), config.input_size
         self.before = torch.empty(n, 1, s, s, dtype=torch.float16)
         self.after = torch.empty_like(self.before)
         self.before_color = torch.empty(n, 3, s, s, dtype=torch.uint8) if color else None
@@ -155,6 +157,11 @@ class InMemoryBatches:
         for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
                                                     disable=not progress, leave=False):
             k = len(label)
+            corners = object_windows(before, after, config)
+            if corners is not None:
+                before, after = (crop_windows(m, corners, config.crop) for m in (before, after))
+                if target.numel():
+                    target = crop_windows(target, corners // TARGET_POOL, config.crop // TARGET_POOL)
             if target.numel():
                 if self.target is None:
                     self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)

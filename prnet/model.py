@@ -21,6 +21,12 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # P(separation) at or above this is class 1 (separation): the predicted class of every metric
 # and the sign of the push reward (paper eq. 8).
 DECISION_THRESHOLD = 0.5
+# PRNetConfig.crop: a map pixel higher than this above the table (m) belongs to an object (in
+# CHID the pixels above 5 mm have the bounding box of the segmentation maps' objects), and the
+# windows' corners lie on a grid of this many map pixels, so that the dense targets, kept at 1/4
+# of the map (prnet.data.TARGET_POOL), crop on whole pixels.
+OBJECT_HEIGHT_M = 0.005
+WINDOW_STEP = 4
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,12 @@ class PRNetConfig:
     # (chid.separation.clearance_map), trained alongside the classifier (TrainConfig.dense_weight).
     # It only shapes the training; the logits, and so the reward, do not use it.
     dense_head: bool = False
+    # Not in the paper, whose PR-Net sees the whole map (CPU presets): each pair is cut to a
+    # square window of `crop` x `crop` map pixels around its objects, the same window for both
+    # maps (object_windows), before the resize to input_size; 0 = the whole map. At 128 px the
+    # whole 224 px map has 6.1 mm pixels, in which touching objects merge and a clearance of
+    # 2 cm is 3 pixels; a window of 128 keeps the map's 3.5 mm (docs/prnet.md).
+    crop: int = 0
 
     def __post_init__(self):
         get_backbone(self.backbone)
@@ -80,6 +92,9 @@ class PRNetConfig:
         norm_layer(1 if self.norm == "batch" else 4, self.norm)   # validates the name
         if self.input_size % 32 or self.input_size < 96:
             raise ValueError(f"input_size must be a multiple of 32 and >= 96, got {self.input_size}")
+        if self.crop and (self.crop < self.input_size or self.crop % WINDOW_STEP):
+            raise ValueError(f"crop must be 0 or a multiple of {WINDOW_STEP} no smaller than "
+                             f"input_size ({self.input_size}), got {self.crop}")
         if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
 
@@ -116,6 +131,53 @@ def prepare(maps: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
            - x.new_tensor(config.color_mean).view(1, 3, 1, 1)) \
         / x.new_tensor(config.color_std).view(1, 3, 1, 1)
     return torch.cat([depth, rgb], dim=1)
+
+
+def object_windows(before: torch.Tensor, after: torch.Tensor,
+                   config: PRNetConfig) -> torch.Tensor | None:
+    """(B, 2) int64 (row, col) map pixels of the top-left corners of each pair's crop window
+    (``config.crop``), or None where the maps are taken whole: no crop, or maps already at the
+    input size (cropped and resized before, as :class:`prnet.data.InMemoryBatches` keeps them).
+
+    ``before`` and ``after`` are (B, M, H, W) state maps, channel 0 the heights above the table
+    in meters. The window is centred on the bounding box of the pixels above
+    :data:`OBJECT_HEIGHT_M` in either map (the map's centre when there are none), its corner
+    moved onto the :data:`WINDOW_STEP` grid and into the map; objects reaching beyond a window
+    of ``crop`` pixels are cut at its edges. The same window for (after, before): scoring the
+    reversed pair sees the same pixels."""
+    h, w = before.shape[-2:]
+    side = config.crop
+    if not side or (h == w == config.input_size):
+        return None
+    if min(h, w) < side:
+        raise ValueError(f"maps of {h} x {w} px are smaller than the crop window of {side} px")
+    corners = []
+    for axis, n in ((-1, h), (-2, w)):     # the rows with an object's pixel, then the columns
+        # (maxima along the axis, then the threshold: 10x faster than thresholding every pixel)
+        hit = torch.maximum(before[:, 0].amax(axis), after[:, 0].amax(axis)) > OBJECT_HEIGHT_M
+        idx = torch.arange(n, device=hit.device)
+        first = torch.where(hit, idx, n).amin(1)
+        last = torch.where(hit, idx, -1).amax(1)
+        centre = torch.where(hit.any(1), (first + last + 1) / 2, torch.full_like(first, n) / 2)
+        corner = (centre - side / 2).clamp(0, n - side)
+        corners.append(torch.div(corner, WINDOW_STEP, rounding_mode="floor").long() * WINDOW_STEP)
+    return torch.stack(corners, dim=1)
+
+
+def crop_windows(x: torch.Tensor, corners: torch.Tensor, side: int) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, side, side): item i's window with top-left corner ``corners[i]``
+    (row, col)."""
+    return torch.stack([m[:, r:r + side, c:c + side] for m, (r, c) in zip(x, corners.tolist())])
+
+
+def frame(before: torch.Tensor, after: torch.Tensor,
+          config: PRNetConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch of (B, M, H, W) state-map pairs cut to their crop windows (:func:`object_windows`),
+    or unchanged where the maps are taken whole; :func:`prepare` then resizes each map."""
+    corners = object_windows(before, after, config)
+    if corners is None:
+        return before, after
+    return crop_windows(before, corners, config.crop), crop_windows(after, corners, config.crop)
 
 
 def area_resize(x: torch.Tensor, size: int) -> torch.Tensor:

@@ -9,7 +9,7 @@ import torch
 from torch.fx.experimental.optimization import fuse
 
 from prnet.checkpoint import default_device, load_model
-from prnet.model import DECISION_THRESHOLD, prepare
+from prnet.model import DECISION_THRESHOLD, frame, prepare
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 from prnet.shipped import shipped_checkpoint
 
@@ -78,6 +78,7 @@ class PushReward:
         if b.shape != a.shape:
             raise ValueError(f"before {tuple(b.shape)} and after {tuple(a.shape)} differ")
         cfg = self.model.config
+        b, a = frame(b, a, cfg)
         logits = self.net(prepare(b, cfg), prepare(a, cfg))
         return torch.softmax(logits.float(), dim=1)[:, 1].cpu().numpy()
 

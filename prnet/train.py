@@ -38,9 +38,10 @@ from chid.files import atomic_path, write_csv, write_json
 from chid.sampler import BlockShuffleSampler
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
-from prnet.data import (InMemoryBatches, PairDataset, ThreadedBatches, augment, clearance_cap,
-                        scene_split)
-from prnet.model import DECISION_THRESHOLD, PRNet, PRNetConfig, prepare
+from prnet.data import (TARGET_POOL, InMemoryBatches, PairDataset, ThreadedBatches, augment,
+                        clearance_cap, scene_split)
+from prnet.model import (DECISION_THRESHOLD, PRNet, PRNetConfig, crop_windows, frame,
+                         object_windows, prepare)
 
 OPTIMIZERS = ("sgd", "adam")            # adam: AdamW
 SCHEDULES = ("constant", "cosine")
@@ -207,7 +208,7 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
     batch, split = per_process_batch(cfg, procs), procs.world_size > 1
     if cfg.in_memory:
-        size, kw = cfg.model.input_size, dict(batch_size=batch, workers=cfg.workers,
+        size, kw = cfg.model, dict(batch_size=batch, workers=cfg.workers,
                                               progress=progress, color=color)
         train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
@@ -273,8 +274,8 @@ def forward(model, before: torch.Tensor, after: torch.Tensor, device, dense: boo
     ``dense``, (logits, the dense head's maps). ``model``: a PRNet, or a DDP-wrapped
     :class:`TrainForward`."""
     cfg = unwrap(model).config
-    b = prepare(before.to(device, non_blocking=True), cfg)
-    a = prepare(after.to(device, non_blocking=True), cfg)
+    b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
+    b, a = prepare(b, cfg), prepare(a, cfg)
     if isinstance(model, DistributedDataParallel):
         return model(b, a, dense)
     return model.forward_dense(b, a) if dense else model(b, a)
@@ -291,8 +292,13 @@ def all_sum(values: list[float], device) -> list[float]:
 
 def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
     """(logits, loss) of an augmented training batch: the cross-entropy, plus ``dense_weight``
-    times the dense head's mean squared error against ``target`` pooled to the head's size."""
+    times the dense head's mean squared error against ``target`` (cut to the pair's crop window
+    like its maps, then pooled to the head's size)."""
     if dense_weight > 0:
+        cfg = unwrap(model).config
+        corners = object_windows(before, after, cfg)
+        if corners is not None:
+            target = crop_windows(target, corners // TARGET_POOL, cfg.crop // TARGET_POOL)
         logits, dense = forward(model, before, after, device, dense=True)
         target = F.adaptive_avg_pool2d(target.to(device), dense.shape[-2:])
         return logits, F.cross_entropy(logits, label) + dense_weight * F.mse_loss(dense.float(), target)
@@ -619,6 +625,10 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help=_preset_help("also the color-state-maps (compact trunk only)", "color"))
     p.add_argument("--input-size", type=int, default=None,
                    help=_preset_help("network input side", "input_size"))
+    p.add_argument("--crop", type=int, default=None,
+                   help=_preset_help("side in map pixels of the window around the objects that "
+                                     "each pair is cut to before the resize, 0 = the whole map",
+                                     "crop"))
     p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
     p.add_argument("--batch-size", type=int, default=None,
                    help=_preset_help("pairs per step", "batch_size"))
@@ -667,7 +677,7 @@ def config_from_args(args) -> TrainConfig:
     base = dict(PRESETS["quick" if args.quick else args.preset])
     model = base.pop("model", PRNetConfig())
     model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
-                                    ("color", args.color)) if v is not None}
+                                    ("color", args.color), ("crop", args.crop)) if v is not None}
     if args.shared_trunk:
         model_over["shared_trunk"] = True
     model = dataclasses.replace(model, **model_over)

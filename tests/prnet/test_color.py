@@ -21,7 +21,7 @@ def test_items_carry_depth_then_rgb(color_toy_file):
     assert before.shape == (4, 224, 224) and label == 1
     assert torch.equal(before[0], item["before"][0])
     assert torch.equal(after[1:], item["after_color"].float() / 255)
-    memory = InMemoryBatches(pairs, 96, batch_size=4, shuffle=False, drop_last=False,
+    memory = InMemoryBatches(pairs, PRNetConfig(input_size=96), batch_size=4, shuffle=False, drop_last=False,
                              reverse_negatives=False, generator=None, workers=0, color=True)
     b, a, y, _, _ = next(iter(memory))
     assert b.shape == (4, 4, 96, 96) and torch.equal(y, torch.tensor([0, 1, 0, 1]))
