@@ -175,3 +175,30 @@ def test_area_resize_stays_float32_under_autocast_and_after_inference_mode():
         z = area_resize(x, 17)
     assert z.dtype == torch.float32
     torch.testing.assert_close(z, F.interpolate(x, size=(17, 17), mode="area"), rtol=0, atol=1e-6)
+
+
+def test_object_windows_centre_on_the_objects_of_both_maps_and_frame_cuts_them():
+    from prnet.model import crop_windows, frame, object_windows
+    cfg = PRNetConfig(backbone="compact", fusion="early", input_size=96, input_channels=1, crop=128)
+    before, after = torch.zeros(3, 1, 224, 224), torch.zeros(3, 1, 224, 224)
+    before[0, 0, 60:80, 50:70] = 0.05        # an object that the push moves to rows 100-119
+    after[0, 0, 100:120, 90:110] = 0.05      # union: rows 60-119, cols 50-109, centre (90, 80)
+    before[1, 0, 200:224, 0:10] = after[1, 0, 200:224, 0:10] = 0.05    # in the map's corner
+    after[1, 0, 100, 100] = 0.004            # below OBJECT_HEIGHT_M: not an object
+    corners = object_windows(before, after, cfg)      # item 2 has no object: the map's centre
+    # centre - 64, onto the 4 px grid and into [0, 224 - 128]
+    assert corners.tolist() == [[24, 16], [96, 0], [48, 48]]
+    assert torch.equal(object_windows(after, before, cfg), corners)    # the reversed pair's
+    b, a = frame(before, after, cfg)
+    assert b.shape == a.shape == (3, 1, 128, 128)
+    assert torch.equal(b[0], before[0, :, 24:152, 16:144]) and torch.equal(a[1], after[1, :, 96:, :128])
+    assert b.sum() == before.sum() and a[:2].sum() == after[:2].sum()   # every object pixel kept
+    assert torch.equal(crop_windows(before, corners, 128), b)
+    # maps at the input size were cut and resized already; crop 0 is the whole map
+    assert object_windows(b[..., :96, :96], a[..., :96, :96], cfg) is None
+    assert frame(before, after, PRNetConfig())[0] is before
+    with pytest.raises(ValueError, match="smaller than the crop window"):
+        object_windows(before[..., :100, :100], after[..., :100, :100], cfg)
+    for bad in (64, 130):             # below the input size; off the 4 px grid
+        with pytest.raises(ValueError, match="crop must be 0 or a multiple of 4"):
+            PRNetConfig(backbone="compact", input_size=96, crop=bad)

@@ -222,3 +222,45 @@ def test_the_threaded_and_the_process_loader_serve_the_same_validation(toy_file,
         assert all(torch.equal(a, b) for a, b in zip(mine[:4], theirs[:4]))
     with pytest.raises(ValueError, match="--loader must be one of"):
         _cfg(toy_file, tmp_path, loader="fibers")
+
+
+@pytest.mark.slow
+def test_a_cropped_model_sees_the_same_windows_in_memory_streamed_and_as_a_reward(toy_file, tmp_path):
+    from prnet.data import TARGET_POOL
+    from prnet.model import area_resize, crop_windows, frame, object_windows
+    from prnet.reward import PushReward
+    from prnet.train import batch_loss, forward
+    model = dataclasses.replace(TINY, fusion="early", dense_head=True, crop=128)
+    cfg = _cfg(toy_file, tmp_path / "crop", model=model, dense_weight=10.0, epochs=2)
+    _, val_s, _ = load_data(cfg, seed_everything(0))
+    cached, val_m, _ = load_data(dataclasses.replace(cfg, in_memory=True), seed_everything(0))
+    (b1, a1, *_), (b2, a2, *_) = next(iter(val_s)), next(iter(val_m))
+    assert b1.shape[-1] == 224 and b2.shape[-1] == 96
+    framed = frame(b1, a1, model)
+    assert torch.allclose(b2, area_resize(framed[0], 96), atol=1e-4)
+    assert torch.allclose(a2, area_resize(framed[1], 96), atol=1e-4)
+    # the dense target is cut to the pair's window too, on whole target pixels
+    before, after, _, _, target = cached.dataset[0]
+    corners = object_windows(before[None], after[None], model)
+    expected = crop_windows(target[None], corners // TARGET_POOL, 128 // TARGET_POOL)[0]
+    assert cached.target.shape[1:] == (4, 32, 32) and expected.sum() == pytest.approx(target.sum().item())
+    torch.testing.assert_close(cached.target[0].float(), expected, atol=1e-3, rtol=0)
+    main(cfg, progress=False)                     # streamed: batch_loss cuts the targets alike
+    net = PushReward(tmp_path / "crop" / "best.pt", device="cpu")
+    assert net.model.config.crop == 128
+    with torch.no_grad():
+        p_train = torch.softmax(forward(net.model, b1, a1, "cpu"), 1)[:, 1].numpy()
+        p_memory = torch.softmax(forward(net.model, b2, a2, "cpu"), 1)[:, 1].numpy()
+    p_reward = net.probability(b1[:, 0].numpy(), a1[:, 0].numpy())
+    np.testing.assert_allclose(p_reward, p_train, atol=1e-3)
+    np.testing.assert_allclose(p_memory, p_train, atol=1e-3)
+    # a streamed training batch (whole maps and targets) has the loss of its in-memory copy
+    items = [cached.dataset[i] for i in range(4)]
+    full = [torch.stack([it[k] for it in items]) for k in (0, 1, 4)]
+    label = torch.tensor([int(it[2]) for it in items])
+    idx = torch.arange(4)
+    memory = (cached.before[idx].float(), cached.after[idx].float(), cached.target[idx].float())
+    with torch.no_grad():
+        losses = [batch_loss(net.model.eval(), b, a, label, t, "cpu", 10.0)[1].item()
+                  for b, a, t in (full, memory)]
+    assert losses[0] == pytest.approx(losses[1], rel=1e-3)
