@@ -82,6 +82,11 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
           f"channel{'s' if channels != 1 else ''} per map, standardised with the mean and std "
           f"above{' (their first values)' if channels == 1 else ''} (`prnet.prepare`). Output: "
           f"2 logits, class 1 = separation."]
+    if mc.get("crop"):
+        L += ["", f"Each pair is first cut to a window of {mc['crop']} x {mc['crop']} map pixels "
+              "around its objects in either map, the same for both maps, then resized to "
+              f"{mc.get('input_size')} px (`prnet.model.object_windows`); objects beyond the "
+              "window are cut at its edges."]
     if mc.get("dense_head"):
         L += ["", "Trained with a dense head: during training, a small head on the trunk's "
               "stride-4 features also regressed each map's object occupancy and per-object "

@@ -98,3 +98,13 @@ def test_eval_writes_its_config_and_command_beside_the_results(evaluated):
     assert saved["config"] == {"checkpoint": str(checkpoint), "data": argv[3], "out": str(out),
                                "batch_size": 64, "workers": 0,
                                "data_card": "data_cards/chid-default.md"}
+
+
+def test_the_card_says_when_the_pairs_are_cut_to_a_window(evaluated):
+    from prnet.card import model_card
+    from prnet.checkpoint import read_checkpoint
+    checkpoint, out, _ = evaluated
+    result, ckpt = json.loads((out / "metrics.json").read_text()), read_checkpoint(checkpoint)
+    assert "window" not in model_card(result, ckpt, 1)
+    ckpt["model_config"] = {**ckpt["model_config"], "crop": 128}
+    assert "cut to a window of 128 x 128 map pixels around its objects" in model_card(result, ckpt, 1)
