@@ -70,7 +70,7 @@ class PRNetConfig:
     # square window of `crop` x `crop` map pixels around its objects, the same window for both
     # maps (object_windows), before the resize to input_size; 0 = the whole map. At 128 px the
     # whole 224 px map has 6.1 mm pixels, in which touching objects merge and a clearance of
-    # 2 cm is 3 pixels; a window of 128 keeps the map's 3.5 mm (docs/prnet.md).
+    # 2 cm is 3 pixels; a window of 160, the CPU presets', gives 4.4 mm (docs/prnet.md).
     crop: int = 0
 
     def __post_init__(self):
@@ -153,7 +153,7 @@ def object_windows(before: torch.Tensor, after: torch.Tensor,
         raise ValueError(f"maps of {h} x {w} px are smaller than the crop window of {side} px")
     corners = []
     for axis, n in ((-1, h), (-2, w)):     # the rows with an object's pixel, then the columns
-        # (maxima along the axis, then the threshold: 10x faster than thresholding every pixel)
+        # (maxima along the axis, then the threshold: 4x faster than thresholding every pixel)
         hit = torch.maximum(before[:, 0].amax(axis), after[:, 0].amax(axis)) > OBJECT_HEIGHT_M
         idx = torch.arange(n, device=hit.device)
         first = torch.where(hit, idx, n).amin(1)
