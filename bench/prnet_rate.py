@@ -5,11 +5,11 @@
 2. For the quick preset: the share of a training step spent waiting for data, with the pairs
    decoded into memory once (the preset's default) and streamed from the file by the training's
    streaming loader (``TrainConfig.loader``: 2 reader threads), on 4,000 pairs of the file.
-3. Reward latency: ``prnet.PushReward()``, the shipped model, scoring 16 candidate pairs in one
-   batch, in ms (median of 20 calls).
+3. Reward latency: ``prnet.PushReward()``, the shipped model (or ``--checkpoint PATH``'s),
+   scoring 16 candidate pairs in one batch, in ms (median of 20 calls).
 
 Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5] [--wait-steps 60]
-      [--latency-only]
+      [--latency-only] [--checkpoint PATH]
 """
 from __future__ import annotations
 
@@ -88,6 +88,8 @@ def main():
     p.add_argument("--wait-steps", type=int, default=60,
                    help="timed steps of the data-wait measurement (default 60)")
     p.add_argument("--latency-only", action="store_true", help="measure the reward latency alone")
+    p.add_argument("--checkpoint", default=None,
+                   help="the PR-Net checkpoint of the latency (default: the shipped model)")
     args = p.parse_args()
     torch.manual_seed(0)
     pairs = chid.PushPairs(args.file)
@@ -101,7 +103,7 @@ def main():
               f"training pairs/s")
     if not args.latency_only:
         training_and_loading(args, batch)
-    latency(items[:16])
+    latency(items[:16], args.checkpoint)
 
 
 def training_and_loading(args, batch) -> None:
@@ -124,19 +126,21 @@ def training_and_loading(args, batch) -> None:
               f"({ms:.0f} ms per batch of {quick.batch_size}, {quick.batch_size / ms * 1e3:.0f} pairs/s)")
 
 
-def latency(sixteen: list[dict]) -> None:
+def latency(sixteen: list[dict], checkpoint: str | None = None) -> None:
     """Part 3 of the module docstring."""
     b = torch.stack([it["before"] for it in sixteen])
     a = torch.stack([it["after"] for it in sixteen])
-    reward = PushReward(device="cpu")            # the shipped model (prnet.shipped)
+    reward = PushReward(checkpoint, device="cpu")      # None: the shipped model (prnet.shipped)
     reward(b, a)
     times = []
     for _ in range(20):
         t = time.perf_counter()
         reward(b, a)
         times.append(time.perf_counter() - t)
-    print(f"reward latency, the shipped model ({reward.model.config.backbone}, "
-          f"{reward.model.config.input_size} px), 16 pairs in one batch: "
+    cfg = reward.model.config
+    window = f", window {cfg.crop} px" if cfg.crop else ""
+    print(f"reward latency, {'the shipped model' if checkpoint is None else checkpoint} "
+          f"({cfg.backbone}, {cfg.input_size} px{window}), 16 pairs in one batch: "
           f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
 
 
