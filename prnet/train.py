@@ -122,8 +122,9 @@ class TrainConfig:
 # accuracy after 5 epochs, and the single channel pays for the head's 10% of a step. Each pair
 # is cut to a window of 160 map pixels around its objects (PRNetConfig.crop), so the 128 px
 # input has 4.4 mm pixels instead of the whole map's 6.1 mm: quick 83.9% on the test split
-# against 82.9% for the whole map, where a window of 128 (3.5 mm, but cutting the objects of 18%
-# of the pairs) gave 83.0% (docs/prnet.md). "quick" is 7 epochs (under 20 minutes on 2 cores);
+# against 82.9% for the whole map, where a window of 128 (3.5 mm, but cutting objects in 39% of
+# the pairs) gave 83.0%; the cpu preset 84.8% against 84.6%, within the noise, but better
+# calibrated (docs/prnet.md). "quick" is 7 epochs (under 20 minutes on 2 cores);
 # "cpu" the same model trained for 20. (A 192 px whole-map model with a wider head, 10 epochs,
 # was no better than 128 px: docs/prnet.md.)
 _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",

@@ -36,6 +36,7 @@ CASES = {
                        "implied accuracy ceiling"),
     "loading.py": (["--file", "{file}", "--workers", 0, 1, "--epochs", 1, "--batch-size", 8,
                     "--lz4", "--parts"], "threads=1, threads, units"),
+    "object_window.py": (["--file", "{file}", "--pairs", 12], "of the pairs whole"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
     "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
