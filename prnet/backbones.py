@@ -39,14 +39,19 @@ def norm_layer(channels: int, norm: str) -> nn.Module:
     raise ValueError(f"norm must be batch or group, got {norm!r}")
 
 
-def _compact(in_channels: int = 3, norm: str = "batch") -> nn.Module:
+def _compact(in_channels: int = 3, norm: str = "batch", depth: int = 1) -> nn.Module:
     """Five stride-2 conv-norm-ReLU stages, 3 -> 128 channels (21 M multiply-adds at 128 px):
-    a trunk of our own for laptop CPUs."""
+    a trunk of our own for laptop CPUs. With ``depth`` > 1 each stage adds depth - 1 3x3
+    conv-norm-ReLU layers at stride 1 (``PRNetConfig.compact_depth``; depth 2: 61 M). One flat
+    Sequential, 3 * depth modules per stage."""
     layers, c_in = [], in_channels
     for i, c_out in enumerate((16, 32, 64, 128, 128)):
         k = 5 if i == 0 else 3
         layers += [nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2, bias=False),
                    norm_layer(c_out, norm), nn.ReLU(inplace=True)]
+        for _ in range(depth - 1):
+            layers += [nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), norm_layer(c_out, norm),
+                       nn.ReLU(inplace=True)]
         c_in = c_out
     return nn.Sequential(*layers)
 

@@ -72,6 +72,9 @@ class PRNetConfig:
     # whole 224 px map has 6.1 mm pixels, in which touching objects merge and a clearance of
     # 2 cm is 3 pixels; a window of 160, the CPU presets', gives 4.4 mm (docs/prnet.md).
     crop: int = 0
+    # Not in the paper (compact trunk only): convolutions per stage of the compact trunk, the
+    # first at stride 2 and the others at stride 1 (prnet.backbones._compact); 1 = five layers.
+    compact_depth: int = 1
 
     def __post_init__(self):
         get_backbone(self.backbone)
@@ -95,6 +98,9 @@ class PRNetConfig:
         if self.crop and (self.crop < self.input_size or self.crop % WINDOW_STEP):
             raise ValueError(f"crop must be 0 or a multiple of {WINDOW_STEP} no smaller than "
                              f"input_size ({self.input_size}), got {self.crop}")
+        if self.compact_depth < 1 or (self.compact_depth > 1 and self.backbone != "compact"):
+            raise ValueError(f"compact_depth is at least 1, and above 1 only for the compact "
+                             f"trunk, got {self.compact_depth}")
         if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
 
@@ -222,7 +228,6 @@ def stacked(*maps: torch.Tensor) -> torch.Tensor:
     return torch.cat(maps, dim=1).contiguous(memory_format=torch.channels_last)
 
 
-DENSE_TAP = 6          # the compact trunk's modules before the dense head: two stride-2 stages
 DENSE_CHANNELS = 4     # occupancy and clearance, before then after (chid.separation.clearance_map)
 
 
@@ -233,6 +238,10 @@ class PRNet(nn.Module):
         backbone = get_backbone(config.backbone)
         early = config.fusion == "early"
         kw = {} if config.norm == "batch" else {"norm": config.norm}
+        if config.compact_depth > 1:
+            kw["depth"] = config.compact_depth
+        # the compact trunk's modules before the dense head: its first two stages
+        self.dense_tap = 2 * 3 * config.compact_depth
         c_in = input_channels(config)
         channels = (2 * c_in,) if early else (c_in,) if c_in != 3 else ()
         self.trunk_before = backbone.build(*channels, **kw)
@@ -250,7 +259,7 @@ class PRNet(nn.Module):
             nn.Linear(fc1, fc2), nn.ReLU(inplace=True), nn.Dropout(config.dropout),
             nn.Linear(fc2, 2))
         if config.dense_head:
-            tap = [m for m in self.trunk_before[:DENSE_TAP] if isinstance(m, nn.Conv2d)][-1]
+            tap = [m for m in self.trunk_before[:self.dense_tap] if isinstance(m, nn.Conv2d)][-1]
             self.dense = nn.Sequential(nn.Conv2d(tap.out_channels, 16, 3, padding=1),
                                        nn.ReLU(inplace=True), nn.Conv2d(16, DENSE_CHANNELS, 1))
 
@@ -270,6 +279,6 @@ class PRNet(nn.Module):
         predictions for before (channels 0, 1) and after (2, 3)."""
         if not self.config.dense_head:
             raise ValueError("this PR-Net has no dense head (PRNetConfig.dense_head)")
-        features = self.trunk_before[:DENSE_TAP](stacked(before, after))
-        logits = self.classifier(self.fuse(self.trunk_before[DENSE_TAP:](features)))
+        features = self.trunk_before[:self.dense_tap](stacked(before, after))
+        logits = self.classifier(self.fuse(self.trunk_before[self.dense_tap:](features)))
         return logits, self.dense(features)

@@ -634,6 +634,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help=_preset_help("side in map pixels of the window around the objects that "
                                      "each pair is cut to before the resize, 0 = the whole map",
                                      "crop"))
+    p.add_argument("--compact-depth", type=int, default=None,
+                   help=_preset_help("convolutions per stage of the compact trunk",
+                                     "compact_depth"))
     p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
     p.add_argument("--batch-size", type=int, default=None,
                    help=_preset_help("pairs per step", "batch_size"))
@@ -682,7 +685,8 @@ def config_from_args(args) -> TrainConfig:
     base = dict(PRESETS["quick" if args.quick else args.preset])
     model = base.pop("model", PRNetConfig())
     model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
-                                    ("color", args.color), ("crop", args.crop)) if v is not None}
+                                    ("color", args.color), ("crop", args.crop),
+                                    ("compact_depth", args.compact_depth)) if v is not None}
     if args.shared_trunk:
         model_over["shared_trunk"] = True
     model = dataclasses.replace(model, **model_over)

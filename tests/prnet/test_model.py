@@ -202,3 +202,25 @@ def test_object_windows_centre_on_the_objects_of_both_maps_and_frame_cuts_them()
     for bad in (64, 130):             # below the input size; off the 4 px grid
         with pytest.raises(ValueError, match="crop must be 0 or a multiple of 4"):
             PRNetConfig(backbone="compact", input_size=96, crop=bad)
+
+
+def test_a_deeper_compact_trunk_adds_stride_1_layers_and_keeps_the_dense_tap_at_stride_4():
+    import dataclasses
+
+    from prnet.train import PRESETS
+    base = PRESETS["cpu"]["model"]
+    deep = PRNet(dataclasses.replace(base, compact_depth=2)).eval()
+    convs = [m for m in deep.trunk_before if isinstance(m, torch.nn.Conv2d)]
+    assert [c.stride[0] for c in convs] == [2, 1] * 5
+    assert [c.out_channels for c in convs] == [16, 16, 32, 32, 64, 64, 128, 128, 128, 128]
+    # the model of docs/prnet.md's deeper-trunk run
+    assert sum(p.numel() for p in deep.parameters()) == 923_574
+    assert sum(p.numel() for p in PRNet(base).parameters()) == 579_542      # the shipped model's
+    x = torch.zeros(2, 1, 128, 128)
+    logits, dense = deep.forward_dense(x, x)
+    assert logits.shape == (2, 2) and dense.shape == (2, 4, 32, 32)
+    assert deep.dense[0].in_channels == 32
+    with pytest.raises(ValueError, match="compact_depth"):
+        PRNetConfig(compact_depth=2)                 # the VGG-16 trunk has no such setting
+    with pytest.raises(ValueError, match="compact_depth"):
+        dataclasses.replace(base, compact_depth=0)
