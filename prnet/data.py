@@ -73,6 +73,18 @@ class PairDataset(Dataset):
                 item["label"], torch.tensor(i >= len(self.pairs)), target)
 
 
+def frame_with_target(before, after, target, config: PRNetConfig):
+    """:func:`prnet.model.frame` of a batch of pairs, and their dense targets (:data:`NO_TARGET`
+    when there are none) cut to the same windows."""
+    corners = object_windows(before, after, config)
+    if corners is None:
+        return before, after, target
+    before, after = (crop_windows(m, corners, config.crop) for m in (before, after))
+    if target.numel():
+        target = crop_windows(target, corners // TARGET_POOL, config.crop // TARGET_POOL)
+    return before, after, target
+
+
 def augment(before, after, label, reversed_, target, flips: bool, generator: torch.Generator):
     """A batch's time-reversed pairs swapped and labelled 0 (undoing a push is aggregation), and
     random horizontal and vertical flips per pair, the same for its two maps and its dense target
@@ -157,11 +169,7 @@ class InMemoryBatches:
         for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
                                                     disable=not progress, leave=False):
             k = len(label)
-            corners = object_windows(before, after, config)
-            if corners is not None:
-                before, after = (crop_windows(m, corners, config.crop) for m in (before, after))
-                if target.numel():
-                    target = crop_windows(target, corners // TARGET_POOL, config.crop // TARGET_POOL)
+            before, after, target = frame_with_target(before, after, target, config)
             if target.numel():
                 if self.target is None:
                     self.target = torch.empty((n, *target.shape[1:]), dtype=torch.float16)

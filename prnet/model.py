@@ -142,8 +142,9 @@ def prepare(maps: torch.Tensor, config: PRNetConfig) -> torch.Tensor:
 def object_windows(before: torch.Tensor, after: torch.Tensor,
                    config: PRNetConfig) -> torch.Tensor | None:
     """(B, 2) int64 (row, col) map pixels of the top-left corners of each pair's crop window
-    (``config.crop``), or None where the maps are taken whole: no crop, or maps already at the
-    input size (cropped and resized before, as :class:`prnet.data.InMemoryBatches` keeps them).
+    (``config.crop``), or None where there is nothing to cut: no crop, or square maps already
+    at the window's side (cut before) or at the input size (cut and resized before, as
+    :class:`prnet.data.InMemoryBatches` keeps them).
 
     ``before`` and ``after`` are (B, M, H, W) state maps, channel 0 the heights above the table
     in meters. The window is centred on the bounding box of the pixels above
@@ -153,7 +154,7 @@ def object_windows(before: torch.Tensor, after: torch.Tensor,
     reversed pair sees the same pixels."""
     h, w = before.shape[-2:]
     side = config.crop
-    if not side or (h == w == config.input_size):
+    if not side or (h == w and h in (side, config.input_size)):
         return None
     if min(h, w) < side:
         raise ValueError(f"maps of {h} x {w} px are smaller than the crop window of {side} px")
@@ -164,7 +165,7 @@ def object_windows(before: torch.Tensor, after: torch.Tensor,
         idx = torch.arange(n, device=hit.device)
         first = torch.where(hit, idx, n).amin(1)
         last = torch.where(hit, idx, -1).amax(1)
-        centre = torch.where(hit.any(1), (first + last + 1) / 2, torch.full_like(first, n) / 2)
+        centre = torch.where(hit.any(1), (first + last + 1) / 2, n / 2)
         corner = (centre - side / 2).clamp(0, n - side)
         corners.append(torch.div(corner, WINDOW_STEP, rounding_mode="floor").long() * WINDOW_STEP)
     return torch.stack(corners, dim=1)

@@ -38,10 +38,9 @@ from chid.files import atomic_path, write_csv, write_json
 from chid.sampler import BlockShuffleSampler
 from prnet.backbones import BACKBONES, get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
-from prnet.data import (TARGET_POOL, InMemoryBatches, PairDataset, ThreadedBatches, augment,
-                        clearance_cap, scene_split)
-from prnet.model import (DECISION_THRESHOLD, PRNet, PRNetConfig, crop_windows, frame,
-                         object_windows, prepare)
+from prnet.data import (InMemoryBatches, PairDataset, ThreadedBatches, augment, clearance_cap,
+                        frame_with_target, scene_split)
+from prnet.model import DECISION_THRESHOLD, PRNet, PRNetConfig, frame, prepare
 
 OPTIMIZERS = ("sgd", "adam")            # adam: AdamW
 SCHEDULES = ("constant", "cosine")
@@ -213,13 +212,12 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
     batch, split = per_process_batch(cfg, procs), procs.world_size > 1
     if cfg.in_memory:
-        size, kw = cfg.model, dict(batch_size=batch, workers=cfg.workers,
-                                              progress=progress, color=color)
-        train = InMemoryBatches(train_subset, size, shuffle=True, drop_last=True,
+        kw = dict(batch_size=batch, workers=cfg.workers, progress=progress, color=color)
+        train = InMemoryBatches(train_subset, cfg.model, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
                                 desc="loading train pairs", clearance_cap=cap, seed=cfg.seed,
                                 num_replicas=procs.world_size, rank=procs.rank, **kw)
-        val = InMemoryBatches(val_pairs, size, shuffle=False, drop_last=False,
+        val = InMemoryBatches(val_pairs, cfg.model, shuffle=False, drop_last=False,
                               reverse_negatives=False, generator=None, desc="loading val pairs",
                               **kw) if procs.main else None
         return train, val, what + " in memory"
@@ -299,11 +297,8 @@ def batch_loss(model, before, after, label, target, device, dense_weight: float 
     """(logits, loss) of an augmented training batch: the cross-entropy, plus ``dense_weight``
     times the dense head's mean squared error against ``target`` (cut to the pair's crop window
     like its maps, then pooled to the head's size)."""
-    if dense_weight > 0:
-        cfg = unwrap(model).config
-        corners = object_windows(before, after, cfg)
-        if corners is not None:
-            target = crop_windows(target, corners // TARGET_POOL, cfg.crop // TARGET_POOL)
+    if dense_weight > 0:     # cut once here: forward's frame leaves maps at the window's side
+        before, after, target = frame_with_target(before, after, target, unwrap(model).config)
         logits, dense = forward(model, before, after, device, dense=True)
         target = F.adaptive_avg_pool2d(target.to(device), dense.shape[-2:])
         return logits, F.cross_entropy(logits, label) + dense_weight * F.mse_loss(dense.float(), target)

@@ -194,7 +194,9 @@ def test_object_windows_centre_on_the_objects_of_both_maps_and_frame_cuts_them()
     assert torch.equal(b[0], before[0, :, 24:152, 16:144]) and torch.equal(a[1], after[1, :, 96:, :128])
     assert b.sum() == before.sum() and a[:2].sum() == after[:2].sum()   # every object pixel kept
     assert torch.equal(crop_windows(before, corners, 128), b)
-    # maps at the input size were cut and resized already; crop 0 is the whole map
+    # maps at the window's side were cut already, maps at the input size cut and resized;
+    # crop 0 is the whole map
+    assert object_windows(b, a, cfg) is None and frame(b, a, cfg)[0] is b
     assert object_windows(b[..., :96, :96], a[..., :96, :96], cfg) is None
     assert frame(before, after, PRNetConfig())[0] is before
     with pytest.raises(ValueError, match="smaller than the crop window"):
