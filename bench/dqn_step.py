@@ -1,5 +1,5 @@
 """The cost of one DQN training step of a preset, broken down (environment, push reward, acting
-forward, update: target forward, online forward, backward; replay), and training steps/s, on
+forward, update: TD target, online forward, backward; replay), and training steps/s, on
 this machine, one process, policy-train's torch threads (``--threads``, default 2).
 
     python bench/dqn_step.py --push-steps 100 --grasp-steps 40             # cpu preset
@@ -71,12 +71,12 @@ def main():
         kind = KINDS[min(trainer.state.phase, len(KINDS)) - 1]
         net, target = trainer.nets[kind].train(), trainer.targets[kind]
         angles = torch.as_tensor(trainer.angles[kind], dtype=torch.float32)
-        times = {"target forward (16 rotations)": [], "online forward (executed rotation)": [],
+        times = {"TD target": [], "online forward (executed rotation)": [],
                  "backward and SGD step": []}
         for _ in range(10):
             batch = to_tensors(trainer.replay.sample(preset.dqn.batch_size, trainer.rng, 0), "cpu")
             t = time.perf_counter()
-            batch_target(target, batch, preset.dqn, angles)
+            batch_target(net, target, batch, preset.dqn, angles)
             t1 = time.perf_counter()
             q = executed_q(net, batch, angles)
             t2 = time.perf_counter()

@@ -3,7 +3,8 @@ prioritized experience replay [42], a target network synced every 200 steps, eps
 exploration annealed from 0.4 to 0.1, gamma = 0.5, SGD).
 
 Read top to bottom, as cleanrl's ``dqn.py``: seeding in one place, the exploration schedule, the
-TD target, the loss on the executed pixel, one gradient step, the target sync. A training loop
+TD target (the target net's max, or Double DQN's value with ``DQNConfig.double``), the loss
+on the executed pixel, one gradient step, the target sync. A training loop
 does, per environment step t::
 
     rng = seed_everything(config.seed)                    # once
@@ -87,11 +88,40 @@ def executed_q(online: QNet, batch: dict, angles: torch.Tensor) -> torch.Tensor:
     return online(batch["color"], batch["depth"], angles[k][:, None])
 
 
-def batch_target(target: QNet, batch: dict, config: DQNConfig, angles: torch.Tensor) -> torch.Tensor:
-    """(B,) TD targets y of a batch, the max over each next state's ``next_mask`` if present."""
-    return td_target(batch["reward"], batch["done"],
-                     next_q_max(target, batch["next_color"], batch["next_depth"], angles,
-                                batch.get("next_mask")), config.gamma)
+@torch.no_grad()
+def next_q_double(online: QNet, target: QNet, next_color: torch.Tensor, next_depth: torch.Tensor,
+                  angles: torch.Tensor, next_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) Double DQN's value of s' [van Hasselt et al. 2016]: the target net's Q at the online
+    net's masked argmax, Q_target(s', argmax_a' Q_online(s', a')), 0 where a mask is empty.
+
+    The max of one net's noisy Q over some 10^5 pixels and headings is biased upwards, and the
+    bias compounds through the bootstrap; choosing with one net and valuing with the other
+    removes the bias of the choice. The online net's choice runs in eval mode (BatchNorm's
+    running statistics, which it leaves unchanged) over all R headings; the target net then
+    runs on the chosen heading of each sample only, so a target costs one rotation more than
+    :func:`next_q_max`. With online = target it equals :func:`next_q_max`."""
+    training = online.training
+    q = online.eval()(next_color, next_depth, angles)                     # (B, R, S, S)
+    online.train(training)
+    if next_mask is not None:
+        q = q.masked_fill(~next_mask[:, None], float("-inf"))
+    flat = q.flatten(1)
+    best = flat.argmax(dim=1)
+    side = q.shape[-1]
+    k, row, col = best // (side * side), (best // side) % side, best % side
+    rows = torch.arange(len(best), device=q.device)
+    value = target(next_color, next_depth, angles[k][:, None])[rows, 0, row, col]
+    return torch.where(torch.isfinite(flat[rows, best]), value, torch.zeros_like(value))
+
+
+def batch_target(online: QNet, target: QNet, batch: dict, config: DQNConfig,
+                 angles: torch.Tensor) -> torch.Tensor:
+    """(B,) TD targets y of a batch, the next state's value over its ``next_mask`` if present:
+    the target net's max (DQN [33]) or, with ``config.double``, Double DQN's
+    (:func:`next_q_double`)."""
+    args = (batch["next_color"], batch["next_depth"], angles, batch.get("next_mask"))
+    value = next_q_double(online, target, *args) if config.double else next_q_max(target, *args)
+    return td_target(batch["reward"], batch["done"], value, config.gamma)
 
 
 def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: dict,
@@ -103,7 +133,7 @@ def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: 
     grasp: the jaw headings). Returns ``loss`` (float) and ``td_error`` ((B,) tensor).
     """
     angles = torch.as_tensor(angles, dtype=torch.float32, device=batch["depth"].device)
-    y = batch_target(target, batch, config, angles)
+    y = batch_target(online, target, batch, config, angles)
     q = executed_q(online, batch, angles)                                     # (B, 1, S, S)
     a = batch["action"]
     executed = torch.stack([torch.zeros_like(a[:, 0]), a[:, 1], a[:, 2]], 1)

@@ -442,6 +442,9 @@ def get_args_parser():
                    help="nets, replay and update constants (default %(default)s)")
     p.add_argument("--push-steps", type=int, help="Action-PNet steps (default: the preset's)")
     p.add_argument("--grasp-steps", type=int, help="Action-GNet steps (default: the preset's)")
+    p.add_argument("--target", choices=TD_TARGETS, help="the next state's value in the TD target: "
+                   "max (the target net's max, DQN as in the paper) or double (the target net "
+                   "at the online net's argmax, Double DQN); default: the preset's (cpu: double)")
     p.add_argument("--method", choices=METHODS, default=field_default(TrainConfig, "method"),
                    help="how Action-PNet learns: dqn, or supervised (the paper's Non-RL pushing "
                         "baseline: binary cross-entropy towards the push reward's separation "
@@ -475,6 +478,7 @@ def get_args_parser():
 # The cpu preset's step on the 2-core machine: 5.4-5.6 push steps/s with 2 torch threads against
 # 4.5-5.1 with 1, alternating runs of bench/dqn_step.py (docs/policy.md, "The cpu preset").
 DEFAULT_THREADS = min(2, os.cpu_count() or 1)
+TD_TARGETS = ("max", "double")          # --target: DQNConfig.double False / True
 
 
 def config_from_args(args) -> TrainConfig:
@@ -486,6 +490,8 @@ def config_from_args(args) -> TrainConfig:
             if value < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {value}")
             dqn = dataclasses.replace(dqn, **{name: value})
+    if args.target is not None:
+        dqn = dataclasses.replace(dqn, double=args.target == "double")
     preset = dataclasses.replace(preset, dqn=dqn)
     if args.eval_objects < 1:
         raise ValueError(f"--eval-objects must be at least 1, got {args.eval_objects}")

@@ -43,6 +43,7 @@ CASES = {
                       "reward latency"),
     "replay_fit.py": (["--checkpoint", "{tmp}/last.pt", "--held-out", 12, "--steps", 4,
                        "--settings", "adam-s4"], "roc-auc"),
+    "q_bias.py": (["--scenes", 1], "bias q(s, a) - g"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
                          "--repeats", 1], "ray / local"),
     "storage.py": (["--file", "{file}"], "identical"),

@@ -8,6 +8,7 @@ from policy.dqn import (
     epsilon,
     make_optimizer,
     make_target,
+    next_q_double,
     next_q_max,
     executed_q,
     seed_everything,
@@ -46,6 +47,55 @@ def test_next_q_max_respects_a_mask():
     q = next_q_max(Fixed(), None, None, None, mask)
     assert q.tolist() == [float(16 + 4 + 2), 0.0]            # heading 1 wins; an empty mask gives 0
     assert next_q_max(Fixed(), None, None, None).tolist() == [31.0, 63.0]
+
+
+def test_double_dqn_values_the_online_argmax_by_the_target_net():
+    class Fixed(torch.nn.Module):
+        """Q(s, k, r, c) = scale * (16 k + 4 r + c) + offset on (2, R, 4, 4) maps; with
+        ``flip`` the rows are reversed, so its argmax differs from the other net's."""
+        def __init__(self, scale=1.0, offset=0.0, flip=False):
+            super().__init__()
+            self.scale, self.offset, self.flip = scale, offset, flip
+
+        def forward(self, color, depth, angles):
+            angles = torch.as_tensor(angles)
+            k = angles.expand(2, -1) if angles.ndim == 1 else angles      # headings by index
+            q = 16 * k[:, :, None, None] + 4 * torch.arange(4.0)[:, None] + torch.arange(4.0)
+            return self.scale * (q.flip(2) if self.flip else q) + self.offset
+    angles = torch.arange(2.0)                                 # "headings" 0 and 1
+    mask = torch.zeros(2, 4, 4, dtype=torch.bool)
+    mask[0, 1, 2] = mask[0, 3, 0] = True
+    online, target = Fixed(flip=True), Fixed(scale=-1.0, offset=100.0)
+    # online's masked argmax for state 0: heading 1, row 1 (flipped row 2 scores higher than
+    # flipped row 0), col 2; the target values that pixel: 100 - (16 + 4 + 2); state 1's mask
+    # is empty: 0
+    q = next_q_double(online, target, None, None, angles, mask)
+    assert q.tolist() == [100.0 - 22.0, 0.0]
+    # unmasked: online's argmax is heading 1, row 0 (flipped), col 3 for both states
+    assert next_q_double(online, target, None, None, angles).tolist() == [100.0 - 19.0] * 2
+    # one net in both roles: the target net's own max, i.e. DQN's target
+    same = Fixed(scale=0.5, offset=-3.0)
+    assert torch.equal(next_q_double(same, same, None, None, angles, mask),
+                       next_q_max(same, None, None, angles, mask))
+
+
+def test_double_dqn_on_a_real_net_picks_one_heading_per_sample_and_keeps_batchnorm():
+    torch.manual_seed(0)
+    config = QNetConfig(trunk="compact", input_size=16, compact_channels=(4, 4, 4), head_channels=4)
+    online, target = QNet(config).train(), make_target(QNet(config))
+    color = torch.randint(0, 255, (3, 16, 16, 3), dtype=torch.uint8)
+    depth = torch.rand(3, 16, 16) * 0.1
+    angles = torch.as_tensor(direction_angle(np.arange(16)), dtype=torch.float32)
+    stats = [b.clone() for b in online.buffers()]
+    value = next_q_double(online, target, color, depth, angles)
+    assert online.training and all(torch.equal(a, b) for a, b in zip(stats, online.buffers()))
+    with torch.no_grad():
+        q_online = online.eval()(color, depth, angles)
+        q_target = target(color, depth, angles)
+    best = q_online.flatten(1).argmax(1)
+    want = q_target.flatten(1)[torch.arange(3), best]
+    assert torch.allclose(value, want, atol=1e-5)
+    assert (value <= q_target.flatten(1).amax(1) + 1e-6).all()
 
 
 def test_loss_gradient_reaches_only_the_executed_pixel():
@@ -127,13 +177,16 @@ def one_thread():
 
 
 @pytest.mark.slow
-def test_a_tiny_run_learns_which_pixel_pays(one_thread):
-    size = 32
+@pytest.mark.parametrize("double", [False, True], ids=["dqn", "double-dqn"])
+def test_a_tiny_run_learns_which_pixel_pays(one_thread, double):
+    # 200 updates: at 100, one CPU model's float rounding left this toy short of converging
+    size, steps = 32, 200
     rng = seed_everything(0)
     qnet = QNetConfig(trunk="compact", input_size=size, rotations=2)
     angles = direction_angle(np.array([0, 8]))                 # two actions: +x and -x
-    config = DQNConfig(lr=0.01, target_update=10, batch_size=8)    # 100x the paper's lr: a fast toy
-    replay = PrioritizedReplay(ReplayConfig(capacity=8, size=size, beta_steps=100))
+    # 100x the paper's lr: a fast toy; the fixed point Q* is the same for both targets
+    config = DQNConfig(lr=0.01, target_update=10, batch_size=8, double=double)
+    replay = PrioritizedReplay(ReplayConfig(capacity=8, size=size, beta_steps=steps))
     color, depth, transitions = toy_transitions(size)
     for action, reward, done in transitions:
         replay.add(color, depth, action, reward, done, color, depth)
@@ -144,7 +197,7 @@ def test_a_tiny_run_learns_which_pixel_pays(one_thread):
     target = make_target(online)
     optimizer = make_optimizer(online, config)
     td = []
-    for step in range(1, 101):
+    for step in range(1, steps + 1):
         sample = replay.sample(config.batch_size, rng, step)
         batch = {**to_tensors(sample, "cpu"), "next_mask": mask.expand(config.batch_size, -1, -1)}
         out = update(online, target, optimizer, batch, config, angles)

@@ -46,7 +46,7 @@ def replay_td(trainer, online_state, kind=PUSH) -> float:
             batch["depth"] = batch["depth"] * np.float32(1e-4)
             batch["next_depth"] = batch["next_depth"] * np.float32(1e-4)
             b = to_tensors(batch, "cpu")
-            y = batch_target(trainer.targets[kind], b, trainer.config.preset.dqn, angles)
+            y = batch_target(net, trainer.targets[kind], b, trainer.config.preset.dqn, angles)
             q = executed_q(net, b, angles)[0, 0, b["action"][0, 1], b["action"][0, 2]]
             errors.append(float((y - q).abs()))
     return float(np.mean(errors))
@@ -211,6 +211,18 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as e:
         cli(["--out", out, "--preset", "gpu"])
     assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+
+
+def test_the_td_target_follows_the_preset_unless_given():
+    from policy.train import config_from_args, get_args_parser
+
+    def double(*argv):
+        args = get_args_parser().parse_args(["--out", "run", *argv])
+        return config_from_args(args).preset.dqn.double
+    assert PRESETS["cpu"].dqn.double and not PRESETS["paper"].dqn.double
+    assert double() is True and double("--preset", "paper") is False
+    assert double("--target", "max") is False
+    assert double("--preset", "paper", "--target", "double") is True
 
 
 @pytest.mark.slow
