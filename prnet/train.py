@@ -123,13 +123,17 @@ class TrainConfig:
 # input has 4.4 mm pixels instead of the whole map's 6.1 mm: quick 83.9% on the test split
 # against 82.9% for the whole map, where a window of 128 (3.5 mm, but cutting objects in 39% of
 # the pairs) gave 83.0%; the cpu preset 84.8% against 84.6%, within the noise, but better
-# calibrated (docs/prnet.md). "quick" is 7 epochs (under 20 minutes on 2 cores);
-# "cpu" the same model trained for 20. (A 192 px whole-map model with a wider head, 10 epochs,
-# was no better than 128 px: docs/prnet.md.)
+# calibrated (docs/prnet.md). The compact trunk has two convolutions per stage
+# (PRNetConfig.compact_depth = 2; 923,574 parameters against 579,542): the cpu preset reaches
+# 86.3% on the test split and a time-reversal agreement of 96.3% against 84.8% and 94.5% with
+# one, for a 1.3x longer step. "quick" is 7 epochs (about 15 minutes on 2 cores); "cpu" the same
+# model trained for 20. (A 192 px whole-map model with a wider head, 10 epochs, was no better
+# than 128 px: docs/prnet.md.)
 _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
             precise_bn_batches=50, in_memory=True, dense_weight=10.0,
             model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
-                              fc=(256, 128), input_channels=1, dense_head=True, crop=160))
+                              fc=(256, 128), input_channels=1, dense_head=True, crop=160,
+                              compact_depth=2))
 PRESETS = {
     "paper": {},
     "cpu": dict(epochs=20, **_CPU),

@@ -56,7 +56,7 @@ def test_push_reward_without_a_path_is_the_shipped_model(small_file):
 
 def test_push_reward_scores_with_batchnorm_folded_into_the_convolutions(small_file):
     import chid
-    from prnet.model import prepare
+    from prnet.model import frame, prepare
 
     reward = PushReward(device="cpu")
     has_bn = [any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
@@ -66,8 +66,9 @@ def test_push_reward_scores_with_batchnorm_folded_into_the_convolutions(small_fi
     before = torch.stack([pairs[i]["before"] for i in range(len(pairs))])
     after = torch.stack([pairs[i]["after"] for i in range(len(pairs))])
     cfg = reward.model.config
+    b, a = frame(before, after, cfg)              # the object window, where the model has one
     with torch.no_grad():
-        unfolded = torch.softmax(reward.model(prepare(before, cfg), prepare(after, cfg)), 1)[:, 1]
+        unfolded = torch.softmax(reward.model(prepare(b, cfg), prepare(a, cfg)), 1)[:, 1]
     np.testing.assert_allclose(reward.probability(before, after), unfolded.numpy(), atol=1e-3)
 
 

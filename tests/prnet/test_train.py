@@ -125,6 +125,7 @@ def test_quick_configuration_deviates_only_where_it_says():
     assert PRESETS["cpu"]["model"] == cfg.model and PRESETS["cpu"]["epochs"] > cfg.epochs
     assert cfg.model.dense_head and cfg.dense_weight > 0 and cfg.model.input_channels == 1
     assert cfg.model.crop == 160 and PRNetConfig().crop == 0      # the paper sees the whole map
+    assert cfg.model.compact_depth == 2 and PRNetConfig().compact_depth == 1
     assert TrainConfig(train="x", out="y").model == PRNetConfig()   # paper defaults
     d = TrainConfig(train="x", out="y")
     assert (d.epochs, d.batch_size, d.optimizer, d.lr, d.momentum, d.weight_decay, d.flips) == \
