@@ -77,7 +77,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   ["optimizer", f"{dqn['optimizer']} lr {dqn['lr']:g}, weight decay "
                                 f"{dqn['weight_decay']:g}, {dqn['batch_size']} transitions per step"],
                   ["DQN", f"gamma {dqn['gamma']}, TD target "
-                          f"{'Double DQN' if dqn.get('double') else 'the target net max'}, "
+                          f"{'Double DQN' if dqn.get('double') else 'max of the target net'}, "
                           f"target sync every {dqn['target_update']} "
                           f"updates, epsilon {dqn['epsilon_start']} -> {dqn['epsilon_end']}, "
                           f"prioritized replay of {config['preset']['replay']['capacity']:,}"],

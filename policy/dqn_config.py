@@ -118,8 +118,9 @@ class DQNConfig:
     huber_delta: float = 1.0
     # The next state's value in the TD target: the target net's max over the mask (DQN [33], the
     # paper), or with double = True, Double DQN's (van Hasselt et al. 2016): the target net's Q
-    # at the online net's argmax, which removes the upward bias of a max over some 10^5 noisy
-    # pixel-heading values (docs/policy.md, "The cpu preset").
+    # at the online net's argmax. Not in the paper, and not in the presets: in the cpu preset it
+    # halved the overestimation of the greedy pushes' Q (+0.39 against +0.67) but separated
+    # fewer test scenes than the max (docs/policy.md, "The cpu preset").
     double: bool = False
     optimizer: str = "sgd"                 # "sgd" (the paper) or "adam"
     lr: float = 1e-4                       # fixed learning rate
@@ -182,10 +183,6 @@ PRESETS: dict[str, DQNPreset] = {
     #   learn in 18,000 push steps of this randomly initialised net (docs/policy.md, "Learning");
     #   fitting the reward of a stored replay, Adam 1e-3 with 2-4 per step ranks separating
     #   pushes at AUC 0.74 where SGD 1e-4 reaches 0.66.
-    # - Double DQN's TD target (DQNConfig.double): the target net's max over some 10^5 masked
-    #   pixel-headings overestimates. The first shipped Action-PNet (plain max) valued its greedy
-    #   pushes on held-out training scenes at a mean Q of 0.42 where they returned -0.13
-    #   (docs/policy.md, "The cpu preset").
     # - 10,000 push and 3,000 grasp steps (about an hour on 2 cores), the replay's beta annealed
     #   over the push phase; the replay holds 2,000 transitions (90 MiB at 64 px, saved in
     #   last.pt for --resume).
@@ -193,8 +190,7 @@ PRESETS: dict[str, DQNPreset] = {
                                      compact_strides=(2, 2, 1), head_channels=32),
                      replay=ReplayConfig(capacity=2_000, size=64, beta_steps=10_000),
                      dqn=DQNConfig(optimizer="adam", lr=1e-3, batch_size=2, learning_starts=2,
-                                   double=True, push_steps=10_000, grasp_steps=3_000,
-                                   epsilon_steps=10_000)),
+                                   push_steps=10_000, grasp_steps=3_000, epsilon_steps=10_000)),
 }
 def get_preset(name: str) -> DQNPreset:
     try:

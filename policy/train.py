@@ -444,7 +444,7 @@ def get_args_parser():
     p.add_argument("--grasp-steps", type=int, help="Action-GNet steps (default: the preset's)")
     p.add_argument("--target", choices=TD_TARGETS, help="the next state's value in the TD target: "
                    "max (the target net's max, DQN as in the paper) or double (the target net "
-                   "at the online net's argmax, Double DQN); default: the preset's (cpu: double)")
+                   "at the online net's argmax, Double DQN); default: the preset's (max)")
     p.add_argument("--method", choices=METHODS, default=field_default(TrainConfig, "method"),
                    help="how Action-PNet learns: dqn, or supervised (the paper's Non-RL pushing "
                         "baseline: binary cross-entropy towards the push reward's separation "

@@ -97,7 +97,7 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     text = card.read_text()
     assert text.startswith("---\n") and "separation success" in text and "| 96 |" in text
     assert "python -m policy.shipped --checkpoint" in text
-    assert "TD target Double DQN" in text            # the cpu preset's target
+    assert "TD target max of the target net" in text   # the cpu preset's target
 
 
 def test_the_check_observation_is_fixed_and_shows_four_objects():

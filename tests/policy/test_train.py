@@ -219,10 +219,10 @@ def test_the_td_target_follows_the_preset_unless_given():
     def double(*argv):
         args = get_args_parser().parse_args(["--out", "run", *argv])
         return config_from_args(args).preset.dqn.double
-    assert PRESETS["cpu"].dqn.double and not PRESETS["paper"].dqn.double
-    assert double() is True and double("--preset", "paper") is False
-    assert double("--target", "max") is False
-    assert double("--preset", "paper", "--target", "double") is True
+    assert not PRESETS["cpu"].dqn.double and not PRESETS["paper"].dqn.double
+    assert double() is False and double("--preset", "paper") is False
+    assert double("--target", "double") is True
+    assert double("--preset", "paper", "--target", "max") is False
 
 
 @pytest.mark.slow
