@@ -210,14 +210,16 @@ def test_a_deeper_compact_trunk_adds_stride_1_layers_and_keeps_the_dense_tap_at_
     import dataclasses
 
     from prnet.train import PRESETS
-    base = PRESETS["cpu"]["model"]
-    deep = PRNet(dataclasses.replace(base, compact_depth=2)).eval()
+    shipped = PRESETS["cpu"]["model"]
+    assert shipped.compact_depth == 2
+    base = dataclasses.replace(shipped, compact_depth=1)
+    deep = PRNet(shipped).eval()
     convs = [m for m in deep.trunk_before if isinstance(m, torch.nn.Conv2d)]
     assert [c.stride[0] for c in convs] == [2, 1] * 5
     assert [c.out_channels for c in convs] == [16, 16, 32, 32, 64, 64, 128, 128, 128, 128]
-    # the model of docs/prnet.md's deeper-trunk run
+    # the shipped model's, and the one shipped before it with one convolution per stage
     assert sum(p.numel() for p in deep.parameters()) == 923_574
-    assert sum(p.numel() for p in PRNet(base).parameters()) == 579_542      # the shipped model's
+    assert sum(p.numel() for p in PRNet(base).parameters()) == 579_542
     x = torch.zeros(2, 1, 128, 128)
     logits, dense = deep.forward_dense(x, x)
     assert logits.shape == (2, 2) and dense.shape == (2, 4, 32, 32)
