@@ -1,8 +1,8 @@
 """How far Action-PNet's Q lies above the returns its greedy pushes earn: the overestimation
 that Double DQN (``DQNConfig.double``) is there to remove.
 
-Greedy push episodes (PolicyNMS, no stop) on held-out difficult training scenes, n in [3, 6], each
-as a training episode runs: at most 2n pushes, one push past separation, a push-out ends it.
+Greedy push episodes (PolicyNMS, no stop) on held-out difficult training scenes of the run's n,
+each as a training episode runs: at most 2n pushes, one push past separation, a push-out ends it.
 Before each push it records Q(s, a) of the chosen push and the largest masked Q; after the
 episode, the discounted return G_t = r_t + gamma r_{t+1} + ... (gamma from the checkpoint)
 of the push reward the run trained on (``--reward`` for another). A calibrated Q has a mean
@@ -20,40 +20,27 @@ import torch
 
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
-from policy.actions import PUSH
 from policy.baselines import DQNPolicy
 from policy.checkpoint import load_nets
 from policy.env import EnvConfig, PushGraspEnv
 from policy.rewards import make_push_reward
 from policy.shipped import shipped_checkpoint
+from policy.stop import greedy_push_episode
 
 SCENES = 3_000_000      # scene indices past training's, the evaluation's and the stop fit's
 
 
-def episode_rows(env, policy, n: int, scene: int, seed: int, gamma: float) -> list[tuple]:
-    """(Q(s, a), max masked Q, reward, separated before the push, G) per push of one episode."""
+def episode_rows(env, policy, n: int, scene: int, seed: int, config) -> list[tuple]:
+    """(Q(s, a), max masked Q, reward, separated before the push, G) per push of one episode,
+    the episode as a training one (:func:`policy.stop.greedy_push_episode`)."""
     env.reset(seed, n, scene)
     policy.reset(np.random.default_rng(scene))
-    rows, after = [], 0
-    while len(rows) < 2 * n and not env.done:
-        separated = env.separated()
-        if separated:
-            if after >= 1:
-                break
-            after += 1
-        obs = env.observation
-        mask = policy.action_mask(obs, PUSH)
-        if not mask.any():
-            break
-        q = policy.q_maps(obs, PUSH)
-        allowed = np.broadcast_to(policy.direction_mask(mask, PUSH), q.shape)
-        action = policy.choose(obs, PUSH, q, mask)
-        step = env.step(action)
-        rows.append([float(q[action.direction, action.pixel[0], action.pixel[1]]),
-                     float(q[allowed].max()), step.reward, separated])
+    rows = [[policy.last_q_action, policy.last_q_max, step.reward, separated]
+            for separated, _, step in greedy_push_episode(env, policy, n, config.pushes_per_object,
+                                                          config.after_separation)]
     g = 0.0
     for row in reversed(rows):
-        g = row[2] + gamma * g
+        g = row[2] + config.preset.dqn.gamma * g
         row.append(g)
     return [tuple(r) for r in rows]
 
@@ -76,7 +63,7 @@ def main():
         p.error("the local reward reads the Q net being trained; give --reward prnet, "
                 "ground_truth or final")
     env_config = EnvConfig(split="train", difficulty="difficult",
-                           max_actions=2 * config.objects[1] + 2)
+                           max_actions=config.objects[1] * config.pushes_per_object + 2)
     sim = Simulation()
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
@@ -86,8 +73,8 @@ def main():
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         rows = []
         for k in range(args.scenes):
-            n = int(rng.integers(3, 7))
-            rows += episode_rows(env, policy, n, SCENES + k, args.seed, gamma)
+            n = int(rng.integers(config.objects[0], config.objects[1] + 1))
+            rows += episode_rows(env, policy, n, SCENES + k, args.seed, config)
     finally:
         sim.close()
     r = np.array(rows, float)

@@ -271,6 +271,7 @@ class DQNPolicy(QMapPolicy):
         self.stop_q = config.preset.dqn.stop_q if stop else -math.inf
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
+        self.last_q_action = float("nan")  # the Q of the action the last select() returned
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         from policy.qnet import q_maps
@@ -286,7 +287,9 @@ class DQNPolicy(QMapPolicy):
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())
         if kind == PUSH and self.last_q_max < self.stop_q:
             return None
-        return self.choose(obs, kind, q, mask, allowed)
+        action = self.choose(obs, kind, q, mask, allowed)
+        self.last_q_action = float(q[action.direction, action.pixel[0], action.pixel[1]])
+        return action
 
 
 POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}   # scripted

@@ -54,11 +54,33 @@ def fit_threshold(q: np.ndarray, separated: np.ndarray) -> dict:
             "separated_recall": float(tpr[c]), "unseparated_recall": float(tnr[c]), "states": len(q), "separated_states": int(sep.sum())}
 
 
+def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
+                        after_separation: int = 1):
+    """The pushes of one greedy push episode from ``env``'s current scene of ``n`` objects, as
+    (separated before the push, action, step result): at most ``pushes_per_object`` * n pushes,
+    ``after_separation`` pushes past separation, ending early at an empty push mask or the
+    environment's end. While a tuple is in hand, ``policy.last_q_max`` (and for a
+    :class:`policy.baselines.DQNPolicy`, ``last_q_action``) describe the state it pushed in."""
+    pushes = after = 0
+    while pushes < pushes_per_object * n and not env.done:
+        separated = env.separated()
+        if separated:
+            if after >= after_separation:
+                return
+            after += 1
+        action = policy.select(env.observation, PUSH)
+        if action is None:            # an empty push mask
+            return
+        yield separated, action, env.step(action)
+        pushes += 1
+
+
 def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
                  pushes_per_object: int = 2, after_separation: int = 1):
     """(q, separated) of every state before a push of greedy push episodes on ``scenes`` scenes
     (indices :data:`STOP_SCENES` + k, n drawn per scene from ``objects``), for at most
-    ``pushes_per_object`` * n pushes and ``after_separation`` pushes past separation.
+    ``pushes_per_object`` * n pushes and ``after_separation`` pushes past separation
+    (:func:`greedy_push_episode`).
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask ends a push phase early."""
@@ -68,20 +90,9 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
         n = int(rng.integers(objects[0], objects[1] + 1))
         env.reset(seed, n, STOP_SCENES + k)
         policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
-        pushes = after = 0
-        while pushes < pushes_per_object * n and not env.done:
-            sep = env.separated()
-            if sep:
-                if after >= after_separation:
-                    break
-                after += 1
-            action = policy.select(env.observation, PUSH)
-            if action is None:            # an empty push mask: nothing to record
-                break
+        for sep, _, _ in greedy_push_episode(env, policy, n, pushes_per_object, after_separation):
             q.append(policy.last_q_max)
             separated.append(sep)
-            env.step(action)
-            pushes += 1
     return np.array(q), np.array(separated, bool)
 
 
