@@ -245,11 +245,11 @@ class DQNPolicy(QMapPolicy):
     the package's shipped weights, :mod:`policy.shipped`), or given ``nets`` ({"push": QNet, "grasp": QNet}) and their ``config``
     (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
 
-    The learned stop (section III-A): a push is declined (None) when the largest push Q inside
-    the mask is below ``config.preset.dqn.stop_q``; with ``stop=False`` never (an evaluation
-    whose push phase the simulator ends, ``EvalConfig.stop = "oracle"``, and the training
-    loop's held-out evaluations, made before the threshold is fitted). PolicyNMS is on unless
-    the run trained without it (``config.nms``).
+    The learned stop (section III-A): a push is declined (None) when the Q of the push eq. (2)
+    chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); with
+    ``stop=False`` never (an evaluation whose push phase the simulator ends,
+    ``EvalConfig.stop = "oracle"``, and the training loop's held-out evaluations, made before the
+    threshold is fitted). PolicyNMS is on unless the run trained without it (``config.nms``).
     """
 
     name = "dqn"
@@ -271,7 +271,7 @@ class DQNPolicy(QMapPolicy):
         self.stop_q = config.preset.dqn.stop_q if stop else -math.inf
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
-        self.last_q_action = float("nan")  # the Q of the action the last select() returned
+        self.last_q_action = float("nan")  # the Q of the action the last select() chose
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         from policy.qnet import q_maps
@@ -285,10 +285,10 @@ class DQNPolicy(QMapPolicy):
         q = self.q_maps(obs, kind)
         allowed = self.direction_mask(mask, kind)
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())
-        if kind == PUSH and self.last_q_max < self.stop_q:
-            return None
         action = self.choose(obs, kind, q, mask, allowed)
         self.last_q_action = float(q[action.direction, action.pixel[0], action.pixel[1]])
+        if kind == PUSH and self.last_q_action < self.stop_q:
+            return None
         return action
 
 

@@ -15,6 +15,10 @@ def _pct(v: float) -> str:
     return f"{v:.0f}" if float(v).is_integer() else f"{v:.1f}"
 
 
+def _share(v: float | None) -> str:
+    return "none (no such states)" if v is None else f"{v:.1%}"
+
+
 def model_card(state: dict, parameters: dict, command: str, paper: dict | None = None,
                curves: str | None = None) -> str:
     """Markdown of the shipped checkpoint dict ``state``; ``parameters``: {kind: parameter count};
@@ -48,7 +52,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
              "headings, computed by rotating the color- and depth-state-maps to each heading, "
              "running a fully convolutional net and rotating the Q map back. The policy acts by "
              "eq. (2), masked Q with PolicyNMS" + (" (on)" if config["nms"] else " (off)") + ", and "
-             "stops pushing when the largest masked push Q falls below its threshold. It reads "
+             "stops pushing when the Q of the push it chooses falls below its threshold. It reads "
              "the color- and depth-state-maps only, never the simulator's segmentation.", "",
              "## Nets", "",
              *markdown_table(["", "value"], [
@@ -87,13 +91,18 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   "*The run's `curves.png` (policy-train writes it).*", ""]
     lines += ["## Stop", ""]
     if fit:
-        lines += [f"Pushing stops when the largest masked push Q is below {fit['threshold']:.4f}, "
-                  f"fitted by `python -m policy.stop` on {fit['states']} states of {fit['scenes']} "
-                  f"greedy episodes on held-out training scenes ({fit['separated_states']} "
-                  f"separated): balanced accuracy {fit['balanced_accuracy']:.3f}, separated states "
-                  f"recognised {fit['separated_recall']:.1%}, unseparated ones "
-                  f"{fit['unseparated_recall']:.1%}. {fit['separated_states']} of those "
-                  f"{fit['scenes']} greedy episodes separated the scene within 2n pushes.", ""]
+        lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
+                  f"included) is below {fit['threshold']:.4f}, "
+                  f"fitted by `python -m policy.stop` to {fit['episodes']} greedy push episodes "
+                  f"of the whole 2n-push budget on held-out training scenes: replayed with that "
+                  f"stop, {fit['success']:.0%} of them end separated within 2n pushes, after "
+                  f"{fit['pushes_mean']:.2f} pushes on average; the simulator's stop would have "
+                  f"{fit['oracle_success']:.0%}. Of their {fit['states']} states, the separated "
+                  f"ones ({fit['separated_states']}) fall below the threshold in "
+                  f"{_share(fit['separated_recall'])} and the others stay above it in "
+                  f"{_share(fit['unseparated_recall'])} "
+                  "([docs/policy.md](../docs/policy.md#the-learned-stop) says why the fit weighs "
+                  "episodes).", ""]
         if fit.get("push_net"):
             src = fit["push_net"]
             lines += [f"Action-PNet comes from the run's checkpoint `{src['checkpoint']}` (step "

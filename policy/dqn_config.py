@@ -138,7 +138,8 @@ class DQNConfig:
     seed: int = 0
     # The learned switch from pushing to grasping (section III-A: "the pushing state-action value
     # decreases to a low level when the objects are already separated"; the paper gives no
-    # level): the policy stops pushing when the largest masked push Q falls below stop_q. With
+    # level): the policy stops pushing when the Q of the push it chooses falls below stop_q
+    # (policy.stop fits it to trained nets; this default is for unfitted ones). With
     # gamma 0.5, a separated scene's pushes earn -0.1 (no change) or -0.5 (a change cannot
     # separate further), so its Q tends to -0.2 .. -1; a push that separates earns +0.5: 0 lies
     # between them.

@@ -127,6 +127,8 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     extra = {"check": check_values(nets)}
     if run is not None:
         extra["training"] = training_summary(run)
+    elif "training" in state:              # an exported file whose stop was re-fitted
+        extra["training"] = state["training"]
     if evaluation is not None:
         extra["evaluation"], extra["evaluation_command"] = read_eval(evaluation)
     if "stop_fit" in state:
@@ -138,17 +140,19 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
 def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
                command: str = "python -m policy.shipped") -> None:
     """The model card of the shipped file (:func:`policy.card.model_card`) at ``card``; with the
-    ``run`` folder, its curves.png is copied beside the card and linked."""
+    ``run`` folder, its curves.png is copied beside the card and linked; without, the curves
+    already beside the card are linked."""
     from chid.files import atomic_path, write_text
     from policy.card import model_card
     from policy.qnet import parameter_count
 
     card = Path(card)
-    curves = None
+    curves = card.with_name(card.stem + "-curves.png")
     if run is not None and (Path(run) / "curves.png").is_file():
-        curves = card.with_name(card.stem + "-curves.png")
         with atomic_path(curves) as tmp:
             shutil.copyfile(Path(run) / "curves.png", tmp)
+    elif run is not None or not curves.is_file():   # no run: the card's curves, if there
+        curves = None
     nets = load_nets(shipped)[1]
     write_text(card, model_card(read_checkpoint(shipped), {k: parameter_count(n) for k, n in nets.items()},
                                 command, paper=paper_rows(), curves=curves and curves.name))

@@ -5,16 +5,24 @@ already separated", and the policy stops pushing below a threshold; it gives no 
 level does not carry from one trained net to another (the largest of some 10^5 masked Q values
 sits well above their mean), so the level is fitted to the trained net, on training scenes only:
 
-1. play greedy push episodes (no stop) on held-out difficult training scenes, n in [3, 6]
+1. play greedy push episodes with no stop on held-out difficult training scenes, n in [3, 6]
    (:data:`STOP_SCENES` on: neither policy-train's episodes nor its held-out evaluation), for
-   2n pushes and one push past separation, recording before every push the largest masked push
-   Q, q(s) = max over the push mask and the 16 headings, and whether s is separated;
-2. the threshold t is the one that best tells the two apart, "stop" = q(s) < t, by balanced
-   accuracy (each class weighs half, so the share of separated states does not bias t).
+   the whole budget of 2n pushes (past separation too), recording in every state s before a
+   push and after the last one q(s), the Q of the push that eq. (2) chooses there (the masked
+   argmax of Q x pi_NMS), and whether s is separated with nothing pushed out;
+2. replay the recorded episodes under each threshold t: an episode stops at its first state with
+   q(s) < t (or at its end), and succeeds when the scene is separated there, within 2n pushes,
+   as ``policy-eval`` counts it. t is the one with the best success less 0.01 per push
+   (:data:`PUSH_COST`, the weight ``policy-train``'s checkpoint score gives a push).
+
+The criterion is the episode's, not the state's: a stop in any of the unseparated states before
+separation loses the episode, a late stop costs a push. And q(s) is the chosen push's Q, not the
+largest masked one: on held-out training scenes it stops the shipped policy in a separated state
+more often (docs/policy.md, The learned stop, gives both comparisons).
 
 ``python -m policy.stop --checkpoint best.pt --out stopped.pt`` writes a copy of the checkpoint
 whose config carries t as ``DQNConfig.stop_q`` and whose ``stop_fit`` entry records the fit, and
-a histogram PNG of q(s) by class with t.
+a PNG of q(s) by class and of the success against t.
 """
 from __future__ import annotations
 
@@ -22,36 +30,76 @@ import dataclasses
 import shlex
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from policy.actions import PUSH
 
 STOP_SCENES = 2_000_000       # scene indices of the fit (policy.train.HELD_OUT is 1_000_000)
+PUSH_COST = 0.01              # success given up for one push fewer (policy.train's best score)
 
 
-def fit_threshold(q: np.ndarray, separated: np.ndarray) -> dict:
-    """The threshold t that best separates q(s) of separated states (``separated`` True) from the
-    others with "separated" = q < t, by balanced accuracy; t is the midpoint between the two
-    sorted q values it falls between. Returns t and the fit's accuracies and counts.
+class StopEpisode(NamedTuple):
+    """One recorded greedy push episode of n objects, its states s_0 .. s_P (before each of its
+    P pushes and after the last): q[i], the Q of the push chosen in s_i (NaN where the push mask
+    is empty, which ends a push phase), and separated[i], S = 1 with nothing pushed out."""
+    n: int
+    q: np.ndarray
+    separated: np.ndarray
 
-    With only one class present there is nothing to tell apart: ValueError."""
-    q, sep = np.asarray(q, float), np.asarray(separated, bool)
-    if len(q) != len(sep) or sep.all() or not sep.any():
-        raise ValueError(f"need states of both kinds, got {int(sep.sum())} separated and "
-                         f"{int((~sep).sum())} not")
-    order = np.argsort(q, kind="stable")
-    qs, ss = q[order], sep[order]
-    # cut c: the c lowest states are called separated (c = 0: never stop; c = N: always)
-    tpr = np.r_[0, np.cumsum(ss)] / ss.sum()                  # separated states called so
-    tnr = 1 - np.r_[0, np.cumsum(~ss)] / (~ss).sum()          # others left to push
-    cuts = np.flatnonzero(np.r_[True, qs[1:] > qs[:-1], True])    # between distinct values
-    balanced = (tpr[cuts] + tnr[cuts]) / 2
-    c = int(cuts[int(np.argmax(balanced))])
-    t = (qs[0] - 1e-6 if c == 0 else qs[-1] + 1e-6 if c == len(qs)
-         else (qs[c - 1] + qs[c]) / 2)
-    return {"threshold": float(t), "balanced_accuracy": float((tpr[c] + tnr[c]) / 2),
-            "separated_recall": float(tpr[c]), "unseparated_recall": float(tnr[c]), "states": len(q), "separated_states": int(sep.sum())}
+
+def stop_outcome(episode: StopEpisode, t: float, pushes_per_object: int = 2) -> tuple[bool, int]:
+    """(success, pushes) of ``episode`` replayed with the stop "q(s) < t": the push phase ends
+    at its first state below t (or with an empty push mask), and succeeds when that state is
+    separated within ``pushes_per_object`` * n pushes. An episode that never stops fails: it
+    ended in a push-out, or ``policy-eval`` would push on past the budget."""
+    q = np.asarray(episode.q, float)
+    stops = np.flatnonzero(np.isnan(q) | (q < t))
+    if not stops.size:
+        return False, len(q) - 1
+    i = int(stops[0])
+    return bool(episode.separated[i]) and i <= pushes_per_object * episode.n, i
+
+
+def fit_threshold(episodes: list[StopEpisode], pushes_per_object: int = 2,
+                  push_cost: float = PUSH_COST) -> dict:
+    """The threshold t whose replay of ``episodes`` (:func:`stop_outcome`) has the best share of
+    successes less ``push_cost`` times the mean pushes; candidates are the midpoints between
+    the distinct recorded q values and one below (never stop) and one above them all (never
+    push); of tied candidates the lowest. Returns t, the success share and mean pushes there,
+    the oracle's share (stopping at the first separated state within the budget), and at t the
+    state-level recall of both classes."""
+    if not episodes:
+        raise ValueError("need at least one episode to fit the stop")
+    all_q = np.concatenate([np.asarray(e.q, float) for e in episodes])
+    all_sep = np.concatenate([np.asarray(e.separated, bool) for e in episodes])
+    qs = np.unique(all_q[~np.isnan(all_q)])
+    candidates = (np.r_[qs[0] - 1e-6, (qs[1:] + qs[:-1]) / 2, qs[-1] + 1e-6] if qs.size
+                  else np.zeros(1))
+    best, best_score = None, -np.inf
+    for t in candidates:
+        outcomes = [stop_outcome(e, t, pushes_per_object) for e in episodes]
+        success = float(np.mean([s for s, _ in outcomes]))
+        pushes = float(np.mean([p for _, p in outcomes]))
+        if success - push_cost * pushes > best_score + 1e-12:
+            best, best_score = (float(t), success, pushes), success - push_cost * pushes
+    t, success, pushes = best
+    oracle = [bool(np.any(np.asarray(e.separated, bool)[:pushes_per_object * e.n + 1]))
+              for e in episodes]
+    known = ~np.isnan(all_q)
+    sep, unsep = known & all_sep, known & ~all_sep
+    return {"threshold": t, "success": success, "pushes_mean": pushes,
+            "oracle_success": float(np.mean(oracle)),
+            "separated_recall": float(np.mean(all_q[sep] < t)) if sep.any() else None,
+            "unseparated_recall": float(np.mean(all_q[unsep] >= t)) if unsep.any() else None,
+            "states": int(len(all_q)), "separated_states": int(all_sep.sum()),
+            "episodes": len(episodes), "push_cost": push_cost}
+
+
+def stop_outcome_share(episodes: list[StopEpisode], t: float, pushes_per_object: int = 2) -> float:
+    """The share of ``episodes`` that succeed when replayed with threshold ``t``."""
+    return float(np.mean([stop_outcome(e, t, pushes_per_object)[0] for e in episodes]))
 
 
 def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
@@ -76,51 +124,71 @@ def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
 
 
 def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
-                 pushes_per_object: int = 2, after_separation: int = 1):
-    """(q, separated) of every state before a push of greedy push episodes on ``scenes`` scenes
-    (indices :data:`STOP_SCENES` + k, n drawn per scene from ``objects``), for at most
-    ``pushes_per_object`` * n pushes and ``after_separation`` pushes past separation
-    (:func:`greedy_push_episode`).
+                 pushes_per_object: int = 2) -> list[StopEpisode]:
+    """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices
+    :data:`STOP_SCENES` + k, n drawn per scene from ``objects``), each for the whole budget of
+    ``pushes_per_object`` * n pushes, past separation too (:func:`greedy_push_episode`).
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
-    (``stop=False``), so that only an empty push mask ends a push phase early."""
+    (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STOP_SCENES,)))
-    q, separated = [], []
+    episodes = []
     for k in range(scenes):
         n = int(rng.integers(objects[0], objects[1] + 1))
         env.reset(seed, n, STOP_SCENES + k)
         policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
-        for sep, _, _ in greedy_push_episode(env, policy, n, pushes_per_object, after_separation):
-            q.append(policy.last_q_max)
+        q, separated = [], []
+        for sep, _, _ in greedy_push_episode(env, policy, n, pushes_per_object,
+                                             after_separation=pushes_per_object * n):
+            q.append(policy.last_q_action)
             separated.append(sep)
-    return np.array(q), np.array(separated, bool)
+        # the state after the last push: the push phase ends there if the episode did (a
+        # push-out) or the push mask is empty (NaN); else the policy must stop there to succeed
+        last = None if env.done else policy.select(env.observation, PUSH)
+        q.append(float("nan") if last is None else policy.last_q_action)
+        separated.append(bool(env.separated()) and not env.observation.out)
+        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool)))
+    return episodes
 
 
-def plot_fit(q: np.ndarray, separated: np.ndarray, fit: dict, path: Path) -> None:
-    """Histograms of q(s) for separated and unseparated states, and the fitted threshold."""
+def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
+             pushes_per_object: int = 2) -> None:
+    """Left, histograms of q(s) for separated and unseparated states with the fitted threshold;
+    right, the replayed episodes' success share against the threshold, beside the oracle's."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from chid.files import atomic_path
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
-    bins = np.linspace(q.min(), q.max(), 31)
+    q = np.concatenate([e.q for e in episodes])
+    separated = np.concatenate([e.separated for e in episodes])
+    q, separated = q[~np.isnan(q)], separated[~np.isnan(q)]      # NaN: an empty push mask
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.6))
+    bins = np.linspace(q.min(), q.max(), 31) if q.size else 10
     ax.hist(q[~separated], bins, alpha=0.6, label=f"not separated ({int((~separated).sum())})")
     ax.hist(q[separated], bins, alpha=0.6, label=f"separated ({int(separated.sum())})")
-    ax.axvline(fit["threshold"], color="k", ls="--",
-               label=f"stop below {fit['threshold']:.3f} (balanced acc. "
-                     f"{fit['balanced_accuracy']:.2f})")
-    ax.set_xlabel("largest masked push Q before a push")
+    ax.axvline(fit["threshold"], color="k", ls="--", label=f"stop below {fit['threshold']:.3f}")
+    ax.set_xlabel("Q of the chosen push")
     ax.set_ylabel("states")
     ax.legend(fontsize=8)
+    ts = np.linspace(q.min() - 0.05, q.max() + 0.05, 121) if q.size else np.zeros(1)
+    bx.plot(ts, [stop_outcome_share(episodes, t, pushes_per_object) for t in ts],
+            label="success, stop below t")
+    bx.axhline(fit["oracle_success"], color="g", ls=":", label="oracle stop")
+    bx.axvline(fit["threshold"], color="k", ls="--",
+               label=f"fit: {fit['success']:.0%}, {fit['pushes_mean']:.1f} pushes")
+    bx.set_xlabel("threshold t")
+    bx.set_ylabel(f"episodes separated within 2n (of {len(episodes)})")
+    bx.set_ylim(0, 1)
+    bx.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
 
-def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = None,
+def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
@@ -151,17 +219,19 @@ def calibrate(checkpoint, out, scenes: int = 30, png=None, seed: int | None = No
         env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config,
                            make_push_reward("ground_truth"))    # the reward plays no part here
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
-        q, separated = stop_samples(env, policy, seed, scenes, config.objects,
-                                    config.pushes_per_object, config.after_separation)
+        episodes = stop_samples(env, policy, seed, scenes, config.objects,
+                                config.pushes_per_object)
     finally:
         sim.close()
-    fit = {**fit_threshold(q, separated), "scenes": scenes, "seed": seed, "command": command,
-           "push_net": source}
+    fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
+           "command": command, "push_net": source}
     dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
     config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
-    save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit)
+    # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
+    kept = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
+    save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit, **kept)
     if png is not None:
-        plot_fit(q, separated, fit, Path(png))
+        plot_fit(episodes, fit, Path(png), config.pushes_per_object)
     return fit
 
 
@@ -173,8 +243,8 @@ def main(argv=None) -> int:
                                              "training scenes and write the checkpoint with it.")
     p.add_argument("--checkpoint", required=True, help="policy-train checkpoint (best.pt)")
     p.add_argument("--out", required=True, help="the checkpoint with the fitted stop_q")
-    p.add_argument("--scenes", type=int, default=30, help="greedy push episodes (default 30)")
-    p.add_argument("--png", help="histogram of the fit (default: OUT with .png)")
+    p.add_argument("--scenes", type=int, default=120, help="greedy push episodes (default 120)")
+    p.add_argument("--png", help="plot of the fit (default: OUT with .png)")
     p.add_argument("--push-net", metavar="CHECKPOINT",
                    help="take Action-PNet from this checkpoint of the same run")
     args = p.parse_args(argv)
@@ -189,9 +259,10 @@ def main(argv=None) -> int:
                         push_net=args.push_net)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
-    print(f"stop below q = {fit['threshold']:.4f}: balanced accuracy "
-          f"{fit['balanced_accuracy']:.3f} on {fit['states']} states of {fit['scenes']} scenes; "
-          f"{fit['separated_states']} of the {fit['scenes']} greedy episodes separated -> {out}")
+    print(f"stop below q = {fit['threshold']:.4f}: {fit['success']:.1%} of {fit['episodes']} "
+          f"greedy episodes separated within 2n pushes ({fit['pushes_mean']:.2f} pushes; oracle "
+          f"stop {fit['oracle_success']:.1%}) "
+          f"-> {out}")
     return 0
 
 

@@ -457,6 +457,10 @@ def get_args_parser():
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=(lo, hi),
                    help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
                         f"ablations of Figs. 9-10: 6 6)")
+    after = field_default(TrainConfig, "after_separation")
+    p.add_argument("--after-separation", type=int, default=after, metavar="K",
+                   help=f"pushes a push episode makes in a separated scene before it ends (the "
+                        f"samples that teach the learned stop; default {after})")
     n_eval = field_default(TrainConfig, "eval_objects")
     p.add_argument("--eval-objects", type=int, default=n_eval, metavar="N",
                    help=f"objects in the held-out evaluation scenes that choose best.pt "
@@ -495,11 +499,14 @@ def config_from_args(args) -> TrainConfig:
     preset = dataclasses.replace(preset, dqn=dqn)
     if args.eval_objects < 1:
         raise ValueError(f"--eval-objects must be at least 1, got {args.eval_objects}")
+    if args.after_separation < 0:
+        raise ValueError(f"--after-separation must be non-negative, got {args.after_separation}")
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
                        reward=args.reward, prnet=args.prnet, pretrained=args.pretrained,
                        nms=not args.no_nms,
                        angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
-                       eval_objects=args.eval_objects, seed=args.seed)
+                       after_separation=args.after_separation, eval_objects=args.eval_objects,
+                       seed=args.seed)
 
 
 def cli(argv=None) -> int:

@@ -22,7 +22,7 @@ def test_the_shipped_file_is_small_plain_and_complete():
     config, _ = load_nets(path)
     assert config.preset_name == "cpu" and config.reward == "prnet"
     fit = state["stop_fit"]
-    assert config.preset.dqn.stop_q == fit["threshold"] and 0.5 <= fit["balanced_accuracy"] <= 1
+    assert config.preset.dqn.stop_q == fit["threshold"] and 0 < fit["success"] <= fit["oracle_success"]
     assert [r["n"] for r in state["evaluation"]] == [3, 4, 5, 6, 7, 8]
     assert all(r["scenes"] == 25 for r in state["evaluation"])
 

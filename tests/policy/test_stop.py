@@ -4,47 +4,69 @@ import math
 import numpy as np
 import pytest
 
-from policy.stop import fit_threshold
+from policy.stop import StopEpisode, fit_threshold, stop_outcome
 
 
-def test_a_clean_gap_is_cut_in_its_middle():
-    q = np.array([-0.9, -0.7, -0.6, 0.2, 0.4, 0.5])
-    separated = np.array([True, True, True, False, False, False])
-    fit = fit_threshold(q, separated)
-    assert fit["threshold"] == pytest.approx(-0.2)
-    assert fit["balanced_accuracy"] == 1.0
-    assert (fit["states"], fit["separated_states"]) == (6, 3)
+def episode(n, q, separated):
+    return StopEpisode(n, np.array(q, float), np.array(separated, bool))
 
 
-def test_balanced_accuracy_weighs_the_classes_equally():
-    # 2 separated states at -1 and 0.3; 8 others at 0.0 .. 0.7. Cutting at -0.5 gets one of the
-    # two separated states and every other one: (1/2 + 1) / 2 = 0.75. Cutting at 0.35 gets both
-    # separated and 3 of the 8 others wrong: (1 + 5/8) / 2 = 0.8125, the best.
-    q = np.array([-1.0, 0.3, 0.0, 0.1, 0.2, 0.4, 0.5, 0.6, 0.65, 0.7])
-    separated = np.array([True, True] + [False] * 8)
-    fit = fit_threshold(q, separated)
-    assert fit["threshold"] == pytest.approx(0.35)
-    assert fit["balanced_accuracy"] == pytest.approx(0.8125)
-    assert (fit["separated_recall"], fit["unseparated_recall"]) == (1.0, 5 / 8)
+def test_an_episode_stops_at_its_first_state_below_the_threshold():
+    e = episode(2, [0.9, 0.5, 0.2, 0.1], [False, False, True, True])
+    assert stop_outcome(e, 0.3) == (True, 2)       # stops in s_2, separated, 2 <= 2n pushes
+    assert stop_outcome(e, 0.6) == (False, 1)      # stops too early, in s_1
+    assert stop_outcome(e, 1.0) == (False, 0)      # never pushes
+    assert stop_outcome(e, 0.15) == (True, 3)      # one push late, still within 2n = 4
+    assert stop_outcome(e, 0.05) == (False, 3)     # never stops: policy-eval would push on
 
 
-def test_no_useful_cut_means_never_stop():
-    # separated states have the larger q: every cut is worse than never stopping (0.5)
-    q = np.array([-1.0, -0.5, 0.5, 1.0])
-    fit = fit_threshold(q, np.array([False, False, True, True]))
-    assert fit["threshold"] < -1.0 and fit["balanced_accuracy"] == 0.5
+def test_a_stop_past_the_budget_fails_and_an_empty_mask_stops():
+    late = episode(1, [0.9, 0.8, 0.5, 0.2], [False, False, False, True])
+    assert stop_outcome(late, 0.3) == (False, 3)   # separated after 3 pushes > 2n = 2
+    empty = episode(2, [0.9, math.nan], [False, True])
+    assert stop_outcome(empty, 0.1) == (True, 1)   # no push left to make: the phase ends
 
 
-def test_ties_are_never_split():
-    q = np.array([0.0, 0.0, 0.0, 1.0])
-    fit = fit_threshold(q, np.array([True, False, True, False]))
-    assert fit["threshold"] in (pytest.approx(0.5), pytest.approx(-1e-6, abs=1e-5))
-    assert fit["threshold"] != 0.0
+def test_the_fit_weighs_episodes_not_states():
+    # e1 passes an unseparated state of low q (0.25) before it separates (0.15); e2 separates
+    # after one push, at q 0.3 and 0.35, and falls to 0.1 a push later. Telling the states
+    # apart, by balanced accuracy, cuts at 0.475 (every separated state below, two of three
+    # others above: 0.83 against 0.75 at 0.2), which stops e1 in its first state.
+    e1 = episode(2, [0.25, 0.6, 0.15], [False, False, True])
+    e2 = episode(2, [0.7, 0.3, 0.35, 0.1], [False, True, True, True])
+    assert [stop_outcome(e, 0.475) for e in (e1, e2)] == [(False, 0), (True, 1)]
+    fit = fit_threshold([e1, e2])
+    assert fit["threshold"] == pytest.approx(0.2)       # between 0.15 and 0.25
+    assert (fit["success"], fit["pushes_mean"]) == (1.0, 2.5)
+    assert fit["oracle_success"] == 1.0
+    assert (fit["states"], fit["separated_states"], fit["episodes"]) == (7, 4, 2)
+    assert fit["separated_recall"] == 0.5               # 0.15 and 0.1 below 0.2
+    assert fit["unseparated_recall"] == 1.0
 
 
-def test_one_class_only_is_refused():
-    with pytest.raises(ValueError, match="both kinds"):
-        fit_threshold(np.zeros(3), np.ones(3, bool))
+def test_the_push_cost_breaks_ties_towards_fewer_pushes():
+    # stopping below 0.3 or below 0.15 both separate; the first stops a push earlier
+    e = episode(2, [0.9, 0.2, 0.1], [False, True, True])
+    assert stop_outcome(e, 0.15) == (True, 2)
+    fit = fit_threshold([e])
+    assert fit["threshold"] == pytest.approx(0.55) and fit["pushes_mean"] == 1.0
+
+
+def test_when_pushing_never_separates_the_fit_never_pushes():
+    fit = fit_threshold([episode(3, [0.5, 0.4, 0.3], [False] * 3)])
+    assert fit["threshold"] > 0.5 and fit["success"] == 0.0 and fit["pushes_mean"] == 0.0
+    assert fit["oracle_success"] == 0.0
+
+
+def test_a_scene_separated_from_the_start_is_not_pushed():
+    fit = fit_threshold([episode(1, [0.3, 0.2, 0.9], [True, True, False])])
+    assert fit["threshold"] == pytest.approx(0.6)       # between 0.3 and 0.9
+    assert (fit["success"], fit["pushes_mean"]) == (1.0, 0.0)
+
+
+def test_no_episodes_are_refused():
+    with pytest.raises(ValueError, match="at least one episode"):
+        fit_threshold([])
 
 
 @pytest.mark.slow
@@ -63,11 +85,12 @@ def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path
     save_checkpoint(tmp_path / "net.pt", config, {k: QNet(p.qnet) for k in ("push", "grasp")})
     out = tmp_path / "stopped.pt"
     assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out), "--scenes", "3"]) == 0
-    assert "balanced accuracy" in capsys.readouterr().out
+    assert "greedy episodes separated within 2n pushes" in capsys.readouterr().out
     fit = read_checkpoint(out)["stop_fit"]
     loaded, nets = load_nets(out)
     assert loaded.preset.dqn.stop_q == fit["threshold"] and math.isfinite(fit["threshold"])
-    assert fit["scenes"] == 3 and fit["states"] >= 2 and 0.5 <= fit["balanced_accuracy"] <= 1
+    assert fit["scenes"] == fit["episodes"] == 3 and fit["states"] >= 3
+    assert 0 <= fit["success"] <= fit["oracle_success"] <= 1
     assert dataclasses.replace(loaded, preset=config.preset) == config    # only stop_q changed
     assert DQNPolicy(nets=nets, config=loaded).stop_q == fit["threshold"]
     assert (tmp_path / "stopped.png").stat().st_size > 0

@@ -186,6 +186,7 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
         (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
         (["--out", out, "--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
         (["--out", out, "--reward", "final", "--eval-objects", "0"], 2, "--eval-objects"),
+        (["--out", out, "--reward", "final", "--after-separation", "-1"], 2, "--after-separation"),
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
@@ -229,14 +230,15 @@ def test_the_td_target_follows_the_preset_unless_given():
 def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["--out", str(out), "--reward", "final", "--push-steps", "4", "--grasp-steps", "2",
-            "--no-nms", "--no-angle-reward", "--eval-objects", "3", "--no-progress"]
+            "--no-nms", "--no-angle-reward", "--eval-objects", "3", "--after-separation", "2",
+            "--no-progress"]
     assert cli(argv) == 0
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "curves.png",
                                                      "last.pt", "metrics.csv"]
     written = json.loads((out / "config.json").read_text())
     config = from_dict(TrainConfig, written["config"])
     assert config.reward == "final" and not config.nms and not config.angle_reward
-    assert config.eval_objects == 3
+    assert config.eval_objects == 3 and config.after_separation == 2
     assert config.preset.dqn.push_steps == 4 and written["command"].startswith("policy-train --out")
     capsys.readouterr()
     assert cli(argv[:-1] + ["--seed", "5", "--resume"]) == 1
