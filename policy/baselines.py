@@ -246,10 +246,13 @@ class DQNPolicy(QMapPolicy):
     (:class:`policy.dqn_config.TrainConfig`; the training loop acts through this class).
 
     The learned stop (section III-A): a push is declined (None) when the Q of the push eq. (2)
-    chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); with
-    ``stop=False`` never (an evaluation whose push phase the simulator ends,
-    ``EvalConfig.stop = "oracle"``, and the training loop's held-out evaluations, made before the
-    threshold is fitted). PolicyNMS is on unless the run trained without it (``config.nms``).
+    chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); or, for a
+    checkpoint whose stop reads SeparationNet (``separation``: (net, stop_p), loaded from the
+    checkpoint when not given), when the net's p(s) that the scene is separated reaches stop_p,
+    before any Q is computed. With ``stop=False`` never (an evaluation whose push phase the
+    simulator ends, ``EvalConfig.stop = "oracle"``, and the training loop's held-out
+    evaluations, made before the threshold is fitted). PolicyNMS is on unless the run trained
+    without it (``config.nms``).
     """
 
     name = "dqn"
@@ -257,21 +260,24 @@ class DQNPolicy(QMapPolicy):
 
     def __init__(self, env: EnvConfig = EnvConfig(), workspace: Workspace = Workspace(),
                  nms: NMSConfig = NMSConfig(), checkpoint=None, nets=None, config=None,
-                 stop: bool = True):
+                 stop: bool = True, separation=None):
         super().__init__(env, workspace, nms)
-        from policy.checkpoint import load_nets       # torch: only for the learned policies
+        from policy.checkpoint import load_nets, load_separation   # torch: learned policies only
 
         if nets is None:
             if checkpoint is None:
                 from policy.shipped import shipped_checkpoint
                 checkpoint = shipped_checkpoint()
             config, nets = load_nets(checkpoint)
+            separation = load_separation(checkpoint) if separation is None else separation
         self.config, self.nets = config, nets
         self.use_nms = config.nms
-        self.stop_q = config.preset.dqn.stop_q if stop else -math.inf
+        self.separation = separation if stop else None
+        self.stop_q = config.preset.dqn.stop_q if stop and separation is None else -math.inf
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
         self.last_q_action = float("nan")  # the Q of the action the last select() chose
+        self.last_p_separated = float("nan")   # SeparationNet's p(s) in the last push select()
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         from policy.qnet import q_maps
@@ -282,6 +288,14 @@ class DQNPolicy(QMapPolicy):
         mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
+        if kind == PUSH and self.separation is not None:
+            from policy.separation_net import separated_probability
+
+            net, stop_p = self.separation
+            self.last_p_separated = float(separated_probability(net, obs.color[None],
+                                                                obs.depth[None])[0])
+            if self.last_p_separated >= stop_p:
+                return None
         q = self.q_maps(obs, kind)
         allowed = self.direction_mask(mask, kind)
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())

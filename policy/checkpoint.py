@@ -5,7 +5,8 @@ A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.
 with ``torch.load(weights_only=True)``: ``format``, ``version``, ``config`` (the
 :class:`policy.dqn_config.TrainConfig` of the run, the nets' input normalisation included) and
 ``nets`` (``{"push": state dict, "grasp": state dict}``); a training checkpoint adds the target
-nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.train`).
+nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.train`);
+one whose stop reads SeparationNet (:mod:`policy.stop`) adds ``separation_net``.
 """
 from __future__ import annotations
 
@@ -61,3 +62,20 @@ def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: damaged DQN checkpoint ({str(e).splitlines()[0]})") from None
     return config, {k: n.to(device).eval() for k, n in nets.items()}
+
+
+def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu"):
+    """(SeparationNet in eval mode on ``device``, stop_p) of a checkpoint whose stop reads it
+    (``python -m policy.stop --separation``), else None."""
+    from policy.separation_net import separation_net_from_state
+
+    entry = read_checkpoint(path).get("separation_net")
+    if entry is None:
+        return None
+    if not isinstance(entry, dict) or "stop_p" not in entry:
+        raise CheckpointError(f"{path}: damaged DQN checkpoint (its separation_net has no stop_p)")
+    try:
+        net = separation_net_from_state(entry, os.fspath(path))
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
+    return net.to(device), float(entry["stop_p"])

@@ -43,10 +43,14 @@ PUSH_COST = 0.01              # success given up for one push fewer (policy.trai
 class StopEpisode(NamedTuple):
     """One recorded greedy push episode of n objects, its states s_0 .. s_P (before each of its
     P pushes and after the last): q[i], the Q of the push chosen in s_i (NaN where the push mask
-    is empty, which ends a push phase), and separated[i], S = 1 with nothing pushed out."""
+    is empty, which ends a push phase), and separated[i], S = 1 with nothing pushed out; with
+    ``keep_maps``, color[i] and depth[i], the state maps of s_i (the inputs of
+    :mod:`policy.separation_net`)."""
     n: int
     q: np.ndarray
     separated: np.ndarray
+    color: np.ndarray | None = None     # (P + 1, S, S, 3) uint8
+    depth: np.ndarray | None = None     # (P + 1, S, S) float32, m above the table
 
 
 def stop_outcome(episode: StopEpisode, t: float, pushes_per_object: int = 2) -> tuple[bool, int]:
@@ -124,35 +128,43 @@ def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
 
 
 def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
-                 pushes_per_object: int = 2) -> list[StopEpisode]:
-    """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices
-    :data:`STOP_SCENES` + k, n drawn per scene from ``objects``), each for the whole budget of
-    ``pushes_per_object`` * n pushes, past separation too (:func:`greedy_push_episode`).
+                 pushes_per_object: int = 2, first: int = STOP_SCENES,
+                 keep_maps: bool = False, progress: str | None = None) -> list[StopEpisode]:
+    """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices ``first``
+    + k, n drawn per scene from ``objects``), each for the whole budget of ``pushes_per_object``
+    * n pushes, past separation too (:func:`greedy_push_episode`); ``keep_maps`` keeps every
+    state's maps; ``progress``: a progress bar's label.
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(STOP_SCENES,)))
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(first,)))
     episodes = []
-    for k in range(scenes):
+    for k in tqdm(range(scenes), desc=progress, unit="episode", disable=progress is None):
         n = int(rng.integers(objects[0], objects[1] + 1))
-        env.reset(seed, n, STOP_SCENES + k)
+        maps = [env.reset(seed, n, first + k)]
         policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
         q, separated = [], []
-        for sep, _, _ in greedy_push_episode(env, policy, n, pushes_per_object,
-                                             after_separation=pushes_per_object * n):
+        for sep, _, result in greedy_push_episode(env, policy, n, pushes_per_object,
+                                                  after_separation=pushes_per_object * n):
             q.append(policy.last_q_action)
             separated.append(sep)
+            maps.append(result.observation)
         # the state after the last push: the push phase ends there if the episode did (a
         # push-out) or the push mask is empty (NaN); else the policy must stop there to succeed
         last = None if env.done else policy.select(env.observation, PUSH)
         q.append(float("nan") if last is None else policy.last_q_action)
         separated.append(bool(env.separated()) and not env.observation.out)
-        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool)))
+        color = np.stack([o.color for o in maps]) if keep_maps else None
+        depth = np.stack([o.depth for o in maps]) if keep_maps else None
+        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool),
+                                    color, depth))
     return episodes
 
 
 def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
-             pushes_per_object: int = 2) -> None:
+             pushes_per_object: int = 2, statistic: str = "Q of the chosen push") -> None:
     """Left, histograms of q(s) for separated and unseparated states with the fitted threshold;
     right, the replayed episodes' success share against the threshold, beside the oracle's."""
     import matplotlib
@@ -169,7 +181,7 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
     ax.hist(q[~separated], bins, alpha=0.6, label=f"not separated ({int((~separated).sum())})")
     ax.hist(q[separated], bins, alpha=0.6, label=f"separated ({int(separated.sum())})")
     ax.axvline(fit["threshold"], color="k", ls="--", label=f"stop below {fit['threshold']:.3f}")
-    ax.set_xlabel("Q of the chosen push")
+    ax.set_xlabel(statistic)
     ax.set_ylabel("states")
     ax.legend(fontsize=8)
     ts = np.linspace(q.min() - 0.05, q.max() + 0.05, 121) if q.size else np.zeros(1)
@@ -188,18 +200,46 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
     plt.close(fig)
 
 
+def stacked_states(episodes: list[StopEpisode]):
+    """(color, depth, separated, episode index) of every state of ``episodes`` (maps kept)."""
+    return (np.concatenate([e.color for e in episodes]), np.concatenate([e.depth for e in episodes]),
+            np.concatenate([e.separated for e in episodes]),
+            np.concatenate([np.full(len(e.q), i) for i, e in enumerate(episodes)]))
+
+
+def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
+    """``episodes`` with q(s) replaced by 1 - p(s), SeparationNet's chance that s is not
+    separated, so that "stop below t" reads "stop once p(s) > 1 - t" (NaN, an empty push mask,
+    kept); the maps dropped."""
+    from policy.separation_net import separated_probability
+
+    return [e._replace(q=np.where(np.isnan(e.q), np.nan,
+                                  1 - separated_probability(net, e.color, e.depth)),
+                       color=None, depth=None) for e in episodes]
+
+
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
-              command: str = "", push_net=None) -> dict:
+              command: str = "", push_net=None, separation_scenes: int = 0,
+              separation_config=None) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
-    run's later ones push worse on held-out scenes); the fit records which."""
+    run's later ones push worse on held-out scenes); the fit records which.
+
+    ``separation_scenes`` > 0: the stop reads SeparationNet (:mod:`policy.separation_net`)
+    instead of Q. The net is trained on the greedy push episodes of that many scenes from
+    :data:`policy.separation_config.SEPARATION_SCENES` (``separation_config``, default
+    :class:`policy.separation_config.SeparationNetConfig`), the threshold fitted on the usual
+    episodes, and both written into the checkpoint's ``separation_net`` entry (``stop_p``: the
+    policy declines a push once p(s) >= stop_p); ``stop_q`` is left as it was."""
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
     from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
     from policy.env import EnvConfig, PushGraspEnv
     from policy.rewards import make_push_reward
+    from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+    from policy.separation_net import separation_net_state, train_separation_net
 
     config, nets = load_nets(checkpoint)
     source = None
@@ -214,24 +254,42 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     seed = config.seed if seed is None else seed
     env_config = EnvConfig(split="train", difficulty="difficult",
                            max_actions=config.objects[1] * config.pushes_per_object + 2)
+    net = None
     sim = Simulation()
     try:
         env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config,
                            make_push_reward("ground_truth"))    # the reward plays no part here
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
+        if separation_scenes:
+            train = stacked_states(stop_samples(env, policy, seed, separation_scenes,
+                                                config.objects, config.pushes_per_object,
+                                                first=SEPARATION_SCENES, keep_maps=True,
+                                                progress="SeparationNet's episodes"))
+            net, history = train_separation_net(*train, separation_config or SeparationNetConfig(),
+                                                seed)
         episodes = stop_samples(env, policy, seed, scenes, config.objects,
-                                config.pushes_per_object)
+                                config.pushes_per_object, keep_maps=net is not None,
+                                progress="stop fit's episodes")
     finally:
         sim.close()
+    if net is not None:
+        episodes = separation_episodes(net, episodes)
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
-           "command": command, "push_net": source}
-    dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
-    config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
+           "command": command, "push_net": source,
+           "statistic": "q" if net is None else "1 - p(separated)"}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
-    kept = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
-    save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit, **kept)
+    extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
+    if net is None:
+        dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
+        config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
+    else:
+        extra["separation_net"] = separation_net_state(
+            net, stop_p=1 - fit["threshold"], history=history, scenes=separation_scenes,
+            states=int(len(train[2])), separated_states=int(train[2].sum()))
+    save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit, **extra)
     if png is not None:
-        plot_fit(episodes, fit, Path(png), config.pushes_per_object)
+        plot_fit(episodes, fit, Path(png), config.pushes_per_object,
+                 "Q of the chosen push" if net is None else "1 - p(separated), SeparationNet")
     return fit
 
 
@@ -247,19 +305,30 @@ def main(argv=None) -> int:
     p.add_argument("--png", help="plot of the fit (default: OUT with .png)")
     p.add_argument("--push-net", metavar="CHECKPOINT",
                    help="take Action-PNet from this checkpoint of the same run")
+    p.add_argument("--separation", action="store_true",
+                   help="stop on SeparationNet's p(separated) instead of Q: train it on the "
+                        "greedy episodes of --separation-scenes scenes first")
+    p.add_argument("--separation-scenes", type=int, default=400,
+                   help="SeparationNet's training episodes (default 400)")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
+    if args.separation_scenes < 2:
+        return usage_error(prog, f"--separation-scenes must be at least 2, "
+                                 f"got {args.separation_scenes}")
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
     try:
         fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"),
                         command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}",
-                        push_net=args.push_net)
+                        push_net=args.push_net,
+                        separation_scenes=args.separation_scenes if args.separation else 0)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
-    print(f"stop below q = {fit['threshold']:.4f}: {fit['success']:.1%} of {fit['episodes']} "
+    rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"
+            else f"p(separated) >= {1 - fit['threshold']:.4f}")
+    print(f"stop at {rule}: {fit['success']:.1%} of {fit['episodes']} "
           f"greedy episodes separated within 2n pushes ({fit['pushes_mean']:.2f} pushes; oracle "
           f"stop {fit['oracle_success']:.1%}) "
           f"-> {out}")

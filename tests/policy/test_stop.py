@@ -69,20 +69,27 @@ def test_no_episodes_are_refused():
         fit_threshold([])
 
 
-@pytest.mark.slow
-def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path, capsys):
+def tiny_checkpoint(path, objects=(1, 2)):
     import torch
 
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import load_nets, read_checkpoint, save_checkpoint
+    from policy.checkpoint import save_checkpoint
     from policy.dqn_config import PRESETS, TrainConfig
     from policy.qnet import QNet
-    from policy.stop import main
 
     torch.manual_seed(0)
     p = PRESETS["cpu"]
-    config = TrainConfig(preset=p, objects=(1, 2))     # n = 1 is separated from the start
-    save_checkpoint(tmp_path / "net.pt", config, {k: QNet(p.qnet) for k in ("push", "grasp")})
+    config = TrainConfig(preset=p, objects=objects)
+    save_checkpoint(path, config, {k: QNet(p.qnet) for k in ("push", "grasp")})
+    return config
+
+
+@pytest.mark.slow
+def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path, capsys):
+    from policy.baselines import DQNPolicy
+    from policy.checkpoint import load_nets, read_checkpoint
+    from policy.stop import main
+
+    config = tiny_checkpoint(tmp_path / "net.pt")     # n = 1 is separated from the start
     out = tmp_path / "stopped.pt"
     assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out), "--scenes", "3"]) == 0
     assert "greedy episodes separated within 2n pushes" in capsys.readouterr().out
@@ -114,3 +121,93 @@ def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "not a checkpoint of the run" in err and err.count("\n") == 1
     assert not (tmp_path / "out.pt").exists()
+
+
+def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
+    import torch
+
+    from policy.separation_config import SeparationNetConfig
+    from policy.separation_net import SeparationNet, separated_probability
+    from policy.stop import separation_episodes
+
+    torch.manual_seed(0)
+    net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,))).eval()
+    rng = np.random.default_rng(0)
+    color = rng.integers(0, 255, size=(3, 32, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0, 0.2, size=(3, 32, 32)).astype(np.float32)
+    e = StopEpisode(1, np.array([0.4, 0.3, math.nan]), np.array([False, True, True]), color, depth)
+    (out,) = separation_episodes(net, [e])
+    p = separated_probability(net, color, depth)
+    np.testing.assert_allclose(out.q[:2], 1 - p[:2])
+    assert math.isnan(out.q[2]) and out.color is None and out.depth is None
+    np.testing.assert_array_equal(out.separated, e.separated)
+
+
+@pytest.mark.slow
+def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp_path):
+    from policy.actions import GRASP, PUSH
+    from policy.baselines import DQNPolicy
+    from policy.checkpoint import load_nets, load_separation, read_checkpoint
+    from policy.env import EnvConfig, PushGraspEnv
+    from policy.separation_config import SeparationNetConfig
+    from policy.stop import calibrate
+
+    config = tiny_checkpoint(tmp_path / "net.pt")
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
+    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=3, png=tmp_path / "sep.png",
+                    separation_scenes=4, separation_config=small)
+    assert fit["statistic"] == "1 - p(separated)" and fit["episodes"] == 3
+    state = read_checkpoint(tmp_path / "sep.pt")
+    assert state["stop_fit"] == fit and state["separation_net"]["scenes"] == 4
+    assert state["separation_net"]["states"] >= 4 and len(state["separation_net"]["history"]) == 1
+    net, stop_p = load_separation(tmp_path / "sep.pt")
+    assert net.config == small and stop_p == pytest.approx(1 - fit["threshold"])
+    assert load_nets(tmp_path / "sep.pt")[0] == config             # stop_q left as it was
+    assert load_separation(tmp_path / "net.pt") is None
+    assert (tmp_path / "sep.png").stat().st_size > 0
+
+    # the policy declines a push once p(s) >= stop_p, before any Q; grasps are untouched
+    from chid.catalogue import load_catalogue
+    from chid.sim import Simulation
+
+    sim = Simulation()
+    try:
+        env = PushGraspEnv(sim, load_catalogue(EnvConfig().catalogue), EnvConfig(split="train"))
+        obs = env.reset(0, 2)
+        loaded = DQNPolicy(checkpoint=tmp_path / "sep.pt")
+        assert loaded.separation[1] == stop_p and loaded.stop_q == -math.inf
+        _, nets = load_nets(tmp_path / "net.pt")
+        always = DQNPolicy(nets=nets, config=config, separation=(net, 0.0))
+        never = DQNPolicy(nets=nets, config=config, separation=(net, 1.01))
+        assert always.select(obs, PUSH) is None and 0 <= always.last_p_separated <= 1
+        assert math.isnan(always.last_q_action)                      # no Q was computed
+        assert never.select(obs, PUSH) is not None
+        assert never.last_p_separated == always.last_p_separated
+        assert always.select(obs, GRASP) is not None
+        unstopped = DQNPolicy(checkpoint=tmp_path / "sep.pt", stop=False)
+        assert unstopped.separation is None and unstopped.select(obs, PUSH) is not None
+    finally:
+        sim.close()
+
+
+def test_a_damaged_separation_entry_is_refused(tmp_path):
+    from policy.checkpoint import CheckpointError, load_separation, read_checkpoint, save_checkpoint
+
+    config = tiny_checkpoint(tmp_path / "net.pt")
+    state = read_checkpoint(tmp_path / "net.pt")
+    save_checkpoint(tmp_path / "bad.pt", config, state["nets"], separation_net={"config": {}})
+    with pytest.raises(CheckpointError, match="no stop_p"):
+        load_separation(tmp_path / "bad.pt")
+    save_checkpoint(tmp_path / "bad2.pt", config, state["nets"],
+                    separation_net={"config": {}, "weights": {}, "stop_p": 0.5})
+    with pytest.raises(CheckpointError, match="damaged SeparationNet"):
+        load_separation(tmp_path / "bad2.pt")
+
+
+def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
+    from policy.stop import main
+
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
+                 "--separation-scenes", "1"]) == 2
+    assert "--separation-scenes must be at least 2" in capsys.readouterr().err
+    assert not (tmp_path / "o.pt").exists()

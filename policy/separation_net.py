@@ -1,0 +1,194 @@
+"""SeparationNet: whether a scene is separated, judged from its color- and depth-state-maps; the
+learned stop's second reading (not in the paper, docs/differences.md).
+
+The paper's policy stops pushing when Action-PNet's Q "decreases to a low level" (section III-A;
+:mod:`policy.stop`). For the nets trained here that Q overlaps between separated and unseparated
+scenes (docs/policy.md, The learned stop), so the stop can read a net trained for the question
+itself: p(s), the probability that every object of s has 2 cm of clearance, from the same state
+maps the Q nets see (never the simulator's segmentation). The policy then declines a push when
+p(s) reaches a threshold that :mod:`policy.stop` fits by replaying whole episodes, as it fits Q's.
+
+Its training states are those the stop will judge: the policy's own greedy push episodes on
+held-out difficult training scenes (training kinds, n in the run's range, scene indices from
+:data:`policy.separation_config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
+fit's), each pushed for the whole budget of 2n pushes (:func:`policy.stop.stop_samples`),
+labelled by the simulator's separation check. An episode's states go to training or validation
+together; the epoch with the lowest validation loss is kept.
+
+The net: conv-BN-ReLU stages over the 4 stacked channels (color, depth), then the global max and
+mean of the last stage's features, then one linear logit. The max lets one close pair anywhere
+decide; the 8 flips and quarter turns of the map (which keep a scene's separation) augment it.
+
+``python -m policy.stop --checkpoint best.pt --out stopped.pt --separation`` records those
+episodes, trains the net, fits its threshold and embeds both in the checkpoint it writes.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from chid.config import from_dict, to_dict
+from chid.files import atomic_path
+from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+
+
+class SeparationNet(nn.Module):
+    """(B, 4, S, S) prepared maps (:func:`prepare`) -> (B,) logits of "separated"."""
+
+    def __init__(self, config: SeparationNetConfig = SeparationNetConfig()):
+        super().__init__()
+        self.config = config
+        layers, c_in = [], 4
+        for i, (c, s) in enumerate(zip(config.channels, config.strides)):
+            k = 5 if i == 0 else 3
+            layers += [nn.Conv2d(c_in, c, k, stride=s, padding=k // 2, bias=False),
+                       nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            c_in = c
+        self.trunk = nn.Sequential(*layers)
+        self.head = nn.Linear(2 * c_in, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.trunk(x)
+        return self.head(torch.cat([f.amax((2, 3)), f.mean((2, 3))], 1)).squeeze(1)
+
+
+def prepare(color: np.ndarray, depth: np.ndarray, config: SeparationNetConfig) -> torch.Tensor:
+    """(B, S, S, 3) uint8 color-state-maps and (B, S, S) depth-state-maps (m above the table) ->
+    (B, 4, s, s) float32 at ``config.input_size``: color c / 255 * 2 - 1, depth
+    clip(h / depth_range_m, 0, 1) * 2 - 1 (both in [-1, 1]; the table is depth -1)."""
+    color, depth = np.asarray(color), np.asarray(depth, np.float32)
+    size = config.input_size
+    if color.shape[1] != size:
+        import cv2
+        color = np.stack([cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA) for c in color])
+        depth = np.stack([cv2.resize(d, (size, size), interpolation=cv2.INTER_AREA) for d in depth])
+    c = torch.from_numpy(color).permute(0, 3, 1, 2).float() / 127.5 - 1
+    d = torch.from_numpy(np.clip(depth / config.depth_range_m, 0, 1)).unsqueeze(1) * 2 - 1
+    return torch.cat([c, d], 1)
+
+
+@torch.no_grad()
+def separated_probability(net: SeparationNet, color: np.ndarray, depth: np.ndarray,
+                          batch: int = 64) -> np.ndarray:
+    """p(s) of each of the (B, ...) states (:func:`prepare`'s inputs), float64 (B,)."""
+    net.eval()
+    out = [torch.sigmoid(net(prepare(color[i:i + batch], depth[i:i + batch], net.config)))
+           for i in range(0, len(color), batch)]
+    return torch.cat(out).double().numpy() if out else np.zeros(0)
+
+
+def _dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
+    """The k-th of the 8 flips and quarter turns of (B, C, S, S) maps."""
+    x = torch.rot90(x, k % 4, (2, 3))
+    return torch.flip(x, (3,)) if k >= 4 else x
+
+
+def _loss_and_hits(net, color, depth, labels, config):
+    """Summed BCE, correct count and probabilities of a batch in eval mode."""
+    logits = net(prepare(color, depth, config))
+    y = torch.from_numpy(labels.astype(np.float32))
+    loss = nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="sum")
+    return float(loss), int(((logits > 0) == (y > 0.5)).sum()), torch.sigmoid(logits).numpy()
+
+
+def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.ndarray,
+                         episode: np.ndarray, config: SeparationNetConfig = SeparationNetConfig(),
+                         seed: int = 0, progress: bool = True):
+    """Train a :class:`SeparationNet` on states (color (N, S, S, 3) uint8, depth (N, S, S) m,
+    separated (N,) bool) of the episodes ``episode`` (N,) ints, by Adam on the binary
+    cross-entropy with a random flip or quarter turn per batch; a ``config.val_share`` of the
+    episodes is held out. Returns (the net at its best validation loss, in eval mode, and the
+    history: one dict per epoch of train/validation loss and accuracy)."""
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SEPARATION_SCENES,)))
+    torch.manual_seed(seed)
+    episodes = np.unique(episode)
+    held = rng.permutation(episodes)[:max(1, round(config.val_share * len(episodes)))]
+    val = np.isin(episode, held)
+    train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
+    if not len(train_idx) or not len(val_idx):
+        raise ValueError(f"need states in both the training and validation episodes "
+                         f"({len(episodes)} episodes)")
+    separated = np.asarray(separated, bool)
+    net = SeparationNet(config)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    # the learning rate falls to 0 over the epochs (cosine): the last epochs' BatchNorm
+    # statistics settle (at a constant rate the validation accuracy swung 0.66-0.96 by epoch)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.epochs)
+    history, best, best_loss = [], None, np.inf
+    bar = tqdm(range(config.epochs), desc="SeparationNet", unit="epoch", disable=not progress)
+    for epoch in bar:
+        net.train()
+        order = rng.permutation(train_idx)
+        total = hits = 0.0
+        for i in range(0, len(order), config.batch_size):
+            b = np.sort(order[i:i + config.batch_size])
+            x = _dihedral(prepare(color[b], depth[b], config), int(rng.integers(8)))
+            y = torch.from_numpy(separated[b].astype(np.float32))
+            logits = net(x)
+            loss = nn.functional.binary_cross_entropy_with_logits(logits, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(b)
+            hits += int(((logits > 0) == (y > 0.5)).sum())
+        schedule.step()
+        net.eval()
+        v_loss = v_hits = 0.0
+        with torch.no_grad():
+            for i in range(0, len(val_idx), 64):
+                b = val_idx[i:i + 64]
+                loss, h, _ = _loss_and_hits(net, color[b], depth[b], separated[b], config)
+                v_loss, v_hits = v_loss + loss, v_hits + h
+        row = {"epoch": epoch + 1, "train_loss": total / len(train_idx),
+               "train_accuracy": hits / len(train_idx), "val_loss": v_loss / len(val_idx),
+               "val_accuracy": v_hits / len(val_idx)}
+        history.append(row)
+        if row["val_loss"] < best_loss:
+            best_loss = row["val_loss"]
+            best = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        bar.set_postfix(val_acc=f"{row['val_accuracy']:.3f}", val_loss=f"{row['val_loss']:.3f}")
+    net.load_state_dict(best)
+    return net.eval(), history
+
+
+def separation_net_state(net: SeparationNet, **extra) -> dict:
+    """The net's config and weights (and JSON-like ``extra``) as a plain dict, the entry a DQN
+    checkpoint embeds (:mod:`policy.stop`); read back by :func:`separation_net_from_state`."""
+    return {"config": to_dict(net.config), "weights": net.state_dict(), **extra}
+
+
+def separation_net_from_state(state: dict, where: str) -> SeparationNet:
+    """The net of a :func:`separation_net_state` dict, in eval mode; ValueError naming ``where``
+    when it is damaged."""
+    try:
+        net = SeparationNet(from_dict(SeparationNetConfig, state["config"]))
+        net.load_state_dict(state["weights"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{where}: damaged SeparationNet ({str(e).splitlines()[0]})") from None
+    return net.eval()
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    """Loss and accuracy per epoch, training and validation."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [r["epoch"] for r in history]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.4))
+    for split in ("train", "val"):
+        ax.plot(epochs, [r[f"{split}_loss"] for r in history], marker="o", label=split)
+        bx.plot(epochs, [r[f"{split}_accuracy"] for r in history], marker="o", label=split)
+    ax.set(xlabel="epoch", ylabel="BCE", title="SeparationNet loss")
+    bx.set(xlabel="epoch", ylabel="accuracy", title="separated or not, per state")
+    ax.legend()
+    bx.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+import torch
+
+from policy.separation_config import SeparationNetConfig
+from policy.separation_net import (
+    SeparationNet,
+    _dihedral,
+    prepare,
+    separated_probability,
+    separation_net_from_state,
+    separation_net_state,
+    train_separation_net,
+)
+
+SMALL = SeparationNetConfig(input_size=32, channels=(8, 16), strides=(2, 2), epochs=12,
+                            batch_size=16, lr=3e-3, weight_decay=0.0)
+
+
+def two_boxes(gap_px: int, rng, size: int = 32):
+    """Two 6 x 6 px boxes of random heights and colours side by side, ``gap_px`` of table
+    between them, somewhere on a ``size`` map, in a random orientation."""
+    depth = np.zeros((size, size), np.float32)
+    color = np.zeros((size, size, 3), np.uint8)
+    r, c = rng.integers(4, size - 18, size=2)
+    for c0 in (c, c + 6 + gap_px):
+        depth[r:r + 6, c0:c0 + 6] = rng.uniform(0.05, 0.15)
+        color[r:r + 6, c0:c0 + 6] = rng.integers(60, 255, size=3)
+    k = int(rng.integers(4))
+    return np.rot90(color, k).copy(), np.rot90(depth, k).copy()
+
+
+def test_prepare_scales_both_maps_into_minus_one_to_one_and_resizes():
+    color = np.full((2, 64, 64, 3), 255, np.uint8)
+    depth = np.zeros((2, 64, 64), np.float32)
+    depth[:, :, :32] = 1.0                       # above depth_range_m: clipped to 1
+    x = prepare(color, depth, SMALL)
+    assert x.shape == (2, 4, 32, 32) and x.dtype == torch.float32
+    assert torch.all(x[:, :3] == 1)
+    assert torch.all(x[:, 3, :, :16] == 1) and torch.all(x[:, 3, :, 16:] == -1)   # table: -1
+
+
+def test_the_eight_dihedral_maps_are_distinct_and_keep_the_values():
+    x = torch.arange(16.0).reshape(1, 1, 4, 4)
+    maps = [_dihedral(x, k) for k in range(8)]
+    assert len({tuple(m.flatten().tolist()) for m in maps}) == 8
+    assert all(torch.equal(m.flatten().sort().values, x.flatten()) for m in maps)
+
+
+def test_the_net_learns_whether_two_boxes_have_a_gap():
+    rng = np.random.default_rng(0)
+    gaps = rng.integers(0, 2, size=240) * 6           # touching, or 6 px apart
+    color, depth = map(np.stack, zip(*[two_boxes(int(g), rng) for g in gaps]))
+    separated = gaps > 0
+    episode = np.arange(len(gaps)) // 4               # 60 "episodes" of 4 states
+    net, history = train_separation_net(color, depth, separated, episode, SMALL, seed=0,
+                                        progress=False)
+    assert len(history) == SMALL.epochs
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    test_gaps = rng.integers(0, 2, size=60) * 6
+    tc, td = map(np.stack, zip(*[two_boxes(int(g), rng) for g in test_gaps]))
+    p = separated_probability(net, tc, td)
+    assert p.shape == (60,) and np.all((p >= 0) & (p <= 1))
+    assert np.mean((p > 0.5) == (test_gaps > 0)) >= 0.9
+
+
+def test_the_state_round_trips_and_a_damaged_one_is_refused():
+    torch.manual_seed(0)
+    net = SeparationNet(SMALL).eval()
+    rng = np.random.default_rng(1)
+    color, depth = map(np.stack, zip(*[two_boxes(3, rng) for _ in range(3)]))
+    state = separation_net_state(net, stop_p=0.7)
+    again = separation_net_from_state(state, "here")
+    assert again.config == SMALL and state["stop_p"] == 0.7
+    np.testing.assert_array_equal(separated_probability(net, color, depth),
+                                  separated_probability(again, color, depth))
+    del state["weights"]["head.bias"]
+    with pytest.raises(ValueError, match="here: damaged SeparationNet"):
+        separation_net_from_state(state, "here")
+
+
+def test_training_needs_more_than_one_episode():
+    rng = np.random.default_rng(2)
+    color, depth = map(np.stack, zip(*[two_boxes(0, rng) for _ in range(4)]))
+    with pytest.raises(ValueError, match="both the training and validation"):
+        train_separation_net(color, depth, np.zeros(4, bool), np.zeros(4, int), SMALL,
+                             progress=False)
+
+
+def test_a_bad_config_is_refused():
+    with pytest.raises(ValueError, match="one stride"):
+        SeparationNetConfig(channels=(8, 16), strides=(2,))
+    with pytest.raises(ValueError, match="multiple of 8"):
+        SeparationNetConfig(input_size=30)
