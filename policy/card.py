@@ -52,8 +52,11 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
              "headings, computed by rotating the color- and depth-state-maps to each heading, "
              "running a fully convolutional net and rotating the Q map back. The policy acts by "
              "eq. (2), masked Q with PolicyNMS" + (" (on)" if config["nms"] else " (off)") + ", and "
-             "stops pushing when the Q of the push it chooses falls below its threshold. It reads "
-             "the color- and depth-state-maps only, never the simulator's segmentation.", "",
+             + ("stops pushing once SeparationNet judges the scene separated (below). "
+                if state.get("separation_net") else
+                "stops pushing when the Q of the push it chooses falls below its threshold. ")
+             + "It reads the color- and depth-state-maps only, never the simulator's "
+             "segmentation.", "",
              "## Nets", "",
              *markdown_table(["", "value"], [
                  ["trunk", f"{qnet['trunk']} {tuple(qnet['compact_channels'])}, strides "
@@ -90,7 +93,31 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
         lines += [f"![Pushes per episode and grasp success against training steps]({curves})", "",
                   "*The run's `curves.png` (policy-train writes it).*", ""]
     lines += ["## Stop", ""]
-    if fit:
+    separation = state.get("separation_net")
+    if fit and separation:
+        net = separation["config"]
+        best = min(separation["history"], key=lambda r: r["val_loss"])
+        lines += [f"Pushing stops once SeparationNet (not in the paper: "
+                  f"[docs/differences.md](../docs/differences.md)) judges the scene separated with "
+                  f"p >= {separation['stop_p']:.4f}. It reads the {net['input_size']} px color- "
+                  f"and depth-state-maps (conv stages {tuple(net['channels'])}, strides "
+                  f"{tuple(net['strides'])}, global max and mean, one logit) and was trained "
+                  f"by `python -m policy.stop --separation` on the {separation['states']:,} states "
+                  f"({separation['separated_states']:,} separated) of this policy's greedy push "
+                  f"episodes on {separation['scenes']} held-out training scenes, labelled by the "
+                  f"simulator; epoch {best['epoch']} of {len(separation['history'])} kept, "
+                  f"validation accuracy {best['val_accuracy']:.1%}. The threshold was fitted to "
+                  f"{fit['episodes']} other greedy push episodes: replayed with that stop, "
+                  f"{fit['success']:.0%} of them end separated within 2n pushes, after "
+                  f"{fit['pushes_mean']:.2f} pushes on average; the simulator's stop would have "
+                  f"{fit['oracle_success']:.0%}. Of their {fit['states']} states, the net calls "
+                  f"{_share(fit['separated_recall'])} of the separated ones "
+                  f"({fit['separated_states']}) separated and "
+                  f"{_share(fit['unseparated_recall'])} of the others not "
+                  "([docs/policy.md](../docs/policy.md#the-learned-stop) compares it with the "
+                  f"paper's stop on Action-PNet's Q, which this checkpoint keeps at "
+                  f"{dqn['stop_q']:.4f}).", ""]
+    elif fit:
         lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
                   f"included) is below {fit['threshold']:.4f}, "
                   f"fitted by `python -m policy.stop` to {fit['episodes']} greedy push episodes "

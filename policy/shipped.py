@@ -34,6 +34,7 @@ from policy.checkpoint import (
     KINDS,
     CheckpointError,
     load_nets,
+    load_separation,
     read_checkpoint,
     save_checkpoint,
 )
@@ -68,9 +69,10 @@ def check_observation(size: int = Workspace().size) -> tuple[np.ndarray, np.ndar
     return color, depth
 
 
-def check_values(nets: dict) -> dict:
+def check_values(nets: dict, separation_net=None) -> dict:
     """{kind: (R,) largest Q of each heading over the whole map} of ``nets`` on
-    :func:`check_observation`, rounded to 1e-6."""
+    :func:`check_observation`, rounded to 1e-6; with a ``separation_net``
+    (:mod:`policy.separation_net`), also its p(separated) there as ``separated_p``."""
     from policy.qnet import q_maps
 
     color, depth = check_observation()
@@ -78,6 +80,11 @@ def check_values(nets: dict) -> dict:
     for kind in KINDS:
         q = q_maps(nets[kind], color, depth, action_angle(kind, np.arange(nets[kind].config.rotations)))
         out[kind] = [round(float(v), 6) for v in q.reshape(len(q), -1).max(axis=1)]
+    if separation_net is not None:
+        from policy.separation_net import separated_probability
+
+        out["separated_p"] = round(float(separated_probability(separation_net, color[None],
+                                                               depth[None])[0]), 6)
     return out
 
 
@@ -124,15 +131,17 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     returns the self-check entry."""
     state = read_checkpoint(checkpoint)
     config, nets = load_nets(checkpoint)
-    extra = {"check": check_values(nets)}
+    separation = load_separation(checkpoint)
+    extra = {"check": check_values(nets, separation and separation[0])}
     if run is not None:
         extra["training"] = training_summary(run)
     elif "training" in state:              # an exported file whose stop was re-fitted
         extra["training"] = state["training"]
     if evaluation is not None:
         extra["evaluation"], extra["evaluation_command"] = read_eval(evaluation)
-    if "stop_fit" in state:
-        extra["stop_fit"] = state["stop_fit"]
+    for key in ("stop_fit", "separation_net"):
+        if key in state:
+            extra[key] = state[key]
     save_checkpoint(out, config, nets, **extra)
     return extra["check"]
 
@@ -193,9 +202,11 @@ def main(argv=None) -> int:
             write_card(args.out, args.card, args.run, f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}")
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
-    config = load_nets(args.out)[0]
+    config, separation = load_nets(args.out)[0], load_separation(args.out)
+    stop = (f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None
+            else f"SeparationNet stop_p {separation[1]:.4f}")
     print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1e6:.2f} MB): preset "
-          f"{config.preset_name}, reward {config.reward}, stop_q {config.preset.dqn.stop_q:.4f}; "
+          f"{config.preset_name}, reward {config.reward}, {stop}; "
           f"config {to_dict(config)['preset']['qnet']['trunk']} trunk")
     return 0
 

@@ -100,6 +100,41 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert "TD target max of the target net" in text   # the cpu preset's target
 
 
+def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys):
+    from policy.checkpoint import load_separation
+    from policy.separation_config import SeparationNetConfig
+    from policy.separation_net import SeparationNet, separation_net_state
+
+    p = PRESETS["cpu"]
+    torch.manual_seed(0)
+    net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,)))
+    history = [{"epoch": 1, "train_loss": 0.6, "train_accuracy": 0.7, "val_loss": 0.5,
+                "val_accuracy": 0.875}]
+    fit = {"threshold": 0.4, "success": 0.5, "pushes_mean": 5.0, "oracle_success": 0.6,
+           "separated_recall": 0.9, "unseparated_recall": 0.95, "states": 100,
+           "separated_states": 30, "episodes": 10, "command": "python -m policy.stop --separation",
+           "statistic": "1 - p(separated)"}
+    ckpt = tmp_path / "sep.pt"
+    save_checkpoint(ckpt, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS}, stop_fit=fit,
+                    separation_net=separation_net_state(net, stop_p=0.6, history=history,
+                                                        scenes=12, states=120,
+                                                        separated_states=40))
+    out, card = tmp_path / "shipped.pt", tmp_path / "dqn.md"
+    assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
+                 "--out", str(out), "--card", str(card)]) == 0
+    assert "SeparationNet stop_p 0.6000" in capsys.readouterr().out
+    shipped_net, stop_p = load_separation(out)
+    assert stop_p == 0.6
+    check = read_checkpoint(out)["check"]
+    assert check["separated_p"] == check_values(load_nets(ckpt)[1], net)["separated_p"]
+    assert 0 < check["separated_p"] < 1
+    assert check["separated_p"] == check_values(load_nets(out)[1], shipped_net)["separated_p"]
+    text = card.read_text()
+    assert "stops pushing once SeparationNet judges the scene separated" in text
+    assert "p >= 0.6000" in text and "validation accuracy 87.5%" in text
+    assert "120 states (40 separated)" in text and "12 held-out training scenes" in text
+
+
 def test_the_check_observation_is_fixed_and_shows_four_objects():
     color, depth = check_observation()
     again = check_observation()
