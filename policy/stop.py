@@ -308,8 +308,8 @@ def main(argv=None) -> int:
     p.add_argument("--separation", action="store_true",
                    help="stop on SeparationNet's p(separated) instead of Q: train it on the "
                         "greedy episodes of --separation-scenes scenes first")
-    p.add_argument("--separation-scenes", type=int, default=400,
-                   help="SeparationNet's training episodes (default 400)")
+    p.add_argument("--separation-scenes", type=int, default=800,
+                   help="SeparationNet's training episodes (default 800)")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
