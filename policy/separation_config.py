@@ -22,7 +22,7 @@ class SeparationNetConfig:
     strides: tuple[int, ...] = (2, 2, 2)
     depth_range_m: float = 0.25            # depth d = clip(h / range, 0, 1), as the Q nets'
     # training
-    epochs: int = 16
+    epochs: int = 10
     batch_size: int = 32
     lr: float = 1e-3                       # Adam, cosine-annealed to 0 over the epochs
     weight_decay: float = 1e-4

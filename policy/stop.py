@@ -295,6 +295,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
 
 def main(argv=None) -> int:
     from chid.cli import OneLineParser, fail, usage_error
+    from policy.separation_config import SeparationNetConfig
 
     prog = "python -m policy.stop"
     p = OneLineParser(prog=prog, description="Fit Action-PNet's stop threshold on held-out "
@@ -308,14 +309,19 @@ def main(argv=None) -> int:
     p.add_argument("--separation", action="store_true",
                    help="stop on SeparationNet's p(separated) instead of Q: train it on the "
                         "greedy episodes of --separation-scenes scenes first")
-    p.add_argument("--separation-scenes", type=int, default=800,
-                   help="SeparationNet's training episodes (default 800)")
+    p.add_argument("--separation-scenes", type=int, default=400,
+                   help="SeparationNet's training episodes (default 400)")
+    p.add_argument("--separation-epochs", type=int, default=SeparationNetConfig().epochs,
+                   help=f"SeparationNet's epochs (default {SeparationNetConfig().epochs})")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
     if args.separation_scenes < 2:
         return usage_error(prog, f"--separation-scenes must be at least 2, "
                                  f"got {args.separation_scenes}")
+    if args.separation_epochs < 1:
+        return usage_error(prog, f"--separation-epochs must be at least 1, "
+                                 f"got {args.separation_epochs}")
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
@@ -323,7 +329,8 @@ def main(argv=None) -> int:
         fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"),
                         command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}",
                         push_net=args.push_net,
-                        separation_scenes=args.separation_scenes if args.separation else 0)
+                        separation_scenes=args.separation_scenes if args.separation else 0,
+                        separation_config=SeparationNetConfig(epochs=args.separation_epochs))
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"

@@ -210,4 +210,7 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
                  "--separation-scenes", "1"]) == 2
     assert "--separation-scenes must be at least 2" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
+                 "--separation-epochs", "0"]) == 2
+    assert "--separation-epochs must be at least 1" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
