@@ -248,8 +248,8 @@ class DQNPolicy(QMapPolicy):
     The learned stop (section III-A): a push is declined (None) when the Q of the push eq. (2)
     chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); or, for a
     checkpoint whose stop reads SeparationNet (``separation``: (net, stop_p), loaded from the
-    checkpoint when not given), when the net's p(s) that the scene is separated reaches stop_p,
-    before any Q is computed. With ``stop=False`` never (an evaluation whose push phase the
+    checkpoint when not given; False: the Q threshold even so), when the net's p(s) that the
+    scene is separated reaches stop_p, before any Q is computed. With ``stop=False`` never (an evaluation whose push phase the
     simulator ends, ``EvalConfig.stop = "oracle"``, and the training loop's held-out
     evaluations, made before the threshold is fitted). PolicyNMS is on unless the run trained
     without it (``config.nms``).
@@ -272,8 +272,9 @@ class DQNPolicy(QMapPolicy):
             separation = load_separation(checkpoint) if separation is None else separation
         self.config, self.nets = config, nets
         self.use_nms = config.nms
-        self.separation = separation if stop else None
-        self.stop_q = config.preset.dqn.stop_q if stop and separation is None else -math.inf
+        self.separation = separation if stop and separation else None
+        self.stop_q = (config.preset.dqn.stop_q if stop and self.separation is None
+                       else -math.inf)
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
         self.last_q_action = float("nan")  # the Q of the action the last select() chose

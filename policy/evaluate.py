@@ -49,7 +49,7 @@ from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import BenchmarkScene, ScenesFile, ScenesFileError, scene_from_sim
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
-STOPS = ("oracle", "learned")
+STOPS = ("oracle", "learned", "q")
 # The paper reports "the mean and standard variance of pushing times in 25 tests" (section IV)
 # without an estimator; we describe the tests themselves: the population standard deviation
 # (numpy's default, ddof = 0; the sample estimate, ddof = 1, is sqrt(T / (T - 1)) times larger,
@@ -71,8 +71,10 @@ class EvalConfig:
     prnet: str | None = None               # PR-Net checkpoint for reward "prnet" (None: shipped)
     checkpoint: str | None = None          # policy-train checkpoint, for policy "dqn"
     # Who ends the push phase: "oracle", the simulator's separation check (the same rule for
-    # every policy), or "learned", the policy itself (declining a push: the DQN's push Q falls
-    # below its stop threshold). policy-eval's default is "learned" for learned policies.
+    # every policy), or "learned", the policy itself (declining a push: for the DQN, its
+    # checkpoint's stop, SeparationNet where it has one, else its push Q below stop_q), or "q",
+    # for the DQN only, its push Q below stop_q even where a SeparationNet is present (the
+    # paper's reading). policy-eval's default is "learned" for learned policies.
     stop: str = "oracle"
     # A benchmark scene file (policy.scenes_file) to play instead of seeded scenes; policy-eval
     # then sets ``objects`` to the file's range of n, ``scenes_per_n`` to the most scenes of one
@@ -218,7 +220,8 @@ def summarize(rows: list[dict]) -> list[dict]:
 
 def results_title(config: EvalConfig) -> str:
     where = f", scenes of `{config.scenes}`" if config.scenes else ""
-    return f"Policy `{config.policy}`, push phase ended by the {config.stop} stop{where}"
+    stop = "q stop (Action-PNet's push Q)" if config.stop == "q" else f"{config.stop} stop"
+    return f"Policy `{config.policy}`, push phase ended by the {stop}{where}"
 
 
 def results_table(summary: list[dict]) -> str:
@@ -289,7 +292,9 @@ def policy_arguments(config: EvalConfig) -> dict:
     arguments = {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
     policy = ALL_POLICIES.get(config.policy)        # an unknown name: make_policy says so
     if policy is not None and policy.learned_stop:
-        arguments["stop"] = config.stop == "learned"
+        arguments["stop"] = config.stop != "oracle"
+        if config.stop == "q":
+            arguments["separation"] = False
     return arguments
 
 
@@ -465,8 +470,10 @@ def get_args_parser():
     p.add_argument("--checkpoint", help="policy-train checkpoint for --policy dqn (default: the "
                    "shipped weights)")
     p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
-                   "separation check (oracle) or the policy (learned); default: learned for "
-                   "learned policies (dqn), oracle for the scripted ones")
+                   "separation check (oracle), the policy (learned: for dqn its checkpoint's "
+                   "stop), or for dqn its push Q threshold even where the checkpoint has a "
+                   "SeparationNet (q); default: learned for learned policies (dqn), oracle for "
+                   "the scripted ones")
     p.add_argument("--workers", type=int, help="processes of the local backend (default 1)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="this machine's processes (--workers) or an episode per task on a Ray "
@@ -510,6 +517,9 @@ def cli(argv=None) -> int:
     elif not learned and args.checkpoint is not None:
         return usage_error(prog, f"--checkpoint is for learned policies; --policy {args.policy} "
                                  f"takes none")
+    if not learned and args.stop == "q":
+        return usage_error(prog, f"--stop q reads a DQN's push Q; --policy {args.policy} has "
+                                 f"none (use oracle or learned)")
     seeded_flags = [f for f, v in (("--objects", args.objects), ("--scenes-per-n", args.scenes_per_n))
                     if v is not None]
     if args.scenes is not None and seeded_flags:

@@ -140,6 +140,40 @@ def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsy
     assert policy_arguments(EvalConfig(policy="heuristic")) == {}
 
 
+
+@pytest.mark.slow
+def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_push_q(tmp_path,
+                                                                                    capsys):
+    import dataclasses
+
+    from policy.checkpoint import save_checkpoint
+    from policy.dqn_config import PRESETS, TrainConfig
+    from policy.qnet import QNet
+    from policy.separation_config import SeparationNetConfig
+    from policy.separation_net import SeparationNet, separation_net_state
+
+    # Q never stops (stop_q below every Q), SeparationNet always does (stop_p = 0)
+    p = PRESETS["cpu"]
+    config = TrainConfig(preset=dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, stop_q=-1e9)))
+    net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,)))
+    save_checkpoint(tmp_path / "sep.pt", config, {k: QNet(p.qnet) for k in ("push", "grasp")},
+                    separation_net=separation_net_state(net, stop_p=0.0))
+    for stop, pushes in (("learned", 0), ("q", 2)):
+        out = tmp_path / f"eval-{stop}"
+        assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / "sep.pt"), "--stop", stop,
+                    "--objects", "3", "3", "--scenes-per-n", "1", "--max-pushes", "2",
+                    "--grasps-per-object", "1", "--no-progress", "--out", str(out)]) == 0
+        row = next(csv.DictReader(open(out / "episodes.csv")))
+        assert float(row["score_start"]) < 1 and int(row["pushes"]) == pushes, (stop, row)
+    assert "ended by the q stop (Action-PNet's push Q)" in (out / "table.md").read_text()
+    assert policy_arguments(EvalConfig(policy="dqn", stop="q")) == {"stop": True,
+                                                                     "separation": False}
+    capsys.readouterr()
+    assert cli(["--policy", "heuristic", "--stop", "q", "--out", str(tmp_path / "h")]) == 2
+    err = capsys.readouterr().err
+    assert "--stop q reads a DQN's push Q" in err and err.count("\n") == 1
+    assert not (tmp_path / "h").exists()
+
 # --- the protocol's statistics on scripted episodes and constructed rows -------------------------
 
 class ScriptedEnv:

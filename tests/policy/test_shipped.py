@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy.checkpoint import KINDS, CheckpointError, load_nets, read_checkpoint, save_checkpoint
+from policy.checkpoint import (KINDS, CheckpointError, load_nets, load_separation,
+                               read_checkpoint, save_checkpoint)
 from policy.dqn_config import PRESETS, TrainConfig
 from policy.qnet import QNet
 from policy.shipped import (EVAL_COLUMNS, check_observation, check_values, export, main,
@@ -21,18 +22,22 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert not {"targets", "optimizers", "replay", "rng", "torch_rng"} & set(state)
     config, _ = load_nets(path)
     assert config.preset_name == "cpu" and config.reward == "prnet"
-    fit = state["stop_fit"]
-    assert config.preset.dqn.stop_q == fit["threshold"] and 0 < fit["success"] <= fit["oracle_success"]
+    fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.stop --separation)
+    assert fit["statistic"] == "1 - p(separated)" and 0 < fit["success"] <= fit["oracle_success"]
+    net, stop_p = load_separation(path)
+    assert stop_p == pytest.approx(1 - fit["threshold"]) and 0 < stop_p < 1
+    assert sum(p.numel() for p in net.parameters()) < 1e5
     assert [r["n"] for r in state["evaluation"]] == [3, 4, 5, 6, 7, 8]
     assert all(r["scenes"] == 25 for r in state["evaluation"])
 
 
 def test_the_shipped_nets_reproduce_their_recorded_q_values():
     recorded = read_checkpoint(shipped_checkpoint())["check"]
-    now = check_values(load_nets(shipped_checkpoint())[1])
+    now = check_values(load_nets(shipped_checkpoint())[1], load_separation(shipped_checkpoint())[0])
     for kind in KINDS:
         assert len(now[kind]) == 16
         np.testing.assert_allclose(now[kind], recorded[kind], atol=1e-4)
+    assert now["separated_p"] == pytest.approx(recorded["separated_p"], abs=1e-4)
 
 
 @pytest.mark.slow
@@ -101,7 +106,6 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
 
 
 def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys):
-    from policy.checkpoint import load_separation
     from policy.separation_config import SeparationNetConfig
     from policy.separation_net import SeparationNet, separation_net_state
 
