@@ -12,7 +12,9 @@ from policy.actions import GRASP, PUSH
 
 
 def _pct(v: float) -> str:
-    return f"{v:.0f}" if float(v).is_integer() else f"{v:.1f}"
+    """A percentage to one decimal, whole ones without it (56.00000000000001 -> "56")."""
+    v = round(float(v), 1)
+    return f"{v:.0f}" if v.is_integer() else f"{v:.1f}"
 
 
 def _share(v: float | None) -> str:
@@ -114,9 +116,10 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   f"{_share(fit['separated_recall'])} of the separated ones "
                   f"({fit['separated_states']}) separated and "
                   f"{_share(fit['unseparated_recall'])} of the others not "
-                  "([docs/policy.md](../docs/policy.md#the-learned-stop) compares it with the "
-                  f"paper's stop on Action-PNet's Q, which this checkpoint keeps at "
-                  f"{dqn['stop_q']:.4f}).", ""]
+                  "([docs/policy.md](../docs/policy.md#separationnet-a-stop-that-reads-the-scene) "
+                  "compares it with the paper's stop on Action-PNet's Q, which this checkpoint "
+                  f"keeps at {dqn['stop_q']:.4f}: `policy-eval --policy dqn --stop q` evaluates "
+                  "that one).", ""]
     elif fit:
         lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
                   f"included) is below {fit['threshold']:.4f}, "
