@@ -4,15 +4,16 @@ self-check.
 ``DQNPolicy()`` with no checkpoint, and ``policy-eval --policy dqn`` without ``--checkpoint``,
 load :func:`shipped_checkpoint` (data_cards/dqn-cpu.md is its model card). The file is a DQN
 checkpoint (:mod:`policy.checkpoint`, read with weights-only loading) cut down to what acting
-needs: the run's config (its learned stop threshold included, :mod:`policy.stop`) and both nets,
+needs: the run's config (its Q stop threshold included, :mod:`policy.stop`), both nets and,
+where the stop reads it, SeparationNet with its threshold (:mod:`policy.separation_net`),
 plus the training summary, the evaluation it scored, and a self-check: the nets' largest Q per
-heading on a constructed observation (:func:`check_observation`, numpy only), so a fresh install
-can confirm that it computes what the exported nets computed.
+heading on a constructed observation (:func:`check_observation`, numpy only), and SeparationNet's
+p there, so a fresh install can confirm that it computes what the exported nets computed.
 
 Made by (data_cards/dqn-cpu.md gives the whole sequence)::
 
     policy-train --out runs/dqn
-    python -m policy.stop --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt
+    python -m policy.stop --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt --separation
     policy-eval --policy dqn --checkpoint runs/dqn/stopped.pt --out runs/dqn/eval
     python -m policy.shipped --checkpoint runs/dqn/stopped.pt --run runs/dqn --eval runs/dqn/eval
 """

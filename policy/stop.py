@@ -23,6 +23,12 @@ more often (docs/policy.md, The learned stop, gives both comparisons).
 ``python -m policy.stop --checkpoint best.pt --out stopped.pt`` writes a copy of the checkpoint
 whose config carries t as ``DQNConfig.stop_q`` and whose ``stop_fit`` entry records the fit, and
 a PNG of q(s) by class and of the success against t.
+
+With ``--separation`` the statistic is 1 - p(s), p(s) SeparationNet's probability that s is
+separated (:mod:`policy.separation_net`, not in the paper): the net is trained first on the
+policy's greedy push episodes of other held-out scenes, then the same replay fits its
+threshold, and the copy carries both in its ``separation_net`` entry (``stop_p`` = 1 - t);
+``stop_q`` stays as it was.
 """
 from __future__ import annotations
 
