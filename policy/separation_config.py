@@ -27,6 +27,11 @@ class SeparationNetConfig:
     lr: float = 1e-3                       # Adam, cosine-annealed to 0 over the epochs
     weight_decay: float = 1e-4
     val_share: float = 0.15                # of the episodes, held out to pick the best epoch
+    # Colour augmentation (off by default): per batch a random order of the R, G, B channels,
+    # and per state a gain in [1 - color_gain, 1 + color_gain] on the colour; the kinds of the
+    # test split have palettes of their own, which the net should not learn by heart.
+    color_augment: bool = False
+    color_gain: float = 0.3
 
     def __post_init__(self):
         if self.input_size < 16 or self.input_size % 8:
@@ -38,3 +43,5 @@ class SeparationNetConfig:
             raise ValueError("depth_range_m, epochs, batch_size and lr must be positive")
         if not 0 < self.val_share < 1:
             raise ValueError("val_share must lie in (0, 1)")
+        if not 0 <= self.color_gain < 1:
+            raise ValueError("color_gain must lie in [0, 1)")

@@ -86,6 +86,15 @@ def _dihedral(x: torch.Tensor, k: int) -> torch.Tensor:
     return torch.flip(x, (3,)) if k >= 4 else x
 
 
+def _color_augment(x: torch.Tensor, rng: np.random.Generator, gain: float) -> torch.Tensor:
+    """Prepared maps (:func:`prepare`) with their R, G, B channels in a random order and each
+    state's colour scaled by a random gain in [1 - gain, 1 + gain] (in [0, 1] colour units,
+    clipped); depth untouched."""
+    color = (x[:, list(rng.permutation(3))] + 1) / 2
+    g = torch.from_numpy(rng.uniform(1 - gain, 1 + gain, size=(len(x), 1, 1, 1)).astype(np.float32))
+    return torch.cat([(color * g).clamp(0, 1) * 2 - 1, x[:, 3:]], 1)
+
+
 def _loss_and_hits(net, color, depth, labels, config):
     """Summed BCE, correct count and probabilities of a batch in eval mode."""
     logits = net(prepare(color, depth, config))
@@ -99,7 +108,8 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
                          seed: int = 0, progress: bool = True):
     """Train a :class:`SeparationNet` on states (color (N, S, S, 3) uint8, depth (N, S, S) m,
     separated (N,) bool) of the episodes ``episode`` (N,) ints, by Adam on the binary
-    cross-entropy with a random flip or quarter turn per batch; a ``config.val_share`` of the
+    cross-entropy with a random flip or quarter turn per batch (and with ``config.color_augment``
+:func:`_color_augment`); a ``config.val_share`` of the
     episodes is held out. Returns (the net at its best validation loss, in eval mode, and the
     history: one dict per epoch of train/validation loss and accuracy)."""
     from tqdm import tqdm
@@ -128,6 +138,8 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
         for i in range(0, len(order), config.batch_size):
             b = np.sort(order[i:i + config.batch_size])
             x = _dihedral(prepare(color[b], depth[b], config), int(rng.integers(8)))
+            if config.color_augment:
+                x = _color_augment(x, rng, config.color_gain)
             y = torch.from_numpy(separated[b].astype(np.float32))
             logits = net(x)
             loss = nn.functional.binary_cross_entropy_with_logits(logits, y)

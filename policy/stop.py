@@ -319,6 +319,8 @@ def main(argv=None) -> int:
                    help="SeparationNet's training episodes (default 400)")
     p.add_argument("--separation-epochs", type=int, default=SeparationNetConfig().epochs,
                    help=f"SeparationNet's epochs (default {SeparationNetConfig().epochs})")
+    p.add_argument("--separation-color-augment", action="store_true",
+                   help="train SeparationNet with shuffled colour channels and colour gains")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
@@ -336,7 +338,9 @@ def main(argv=None) -> int:
                         command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}",
                         push_net=args.push_net,
                         separation_scenes=args.separation_scenes if args.separation else 0,
-                        separation_config=SeparationNetConfig(epochs=args.separation_epochs))
+                        separation_config=SeparationNetConfig(
+                            epochs=args.separation_epochs,
+                            color_augment=args.separation_color_augment))
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"

@@ -92,3 +92,24 @@ def test_a_bad_config_is_refused():
         SeparationNetConfig(channels=(8, 16), strides=(2,))
     with pytest.raises(ValueError, match="multiple of 8"):
         SeparationNetConfig(input_size=30)
+
+
+def test_colour_augmentation_permutes_and_scales_colour_and_keeps_depth():
+    from policy.separation_net import _color_augment
+
+    rng = np.random.default_rng(3)
+    color = np.zeros((2, 16, 16, 3), np.uint8)
+    color[..., 0] = 255                                   # pure red
+    depth = np.full((2, 16, 16), 0.1, np.float32)
+    x = prepare(color, depth, SeparationNetConfig(input_size=16))
+    seen = set()
+    for _ in range(30):
+        y = _color_augment(x, rng, 0.3)
+        assert torch.equal(y[:, 3], x[:, 3])              # depth untouched
+        assert torch.all(y[:, :3] >= -1) and torch.all(y[:, :3] <= 1)
+        lit = (y[0, :3, 0, 0] > -1).nonzero().flatten().tolist()
+        assert len(lit) == 1                              # one channel carries the red
+        seen.add(lit[0])
+        level = float(y[0, lit[0], 0, 0] + 1) / 2
+        assert 0.7 - 1e-6 <= level <= 1.0                 # gain 0.7 .. 1.3, clipped at 1
+    assert seen == {0, 1, 2}
