@@ -249,10 +249,10 @@ class DQNPolicy(QMapPolicy):
     chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); or, for a
     checkpoint whose stop reads SeparationNet (``separation``: (net, stop_p), loaded from the
     checkpoint when not given; False: the Q threshold even so), when the net's p(s) that the
-    scene is separated reaches stop_p, before any Q is computed. With ``stop=False`` never (an evaluation whose push phase the
-    simulator ends, ``EvalConfig.stop = "oracle"``, and the training loop's held-out
-    evaluations, made before the threshold is fitted). PolicyNMS is on unless the run trained
-    without it (``config.nms``).
+    scene is separated reaches stop_p, before any Q is computed. With ``stop=False`` never (an
+    evaluation whose push phase the simulator ends, ``EvalConfig.stop = "oracle"``, and the
+    training loop's held-out evaluations, made before the threshold is fitted). PolicyNMS is
+    on unless the run trained without it (``config.nms``).
     """
 
     name = "dqn"

@@ -24,14 +24,11 @@ episodes, trains the net, fits its threshold and embeds both in the checkpoint i
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 from torch import nn
 
 from chid.config import from_dict, to_dict
-from chid.files import atomic_path
 from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
 
 
@@ -96,11 +93,11 @@ def _color_augment(x: torch.Tensor, rng: np.random.Generator, gain: float) -> to
 
 
 def _loss_and_hits(net, color, depth, labels, config):
-    """Summed BCE, correct count and probabilities of a batch in eval mode."""
+    """Summed BCE and correct count of a batch (the net in eval mode)."""
     logits = net(prepare(color, depth, config))
     y = torch.from_numpy(labels.astype(np.float32))
     loss = nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="sum")
-    return float(loss), int(((logits > 0) == (y > 0.5)).sum()), torch.sigmoid(logits).numpy()
+    return float(loss), int(((logits > 0) == (y > 0.5)).sum())
 
 
 def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.ndarray,
@@ -108,9 +105,9 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
                          seed: int = 0, progress: bool = True):
     """Train a :class:`SeparationNet` on states (color (N, S, S, 3) uint8, depth (N, S, S) m,
     separated (N,) bool) of the episodes ``episode`` (N,) ints, by Adam on the binary
-    cross-entropy with a random flip or quarter turn per batch (and with ``config.color_augment``
-:func:`_color_augment`); a ``config.val_share`` of the
-    episodes is held out. Returns (the net at its best validation loss, in eval mode, and the
+    cross-entropy with a random flip or quarter turn per batch (and, with
+    ``config.color_augment``, :func:`_color_augment`); a ``config.val_share`` of the episodes
+    is held out. Returns (the net at its best validation loss, in eval mode, and the
     history: one dict per epoch of train/validation loss and accuracy)."""
     from tqdm import tqdm
 
@@ -154,7 +151,7 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
         with torch.no_grad():
             for i in range(0, len(val_idx), 64):
                 b = val_idx[i:i + 64]
-                loss, h, _ = _loss_and_hits(net, color[b], depth[b], separated[b], config)
+                loss, h = _loss_and_hits(net, color[b], depth[b], separated[b], config)
                 v_loss, v_hits = v_loss + loss, v_hits + h
         row = {"epoch": epoch + 1, "train_loss": total / len(train_idx),
                "train_accuracy": hits / len(train_idx), "val_loss": v_loss / len(val_idx),
@@ -183,24 +180,3 @@ def separation_net_from_state(state: dict, where: str) -> SeparationNet:
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise ValueError(f"{where}: damaged SeparationNet ({str(e).splitlines()[0]})") from None
     return net.eval()
-
-
-def plot_history(history: list[dict], path: Path) -> None:
-    """Loss and accuracy per epoch, training and validation."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    epochs = [r["epoch"] for r in history]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for split in ("train", "val"):
-        ax.plot(epochs, [r[f"{split}_loss"] for r in history], marker="o", label=split)
-        bx.plot(epochs, [r[f"{split}_accuracy"] for r in history], marker="o", label=split)
-    ax.set(xlabel="epoch", ylabel="BCE", title="SeparationNet loss")
-    bx.set(xlabel="epoch", ylabel="accuracy", title="separated or not, per state")
-    ax.legend()
-    bx.legend()
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)

@@ -206,11 +206,25 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
     plt.close(fig)
 
 
-def stacked_states(episodes: list[StopEpisode]):
-    """(color, depth, separated, episode index) of every state of ``episodes`` (maps kept)."""
-    return (np.concatenate([e.color for e in episodes]), np.concatenate([e.depth for e in episodes]),
-            np.concatenate([e.separated for e in episodes]),
-            np.concatenate([np.full(len(e.q), i) for i, e in enumerate(episodes)]))
+def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, int],
+                      pushes_per_object: int, config):
+    """SeparationNet trained (:func:`policy.separation_net.train_separation_net`, ``config``)
+    on every state of ``policy``'s greedy push episodes (:func:`stop_samples`, maps kept) on
+    ``scenes`` scenes from :data:`policy.separation_config.SEPARATION_SCENES`, and the entries
+    the checkpoint records of it (history, scenes, state counts); the maps are let go here."""
+    from policy.separation_config import SEPARATION_SCENES
+    from policy.separation_net import train_separation_net
+
+    episodes = stop_samples(env, policy, seed, scenes, objects, pushes_per_object,
+                            first=SEPARATION_SCENES, keep_maps=True,
+                            progress="SeparationNet's episodes")
+    separated = np.concatenate([e.separated for e in episodes])
+    net, history = train_separation_net(
+        np.concatenate([e.color for e in episodes]), np.concatenate([e.depth for e in episodes]),
+        separated, np.concatenate([np.full(len(e.q), i) for i, e in enumerate(episodes)]),
+        config, seed)
+    return net, {"history": history, "scenes": scenes, "states": int(len(separated)),
+                 "separated_states": int(separated.sum())}
 
 
 def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
@@ -244,8 +258,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
     from policy.env import EnvConfig, PushGraspEnv
     from policy.rewards import make_push_reward
-    from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
-    from policy.separation_net import separation_net_state, train_separation_net
+    from policy.separation_config import SeparationNetConfig
+    from policy.separation_net import separation_net_state
 
     config, nets = load_nets(checkpoint)
     source = None
@@ -267,12 +281,9 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
                            make_push_reward("ground_truth"))    # the reward plays no part here
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         if separation_scenes:
-            train = stacked_states(stop_samples(env, policy, seed, separation_scenes,
-                                                config.objects, config.pushes_per_object,
-                                                first=SEPARATION_SCENES, keep_maps=True,
-                                                progress="SeparationNet's episodes"))
-            net, history = train_separation_net(*train, separation_config or SeparationNetConfig(),
-                                                seed)
+            net, trained = train_on_episodes(env, policy, seed, separation_scenes,
+                                             config.objects, config.pushes_per_object,
+                                             separation_config or SeparationNetConfig())
         episodes = stop_samples(env, policy, seed, scenes, config.objects,
                                 config.pushes_per_object, keep_maps=net is not None,
                                 progress="stop fit's episodes")
@@ -289,9 +300,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
         config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
     else:
-        extra["separation_net"] = separation_net_state(
-            net, stop_p=1 - fit["threshold"], history=history, scenes=separation_scenes,
-            states=int(len(train[2])), separated_states=int(train[2].sum()))
+        extra["separation_net"] = separation_net_state(net, stop_p=1 - fit["threshold"],
+                                                       **trained)
     save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit, **extra)
     if png is not None:
         plot_fit(episodes, fit, Path(png), config.pushes_per_object,
