@@ -21,6 +21,20 @@ def pytest_unconfigure(config):
     shutil.rmtree(getattr(config, "_chid_cache", ""), ignore_errors=True)
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test, then the caller's count again. Tiny convolutions run
+    fastest on one thread, and a short training run's float rounding, and so its trajectory,
+    depends on the thread count: one count makes the test one computation under -n 0 and
+    under xdist's workers alike."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def small_config():
     from chid.config import GenerateConfig

@@ -167,15 +167,6 @@ def toy_transitions(size):
     return color, depth, [(rewarded, 1.0, True)] + [(a, 0.0, False) for a in others]
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny convolutions run fastest on one thread, and far slower on a busy shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("double", [False, True], ids=["dqn", "double-dqn"])
 def test_a_tiny_run_learns_which_pixel_pays(one_thread, double):

@@ -53,21 +53,24 @@ def replay_td(trainer, online_state, kind=PUSH) -> float:
 
 
 @pytest.mark.slow
-def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path):
-    # 10x the paper's learning rate, so that 40 steps show it (at 1e-4, 60 steps: -10%)
-    config = tiny(40, 0)
+def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path, one_thread):
+    # 10x the paper's learning rate, so that 80 steps show it (at 1e-4, 60 steps: -10%). At 40
+    # steps the fall ranged over 0.52-0.84x of the start across seeds and thread counts, at 80
+    # over 0.42-0.80x; this seed on one thread: 0.63x
+    steps = 80
+    config = tiny(steps, 0)
     config = dataclasses.replace(config, preset=dataclasses.replace(
         config.preset, dqn=dataclasses.replace(config.preset.dqn, lr=1e-3)))
     trainer = Trainer(config, tmp_path)
     initial = copy.deepcopy(trainer.nets[PUSH].state_dict())
     try:
-        while trainer.state.phase_step < 40:            # the push phase, by hand, to keep its replay
+        while trainer.state.phase_step < steps:         # the push phase, by hand, to keep its replay
             trainer.state.rows.append(trainer.episode(PUSH))
-        # no target sync within 40 updates: the target is the initial net, so the TD error on
+        # no target sync within these updates: the target is the initial net, so the TD error on
         # the stored transitions measures the online net's fit alone
         # (updates start once learning_starts transitions are stored)
         first = config.preset.dqn.learning_starts - 1
-        assert trainer.state.updates[PUSH] == 40 - first < config.preset.dqn.target_update
+        assert trainer.state.updates[PUSH] == steps - first < config.preset.dqn.target_update
         before = replay_td(trainer, initial)
         after = replay_td(trainer, trainer.nets[PUSH].state_dict())
         assert after < 0.8 * before, (before, after)
