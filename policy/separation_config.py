@@ -21,6 +21,9 @@ class SeparationNetConfig:
     channels: tuple[int, ...] = (16, 32, 64)
     strides: tuple[int, ...] = (2, 2, 2)
     depth_range_m: float = 0.25            # depth d = clip(h / range, 0, 1), as the Q nets'
+    # The color-state-map beside the depth (the Q nets' inputs); False: depth alone, blind to
+    # the palettes of the kinds, and to a seam between touching objects of one height.
+    color: bool = True
     # training
     epochs: int = 10
     batch_size: int = 32
@@ -45,3 +48,5 @@ class SeparationNetConfig:
             raise ValueError("val_share must lie in (0, 1)")
         if not 0 <= self.color_gain < 1:
             raise ValueError("color_gain must lie in [0, 1)")
+        if self.color_augment and not self.color:
+            raise ValueError("color_augment needs the colour input (color=True)")

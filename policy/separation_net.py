@@ -33,12 +33,13 @@ from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
 
 
 class SeparationNet(nn.Module):
-    """(B, 4, S, S) prepared maps (:func:`prepare`) -> (B,) logits of "separated"."""
+    """(B, C, S, S) prepared maps (:func:`prepare`: C = 4, or 1 without colour) -> (B,) logits
+    of "separated"."""
 
     def __init__(self, config: SeparationNetConfig = SeparationNetConfig()):
         super().__init__()
         self.config = config
-        layers, c_in = [], 4
+        layers, c_in = [], 4 if config.color else 1
         for i, (c, s) in enumerate(zip(config.channels, config.strides)):
             k = 5 if i == 0 else 3
             layers += [nn.Conv2d(c_in, c, k, stride=s, padding=k // 2, bias=False),
@@ -55,15 +56,18 @@ class SeparationNet(nn.Module):
 def prepare(color: np.ndarray, depth: np.ndarray, config: SeparationNetConfig) -> torch.Tensor:
     """(B, S, S, 3) uint8 color-state-maps and (B, S, S) depth-state-maps (m above the table) ->
     (B, 4, s, s) float32 at ``config.input_size``: color c / 255 * 2 - 1, depth
-    clip(h / depth_range_m, 0, 1) * 2 - 1 (both in [-1, 1]; the table is depth -1)."""
+    clip(h / depth_range_m, 0, 1) * 2 - 1 (both in [-1, 1]; the table is depth -1); without
+    ``config.color``, (B, 1, s, s), the depth alone."""
     color, depth = np.asarray(color), np.asarray(depth, np.float32)
     size = config.input_size
     if color.shape[1] != size:
         import cv2
         color = np.stack([cv2.resize(c, (size, size), interpolation=cv2.INTER_AREA) for c in color])
         depth = np.stack([cv2.resize(d, (size, size), interpolation=cv2.INTER_AREA) for d in depth])
-    c = torch.from_numpy(color).permute(0, 3, 1, 2).float() / 127.5 - 1
     d = torch.from_numpy(np.clip(depth / config.depth_range_m, 0, 1)).unsqueeze(1) * 2 - 1
+    if not config.color:
+        return d
+    c = torch.from_numpy(color).permute(0, 3, 1, 2).float() / 127.5 - 1
     return torch.cat([c, d], 1)
 
 
@@ -143,7 +147,7 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(b)
+            total += float(loss.detach()) * len(b)
             hits += int(((logits > 0) == (y > 0.5)).sum())
         schedule.step()
         net.eval()

@@ -46,6 +46,8 @@ CASES = {
     "q_bias.py": (["--scenes", 1], "bias q(s, a) - g"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
                          "--repeats", 1], "ray / local"),
+    "separation_transfer.py": (["--scenes", 6, "--fit-scenes", 2, "--transfer-scenes", 2,
+                                "--epochs", 1, "--threads", 1], "b states right"),
     "storage.py": (["--file", "{file}"], "identical"),
 }
 

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +40,10 @@ def test_prepare_scales_both_maps_into_minus_one_to_one_and_resizes():
     assert x.shape == (2, 4, 32, 32) and x.dtype == torch.float32
     assert torch.all(x[:, :3] == 1)
     assert torch.all(x[:, 3, :, :16] == 1) and torch.all(x[:, 3, :, 16:] == -1)   # table: -1
+    depth_only = dataclasses.replace(SMALL, color=False)
+    d = prepare(color, depth, depth_only)
+    assert d.shape == (2, 1, 32, 32) and torch.equal(d[:, 0], x[:, 3])
+    assert SeparationNet(depth_only)(d).shape == (2,)
 
 
 def test_the_eight_dihedral_maps_are_distinct_and_keep_the_values():
@@ -47,15 +53,17 @@ def test_the_eight_dihedral_maps_are_distinct_and_keep_the_values():
     assert all(torch.equal(m.flatten().sort().values, x.flatten()) for m in maps)
 
 
-def test_the_net_learns_whether_two_boxes_have_a_gap():
+@pytest.mark.parametrize("color", [True, False], ids=["color+depth", "depth"])
+def test_the_net_learns_whether_two_boxes_have_a_gap(color):
+    config = dataclasses.replace(SMALL, color=color)
     rng = np.random.default_rng(0)
     gaps = rng.integers(0, 2, size=240) * 6           # touching, or 6 px apart
-    color, depth = map(np.stack, zip(*[two_boxes(int(g), rng) for g in gaps]))
+    maps, depth = map(np.stack, zip(*[two_boxes(int(g), rng) for g in gaps]))
     separated = gaps > 0
     episode = np.arange(len(gaps)) // 4               # 60 "episodes" of 4 states
-    net, history = train_separation_net(color, depth, separated, episode, SMALL, seed=0,
+    net, history = train_separation_net(maps, depth, separated, episode, config, seed=0,
                                         progress=False)
-    assert len(history) == SMALL.epochs
+    assert len(history) == config.epochs
     assert history[-1]["train_loss"] < history[0]["train_loss"]
     test_gaps = rng.integers(0, 2, size=60) * 6
     tc, td = map(np.stack, zip(*[two_boxes(int(g), rng) for g in test_gaps]))
@@ -92,6 +100,8 @@ def test_a_bad_config_is_refused():
         SeparationNetConfig(channels=(8, 16), strides=(2,))
     with pytest.raises(ValueError, match="multiple of 8"):
         SeparationNetConfig(input_size=30)
+    with pytest.raises(ValueError, match="needs the colour input"):
+        SeparationNetConfig(color=False, color_augment=True)
 
 
 def test_colour_augmentation_permutes_and_scales_colour_and_keeps_depth():

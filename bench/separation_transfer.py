@@ -1,0 +1,138 @@
+"""How well SeparationNet, the learned stop's judgement of a scene, carries to object kinds it
+never saw, measured without the test split.
+
+The 15 training kinds are split in two: SeparationNet trains on greedy push episodes of scenes
+made of 10 of them (kinds A) and its threshold is fitted on other A scenes, as ``python -m
+policy.stop --separation`` does on all 15; it is then judged on scenes made of the other 5
+(kinds B), which the push net saw in training but SeparationNet did not. The test split's kinds
+are unseen by both nets; B is the nearest check that leaves them unseen. For each variant of
+the net's config the report gives, on the A fit episodes and on the B episodes, the share of
+episodes that the fitted stop ends separated within 2n pushes (beside the oracle stop's) and
+the share of separated and of unseparated states it reads right; the Q stop (the checkpoint's
+``stop_q`` fitted again on the A episodes) is the reference row.
+
+    python bench/separation_transfer.py                           # the shipped policy's nets
+    python bench/separation_transfer.py --checkpoint runs/dqn/best.pt --variants default depth
+"""
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+import torch
+
+from chid.catalogue import Catalogue, load_catalogue
+from chid.sim import Simulation
+from policy.baselines import DQNPolicy
+from policy.checkpoint import load_nets
+from policy.env import EnvConfig, PushGraspEnv
+from policy.rewards import make_push_reward
+from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+from policy.separation_net import train_separation_net
+from policy.shipped import shipped_checkpoint
+from policy.stop import (STOP_SCENES, fit_threshold, separation_episodes, stop_outcome,
+                         stop_samples)
+
+TRANSFER_SCENES = 5_000_000     # the B episodes' scene indices (past SeparationNet's and the fit's)
+VARIANTS = {
+    "default": SeparationNetConfig(),
+    "depth": SeparationNetConfig(color=False),
+    "color-augment": SeparationNetConfig(color_augment=True),
+    "wide": SeparationNetConfig(channels=(32, 64, 128)),
+}
+
+
+def held_out_kinds(catalogue: Catalogue, every: int = 3) -> set[str]:
+    """Kinds B: every ``every``-th training kind by name (5 of the built-in 15)."""
+    return set(sorted(k.name for k in catalogue.in_split("train"))[::every])
+
+
+def without(catalogue: Catalogue, names: set[str]) -> Catalogue:
+    return Catalogue(tuple(k for k in catalogue.kinds if k.name not in names))
+
+
+def judged(episodes, t: float, pushes_per_object: int) -> dict:
+    """The replayed success at "stop below t", the oracle's, and the state recalls, as
+    :func:`policy.stop.fit_threshold` reports them at its own t."""
+    fit = fit_threshold(episodes, pushes_per_object)           # for the oracle and the counts
+    q = np.concatenate([e.q for e in episodes])
+    sep = np.concatenate([e.separated for e in episodes])
+    known = ~np.isnan(q)
+    outcomes = [stop_outcome(e, t, pushes_per_object) for e in episodes]
+    return {"success": float(np.mean([s for s, _ in outcomes])),
+            "pushes_mean": float(np.mean([p for _, p in outcomes])),
+            "oracle_success": fit["oracle_success"],
+            "separated_recall": float(np.mean(q[known & sep] < t)),
+            "unseparated_recall": float(np.mean(q[known & ~sep] >= t))}
+
+
+def row(name: str, val: str, fit: dict, b: dict) -> str:
+    return (f"| {name} | {val} | {fit['success']:.1%} ({fit['oracle_success']:.1%}) | "
+            f"{fit['separated_recall']:.1%} / {fit['unseparated_recall']:.1%} | "
+            f"{b['success']:.1%} ({b['oracle_success']:.1%}) | "
+            f"{b['separated_recall']:.1%} / {b['unseparated_recall']:.1%} |")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", help="policy-train checkpoint (default: the shipped policy)")
+    p.add_argument("--scenes", type=int, default=300, help="SeparationNet's A training episodes")
+    p.add_argument("--fit-scenes", type=int, default=120, help="A episodes of the threshold fit")
+    p.add_argument("--transfer-scenes", type=int, default=150, help="B episodes")
+    p.add_argument("--variants", nargs="+", default=["default", "depth"], choices=list(VARIANTS))
+    p.add_argument("--epochs", type=int, default=SeparationNetConfig().epochs)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    checkpoint = args.checkpoint or shipped_checkpoint()
+    config, nets = load_nets(checkpoint)
+    seed, ppo = config.seed, config.pushes_per_object
+    catalogue = load_catalogue()
+    b_kinds = held_out_kinds(catalogue)
+    a_kinds = {k.name for k in catalogue.in_split("train")} - b_kinds
+    env_config = EnvConfig(split="train", difficulty="difficult",
+                           max_actions=config.objects[1] * ppo + 2)
+    t0 = time.perf_counter()
+    sim = Simulation()
+    try:
+        def episodes(kinds_out, scenes, first, label):
+            env = PushGraspEnv(sim, without(catalogue, kinds_out), env_config,
+                               make_push_reward("ground_truth"))   # the reward plays no part
+            policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
+            return stop_samples(env, policy, seed, scenes, config.objects, ppo, first=first,
+                                keep_maps=True, progress=label)
+        train = episodes(b_kinds, args.scenes, SEPARATION_SCENES, "A: SeparationNet's episodes")
+        fit_eps = episodes(b_kinds, args.fit_scenes, STOP_SCENES, "A: fit episodes")
+        b_eps = episodes(a_kinds, args.transfer_scenes, TRANSFER_SCENES, "B: episodes")
+    finally:
+        sim.close()
+    recorded = time.perf_counter() - t0
+    states = sum(len(e.q) for e in train)
+    print(f"checkpoint {checkpoint}; kinds A: {', '.join(sorted(a_kinds))}; "
+          f"kinds B: {', '.join(sorted(b_kinds))}")
+    print(f"episodes recorded in {recorded:.0f} s: {args.scenes} A ({states} states), "
+          f"{args.fit_scenes} A fit, {args.transfer_scenes} B (n in {list(config.objects)})")
+    lines = ["| stop | validation accuracy (A) | A fit: success (oracle) | A fit states right: "
+             "separated / not | B: success (oracle) | B states right: separated / not |",
+             "|---|---|---|---|---|---|"]
+    q_fit = fit_threshold(fit_eps, ppo)
+    lines.append(row(f"Q < {q_fit['threshold']:.4f}", "-", q_fit,
+                     judged(b_eps, q_fit["threshold"], ppo)))
+    color = np.concatenate([e.color for e in train])
+    depth = np.concatenate([e.depth for e in train])
+    separated = np.concatenate([e.separated for e in train])
+    episode = np.concatenate([np.full(len(e.q), i) for i, e in enumerate(train)])
+    for name in args.variants:
+        cfg = dataclasses.replace(VARIANTS[name], epochs=args.epochs)
+        t1 = time.perf_counter()
+        net, history = train_separation_net(color, depth, separated, episode, cfg, seed)
+        val = max(history, key=lambda h: -h["val_loss"])["val_accuracy"]
+        fit = fit_threshold(separation_episodes(net, fit_eps), ppo)
+        b = judged(separation_episodes(net, b_eps), fit["threshold"], ppo)
+        lines.append(row(f"SeparationNet {name}, p >= {1 - fit['threshold']:.4f} "
+                         f"({time.perf_counter() - t1:.0f} s)", f"{val:.1%}", fit, b))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
