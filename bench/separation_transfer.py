@@ -39,6 +39,8 @@ VARIANTS = {
     "depth": SeparationNetConfig(color=False),
     "color-augment": SeparationNetConfig(color_augment=True),
     "wide": SeparationNetConfig(channels=(32, 64, 128)),
+    "contact": SeparationNetConfig(head="contact"),
+    "contact-depth": SeparationNetConfig(head="contact", color=False),
 }
 
 
@@ -121,11 +123,13 @@ def main():
     color = np.concatenate([e.color for e in train])
     depth = np.concatenate([e.depth for e in train])
     separated = np.concatenate([e.separated for e in train])
+    contact = np.concatenate([e.contact for e in train])
     episode = np.concatenate([np.full(len(e.q), i) for i, e in enumerate(train)])
     for name in args.variants:
         cfg = dataclasses.replace(VARIANTS[name], epochs=args.epochs)
         t1 = time.perf_counter()
-        net, history = train_separation_net(color, depth, separated, episode, cfg, seed)
+        net, history = train_separation_net(color, depth, separated, episode, cfg, seed,
+                                            contact=contact if cfg.head == "contact" else None)
         val = max(history, key=lambda h: -h["val_loss"])["val_accuracy"]
         fit = fit_threshold(separation_episodes(net, fit_eps), ppo)
         b = judged(separation_episodes(net, b_eps), fit["threshold"], ppo)

@@ -49,3 +49,34 @@ def clearance_map(seg: np.ndarray, clearances: np.ndarray, cap: float) -> np.nda
     c = np.nan_to_num(np.asarray(clearances, np.float32), nan=0.0)
     lut = np.concatenate([[0.0], np.minimum(c, cap) / cap]).astype(np.float32)
     return np.stack([(seg > 0).astype(np.float32), lut[seg]])
+
+
+def contact_map(seg: np.ndarray, clearances: np.ndarray, cap: float,
+                resolution: float) -> np.ndarray:
+    """(H, W) bool: where the objects short of room touch or nearly touch another, from a
+    segmentation map.
+
+    For each object i with clearance c_i < ``cap`` (m; NaN or >= cap: none of its pixels), the
+    pixels of i within ``cap`` of a pixel of another object in the map (``resolution``: m per
+    pixel), and always at least the pixels of i nearest another one, so that the map is empty
+    exactly when every object seen has its room (S = 1 over them). ``seg`` holds 0 for the
+    table and i + 1 for object i; ``clearances`` is indexed by i. The top view is an
+    approximation of the 3-D clearance: two objects whose footprints lie closer than ``cap``
+    can still be ``cap`` apart in 3-D, and then none of their pixels are marked.
+    """
+    import cv2
+
+    seg = np.asarray(seg)
+    contact = np.zeros(seg.shape, bool)
+    objects = seg > 0
+    for i, c in enumerate(np.asarray(clearances, float)):
+        if not c < cap - 1e-6:         # a micrometre: clearances are float32, capped at cap
+            continue
+        mine = seg == i + 1
+        others = objects & ~mine
+        if not mine.any() or not others.any():
+            continue
+        # distance (px) from each pixel to the nearest pixel of another object
+        dist = cv2.distanceTransform((~others).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        contact |= mine & (dist <= max(cap / resolution, float(dist[mine].min())))
+    return contact

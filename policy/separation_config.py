@@ -24,6 +24,13 @@ class SeparationNetConfig:
     # The color-state-map beside the depth (the Q nets' inputs); False: depth alone, blind to
     # the palettes of the kinds, and to a seam between touching objects of one height.
     color: bool = True
+    # The judgement: "pool", the global max and mean of the last stage's features into one
+    # logit; or "contact", a logit per output cell of whether an object there is short of its
+    # 2 cm of room next to another (the dense target chid.separation.contact_map paints from the
+    # simulator's segmentation for training only), the scene separated when no cell is:
+    # logit(separated) = -max over cells. A gap is what every kind shares, seen or not.
+    head: str = "pool"
+    contact_weight: float = 1.0            # the dense loss's weight beside the scene's BCE
     # training
     epochs: int = 10
     batch_size: int = 32
@@ -48,5 +55,8 @@ class SeparationNetConfig:
             raise ValueError("val_share must lie in (0, 1)")
         if not 0 <= self.color_gain < 1:
             raise ValueError("color_gain must lie in [0, 1)")
+        if self.head not in ("pool", "contact") or self.contact_weight < 0:
+            raise ValueError(f"head must be 'pool' or 'contact' and contact_weight >= 0, got "
+                             f"{self.head!r}, {self.contact_weight}")
         if self.color_augment and not self.color:
             raise ValueError("color_augment needs the colour input (color=True)")

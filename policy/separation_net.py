@@ -34,7 +34,8 @@ from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
 
 class SeparationNet(nn.Module):
     """(B, C, S, S) prepared maps (:func:`prepare`: C = 4, or 1 without colour) -> (B,) logits
-    of "separated"."""
+    of "separated"; with the contact head, :meth:`contact_logits` gives the (B, s, s) cells'
+    logits of "an object here is short of room", and the scene's logit is minus their max."""
 
     def __init__(self, config: SeparationNetConfig = SeparationNetConfig()):
         super().__init__()
@@ -46,9 +47,15 @@ class SeparationNet(nn.Module):
                        nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
             c_in = c
         self.trunk = nn.Sequential(*layers)
-        self.head = nn.Linear(2 * c_in, 1)
+        self.head = (nn.Conv2d(c_in, 1, 1) if config.head == "contact"
+                     else nn.Linear(2 * c_in, 1))
+
+    def contact_logits(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.trunk(x)).squeeze(1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.config.head == "contact":
+            return -self.contact_logits(x).amax((1, 2))
         f = self.trunk(x)
         return self.head(torch.cat([f.amax((2, 3)), f.mean((2, 3))], 1)).squeeze(1)
 
@@ -104,15 +111,24 @@ def _loss_and_hits(net, color, depth, labels, config):
     return float(loss), int(((logits > 0) == (y > 0.5)).sum())
 
 
+def _contact_target(contact: np.ndarray, size: int) -> torch.Tensor:
+    """(B, S, S) bool contact maps (:func:`chid.separation.contact_map`) -> (B, 1, size, size)
+    float: a cell is 1 when any of its pixels is."""
+    x = torch.from_numpy(np.ascontiguousarray(contact)).float().unsqueeze(1)
+    return nn.functional.adaptive_max_pool2d(x, size)
+
+
 def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.ndarray,
                          episode: np.ndarray, config: SeparationNetConfig = SeparationNetConfig(),
-                         seed: int = 0, progress: bool = True):
+                         seed: int = 0, progress: bool = True, contact: np.ndarray | None = None):
     """Train a :class:`SeparationNet` on states (color (N, S, S, 3) uint8, depth (N, S, S) m,
     separated (N,) bool) of the episodes ``episode`` (N,) ints, by Adam on the binary
     cross-entropy with a random flip or quarter turn per batch (and, with
     ``config.color_augment``, :func:`_color_augment`); a ``config.val_share`` of the episodes
-    is held out. Returns (the net at its best validation loss, in eval mode, and the
-    history: one dict per epoch of train/validation loss and accuracy)."""
+    is held out. The contact head also learns ``contact`` ((N, S, S) bool, the dense target),
+    at ``config.contact_weight``. Returns (the net at its best validation loss, in eval mode,
+    and the history: one dict per epoch of train/validation loss and accuracy; the loss is the
+    scene's BCE alone)."""
     from tqdm import tqdm
 
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(SEPARATION_SCENES,)))
@@ -125,6 +141,8 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
         raise ValueError(f"need states in both the training and validation episodes "
                          f"({len(episodes)} episodes)")
     separated = np.asarray(separated, bool)
+    if (config.head == "contact") != (contact is not None):
+        raise ValueError("the contact head trains on contact maps, and only it does")
     net = SeparationNet(config)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     # the learning rate falls to 0 over the epochs (cosine): the last epochs' BatchNorm
@@ -138,14 +156,23 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
         total = hits = 0.0
         for i in range(0, len(order), config.batch_size):
             b = np.sort(order[i:i + config.batch_size])
-            x = _dihedral(prepare(color[b], depth[b], config), int(rng.integers(8)))
+            k = int(rng.integers(8))
+            x = _dihedral(prepare(color[b], depth[b], config), k)
             if config.color_augment:
                 x = _color_augment(x, rng, config.color_gain)
             y = torch.from_numpy(separated[b].astype(np.float32))
-            logits = net(x)
-            loss = nn.functional.binary_cross_entropy_with_logits(logits, y)
+            if contact is None:
+                logits = net(x)
+                loss = nn.functional.binary_cross_entropy_with_logits(logits, y)
+                dense = 0.0
+            else:
+                cells = net.contact_logits(x)
+                logits = -cells.amax((1, 2))
+                loss = nn.functional.binary_cross_entropy_with_logits(logits, y)
+                target = _dihedral(_contact_target(contact[b], cells.shape[-1]), k)[:, 0]
+                dense = nn.functional.binary_cross_entropy_with_logits(cells, target)
             opt.zero_grad()
-            loss.backward()
+            (loss + config.contact_weight * dense).backward()
             opt.step()
             total += float(loss.detach()) * len(b)
             hits += int(((logits > 0) == (y > 0.5)).sum())

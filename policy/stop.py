@@ -51,12 +51,14 @@ class StopEpisode(NamedTuple):
     P pushes and after the last): q[i], the Q of the push chosen in s_i (NaN where the push mask
     is empty, which ends a push phase), and separated[i], S = 1 with nothing pushed out; with
     ``keep_maps``, color[i] and depth[i], the state maps of s_i (the inputs of
-    :mod:`policy.separation_net`)."""
+    :mod:`policy.separation_net`), and contact[i], where its objects short of room touch
+    (:func:`chid.separation.contact_map` of the simulator's segmentation: a training target)."""
     n: int
     q: np.ndarray
     separated: np.ndarray
     color: np.ndarray | None = None     # (P + 1, S, S, 3) uint8
     depth: np.ndarray | None = None     # (P + 1, S, S) float32, m above the table
+    contact: np.ndarray | None = None   # (P + 1, S, S) bool
 
 
 def stop_outcome(episode: StopEpisode, t: float, pushes_per_object: int = 2) -> tuple[bool, int]:
@@ -139,11 +141,17 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
     """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices ``first``
     + k, n drawn per scene from ``objects``), each for the whole budget of ``pushes_per_object``
     * n pushes, past separation too (:func:`greedy_push_episode`); ``keep_maps`` keeps every
-    state's maps; ``progress``: a progress bar's label.
+    state's maps and contact map; ``progress``: a progress bar's label.
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
     from tqdm import tqdm
+
+    from chid.separation import contact_map
+
+    def contact(o):
+        return contact_map(o.seg, o.clearance, env.config.label.clearance_cap,
+                           env.sim.workspace.resolution)
 
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(first,)))
     episodes = []
@@ -162,10 +170,9 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
         last = None if env.done else policy.select(env.observation, PUSH)
         q.append(float("nan") if last is None else policy.last_q_action)
         separated.append(bool(env.separated()) and not env.observation.out)
-        color = np.stack([o.color for o in maps]) if keep_maps else None
-        depth = np.stack([o.depth for o in maps]) if keep_maps else None
-        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool),
-                                    color, depth))
+        kept = ([np.stack([o.color for o in maps]), np.stack([o.depth for o in maps]),
+                 np.stack([contact(o) for o in maps])] if keep_maps else [])
+        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool), *kept))
     return episodes
 
 
@@ -222,7 +229,8 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
     net, history = train_separation_net(
         np.concatenate([e.color for e in episodes]), np.concatenate([e.depth for e in episodes]),
         separated, np.concatenate([np.full(len(e.q), i) for i, e in enumerate(episodes)]),
-        config, seed)
+        config, seed,
+        contact=np.concatenate([e.contact for e in episodes]) if config.head == "contact" else None)
     return net, {"history": history, "scenes": scenes, "states": int(len(separated)),
                  "separated_states": int(separated.sum())}
 
@@ -235,7 +243,7 @@ def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
 
     return [e._replace(q=np.where(np.isnan(e.q), np.nan,
                                   1 - separated_probability(net, e.color, e.depth)),
-                       color=None, depth=None) for e in episodes]
+                       color=None, depth=None, contact=None) for e in episodes]
 
 
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
@@ -331,6 +339,11 @@ def main(argv=None) -> int:
                    help=f"SeparationNet's epochs (default {SeparationNetConfig().epochs})")
     p.add_argument("--separation-color-augment", action="store_true",
                    help="train SeparationNet with shuffled colour channels and colour gains")
+    p.add_argument("--separation-head", choices=("pool", "contact"),
+                   default=SeparationNetConfig().head,
+                   help="SeparationNet's judgement: pool (one logit from the pooled features) "
+                        "or contact (a logit per cell of where objects touch, learnt from the "
+                        f"simulator's segmentation); default {SeparationNetConfig().head}")
     args = p.parse_args(argv)
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
@@ -350,7 +363,8 @@ def main(argv=None) -> int:
                         separation_scenes=args.separation_scenes if args.separation else 0,
                         separation_config=SeparationNetConfig(
                             epochs=args.separation_epochs,
-                            color_augment=args.separation_color_augment))
+                            color_augment=args.separation_color_augment,
+                            head=args.separation_head))
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from chid.config import LabelConfig
-from chid.separation import clearance_map, nearest_clearance, push_label, separation_score
+from chid.separation import (clearance_map, contact_map, nearest_clearance, push_label,
+                             separation_score)
 
 
 def test_nearest_clearance_exact():
@@ -43,3 +44,23 @@ def test_clearance_map_paints_each_objects_capped_clearance():
     assert m.shape == (2, 3, 3) and m.dtype == np.float32
     np.testing.assert_array_equal(m[0], seg > 0)
     np.testing.assert_allclose(m[1], [[0, 0.5, 0.5], [0, 0, 0], [0, 1, 1]])
+
+
+def test_the_contact_map_marks_where_objects_short_of_room_meet():
+    seg = np.zeros((40, 40), np.uint8)
+    seg[10:20, 5:15], seg[10:20, 15:25] = 1, 2         # touching along column 14 | 15
+    seg[30:35, 31:36] = 3                              # 11+ px from the others: clear
+    cap, res = 0.02, 0.0035                            # 2 cm = 5.7 px
+    m = contact_map(seg, np.array([0.0, 0.0, 0.05]), cap, res)
+    cols = np.flatnonzero(m.any(0))
+    assert list(cols) == list(range(10, 20))           # 5 px either side of the seam
+    assert m[10:20].all(1).sum() == 0 and m[10:20, 10:20].all() and not m[30:].any()
+    # an object with its room is never marked, nor one not seen (NaN), and a map of clear
+    # objects is empty
+    assert not contact_map(seg, np.array([0.03, 0.03, 0.05]), cap, res).any()
+    assert not contact_map(seg, np.array([np.nan, np.nan, 0.05]), cap, res)[10:20].any()
+    one = contact_map(seg, np.array([0.0, 0.03, 0.05]), cap, res)
+    assert one[10:20, 10:15].all() and not one[:, 15:].any()
+    # short of room in 3-D while its footprint is further off: still its nearest pixels
+    far = contact_map(seg, np.array([0.05, 0.05, 0.01]), cap, res)
+    assert far.any() and far[seg == 3].any() and not far[seg != 3].any()

@@ -19,17 +19,21 @@ SMALL = SeparationNetConfig(input_size=32, channels=(8, 16), strides=(2, 2), epo
                             batch_size=16, lr=3e-3, weight_decay=0.0)
 
 
-def two_boxes(gap_px: int, rng, size: int = 32):
+def two_boxes(gap_px: int, rng, size: int = 32, with_seg: bool = False):
     """Two 6 x 6 px boxes of random heights and colours side by side, ``gap_px`` of table
-    between them, somewhere on a ``size`` map, in a random orientation."""
+    between them, somewhere on a ``size`` map, in a random orientation (``with_seg``: and
+    the segmentation map, 1 and 2 on the boxes)."""
     depth = np.zeros((size, size), np.float32)
     color = np.zeros((size, size, 3), np.uint8)
+    seg = np.zeros((size, size), np.uint8)
     r, c = rng.integers(4, size - 18, size=2)
-    for c0 in (c, c + 6 + gap_px):
+    for i, c0 in enumerate((c, c + 6 + gap_px)):
         depth[r:r + 6, c0:c0 + 6] = rng.uniform(0.05, 0.15)
         color[r:r + 6, c0:c0 + 6] = rng.integers(60, 255, size=3)
+        seg[r:r + 6, c0:c0 + 6] = i + 1
     k = int(rng.integers(4))
-    return np.rot90(color, k).copy(), np.rot90(depth, k).copy()
+    maps = (np.rot90(color, k).copy(), np.rot90(depth, k).copy())
+    return (*maps, np.rot90(seg, k).copy()) if with_seg else maps
 
 
 def test_prepare_scales_both_maps_into_minus_one_to_one_and_resizes():
@@ -53,16 +57,23 @@ def test_the_eight_dihedral_maps_are_distinct_and_keep_the_values():
     assert all(torch.equal(m.flatten().sort().values, x.flatten()) for m in maps)
 
 
-@pytest.mark.parametrize("color", [True, False], ids=["color+depth", "depth"])
-def test_the_net_learns_whether_two_boxes_have_a_gap(color):
-    config = dataclasses.replace(SMALL, color=color)
+@pytest.mark.parametrize("color, head", [(True, "pool"), (False, "pool"), (True, "contact")],
+                         ids=["color+depth", "depth", "contact"])
+def test_the_net_learns_whether_two_boxes_have_a_gap(color, head):
+    config = dataclasses.replace(SMALL, color=color, head=head)
     rng = np.random.default_rng(0)
     gaps = rng.integers(0, 2, size=240) * 6           # touching, or 6 px apart
-    maps, depth = map(np.stack, zip(*[two_boxes(int(g), rng) for g in gaps]))
+    maps, depth, seg = map(np.stack, zip(*[two_boxes(int(g), rng, with_seg=True) for g in gaps]))
     separated = gaps > 0
     episode = np.arange(len(gaps)) // 4               # 60 "episodes" of 4 states
+    contact = None
+    if head == "contact":    # 2 px either side of the seam where the boxes touch; none else
+        from chid.separation import contact_map
+        contact = np.stack([contact_map(m, np.full(2, 2.0 * g), 2.0, 1.0)
+                            for m, g in zip(seg, separated)])
+        assert contact[~separated].any((1, 2)).all() and not contact[separated].any()
     net, history = train_separation_net(maps, depth, separated, episode, config, seed=0,
-                                        progress=False)
+                                        progress=False, contact=contact)
     assert len(history) == config.epochs
     assert history[-1]["train_loss"] < history[0]["train_loss"]
     test_gaps = rng.integers(0, 2, size=60) * 6
@@ -102,6 +113,20 @@ def test_a_bad_config_is_refused():
         SeparationNetConfig(input_size=30)
     with pytest.raises(ValueError, match="needs the colour input"):
         SeparationNetConfig(color=False, color_augment=True)
+    with pytest.raises(ValueError, match="head must be"):
+        SeparationNetConfig(head="mean")
+
+
+def test_only_the_contact_head_trains_on_contact_maps():
+    rng = np.random.default_rng(4)
+    color, depth = map(np.stack, zip(*[two_boxes(0, rng) for _ in range(4)]))
+    labels, episode = np.zeros(4, bool), np.arange(4)
+    with pytest.raises(ValueError, match="only it does"):
+        train_separation_net(color, depth, labels, episode, SMALL, progress=False,
+                             contact=np.zeros((4, 32, 32), bool))
+    with pytest.raises(ValueError, match="only it does"):
+        train_separation_net(color, depth, labels, episode,
+                             dataclasses.replace(SMALL, head="contact"), progress=False)
 
 
 def test_colour_augmentation_permutes_and_scales_colour_and_keeps_depth():

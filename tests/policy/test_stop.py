@@ -214,3 +214,42 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
                  "--separation-epochs", "0"]) == 2
     assert "--separation-epochs must be at least 1" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
+
+
+@pytest.mark.slow
+def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_path):
+    from chid.catalogue import load_catalogue
+    from chid.sim import Simulation
+    from policy.baselines import DQNPolicy
+    from policy.checkpoint import load_nets
+    from policy.env import EnvConfig, PushGraspEnv
+    from policy.separation_config import SeparationNetConfig
+    from policy.stop import calibrate, stop_samples
+
+    config = tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
+    _, nets = load_nets(tmp_path / "net.pt")
+    env_config = EnvConfig(split="train", difficulty="difficult")
+    sim = Simulation()
+    try:
+        env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config)
+        policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
+        episodes = stop_samples(env, policy, 0, 4, (2, 3), keep_maps=True)
+    finally:
+        sim.close()
+    contact = np.concatenate([e.contact for e in episodes])
+    separated = np.concatenate([e.separated for e in episodes])
+    assert contact.shape == np.concatenate([e.depth for e in episodes]).shape
+    assert contact.dtype == bool and 0 < separated.sum() < len(separated)
+    assert not contact[separated].any()              # once separated no object lacks room
+    # and before, some object does, except where one was pushed out, which ends an episode
+    # with that object gone from the map
+    for e in episodes:
+        assert e.contact[:-1][~e.separated[:-1]].any((1, 2)).all()
+
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
+                                head="contact")
+    calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2, separation_scenes=3,
+              separation_config=small)
+    from policy.checkpoint import load_separation
+    net, _ = load_separation(tmp_path / "sep.pt")
+    assert net.config.head == "contact"
