@@ -8,8 +8,10 @@ policy.stop --separation`` does on all 15; it is then judged on scenes made of t
 are unseen by both nets; B is the nearest check that leaves them unseen. For each variant of
 the net's config the report gives, on the A fit episodes and on the B episodes, the share of
 episodes that the fitted stop ends separated within 2n pushes (beside the oracle stop's) and
-the share of separated and of unseparated states it reads right; the Q stop (the checkpoint's
-``stop_q`` fitted again on the A episodes) is the reference row.
+the share of separated and of unseparated states it reads right, and, to tell a threshold that
+does not carry from a judgement that does not, the B success at the threshold fitted on the B
+episodes themselves (in-sample, an upper bound); the Q stop (the checkpoint's ``stop_q``
+fitted again on the A episodes) is the reference row.
 
     python bench/separation_transfer.py                           # the shipped policy's nets
     python bench/separation_transfer.py --checkpoint runs/dqn/best.pt --variants default depth
@@ -68,11 +70,12 @@ def judged(episodes, t: float, pushes_per_object: int) -> dict:
             "unseparated_recall": float(np.mean(q[known & ~sep] >= t))}
 
 
-def row(name: str, val: str, fit: dict, b: dict) -> str:
+def row(name: str, val: str, fit: dict, b: dict, b_fit: dict, rule) -> str:
     return (f"| {name} | {val} | {fit['success']:.1%} ({fit['oracle_success']:.1%}) | "
             f"{fit['separated_recall']:.1%} / {fit['unseparated_recall']:.1%} | "
             f"{b['success']:.1%} ({b['oracle_success']:.1%}) | "
-            f"{b['separated_recall']:.1%} / {b['unseparated_recall']:.1%} |")
+            f"{b['separated_recall']:.1%} / {b['unseparated_recall']:.1%} | "
+            f"{b_fit['success']:.1%} at {rule(b_fit['threshold'])} |")
 
 
 def main():
@@ -115,11 +118,13 @@ def main():
     print(f"episodes recorded in {recorded:.0f} s: {args.scenes} A ({states} states), "
           f"{args.fit_scenes} A fit, {args.transfer_scenes} B (n in {list(config.objects)})")
     lines = ["| stop | validation accuracy (A) | A fit: success (oracle) | A fit states right: "
-             "separated / not | B: success (oracle) | B states right: separated / not |",
-             "|---|---|---|---|---|---|"]
+             "separated / not | B: success (oracle) | B states right: separated / not | "
+             "B at a threshold fitted on B (in-sample) |",
+             "|---|---|---|---|---|---|---|"]
     q_fit = fit_threshold(fit_eps, ppo)
     lines.append(row(f"Q < {q_fit['threshold']:.4f}", "-", q_fit,
-                     judged(b_eps, q_fit["threshold"], ppo)))
+                     judged(b_eps, q_fit["threshold"], ppo), fit_threshold(b_eps, ppo),
+                     lambda t: f"Q < {t:.4f}"))
     color = np.concatenate([e.color for e in train])
     depth = np.concatenate([e.depth for e in train])
     separated = np.concatenate([e.separated for e in train])
@@ -132,9 +137,11 @@ def main():
                                             contact=contact if cfg.head == "contact" else None)
         val = max(history, key=lambda h: -h["val_loss"])["val_accuracy"]
         fit = fit_threshold(separation_episodes(net, fit_eps), ppo)
-        b = judged(separation_episodes(net, b_eps), fit["threshold"], ppo)
+        b_judged = separation_episodes(net, b_eps)
+        b = judged(b_judged, fit["threshold"], ppo)
         lines.append(row(f"SeparationNet {name}, p >= {1 - fit['threshold']:.4f} "
-                         f"({time.perf_counter() - t1:.0f} s)", f"{val:.1%}", fit, b))
+                         f"({time.perf_counter() - t1:.0f} s)", f"{val:.1%}", fit, b,
+                         fit_threshold(b_judged, ppo), lambda t: f"p >= {1 - t:.4f}"))
     print("\n".join(lines))
 
 
