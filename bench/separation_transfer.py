@@ -23,7 +23,7 @@ import time
 import numpy as np
 import torch
 
-from chid.catalogue import Catalogue, load_catalogue
+from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.baselines import DQNPolicy
 from policy.checkpoint import load_nets
@@ -32,8 +32,8 @@ from policy.rewards import make_push_reward
 from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
 from policy.separation_net import train_separation_net
 from policy.shipped import shipped_checkpoint
-from policy.stop import (STOP_SCENES, fit_threshold, separation_episodes, stop_outcome,
-                         stop_samples)
+from policy.stop import (STOP_SCENES, fit_threshold, held_out_kinds, separation_episodes,
+                         stop_outcome, stop_samples)
 
 TRANSFER_SCENES = 5_000_000     # the B episodes' scene indices (past SeparationNet's and the fit's)
 VARIANTS = {
@@ -44,15 +44,6 @@ VARIANTS = {
     "contact": SeparationNetConfig(head="contact"),
     "contact-depth": SeparationNetConfig(head="contact", color=False),
 }
-
-
-def held_out_kinds(catalogue: Catalogue, every: int = 3) -> set[str]:
-    """Kinds B: every ``every``-th training kind by name (5 of the built-in 15)."""
-    return set(sorted(k.name for k in catalogue.in_split("train"))[::every])
-
-
-def without(catalogue: Catalogue, names: set[str]) -> Catalogue:
-    return Catalogue(tuple(k for k in catalogue.kinds if k.name not in names))
 
 
 def judged(episodes, t: float, pushes_per_object: int) -> dict:
@@ -93,7 +84,7 @@ def main():
     config, nets = load_nets(checkpoint)
     seed, ppo = config.seed, config.pushes_per_object
     catalogue = load_catalogue()
-    b_kinds = held_out_kinds(catalogue)
+    b_kinds = set(held_out_kinds(catalogue, 3))
     a_kinds = {k.name for k in catalogue.in_split("train")} - b_kinds
     env_config = EnvConfig(split="train", difficulty="difficult",
                            max_actions=config.objects[1] * ppo + 2)
@@ -101,7 +92,7 @@ def main():
     sim = Simulation()
     try:
         def episodes(kinds_out, scenes, first, label):
-            env = PushGraspEnv(sim, without(catalogue, kinds_out), env_config,
+            env = PushGraspEnv(sim, catalogue.without(kinds_out), env_config,
                                make_push_reward("ground_truth"))   # the reward plays no part
             policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
             return stop_samples(env, policy, seed, scenes, config.objects, ppo, first=first,

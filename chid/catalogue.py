@@ -83,6 +83,10 @@ class Catalogue:
             raise ValueError(f"unknown split {split!r}; choose from {SPLITS}")
         return [k for k in self.kinds if k.split == split]
 
+    def without(self, names) -> "Catalogue":
+        """The catalogue less the kinds named in ``names`` (scenes then draw from the rest)."""
+        return Catalogue(tuple(k for k in self.kinds if k.name not in set(names)))
+
     def index(self, name: str) -> int:
         try:
             return self.names.index(name)

@@ -235,6 +235,12 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
                  "separated_states": int(separated.sum())}
 
 
+def held_out_kinds(catalogue, every: int) -> list[str]:
+    """Every ``every``-th training kind of ``catalogue`` by name (5 of chid's 15 at 3): the kinds
+    a SeparationNet is kept from, to fit its threshold on kinds it never saw."""
+    return sorted(k.name for k in catalogue.in_split("train"))[::every]
+
+
 def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
     """``episodes`` with q(s) replaced by 1 - p(s), SeparationNet's chance that s is not
     separated, so that "stop below t" reads "stop once p(s) > 1 - t" (NaN, an empty push mask,
@@ -248,7 +254,7 @@ def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
 
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None, separation_scenes: int = 0,
-              separation_config=None) -> dict:
+              separation_config=None, held_kinds: int = 0) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
@@ -259,7 +265,10 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     :data:`policy.separation_config.SEPARATION_SCENES` (``separation_config``, default
     :class:`policy.separation_config.SeparationNetConfig`), the threshold fitted on the usual
     episodes, and both written into the checkpoint's ``separation_net`` entry (``stop_p``: the
-    policy declines a push once p(s) >= stop_p); ``stop_q`` is left as it was."""
+    policy declines a push once p(s) >= stop_p); ``stop_q`` is left as it was. ``held_kinds``
+    K > 0: the net trains on scenes without :func:`held_out_kinds` (K), and the threshold is
+    fitted on scenes of those kinds alone, so that it is the one for kinds the net never saw,
+    as the test split's are; the fit records them."""
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
@@ -282,16 +291,25 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     seed = config.seed if seed is None else seed
     env_config = EnvConfig(split="train", difficulty="difficult",
                            max_actions=config.objects[1] * config.pushes_per_object + 2)
+    if held_kinds and not separation_scenes:
+        raise ValueError("held-out kinds fit SeparationNet's threshold: they need separation scenes")
+    catalogue = load_catalogue(env_config.catalogue)
+    held = held_out_kinds(catalogue, held_kinds) if held_kinds else []
     net = None
     sim = Simulation()
     try:
-        env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config,
-                           make_push_reward("ground_truth"))    # the reward plays no part here
+        def environment(kinds):           # the reward plays no part here
+            return PushGraspEnv(sim, kinds, env_config, make_push_reward("ground_truth"))
+
+        env = environment(catalogue.without(held))
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         if separation_scenes:
             net, trained = train_on_episodes(env, policy, seed, separation_scenes,
                                              config.objects, config.pushes_per_object,
                                              separation_config or SeparationNetConfig())
+        if held:                          # the fit's scenes: the held-out kinds alone
+            env = environment(catalogue.without(
+                {k.name for k in catalogue.in_split("train")} - set(held)))
         episodes = stop_samples(env, policy, seed, scenes, config.objects,
                                 config.pushes_per_object, keep_maps=net is not None,
                                 progress="stop fit's episodes")
@@ -300,7 +318,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     if net is not None:
         episodes = separation_episodes(net, episodes)
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
-           "command": command, "push_net": source,
+           "command": command, "push_net": source, "held_kinds": held,
            "statistic": "q" if net is None else "1 - p(separated)"}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
     extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
@@ -339,6 +357,9 @@ def main(argv=None) -> int:
                    help=f"SeparationNet's epochs (default {SeparationNetConfig().epochs})")
     p.add_argument("--separation-color-augment", action="store_true",
                    help="train SeparationNet with shuffled colour channels and colour gains")
+    p.add_argument("--separation-held-kinds", type=int, default=0, metavar="K",
+                   help="keep every K-th training kind from SeparationNet's training scenes and "
+                        "fit its threshold on scenes of those kinds alone (default 0: none)")
     p.add_argument("--separation-head", choices=("pool", "contact"),
                    default=SeparationNetConfig().head,
                    help="SeparationNet's judgement: pool (one logit from the pooled features) "
@@ -353,6 +374,9 @@ def main(argv=None) -> int:
     if args.separation_epochs < 1:
         return usage_error(prog, f"--separation-epochs must be at least 1, "
                                  f"got {args.separation_epochs}")
+    if args.separation_held_kinds < 0 or (args.separation_held_kinds and not args.separation):
+        return usage_error(prog, f"--separation-held-kinds needs --separation and K >= 1, got "
+                                 f"{args.separation_held_kinds}")
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
@@ -364,7 +388,8 @@ def main(argv=None) -> int:
                         separation_config=SeparationNetConfig(
                             epochs=args.separation_epochs,
                             color_augment=args.separation_color_augment,
-                            head=args.separation_head))
+                            head=args.separation_head),
+                        held_kinds=args.separation_held_kinds)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"

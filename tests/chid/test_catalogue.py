@@ -20,6 +20,9 @@ def test_builtin_catalogue_has_15_train_and_15_test_kinds():
         cat.index("teapot")
     with pytest.raises(ValueError, match="unknown split"):
         cat.in_split("val")
+    rest = cat.without({"apple", "mug", "teapot"})           # unknown names change nothing
+    assert len(rest.kinds) == 28 and {"apple", "mug"}.isdisjoint(rest.names)
+    assert [k for k in cat.kinds if k.name not in ("apple", "mug")] == list(rest.kinds)
 
 
 def _write_meshes(folder):

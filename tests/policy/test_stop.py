@@ -213,7 +213,21 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
                  "--separation-epochs", "0"]) == 2
     assert "--separation-epochs must be at least 1" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
+                 "--separation-held-kinds", "3"]) == 2
+    assert "--separation-held-kinds needs --separation" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
+
+
+def test_every_third_training_kind_is_held_out():
+    from chid.catalogue import builtin_catalogue
+    from policy.stop import held_out_kinds
+
+    cat = builtin_catalogue()
+    train = sorted(k.name for k in cat.in_split("train"))
+    held = held_out_kinds(cat, 3)
+    assert held == train[::3] and len(held) == 5
+    assert held_out_kinds(cat, 1) == train
 
 
 @pytest.mark.slow
@@ -246,10 +260,16 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     for e in episodes:
         assert e.contact[:-1][~e.separated[:-1]].any((1, 2)).all()
 
+    # the contact head trains through calibrate; the threshold fitted on held-out kinds
     small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
                                 head="contact")
-    calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2, separation_scenes=3,
-              separation_config=small)
+    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2, separation_scenes=3,
+                    separation_config=small, held_kinds=3)
+    from chid.catalogue import builtin_catalogue
     from policy.checkpoint import load_separation
+    from policy.stop import held_out_kinds
     net, _ = load_separation(tmp_path / "sep.pt")
     assert net.config.head == "contact"
+    assert fit["held_kinds"] == held_out_kinds(builtin_catalogue(), 3)
+    with pytest.raises(ValueError, match="need separation scenes"):
+        calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, held_kinds=3)
