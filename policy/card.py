@@ -99,17 +99,27 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
     if fit and separation:
         net = separation["config"]
         best = min(separation["history"], key=lambda r: r["val_loss"])
+        inputs = "color- and depth-state-maps" if net.get("color", True) else "depth-state-maps"
+        head = ("a logit per output cell of whether an object there is short of its 2 cm of "
+                "room, learnt beside the scene's label from the simulator's segmentation, the "
+                "scene's logit minus their max" if net.get("head") == "contact"
+                else "global max and mean, one logit")
+        held = fit.get("held_kinds") or []
+        kinds = (f"training scenes without the kinds {', '.join(held)}" if held
+                 else "training scenes")
+        fitted = (f"greedy push episodes on scenes of those {len(held)} kinds alone, kinds the "
+                  f"net never saw" if held else "other greedy push episodes")
         lines += [f"Pushing stops once SeparationNet (not in the paper: "
                   f"[docs/differences.md](../docs/differences.md)) judges the scene separated with "
-                  f"p >= {separation['stop_p']:.4f}. It reads the {net['input_size']} px color- "
-                  f"and depth-state-maps (conv stages {tuple(net['channels'])}, strides "
-                  f"{tuple(net['strides'])}, global max and mean, one logit) and was trained "
+                  f"p >= {separation['stop_p']:.4f}. It reads the {net['input_size']} px "
+                  f"{inputs} (conv stages {tuple(net['channels'])}, strides "
+                  f"{tuple(net['strides'])}, {head}) and was trained "
                   f"by `python -m policy.stop --separation` on the {separation['states']:,} states "
                   f"({separation['separated_states']:,} separated) of this policy's greedy push "
-                  f"episodes on {separation['scenes']} held-out training scenes, labelled by the "
+                  f"episodes on {separation['scenes']} held-out {kinds}, labelled by the "
                   f"simulator; epoch {best['epoch']} of {len(separation['history'])} kept, "
                   f"validation accuracy {best['val_accuracy']:.1%}. The threshold was fitted to "
-                  f"{fit['episodes']} other greedy push episodes: replayed with that stop, "
+                  f"{fit['episodes']} {fitted}: replayed with that stop, "
                   f"{fit['success']:.0%} of them end separated within 2n pushes, after "
                   f"{fit['pushes_mean']:.2f} pushes on average; the simulator's stop would have "
                   f"{fit['oracle_success']:.0%}. Of their {fit['states']} states, the net calls "

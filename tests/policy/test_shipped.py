@@ -105,19 +105,21 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert "TD target max of the target net" in text   # the cpu preset's target
 
 
-def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys):
+@pytest.mark.parametrize("contact", [False, True], ids=["pool", "contact+held-kinds"])
+def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys, contact):
     from policy.separation_config import SeparationNetConfig
     from policy.separation_net import SeparationNet, separation_net_state
 
     p = PRESETS["cpu"]
     torch.manual_seed(0)
-    net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,)))
+    net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,),
+                                            head="contact" if contact else "pool"))
     history = [{"epoch": 1, "train_loss": 0.6, "train_accuracy": 0.7, "val_loss": 0.5,
                 "val_accuracy": 0.875}]
     fit = {"threshold": 0.4, "success": 0.5, "pushes_mean": 5.0, "oracle_success": 0.6,
            "separated_recall": 0.9, "unseparated_recall": 0.95, "states": 100,
            "separated_states": 30, "episodes": 10, "command": "python -m policy.stop --separation",
-           "statistic": "1 - p(separated)"}
+           "statistic": "1 - p(separated)", "held_kinds": ["apple", "mug"] if contact else []}
     ckpt = tmp_path / "sep.pt"
     save_checkpoint(ckpt, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS}, stop_fit=fit,
                     separation_net=separation_net_state(net, stop_p=0.6, history=history,
@@ -136,7 +138,14 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     text = card.read_text()
     assert "stops pushing once SeparationNet judges the scene separated" in text
     assert "p >= 0.6000" in text and "validation accuracy 87.5%" in text
-    assert "120 states (40 separated)" in text and "12 held-out training scenes" in text
+    assert "120 states (40 separated)" in text
+    if contact:
+        assert "a logit per output cell" in text and "global max" not in text
+        assert "12 held-out training scenes without the kinds apple, mug" in text
+        assert "10 greedy push episodes on scenes of those 2 kinds alone" in text
+    else:
+        assert "global max and mean, one logit" in text and "12 held-out training scenes," in text
+        assert "10 other greedy push episodes" in text
 
 
 def test_the_check_observation_is_fixed_and_shows_four_objects():
