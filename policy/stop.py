@@ -28,7 +28,10 @@ With ``--separation`` the statistic is 1 - p(s), p(s) SeparationNet's probabilit
 separated (:mod:`policy.separation_net`, not in the paper): the net is trained first on the
 policy's greedy push episodes of other held-out scenes, then the same replay fits its
 threshold, and the copy carries both in its ``separation_net`` entry (``stop_p`` = 1 - t);
-``stop_q`` stays as it was.
+``stop_q`` stays as it was. With ``--separation-held-kinds K`` the net never sees every K-th
+training kind, and the threshold is fitted on scenes of those kinds alone: the threshold for
+kinds the net never saw, as the test split's are (the shipped policy's stop, with
+``--separation-head contact``; docs/policy.md, A threshold for unseen kinds).
 """
 from __future__ import annotations
 
