@@ -28,7 +28,8 @@ class SeparationNetConfig:
     # logit; or "contact", a logit per output cell of whether an object there is short of its
     # 2 cm of room next to another (the dense target chid.separation.contact_map paints from the
     # simulator's segmentation for training only), the scene separated when no cell is:
-    # logit(separated) = -max over cells. A gap is what every kind shares, seen or not.
+    # logit(separated) = -max over cells. It ranks the states of kinds it never saw better
+    # than the pooled head (docs/policy.md, A threshold for unseen kinds): the shipped stop's.
     head: str = "pool"
     contact_weight: float = 1.0            # the dense loss's weight beside the scene's BCE
     # training

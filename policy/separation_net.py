@@ -18,6 +18,10 @@ together; the epoch with the lowest validation loss is kept.
 The net: conv-BN-ReLU stages over the 4 stacked channels (color, depth), then the global max and
 mean of the last stage's features, then one linear logit. The max lets one close pair anywhere
 decide; the 8 flips and quarter turns of the map (which keep a scene's separation) augment it.
+With the contact head (``SeparationNetConfig.head = "contact"``) the last stage gives instead
+a logit per cell of whether an object there is short of its 2 cm of room, trained beside the
+scene's label on :func:`chid.separation.contact_map` of the simulator's segmentation (a
+target, never an input), and the scene's logit is minus the largest cell's.
 
 ``python -m policy.stop --checkpoint best.pt --out stopped.pt --separation`` records those
 episodes, trains the net, fits its threshold and embeds both in the checkpoint it writes.
