@@ -20,7 +20,6 @@ import argparse
 import dataclasses
 import time
 
-import numpy as np
 import torch
 
 from chid.catalogue import load_catalogue
@@ -30,10 +29,9 @@ from policy.checkpoint import load_nets
 from policy.env import EnvConfig, PushGraspEnv
 from policy.rewards import make_push_reward
 from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
-from policy.separation_net import train_separation_net
 from policy.shipped import shipped_checkpoint
-from policy.stop import (STOP_SCENES, fit_threshold, held_out_kinds, separation_episodes,
-                         stop_outcome, stop_samples)
+from policy.stop import (STOP_SCENES, fit_separation_net, fit_threshold, held_out_kinds,
+                         replayed, separation_episodes, stop_samples)
 
 TRANSFER_SCENES = 5_000_000     # the B episodes' scene indices (past SeparationNet's and the fit's)
 VARIANTS = {
@@ -46,22 +44,10 @@ VARIANTS = {
 }
 
 
-def judged(episodes, t: float, pushes_per_object: int) -> dict:
-    """The replayed success at "stop below t", the oracle's, and the state recalls, as
-    :func:`policy.stop.fit_threshold` reports them at its own t."""
-    fit = fit_threshold(episodes, pushes_per_object)           # for the oracle and the counts
-    q = np.concatenate([e.q for e in episodes])
-    sep = np.concatenate([e.separated for e in episodes])
-    known = ~np.isnan(q)
-    outcomes = [stop_outcome(e, t, pushes_per_object) for e in episodes]
-    return {"success": float(np.mean([s for s, _ in outcomes])),
-            "pushes_mean": float(np.mean([p for _, p in outcomes])),
-            "oracle_success": fit["oracle_success"],
-            "separated_recall": float(np.mean(q[known & sep] < t)),
-            "unseparated_recall": float(np.mean(q[known & ~sep] >= t))}
-
-
-def row(name: str, val: str, fit: dict, b: dict, b_fit: dict, rule) -> str:
+def row(name: str, val: str, fit: dict, b_episodes, ppo: int, rule) -> str:
+    """One line of the report: the A fit, the B episodes replayed at its threshold, and B's
+    own in-sample fit; ``rule`` writes a threshold."""
+    b, b_fit = replayed(b_episodes, fit["threshold"], ppo), fit_threshold(b_episodes, ppo)
     return (f"| {name} | {val} | {fit['success']:.1%} ({fit['oracle_success']:.1%}) | "
             f"{fit['separated_recall']:.1%} / {fit['unseparated_recall']:.1%} | "
             f"{b['success']:.1%} ({b['oracle_success']:.1%}) | "
@@ -91,13 +77,14 @@ def main():
     t0 = time.perf_counter()
     sim = Simulation()
     try:
-        def episodes(kinds_out, scenes, first, label):
+        def episodes(kinds_out, scenes, first, label, contact=False):
             env = PushGraspEnv(sim, catalogue.without(kinds_out), env_config,
                                make_push_reward("ground_truth"))   # the reward plays no part
             policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
             return stop_samples(env, policy, seed, scenes, config.objects, ppo, first=first,
-                                keep_maps=True, progress=label)
-        train = episodes(b_kinds, args.scenes, SEPARATION_SCENES, "A: SeparationNet's episodes")
+                                keep_maps=True, keep_contact=contact, progress=label)
+        train = episodes(b_kinds, args.scenes, SEPARATION_SCENES, "A: SeparationNet's episodes",
+                         contact=any(VARIANTS[v].head == "contact" for v in args.variants))
         fit_eps = episodes(b_kinds, args.fit_scenes, STOP_SCENES, "A: fit episodes")
         b_eps = episodes(a_kinds, args.transfer_scenes, TRANSFER_SCENES, "B: episodes")
     finally:
@@ -113,26 +100,17 @@ def main():
              "B at a threshold fitted on B (in-sample) |",
              "|---|---|---|---|---|---|---|"]
     q_fit = fit_threshold(fit_eps, ppo)
-    lines.append(row(f"Q < {q_fit['threshold']:.4f}", "-", q_fit,
-                     judged(b_eps, q_fit["threshold"], ppo), fit_threshold(b_eps, ppo),
+    lines.append(row(f"Q < {q_fit['threshold']:.4f}", "-", q_fit, b_eps, ppo,
                      lambda t: f"Q < {t:.4f}"))
-    color = np.concatenate([e.color for e in train])
-    depth = np.concatenate([e.depth for e in train])
-    separated = np.concatenate([e.separated for e in train])
-    contact = np.concatenate([e.contact for e in train])
-    episode = np.concatenate([np.full(len(e.q), i) for i, e in enumerate(train)])
     for name in args.variants:
         cfg = dataclasses.replace(VARIANTS[name], epochs=args.epochs)
         t1 = time.perf_counter()
-        net, history = train_separation_net(color, depth, separated, episode, cfg, seed,
-                                            contact=contact if cfg.head == "contact" else None)
-        val = max(history, key=lambda h: -h["val_loss"])["val_accuracy"]
+        net, trained = fit_separation_net(train, cfg, seed)
+        val = min(trained["history"], key=lambda h: h["val_loss"])["val_accuracy"]
         fit = fit_threshold(separation_episodes(net, fit_eps), ppo)
-        b_judged = separation_episodes(net, b_eps)
-        b = judged(b_judged, fit["threshold"], ppo)
         lines.append(row(f"SeparationNet {name}, p >= {1 - fit['threshold']:.4f} "
-                         f"({time.perf_counter() - t1:.0f} s)", f"{val:.1%}", fit, b,
-                         fit_threshold(b_judged, ppo), lambda t: f"p >= {1 - t:.4f}"))
+                         f"({time.perf_counter() - t1:.0f} s)", f"{val:.1%}", fit,
+                         separation_episodes(net, b_eps), ppo, lambda t: f"p >= {1 - t:.4f}"))
     print("\n".join(lines))
 
 

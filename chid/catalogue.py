@@ -85,7 +85,8 @@ class Catalogue:
 
     def without(self, names) -> "Catalogue":
         """The catalogue less the kinds named in ``names`` (scenes then draw from the rest)."""
-        return Catalogue(tuple(k for k in self.kinds if k.name not in set(names)))
+        names = set(names)
+        return Catalogue(tuple(k for k in self.kinds if k.name not in names))
 
     def index(self, name: str) -> int:
         try:

@@ -98,18 +98,28 @@ def fit_threshold(episodes: list[StopEpisode], pushes_per_object: int = 2,
         success = float(np.mean([s for s, _ in outcomes]))
         pushes = float(np.mean([p for _, p in outcomes]))
         if success - push_cost * pushes > best_score + 1e-12:
-            best, best_score = (float(t), success, pushes), success - push_cost * pushes
-    t, success, pushes = best
-    oracle = [bool(np.any(np.asarray(e.separated, bool)[:pushes_per_object * e.n + 1]))
-              for e in episodes]
-    known = ~np.isnan(all_q)
-    sep, unsep = known & all_sep, known & ~all_sep
-    return {"threshold": t, "success": success, "pushes_mean": pushes,
-            "oracle_success": float(np.mean(oracle)),
-            "separated_recall": float(np.mean(all_q[sep] < t)) if sep.any() else None,
-            "unseparated_recall": float(np.mean(all_q[unsep] >= t)) if unsep.any() else None,
+            best, best_score = (float(t),), success - push_cost * pushes
+    return {"threshold": best[0], **replayed(episodes, best[0], pushes_per_object),
             "states": int(len(all_q)), "separated_states": int(all_sep.sum()),
             "episodes": len(episodes), "push_cost": push_cost}
+
+
+def replayed(episodes: list[StopEpisode], t: float, pushes_per_object: int = 2) -> dict:
+    """``episodes`` replayed with the stop "q(s) < t" (:func:`stop_outcome`): the success share
+    and mean pushes, the oracle's share (stopping at the first separated state within the
+    budget), and the state-level recall of both classes at t (None for a class with no state)."""
+    outcomes = [stop_outcome(e, t, pushes_per_object) for e in episodes]
+    oracle = [bool(np.any(np.asarray(e.separated, bool)[:pushes_per_object * e.n + 1]))
+              for e in episodes]
+    all_q = np.concatenate([np.asarray(e.q, float) for e in episodes])
+    all_sep = np.concatenate([np.asarray(e.separated, bool) for e in episodes])
+    known = ~np.isnan(all_q)
+    sep, unsep = known & all_sep, known & ~all_sep
+    return {"success": float(np.mean([s for s, _ in outcomes])),
+            "pushes_mean": float(np.mean([p for _, p in outcomes])),
+            "oracle_success": float(np.mean(oracle)),
+            "separated_recall": float(np.mean(all_q[sep] < t)) if sep.any() else None,
+            "unseparated_recall": float(np.mean(all_q[unsep] >= t)) if unsep.any() else None}
 
 
 def stop_outcome_share(episodes: list[StopEpisode], t: float, pushes_per_object: int = 2) -> float:
@@ -140,11 +150,13 @@ def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
 
 def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
                  pushes_per_object: int = 2, first: int = STOP_SCENES,
-                 keep_maps: bool = False, progress: str | None = None) -> list[StopEpisode]:
+                 keep_maps: bool = False, keep_contact: bool = False,
+                 progress: str | None = None) -> list[StopEpisode]:
     """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices ``first``
     + k, n drawn per scene from ``objects``), each for the whole budget of ``pushes_per_object``
     * n pushes, past separation too (:func:`greedy_push_episode`); ``keep_maps`` keeps every
-    state's maps and contact map; ``progress``: a progress bar's label.
+    state's maps, and ``keep_contact`` (with them) its contact map; ``progress``: a progress
+    bar's label.
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
@@ -174,7 +186,8 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
         q.append(float("nan") if last is None else policy.last_q_action)
         separated.append(bool(env.separated()) and not env.observation.out)
         kept = ([np.stack([o.color for o in maps]), np.stack([o.depth for o in maps]),
-                 np.stack([contact(o) for o in maps])] if keep_maps else [])
+                 np.stack([contact(o) for o in maps]) if keep_contact else None]
+                if keep_maps else [])
         episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool), *kept))
     return episodes
 
@@ -223,18 +236,27 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
     ``scenes`` scenes from :data:`policy.separation_config.SEPARATION_SCENES`, and the entries
     the checkpoint records of it (history, scenes, state counts); the maps are let go here."""
     from policy.separation_config import SEPARATION_SCENES
-    from policy.separation_net import train_separation_net
 
     episodes = stop_samples(env, policy, seed, scenes, objects, pushes_per_object,
                             first=SEPARATION_SCENES, keep_maps=True,
+                            keep_contact=config.head == "contact",
                             progress="SeparationNet's episodes")
+    return fit_separation_net(episodes, config, seed)
+
+
+def fit_separation_net(episodes: list[StopEpisode], config, seed: int):
+    """SeparationNet trained (:func:`policy.separation_net.train_separation_net`, ``config``)
+    on every state of ``episodes`` (maps kept; contact maps too for the contact head), and the
+    entries the checkpoint records of it (history, scenes, state counts)."""
+    from policy.separation_net import train_separation_net
+
     separated = np.concatenate([e.separated for e in episodes])
     net, history = train_separation_net(
         np.concatenate([e.color for e in episodes]), np.concatenate([e.depth for e in episodes]),
         separated, np.concatenate([np.full(len(e.q), i) for i, e in enumerate(episodes)]),
         config, seed,
         contact=np.concatenate([e.contact for e in episodes]) if config.head == "contact" else None)
-    return net, {"history": history, "scenes": scenes, "states": int(len(separated)),
+    return net, {"history": history, "scenes": len(episodes), "states": int(len(separated)),
                  "separated_states": int(separated.sum())}
 
 

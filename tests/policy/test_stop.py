@@ -247,7 +247,7 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     try:
         env = PushGraspEnv(sim, load_catalogue(env_config.catalogue), env_config)
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
-        episodes = stop_samples(env, policy, 0, 4, (2, 3), keep_maps=True)
+        episodes = stop_samples(env, policy, 0, 4, (2, 3), keep_maps=True, keep_contact=True)
     finally:
         sim.close()
     contact = np.concatenate([e.contact for e in episodes])
