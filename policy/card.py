@@ -104,11 +104,15 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                 "room, learnt beside the scene's label from the simulator's segmentation, the "
                 "scene's logit minus their max" if net.get("head") == "contact"
                 else "global max and mean, one logit")
-        held = fit.get("held_kinds") or []
+        held, folds = fit.get("held_kinds") or [], fit.get("folds") or []
         kinds = (f"training scenes without the kinds {', '.join(held)}" if held
                  else "training scenes")
         fitted = (f"greedy push episodes on scenes of those {len(held)} kinds alone, kinds the "
-                  f"net never saw" if held else "other greedy push episodes")
+                  f"net never saw" if held else
+                  f"greedy push episodes in {len(folds)} folds over the training kinds, each "
+                  f"fold's scenes of its kinds alone ({'; '.join(', '.join(g) for g in folds)}) "
+                  f"judged by a net trained like this one but without them" if folds
+                  else "other greedy push episodes")
         lines += [f"Pushing stops once SeparationNet (not in the paper: "
                   f"[docs/differences.md](../docs/differences.md)) judges the scene separated with "
                   f"p >= {separation['stop_p']:.4f}. It reads the {net['input_size']} px "

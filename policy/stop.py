@@ -31,7 +31,10 @@ threshold, and the copy carries both in its ``separation_net`` entry (``stop_p``
 ``stop_q`` stays as it was. With ``--separation-held-kinds K`` the net never sees every K-th
 training kind, and the threshold is fitted on scenes of those kinds alone: the threshold for
 kinds the net never saw, as the test split's are (the shipped policy's stop, with
-``--separation-head contact``; docs/policy.md, A threshold for unseen kinds).
+``--separation-head contact``; docs/policy.md, A threshold for unseen kinds). With
+``--separation-folds`` as well, each of the K groups of kinds is held out in turn and the
+threshold is fitted on all of them, so that it does not rest on one draw of kinds; the net
+written then trains on every kind.
 """
 from __future__ import annotations
 
@@ -260,10 +263,13 @@ def fit_separation_net(episodes: list[StopEpisode], config, seed: int):
                  "separated_states": int(separated.sum())}
 
 
-def held_out_kinds(catalogue, every: int) -> list[str]:
-    """Every ``every``-th training kind of ``catalogue`` by name (5 of chid's 15 at 3): the kinds
-    a SeparationNet is kept from, to fit its threshold on kinds it never saw."""
-    return sorted(k.name for k in catalogue.in_split("train"))[::every]
+def held_out_kinds(catalogue, every: int, fold: int = 0) -> list[str]:
+    """Every ``every``-th training kind of ``catalogue`` by name from the ``fold``-th on (5 of
+    chid's 15 at 3): the kinds a SeparationNet is kept from, to fit its threshold on kinds it
+    never saw. Folds 0 .. ``every`` - 1 hold out each training kind once."""
+    if not 0 <= fold < every:
+        raise ValueError(f"fold {fold} of {every} does not exist")
+    return sorted(k.name for k in catalogue.in_split("train"))[fold::every]
 
 
 def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
@@ -279,7 +285,7 @@ def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
 
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None, separation_scenes: int = 0,
-              separation_config=None, held_kinds: int = 0) -> dict:
+              separation_config=None, held_kinds: int = 0, folds: bool = False) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
@@ -293,7 +299,11 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     policy declines a push once p(s) >= stop_p); ``stop_q`` is left as it was. ``held_kinds``
     K > 0: the net trains on scenes without :func:`held_out_kinds` (K), and the threshold is
     fitted on scenes of those kinds alone, so that it is the one for kinds the net never saw,
-    as the test split's are; the fit records them."""
+    as the test split's are; the fit records them. With ``folds`` as well, each of the K groups
+    of :func:`held_out_kinds` is held out in turn: a net trained without the group judges
+    ``scenes`` episodes of the group's kinds, the threshold is fitted on all K groups' episodes
+    together (so on every training kind, each judged by a net that never saw it), and the net
+    written is trained on scenes of every training kind; the fit records the groups."""
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
@@ -318,32 +328,48 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
                            max_actions=config.objects[1] * config.pushes_per_object + 2)
     if held_kinds and not separation_scenes:
         raise ValueError("held-out kinds fit SeparationNet's threshold: they need separation scenes")
+    if folds and held_kinds < 2:
+        raise ValueError(f"folds over the kinds need held_kinds >= 2, got {held_kinds}")
     catalogue = load_catalogue(env_config.catalogue)
-    held = held_out_kinds(catalogue, held_kinds) if held_kinds else []
+    groups = [held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)
+              ] if held_kinds else []
+    train_kinds = {k.name for k in catalogue.in_split("train")}
     net = None
     sim = Simulation()
     try:
         def environment(kinds):           # the reward plays no part here
             return PushGraspEnv(sim, kinds, env_config, make_push_reward("ground_truth"))
 
-        env = environment(catalogue.without(held))
-        policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
-        if separation_scenes:
-            net, trained = train_on_episodes(env, policy, seed, separation_scenes,
-                                             config.objects, config.pushes_per_object,
-                                             separation_config or SeparationNetConfig())
-        if held:                          # the fit's scenes: the held-out kinds alone
-            env = environment(catalogue.without(
-                {k.name for k in catalogue.in_split("train")} - set(held)))
-        episodes = stop_samples(env, policy, seed, scenes, config.objects,
-                                config.pushes_per_object, keep_maps=net is not None,
+        def separation_net(without):
+            return train_on_episodes(environment(catalogue.without(without)), policy, seed,
+                                     separation_scenes, config.objects, config.pushes_per_object,
+                                     separation_config or SeparationNetConfig())
+
+        def fit_episodes(kinds, first=STOP_SCENES):
+            return stop_samples(environment(kinds), policy, seed, scenes, config.objects,
+                                config.pushes_per_object, first=first, keep_maps=net is not None,
                                 progress="stop fit's episodes")
+
+        policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
+        if not separation_scenes:
+            episodes = fit_episodes(catalogue)
+        elif not groups:
+            net, trained = separation_net([])
+            episodes = separation_episodes(net, fit_episodes(catalogue))
+        else:                             # each group's kinds judged by a net without them
+            episodes = []
+            for f, group in enumerate(groups):
+                net, trained = separation_net(group)
+                episodes += separation_episodes(net, fit_episodes(
+                    catalogue.without(train_kinds - set(group)), STOP_SCENES + f * scenes))
+            if folds:                     # the net written sees every training kind
+                net, trained = separation_net([])
     finally:
         sim.close()
-    if net is not None:
-        episodes = separation_episodes(net, episodes)
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
-           "command": command, "push_net": source, "held_kinds": held,
+           "command": command, "push_net": source,
+           "held_kinds": [] if folds else (groups[0] if groups else []),
+           "folds": groups if folds else None,
            "statistic": "q" if net is None else "1 - p(separated)"}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
     extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
@@ -385,6 +411,10 @@ def main(argv=None) -> int:
     p.add_argument("--separation-held-kinds", type=int, default=0, metavar="K",
                    help="keep every K-th training kind from SeparationNet's training scenes and "
                         "fit its threshold on scenes of those kinds alone (default 0: none)")
+    p.add_argument("--separation-folds", action="store_true",
+                   help="with --separation-held-kinds K: hold out each of the K groups of kinds "
+                        "in turn, fit the threshold on all their episodes, and train the net "
+                        "written on every kind")
     p.add_argument("--separation-head", choices=("pool", "contact"),
                    default=SeparationNetConfig().head,
                    help="SeparationNet's judgement: pool (one logit from the pooled features) "
@@ -402,6 +432,9 @@ def main(argv=None) -> int:
     if args.separation_held_kinds < 0 or (args.separation_held_kinds and not args.separation):
         return usage_error(prog, f"--separation-held-kinds needs --separation and K >= 1, got "
                                  f"{args.separation_held_kinds}")
+    if args.separation_folds and args.separation_held_kinds < 2:
+        return usage_error(prog, f"--separation-folds needs --separation-held-kinds K >= 2, got "
+                                 f"{args.separation_held_kinds}")
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
@@ -414,7 +447,7 @@ def main(argv=None) -> int:
                             epochs=args.separation_epochs,
                             color_augment=args.separation_color_augment,
                             head=args.separation_head),
-                        held_kinds=args.separation_held_kinds)
+                        held_kinds=args.separation_held_kinds, folds=args.separation_folds)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"

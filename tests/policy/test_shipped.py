@@ -105,8 +105,10 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert "TD target max of the target net" in text   # the cpu preset's target
 
 
-@pytest.mark.parametrize("contact", [False, True], ids=["pool", "contact+held-kinds"])
-def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys, contact):
+@pytest.mark.parametrize("contact,folds", [(False, False), (True, False), (True, True)],
+                         ids=["pool", "contact+held-kinds", "contact+folds"])
+def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys, contact,
+                                                                 folds):
     from policy.separation_config import SeparationNetConfig
     from policy.separation_net import SeparationNet, separation_net_state
 
@@ -119,7 +121,9 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     fit = {"threshold": 0.4, "success": 0.5, "pushes_mean": 5.0, "oracle_success": 0.6,
            "separated_recall": 0.9, "unseparated_recall": 0.95, "states": 100,
            "separated_states": 30, "episodes": 10, "command": "python -m policy.stop --separation",
-           "statistic": "1 - p(separated)", "held_kinds": ["apple", "mug"] if contact else []}
+           "statistic": "1 - p(separated)",
+           "held_kinds": ["apple", "mug"] if contact and not folds else [],
+           "folds": [["apple", "mug"], ["bowl"]] if folds else None}
     ckpt = tmp_path / "sep.pt"
     save_checkpoint(ckpt, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS}, stop_fit=fit,
                     separation_net=separation_net_state(net, stop_p=0.6, history=history,
@@ -139,7 +143,12 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     assert "stops pushing once SeparationNet judges the scene separated" in text
     assert "p >= 0.6000" in text and "validation accuracy 87.5%" in text
     assert "120 states (40 separated)" in text
-    if contact:
+    if folds:
+        assert "12 held-out training scenes," in text
+        assert ("10 greedy push episodes in 2 folds over the training kinds, each fold's scenes "
+                "of its kinds alone (apple, mug; bowl) judged by a net trained like this one but "
+                "without them") in text
+    elif contact:
         assert "a logit per output cell" in text and "global max" not in text
         assert "12 held-out training scenes without the kinds apple, mug" in text
         assert "10 greedy push episodes on scenes of those 2 kinds alone" in text

@@ -216,6 +216,9 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
                  "--separation-held-kinds", "3"]) == 2
     assert "--separation-held-kinds needs --separation" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
+                 "--separation-folds"]) == 2
+    assert "--separation-folds needs --separation-held-kinds K >= 2" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
 
 
@@ -228,6 +231,10 @@ def test_every_third_training_kind_is_held_out():
     held = held_out_kinds(cat, 3)
     assert held == train[::3] and len(held) == 5
     assert held_out_kinds(cat, 1) == train
+    folds = [held_out_kinds(cat, 3, f) for f in range(3)]      # every kind held out once
+    assert folds[0] == held and sorted(sum(folds, [])) == train
+    with pytest.raises(ValueError, match="fold 3 of 3"):
+        held_out_kinds(cat, 3, 3)
 
 
 @pytest.mark.slow
@@ -273,3 +280,42 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     assert fit["held_kinds"] == held_out_kinds(builtin_catalogue(), 3)
     with pytest.raises(ValueError, match="need separation scenes"):
         calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, held_kinds=3)
+
+
+@pytest.mark.slow
+def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch):
+    import policy.stop as stop
+    from chid.catalogue import builtin_catalogue
+    from policy.checkpoint import load_separation, read_checkpoint
+    from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+
+    tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
+    played, trained_on = [], []            # (kinds, first scene) of each call
+    samples, train = stop.stop_samples, stop.train_on_episodes
+
+    def spy_samples(env, *args, first=stop.STOP_SCENES, **kw):
+        played.append(({k.name for k in env.catalogue.in_split("train")}, first))
+        return samples(env, *args, first=first, **kw)
+
+    def spy_train(env, *args):
+        trained_on.append({k.name for k in env.catalogue.in_split("train")})
+        return train(env, *args)
+
+    monkeypatch.setattr(stop, "stop_samples", spy_samples)
+    monkeypatch.setattr(stop, "train_on_episodes", spy_train)
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
+    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2,
+                         separation_scenes=3, separation_config=small, held_kinds=3, folds=True)
+    cat = builtin_catalogue()
+    every = {k.name for k in cat.in_split("train")}
+    groups = [stop.held_out_kinds(cat, 3, f) for f in range(3)]
+    assert fit["folds"] == groups and fit["held_kinds"] == []
+    assert fit["episodes"] == 3 * 2                   # each fold's scenes, fitted together
+    # each fold's net trains without its kinds, and its episodes hold its kinds alone, on
+    # scene indices of their own; the net written trains on every kind
+    assert trained_on == [every - set(g) for g in groups] + [every]
+    fit_calls = [c for c in played if c[1] != SEPARATION_SCENES]
+    assert fit_calls == [(set(g), stop.STOP_SCENES + 2 * f) for f, g in enumerate(groups)]
+    net, stop_p = load_separation(tmp_path / "sep.pt")
+    assert stop_p == pytest.approx(1 - fit["threshold"])
+    assert read_checkpoint(tmp_path / "sep.pt")["separation_net"]["scenes"] == 3
