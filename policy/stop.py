@@ -331,8 +331,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     if folds and held_kinds < 2:
         raise ValueError(f"folds over the kinds need held_kinds >= 2, got {held_kinds}")
     catalogue = load_catalogue(env_config.catalogue)
-    groups = [held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)
-              ] if held_kinds else []
+    groups = ([held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)]
+              if held_kinds else [])
     train_kinds = {k.name for k in catalogue.in_split("train")}
     net = None
     sim = Simulation()
@@ -347,8 +347,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
 
         def fit_episodes(kinds, first=STOP_SCENES):
             return stop_samples(environment(kinds), policy, seed, scenes, config.objects,
-                                config.pushes_per_object, first=first, keep_maps=net is not None,
-                                progress="stop fit's episodes")
+                                config.pushes_per_object, first=first,
+                                keep_maps=bool(separation_scenes), progress="stop fit's episodes")
 
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         if not separation_scenes:
@@ -368,7 +368,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         sim.close()
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
            "command": command, "push_net": source,
-           "held_kinds": [] if folds else (groups[0] if groups else []),
+           "held_kinds": groups[0] if groups and not folds else [],
            "folds": groups if folds else None,
            "statistic": "q" if net is None else "1 - p(separated)"}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
