@@ -31,6 +31,14 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert all(r["scenes"] == 25 for r in state["evaluation"])
 
 
+def test_the_shipped_policy_learned_from_the_shipped_prnet():
+    from chid.card import file_sha256
+    from prnet.shipped import shipped_checkpoint as shipped_prnet
+
+    training = read_checkpoint(shipped_checkpoint())["training"]
+    assert training["prnet_weights"]["sha256"] == file_sha256(shipped_prnet())
+
+
 def test_the_shipped_nets_reproduce_their_recorded_q_values():
     recorded = read_checkpoint(shipped_checkpoint())["check"]
     now = check_values(load_nets(shipped_checkpoint())[1], load_separation(shipped_checkpoint())[0])
