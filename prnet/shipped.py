@@ -10,9 +10,9 @@ it computes what the shipped model computed when it was exported.
 
 Made by (docs/prnet.md gives the whole sequence)::
 
-    prnet-train --train chid-train.h5 --out runs/cpu --preset cpu
-    prnet-eval --checkpoint runs/cpu/best.pt --data chid-test.h5 --out runs/cpu/eval-test
-    python -m prnet.shipped --checkpoint runs/cpu/best.pt --metrics runs/cpu/eval-test/metrics.json
+    prnet-train --train chid-train.h5 --out runs/cpu-deep --preset cpu --epochs 20
+    prnet-eval --checkpoint runs/cpu-deep/best.pt --data chid-test.h5 --out runs/cpu-deep/eval-test
+    python -m prnet.shipped --checkpoint runs/cpu-deep/best.pt --metrics runs/cpu-deep/eval-test/metrics.json
 """
 from __future__ import annotations
 

@@ -127,8 +127,9 @@ class TrainConfig:
 # (PRNetConfig.compact_depth = 2; 923,574 parameters against 579,542): the cpu preset reaches
 # 86.3% on the test split and a time-reversal agreement of 96.3% against 84.8% and 94.5% with
 # one, for a 1.3x longer step. "quick" is 7 epochs (about 15 minutes on 2 cores); "cpu" the same
-# model trained for 20. (A 192 px whole-map model with a wider head, 10 epochs, was no better
-# than 128 px: docs/prnet.md.)
+# model trained for 30 (about an hour): validation still rises at the end, and 30 epochs gain
+# 0.9 points on the test split over 20 (87.2% against 86.3%, docs/prnet.md "More epochs"). (A
+# 192 px whole-map model with a wider head, 10 epochs, was no better than 128 px: docs/prnet.md.)
 _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
             precise_bn_batches=50, in_memory=True, dense_weight=10.0,
             model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
@@ -136,7 +137,7 @@ _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedul
                               compact_depth=2))
 PRESETS = {
     "paper": {},
-    "cpu": dict(epochs=20, **_CPU),
+    "cpu": dict(epochs=30, **_CPU),
     "quick": dict(epochs=7, **_CPU),
 }
 
