@@ -124,12 +124,13 @@ class TrainConfig:
 # against 82.9% for the whole map, where a window of 128 (3.5 mm, but cutting objects in 39% of
 # the pairs) gave 83.0%; the cpu preset 84.8% against 84.6%, within the noise, but better
 # calibrated (docs/prnet.md). The compact trunk has two convolutions per stage
-# (PRNetConfig.compact_depth = 2; 923,574 parameters against 579,542): the cpu preset reaches
-# 86.3% on the test split and a time-reversal agreement of 96.3% against 84.8% and 94.5% with
-# one, for a 1.3x longer step. "quick" is 7 epochs (about 15 minutes on 2 cores); "cpu" the same
-# model trained for 30 (about an hour): validation still rises at the end, and 30 epochs gain
-# 0.9 points on the test split over 20 (87.2% against 86.3%, docs/prnet.md "More epochs"). (A
-# 192 px whole-map model with a wider head, 10 epochs, was no better than 128 px: docs/prnet.md.)
+# (PRNetConfig.compact_depth = 2; 923,574 parameters against 579,542): the cpu preset, then 20
+# epochs, reaches 86.3% on the test split and a time-reversal agreement of 96.3% against 84.8%
+# and 94.5% with one, for a 1.3x longer step. "quick" is 7 epochs (about 15 minutes on 2 cores);
+# "cpu" the same model trained for 30 (55 minutes alone on 2 cores): at 20 epochs validation was
+# still rising, and two 30-epoch runs gain 0.7 and 0.9 points on the test split (87.0% and 87.2%
+# against 86.3%, docs/prnet.md "More epochs"). (A 192 px whole-map model with a wider head, 10
+# epochs, was no better than 128 px: docs/prnet.md.)
 _CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
             precise_bn_batches=50, in_memory=True, dense_weight=10.0,
             model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
