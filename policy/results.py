@@ -9,7 +9,11 @@ An ``EVAL_DIR`` is a ``policy-eval --out`` folder: its ``config.json`` (the comm
 :func:`policy.evaluate.summarize`). A ``TRAIN_DIR`` is a ``policy-train --out`` folder: its
 ``config.json`` and ``metrics.csv``. Both are read with ``json`` and ``pandas.read_csv`` only,
 so reading never runs code. A LABEL names the row (default: the folder's name); everything
-before the first ``=`` is the folder.
+before the first ``=`` is the folder. Folders given one LABEL are one row over several runs: one
+method trained at several seeds (``policy-train --seed``) and evaluated by one protocol (the
+same scenes, stop and budgets; :data:`PROTOCOL`). Its separation and grasp success are the mean
+over its runs +- their standard deviation (ddof 1), the spread between training runs that one
+run cannot show; its pushes, the mean and spread over all its tests.
 
 Files written into ``--out``, a new directory (written beside it, then renamed: an error leaves
 nothing behind):
@@ -18,9 +22,11 @@ nothing behind):
   Table II (grasp success), the paper's rows first, then ours in the order given, each of ours
   with the stop that ended its push phase (``learned`` or ``oracle``, from its config) and
   marked *privileged* when its policy reads the simulator's segmentation (a row that never
-  pushes, ``policy-eval --max-pushes 0``, is in Table II only); then the push-outs and
-  multi-lift grasps behind our numbers;
-* ``results.csv``: a row per (row, n) of both sources (:data:`RESULT_FIELDS`);
+  pushes, ``policy-eval --max-pushes 0``, is in Table II only, one that never grasps,
+  ``--grasps-per-object 0``, in Table I only); then the push-outs and multi-lift grasps behind
+  our numbers, and each run of the rows of several runs;
+* ``results.csv``: a row per (row, n) of both sources (:data:`RESULT_FIELDS`; ``runs``, the
+  folders behind a row, and for a row of several the ``*_sd`` between them);
 * ``separation.png``, ``pushes.png``, ``grasp.png``: each metric against n, a line per row;
 * ``sources.json``: each folder, its label and the command line that made it;
 * with ``--curves``: ``curves_push.png`` and ``curves_grasp.png`` (pushes per episode and grasp
@@ -31,6 +37,7 @@ nothing behind):
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -51,9 +58,14 @@ EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_
                 "grasp_success_pct")              # results.csv columns the tables need
 EXTRA_COLUMNS = ("grasp_success_pooled_pct", "multi_lifts", "push_outs")   # shown when present
 TRAIN_COLUMNS = ("row", "step", "phase", "actions", "grasped")   # metrics.csv's, for the curves
-RESULT_FIELDS = ("source", "row", "policy", "stop", "privileged", "n", "scenes",
-                 "separation_success_pct", "pushes_mean", "pushes_std", "grasp_success_pct",
-                 *EXTRA_COLUMNS, "folder")
+RESULT_FIELDS = ("source", "row", "policy", "stop", "privileged", "n", "scenes", "runs",
+                 "separation_success_pct", "separation_success_sd", "pushes_mean", "pushes_std",
+                 "grasp_success_pct", "grasp_success_sd", *EXTRA_COLUMNS, "folder")
+# EvalConfig fields that the runs of one row must share: they fix the scenes (seeded by seed,
+# objects and scenes_per_n, or a scene file), who stops the push phase, and the budgets.
+PROTOCOL = ("policy", "stop", "scenes", "seed", "objects", "scenes_per_n", "max_pushes",
+            "grasps_per_object", "success_pushes_per_object")
+SD_DDOF = 1                 # the spread between a row's runs: the sample standard deviation
 PAPER_SCENES = 25                                 # the paper's tests per n (section IV-B)
 
 
@@ -71,12 +83,27 @@ class EvalRun:
     policy: str
     stop: str
     scenes_file: str | None
-    by_n: dict[int, dict]          # results.csv's row of each n
-    pushes: bool = True            # False: it never pushed (policy-eval --max-pushes 0)
+    by_n: dict[int, dict]          # results.csv's row of each n (a row of several runs: theirs
+                                   # combined, :func:`combined_run`)
+    protocol: dict = dataclasses.field(default_factory=dict)   # config.json's PROTOCOL values
+    checkpoint: str | None = None  # the policy-train checkpoint it evaluated (None: none given)
+    members: tuple = ()            # a row of several runs: its runs, as given
 
     @property
     def privileged(self) -> bool:
         return self.policy in PRIVILEGED
+
+    @property
+    def pushes(self) -> bool:      # False: it never pushed (policy-eval --max-pushes 0)
+        return self.protocol.get("max_pushes") != 0
+
+    @property
+    def grasps(self) -> bool:      # False: it never grasped (policy-eval --grasps-per-object 0)
+        return self.protocol.get("grasps_per_object") != 0
+
+    @property
+    def runs(self) -> tuple:
+        return self.members or (self,)
 
 
 @dataclass(frozen=True)
@@ -157,7 +184,8 @@ def read_eval_run(folder: Path, label: str) -> EvalRun:
         raise ResultsError(f"{folder}/results.csv: more than one row for an n")
     by_n = {int(r["n"]): r for r in frame.to_dict("records")}
     return EvalRun(label, folder, data["command"], config["policy"], config["stop"],
-                   config.get("scenes"), by_n, config.get("max_pushes") != 0)
+                   config.get("scenes"), by_n, {k: config.get(k) for k in PROTOCOL},
+                   config.get("checkpoint"))
 
 
 def read_train_run(folder: Path, label: str) -> TrainRun:
@@ -168,6 +196,66 @@ def read_train_run(folder: Path, label: str) -> TrainRun:
         raise ResultsError(f"{folder}/metrics.csv: no training episodes yet")
     rows = frame[frame["row"].isin(["episode", "eval"])]
     return TrainRun(label, folder, data["command"], data["config"], rows.to_dict("records"))
+
+
+def combine_rows(runs: list[EvalRun]) -> list[EvalRun]:
+    """The table rows: the runs that share a label as one row (:func:`combined_run`), in the
+    order each label first appears."""
+    groups: dict[str, list[EvalRun]] = {}
+    for run in runs:
+        groups.setdefault(run.label, []).append(run)
+    return [group[0] if len(group) == 1 else combined_run(group) for group in groups.values()]
+
+
+def combined_run(group: list[EvalRun]) -> EvalRun:
+    """Runs of one method (say, at several training seeds) as one row, each n's metrics
+    combined by :func:`combined_metrics`; :class:`ResultsError` when two runs differ in the
+    protocol, in their n, or evaluate the same folder or checkpoint twice."""
+    first, seen = group[0], {}
+    for run in group:
+        where = f"the rows labelled {first.label!r}: {first.folder} and {run.folder}"
+        differ = [k for k in PROTOCOL if run.protocol.get(k) != first.protocol.get(k)]
+        if differ:
+            raise ResultsError(f"{where} differ in {', '.join(differ)}; the runs of one row "
+                               f"must share the evaluation protocol")
+        if sorted(run.by_n) != sorted(first.by_n):
+            raise ResultsError(f"{where} cover different n")
+        for key in (run.folder.resolve(), ("checkpoint", run.checkpoint)):
+            if key in seen:
+                what = ("are one folder" if isinstance(key, Path) else
+                        "evaluate one checkpoint" if run.checkpoint else
+                        "play the same policy on the same scenes")
+                raise ResultsError(f"the rows labelled {first.label!r}: {seen[key]} and "
+                                   f"{run.folder} {what}; label them apart")
+            seen[key] = run.folder
+    by_n = {n: combined_metrics([run.by_n[n] for run in group]) for n in first.by_n}
+    return dataclasses.replace(first, by_n=by_n, members=tuple(group))
+
+
+def combined_metrics(rows: list[dict]) -> dict:
+    """One n of several runs: separation and grasp success the mean over the runs (each run
+    weighted by its tests) with ``*_sd`` their standard deviation (ddof :data:`SD_DDOF`);
+    pushes the mean and population standard deviation over all the tests, from each run's
+    mean and its population standard deviation (``policy-eval``'s, ddof 0); counts summed."""
+    scenes = np.array([r["scenes"] for r in rows], float)
+
+    def mean(values):
+        return float(np.average(values, weights=scenes))
+
+    out = {"scenes": int(scenes[0]), "runs": len(rows)}
+    for c in ("separation_success_pct", "grasp_success_pct"):
+        values = [r[c] for r in rows]
+        out[c], out[c.replace("_pct", "_sd")] = mean(values), float(np.std(values, ddof=SD_DDOF))
+    out["pushes_mean"] = mean([r["pushes_mean"] for r in rows])
+    second_moment = mean([r["pushes_std"] ** 2 + r["pushes_mean"] ** 2 for r in rows])
+    out["pushes_std"] = float(np.sqrt(max(second_moment - out["pushes_mean"] ** 2, 0.0)))
+    for c in ("push_outs", "multi_lifts", "grasp_attempts", "grasped"):
+        if all(c in r for r in rows):
+            out[c] = sum(r[c] for r in rows)
+    if "grasp_attempts" in out and "grasped" in out:
+        out["grasp_success_pooled_pct"] = (100.0 * out["grasped"] / out["grasp_attempts"]
+                                           if out["grasp_attempts"] else float("nan"))
+    return out
 
 
 def unique_labels(runs) -> None:
@@ -201,9 +289,10 @@ def result_rows(runs: list[EvalRun]) -> list[dict]:
         for n, r in sorted(run.by_n.items()):
             out.append({"source": "ours", "row": run.label, "policy": run.policy,
                         "stop": run.stop, "privileged": run.privileged, "n": n,
-                        "scenes": int(r["scenes"]),
-                        **{c: r.get(c, "") for c in EVAL_COLUMNS[2:] + EXTRA_COLUMNS},
-                        "folder": str(run.folder)})
+                        "scenes": int(r["scenes"]), "runs": len(run.runs),
+                        **{c: r.get(c, "") for c in EVAL_COLUMNS[2:] + EXTRA_COLUMNS
+                           + ("separation_success_sd", "grasp_success_sd")},
+                        "folder": ";".join(str(m.folder) for m in run.runs)})
     return out
 
 
@@ -214,7 +303,14 @@ def row_name(run: EvalRun) -> str:
 def row_source(run: EvalRun) -> str:
     scenes = sorted({int(r["scenes"]) for r in run.by_n.values()})
     where = f"`{run.scenes_file}`" if run.scenes_file else "seeded scenes"
-    return f"ours: `{run.policy}`, {'/'.join(map(str, scenes))} per n, {where}"
+    runs = f"{len(run.members)} runs x " if run.members else ""
+    return f"ours: `{run.policy}`, {runs}{'/'.join(map(str, scenes))} per n, {where}"
+
+
+def with_spread(r: dict, metric: str, digits: int) -> str:
+    """A success cell: the value, and for a row of several runs +- the spread between them."""
+    sd = r.get(metric.replace("_pct", "_sd"))
+    return f"{r[metric]:.{digits}f}" + ("" if sd is None else f" +- {sd:.{digits}f}")
 
 
 def table(title: str, ns: list[int], paper: dict, runs: list[EvalRun], fmt_paper, fmt_ours
@@ -233,17 +329,18 @@ def tables_markdown(runs: list[EvalRun]) -> str:
     """tables.md: Tables I and II with the paper's rows beside ours, and the counts behind ours."""
     ns = sorted(set(paper_tables.OBJECTS) | {n for run in runs for n in run.by_n})
     pushing = [run for run in runs if run.pushes]       # Table I compares pushing methods
+    grasping = [run for run in runs if run.grasps]      # Table II, grasping after the pushes
     lines = ["# Tables I-II: the paper's rows and ours", ""]
     lines += table("Table I: success of separation, S = 1 within 2n pushes, no push-out (%)",
                    ns, paper_tables.TABLE_I_SEPARATION, pushing, lambda v: f"{v:.0f}",
-                   lambda r: f"{r['separation_success_pct']:.0f}")
+                   lambda r: with_spread(r, "separation_success_pct", 0))
     lines += table("Table I: pushes per test, mean +- spread (paper: its \"standard variance\"; "
                    "ours: population standard deviation, ddof 0)", ns,
                    paper_tables.TABLE_I_PUSHES, pushing, lambda v: f"{v[0]:.2f} +- {v[1]:.2f}",
                    lambda r: f"{r['pushes_mean']:.2f} +- {r['pushes_std']:.2f}")
     lines += table("Table II: grasp success, the mean over the tests of objects / attempts (%)",
-                   ns, paper_tables.TABLE_II_GRASP, runs, lambda v: f"{v:.2f}",
-                   lambda r: f"{r['grasp_success_pct']:.2f}")
+                   ns, paper_tables.TABLE_II_GRASP, grasping, lambda v: f"{v:.2f}",
+                   lambda r: with_spread(r, "grasp_success_pct", 2))
     counted = [run for run in runs
                if all(c in next(iter(run.by_n.values())) for c in ("push_outs", "multi_lifts"))]
     if counted:
@@ -255,6 +352,15 @@ def tables_markdown(runs: list[EvalRun]) -> str:
                                                     if n in run.by_n else "-" for n in ns]
                                  for run in counted])
         lines.append("")
+    several = [run for run in runs if run.members]
+    if several:
+        lines += ["**Each run of the rows of several runs: separation success (%)**", ""]
+        lines += markdown_table(["row", "folder"] + [f"n = {n}" for n in ns],
+                                [[row_name(run), f"`{m.folder}`"]
+                                 + [f"{m.by_n[n]['separation_success_pct']:.0f}"
+                                    if n in m.by_n else "-" for n in ns]
+                                 for run in several for m in run.members])
+        lines.append("")
     notes = ["Paper rows: Tables I and II of the paper, 25 tests per n; the paper does not say "
              "what ends its push phase.",
              "Push stop: `learned`, the policy ends its push phase itself; `oracle`, the "
@@ -262,10 +368,20 @@ def tables_markdown(runs: list[EvalRun]) -> str:
              "rule for every policy (docs/policy.md, \"Evaluation protocol\").",
              "Grasp success charges each object a test did not lift as one failed attempt and "
              "counts every object a grasp lifts (docs/policy.md, \"The statistics\")."]
+    if several:
+        notes.append("A row of several runs (" + ", ".join(
+            f"{row_name(run)}: {len(run.members)}" for run in several) + "; one method trained "
+            "apart, evaluated on the same scenes): separation and grasp success are the mean "
+            "over its runs +- their standard deviation (ddof 1); pushes the mean and spread "
+            "over all its tests; push-outs and multi-lifts summed over its runs.")
     if len(pushing) < len(runs):
         notes.append("Rows that never push (`--max-pushes 0`: "
                      + ", ".join(row_name(run) for run in runs if not run.pushes)
                      + ") are in Table II only.")
+    if len(grasping) < len(runs):
+        notes.append("Rows that never grasp (`--grasps-per-object 0`: "
+                     + ", ".join(row_name(run) for run in runs if not run.grasps)
+                     + ") are in Table I only.")
     if any(run.privileged for run in runs):
         notes.append("Privileged: the policy " + "; ".join(
             f"`{p}` {why}" for p, why in PRIVILEGED.items()
@@ -292,17 +408,17 @@ def plot_tables(runs: list[EvalRun], out: Path) -> None:
     def label(run):      # the stop, unless the row's label says it already
         return row_name(run) + ("" if f"{run.stop} stop" in run.label else f", {run.stop} stop")
 
-    def figure(path, ylabel, paper, rows, ours, errors=False, budget=False):
+    def figure(path, ylabel, paper, rows, ours, spread, errors=False, budget=False):
         fig, ax = plt.subplots(figsize=(9, 4.5))
         for name, values in paper.items():
             ns = sorted(values)
             y = [values[n][0] if errors else values[n] for n in ns]
             ax.errorbar(ns, y, yerr=[values[n][1] for n in ns] if errors else None, capsize=3,
                         label=f"paper: {name}", **paper_style[name])
-        for run in rows:
+        for run in rows:        # error bars: ours' ``spread`` where the row has it
             ns = sorted(run.by_n)
-            ax.errorbar(ns, [run.by_n[n][ours] for n in ns],
-                        yerr=[run.by_n[n]["pushes_std"] for n in ns] if errors else None,
+            yerr = [run.by_n[n][spread] for n in ns] if spread in run.by_n[ns[0]] else None
+            ax.errorbar(ns, [run.by_n[n][ours] for n in ns], yerr=yerr,
                         capsize=3, label=label(run), **style[row_name(run)])
         if budget:
             ns = sorted(set(paper_tables.OBJECTS) | {n for run in rows for n in run.by_n})
@@ -315,12 +431,15 @@ def plot_tables(runs: list[EvalRun], out: Path) -> None:
         plt.close(fig)
 
     pushing = [run for run in runs if run.pushes]       # Table I's rows
-    figure(out / "separation.png", "separation success within 2n pushes (%)",
-           paper_tables.TABLE_I_SEPARATION, pushing, "separation_success_pct")
+    grasping = [run for run in runs if run.grasps]      # Table II's
+    figure(out / "separation.png", "separation success within 2n pushes (%)\n"
+           "(rows of several runs: +- the spread between them)",
+           paper_tables.TABLE_I_SEPARATION, pushing, "separation_success_pct",
+           "separation_success_sd")
     figure(out / "pushes.png", "pushes per test, mean +- spread", paper_tables.TABLE_I_PUSHES,
-           pushing, "pushes_mean", errors=True, budget=True)
-    figure(out / "grasp.png", "grasp success (%)", paper_tables.TABLE_II_GRASP, runs,
-           "grasp_success_pct")
+           pushing, "pushes_mean", "pushes_std", errors=True, budget=True)
+    figure(out / "grasp.png", "grasp success (%)", paper_tables.TABLE_II_GRASP, grasping,
+           "grasp_success_pct", "grasp_success_sd")
 
 
 # --- the training curves ------------------------------------------------------------------------
@@ -422,9 +541,10 @@ def write_outputs(out: Path, evals: list[EvalRun], trains: list[TrainRun],
     """Every file of the module docstring into the new directory ``out``, atomically (written
     beside it, then renamed)."""
     with atomic_dir(out) as tmp:             # out: new or empty, checked by the caller
-        sources = {"evaluations": [{"row": r.label, "folder": str(r.folder), "command": r.command,
-                                    "policy": r.policy, "stop": r.stop,
-                                    "privileged": r.privileged} for r in evals],
+        sources = {"evaluations": [{"row": r.label, "folder": str(m.folder),
+                                    "command": m.command, "policy": r.policy, "stop": r.stop,
+                                    "privileged": r.privileged}
+                                   for r in evals for m in r.runs],
                    "training_runs": [{"row": r.label, "folder": str(r.folder),
                                       "command": r.command, **train_settings(r)} for r in trains]}
         write_json(tmp / "sources.json", sources)
@@ -448,7 +568,8 @@ def get_args_parser():
                       "policy-train runs.")
     p.add_argument("evals", nargs="*", metavar="EVAL_DIR[=LABEL]",
                    help="policy-eval --out folders, one table row each (label: the folder's "
-                        "name unless given)")
+                        "name unless given); folders given one label are one row over several "
+                        "runs (say, training seeds), the mean +- the spread between them")
     p.add_argument("--curves", nargs="+", default=[], metavar="TRAIN_DIR[=LABEL]",
                    help="policy-train --out folders, one training curve each")
     p.add_argument("--window", type=int, default=CURVE_WINDOW,
@@ -476,9 +597,8 @@ def cli(argv=None) -> int:
     except ResultsError as e:
         return usage_error(prog, str(e))
     try:
-        evals = [read_eval_run(*a) for a in eval_args]
+        evals = combine_rows([read_eval_run(*a) for a in eval_args])
         trains = [read_train_run(*a) for a in train_args]
-        unique_labels(evals)
         unique_labels(trains)
     except ResultsError as e:
         return fail(prog, str(e))
@@ -490,7 +610,8 @@ def cli(argv=None) -> int:
         print(tables_markdown(evals), end="")
     if trains:
         print(curves_markdown(trains, args.window), end="")
-    print(f"{len(evals)} evaluations, {len(trains)} training runs -> {args.out}", file=sys.stderr)
+    print(f"{len(eval_args)} evaluations in {len(evals)} rows, {len(trains)} training runs -> "
+          f"{args.out}", file=sys.stderr)
     return 0
 
 

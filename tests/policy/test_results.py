@@ -24,15 +24,15 @@ def episode(n, scene, pushes, success, attempts, grasped, end="", multi=0):
             "multi_lifts": multi, "objects_out": 0, "end": end}
 
 
-def learned_run(folder):
+def learned_run(folder, rows=None, checkpoint="runs/proposed/best.pt", **protocol):
     """A policy-eval folder written by policy-eval's own writer from constructed episodes of a
     learned policy with its learned stop: n = 3 and n = 4, two tests each."""
-    rows = [episode(3, 0, 2, True, 3, 3), episode(3, 1, 4, True, 4, 3, multi=1),
-            episode(4, 0, 9, False, 0, 0, end="push-out"), episode(4, 1, 5, True, 5, 4)]
-    config = EvalConfig(policy="dqn", objects=(3, 4), scenes_per_n=2, stop="learned",
-                        checkpoint="runs/proposed/best.pt")
-    write_results(rows, folder, config, "policy-eval --policy dqn --checkpoint "
-                                        "runs/proposed/best.pt --out " + str(folder))
+    rows = rows or [episode(3, 0, 2, True, 3, 3), episode(3, 1, 4, True, 4, 3, multi=1),
+                    episode(4, 0, 9, False, 0, 0, end="push-out"), episode(4, 1, 5, True, 5, 4)]
+    config = EvalConfig(policy="dqn", objects=(3, 4), scenes_per_n=2, checkpoint=checkpoint,
+                        **{"stop": "learned"} | protocol)
+    write_results(rows, folder, config, f"policy-eval --policy dqn --checkpoint {checkpoint} "
+                                        f"--out {folder}")
     return folder
 
 
@@ -116,6 +116,61 @@ def test_a_row_that_never_pushes_is_in_table_ii_only(tmp_path, capsys):
     assert "Rows that never push (`--max-pushes 0`: Grasping-only) are in Table II only." in table
 
 
+def test_runs_that_share_a_label_are_one_row_with_the_spread_between_them(tmp_path, capsys):
+    seed0 = learned_run(tmp_path / "seed0")
+    # n = 3: neither separated, 6 and 8 pushes, all lifted; n = 4: both, 5 and 3 pushes
+    seed1 = learned_run(tmp_path / "seed1", [
+        episode(3, 0, 6, False, 3, 3), episode(3, 1, 8, False, 3, 3),
+        episode(4, 0, 5, True, 4, 4), episode(4, 1, 3, True, 4, 4)], "runs/seed1/last.pt")
+    single = learned_run(tmp_path / "single", checkpoint="runs/other/last.pt")
+    push_only = learned_run(tmp_path / "push-only", checkpoint="runs/other/last.pt",
+                            grasps_per_object=0)
+    out = tmp_path / "results"
+    status, table, err = run([f"{seed0}=Proposed", f"{single}=Other", f"{seed1}=Proposed",
+                              f"{push_only}=Push net", "--out", out], capsys)
+    assert status == 0, err
+    assert "4 evaluations in 3 rows" in err
+    source = "ours: `dqn`, 2 runs x 2 per n, seeded scenes | learned"
+    table_i, table_ii = table.split("**Table II")
+    # separation: 100 and 0% at n = 3 (sd, ddof 1: 70.7), 50 and 100% at n = 4 (35.4)
+    assert f"| Proposed | {source} | 50 +- 71 | 75 +- 35 | - |" in table_i
+    assert "| Other | ours: `dqn`, 2 per n, seeded scenes | learned | 100 | 50 | - |" in table_i
+    # pushes over the four tests: 2, 4, 6, 8 (5 +- 2.24) and 9, 5, 5, 3 (5.5 +- 2.18)
+    assert f"| Proposed | {source} | 5.00 +- 2.24 | 5.50 +- 2.18 | - |" in table_i
+    # grasp success 87.5 and 100% (93.75 +- 8.84), 40 and 100% (70 +- 42.43)
+    assert f"| Proposed | {source} | 93.75 +- 8.84 | 70.00 +- 42.43 | - |" in table_ii
+    assert "| Push net |" in table_i and "| Push net |" not in table_ii.split("**Behind")[0]
+    assert "Rows that never grasp (`--grasps-per-object 0`: Push net) are in Table I only." in table
+    assert "| Proposed | 0 / 1 | 1 / 0 | - |" in table             # summed over the two runs
+    assert f"| Proposed | `{seed0}` | 100 | 50 | - |" in table      # each run of the row
+    assert f"| Proposed | `{seed1}` | 0 | 100 | - |" in table
+    assert "A row of several runs (Proposed: 2;" in table
+    csv = pd.read_csv(out / "results.csv")
+    ours = csv[(csv["source"] == "ours") & (csv["row"] == "Proposed")].set_index("n")
+    assert ours.loc[3, "runs"] == 2 and ours.loc[3, "scenes"] == 2
+    assert ours.loc[3, "separation_success_sd"] == pytest.approx(50 * 2 ** 0.5)
+    assert ours.loc[4, "pushes_std"] == pytest.approx(4.75 ** 0.5)
+    assert ours.loc[3, "folder"] == f"{seed0};{seed1}"
+    sources = json.loads((out / "sources.json").read_text())
+    assert [e["folder"] for e in sources["evaluations"]] == [str(seed0), str(seed1),
+                                                             str(single), str(push_only)]
+
+
+def test_runs_of_one_row_must_share_the_protocol(tmp_path, capsys):
+    seed0 = learned_run(tmp_path / "seed0")
+    oracle = learned_run(tmp_path / "oracle", checkpoint="runs/seed1/last.pt", stop="oracle")
+    same = learned_run(tmp_path / "same")                  # the same checkpoint as seed0
+    fewer = learned_run(tmp_path / "fewer", checkpoint="runs/seed2/last.pt")
+    pd.read_csv(fewer / "results.csv").iloc[:1].to_csv(fewer / "results.csv", index=False)
+    out = tmp_path / "out"
+    for other, message in ((oracle, "differ in stop; the runs of one row must share"),
+                           (same, "evaluate one checkpoint; label them apart"),
+                           (seed0, "are one folder"), (fewer, "cover different n")):
+        status, _, err = run([f"{seed0}=A", f"{other}=A", "--out", out], capsys)
+        assert status == 1 and message in err and err.count("\n") == 1, err
+        assert not out.exists()
+
+
 def test_curves_from_training_runs(tmp_path, capsys):
     a = train_run(tmp_path / "model3", objects=(6, 6), reward="prnet")
     b = train_run(tmp_path / "model1", objects=(6, 6), reward="final", nms=False)
@@ -172,7 +227,7 @@ def test_folders_it_cannot_use_are_refused_in_one_line(tmp_path, capsys):
         (["--curves", good], 1, "not a policy-train run (its config.json is from policy-eval)"),
         (["--curves", empty_metrics], 1, "no training episodes"),
         ([f"{good}=A", f"{no_results}=A"], 1, "no results.csv"),
-        ([f"{good}=A", f"{good}=A"], 1, "two rows are labelled 'A'"),
+        ([f"{good}=A", f"{good}=A"], 1, "are one folder"),
         ([f"{good}="], 2, "give FOLDER or FOLDER=LABEL"),
         ([], 2, "at least one EVAL_DIR"),
         ([good, "--window", "0"], 2, "--window"),
