@@ -325,6 +325,13 @@ def table(title: str, ns: list[int], paper: dict, runs: list[EvalRun], fmt_paper
     return [f"**{title}**", ""] + markdown_table(header, rows) + [""]
 
 
+def separated(run: EvalRun) -> str:
+    """The scenes one run separated over all its n, of its scenes: "86 of 150"."""
+    rows = run.by_n.values()
+    done = sum(round(r["separation_success_pct"] * r["scenes"] / 100) for r in rows)
+    return f"{done} of {sum(int(r['scenes']) for r in rows)}"
+
+
 def tables_markdown(runs: list[EvalRun]) -> str:
     """tables.md: Tables I and II with the paper's rows beside ours, and the counts behind ours."""
     ns = sorted(set(paper_tables.OBJECTS) | {n for run in runs for n in run.by_n})
@@ -355,10 +362,11 @@ def tables_markdown(runs: list[EvalRun]) -> str:
     several = [run for run in runs if run.members]
     if several:
         lines += ["**Each run of the rows of several runs: separation success (%)**", ""]
-        lines += markdown_table(["row", "folder"] + [f"n = {n}" for n in ns],
+        lines += markdown_table(["row", "folder"] + [f"n = {n}" for n in ns]
+                                + ["scenes separated, all n"],
                                 [[row_name(run), f"`{m.folder}`"]
                                  + [f"{m.by_n[n]['separation_success_pct']:.0f}"
-                                    if n in m.by_n else "-" for n in ns]
+                                    if n in m.by_n else "-" for n in ns] + [separated(m)]
                                  for run in several for m in run.members])
         lines.append("")
     notes = ["Paper rows: Tables I and II of the paper, 25 tests per n; the paper does not say "

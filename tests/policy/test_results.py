@@ -142,8 +142,8 @@ def test_runs_that_share_a_label_are_one_row_with_the_spread_between_them(tmp_pa
     assert "| Push net |" in table_i and "| Push net |" not in table_ii.split("**Behind")[0]
     assert "Rows that never grasp (`--grasps-per-object 0`: Push net) are in Table I only." in table
     assert "| Proposed | 0 / 1 | 1 / 0 | - |" in table             # summed over the two runs
-    assert f"| Proposed | `{seed0}` | 100 | 50 | - |" in table      # each run of the row
-    assert f"| Proposed | `{seed1}` | 0 | 100 | - |" in table
+    assert f"| Proposed | `{seed0}` | 100 | 50 | - | - | - | - | 3 of 4 |" in table   # each run
+    assert f"| Proposed | `{seed1}` | 0 | 100 | - | - | - | - | 2 of 4 |" in table
     assert "A row of several runs (Proposed: 2;" in table
     csv = pd.read_csv(out / "results.csv")
     ours = csv[(csv["source"] == "ours") & (csv["row"] == "Proposed")].set_index("n")
