@@ -233,21 +233,18 @@ def combined_run(group: list[EvalRun]) -> EvalRun:
 
 
 def combined_metrics(rows: list[dict]) -> dict:
-    """One n of several runs: separation and grasp success the mean over the runs (each run
-    weighted by its tests) with ``*_sd`` their standard deviation (ddof :data:`SD_DDOF`);
-    pushes the mean and population standard deviation over all the tests, from each run's
-    mean and its population standard deviation (``policy-eval``'s, ddof 0); counts summed."""
-    scenes = np.array([r["scenes"] for r in rows], float)
-
-    def mean(values):
-        return float(np.average(values, weights=scenes))
-
-    out = {"scenes": int(scenes[0]), "runs": len(rows)}
+    """One n of several runs, each with the same tests (one protocol, :func:`combined_run`):
+    separation and grasp success the mean over the runs with ``*_sd`` their standard deviation
+    (ddof :data:`SD_DDOF`); pushes the mean and population standard deviation over all the
+    tests, from each run's mean and its population standard deviation (``policy-eval``'s,
+    ddof 0); counts summed."""
+    out = {"scenes": int(rows[0]["scenes"]), "runs": len(rows)}
     for c in ("separation_success_pct", "grasp_success_pct"):
         values = [r[c] for r in rows]
-        out[c], out[c.replace("_pct", "_sd")] = mean(values), float(np.std(values, ddof=SD_DDOF))
-    out["pushes_mean"] = mean([r["pushes_mean"] for r in rows])
-    second_moment = mean([r["pushes_std"] ** 2 + r["pushes_mean"] ** 2 for r in rows])
+        out[c] = float(np.mean(values))
+        out[c.replace("_pct", "_sd")] = float(np.std(values, ddof=SD_DDOF))
+    out["pushes_mean"] = float(np.mean([r["pushes_mean"] for r in rows]))
+    second_moment = float(np.mean([r["pushes_std"] ** 2 + r["pushes_mean"] ** 2 for r in rows]))
     out["pushes_std"] = float(np.sqrt(max(second_moment - out["pushes_mean"] ** 2, 0.0)))
     for c in ("push_outs", "multi_lifts", "grasp_attempts", "grasped"):
         if all(c in r for r in rows):
@@ -380,7 +377,8 @@ def tables_markdown(runs: list[EvalRun]) -> str:
         notes.append("A row of several runs (" + ", ".join(
             f"{row_name(run)}: {len(run.members)}" for run in several) + "; one method trained "
             "apart, evaluated on the same scenes): separation and grasp success are the mean "
-            "over its runs +- their standard deviation (ddof 1); pushes the mean and spread "
+            f"over its runs +- their standard deviation (ddof {SD_DDOF}); pushes the mean and "
+            "spread "
             "over all its tests; push-outs and multi-lifts summed over its runs.")
     if len(pushing) < len(runs):
         notes.append("Rows that never push (`--max-pushes 0`: "
