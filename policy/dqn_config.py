@@ -202,6 +202,7 @@ def get_preset(name: str) -> DQNPreset:
 
 REWARD_SOURCES = ("prnet", "ground_truth", "final", "local")
 METHODS = ("dqn", "supervised")
+EXPLORATION = ("random", "heuristic")
 
 
 @dataclass(frozen=True)
@@ -225,6 +226,12 @@ class TrainConfig:
     prnet: str | None = None               # PR-Net checkpoint for reward "prnet"; None: the
                                            # package's shipped weights (prnet.shipped)
     nms: bool = True                       # PolicyNMS on the greedy action (Model 1: off)
+    # Where epsilon-greedy's exploring actions come from: "random" (the paper, [31]: a random
+    # pixel of the action mask, a random heading), or "heuristic" (not in the paper): the
+    # scripted policy.baselines.SeparationHeuristic's action, which reads the simulator's
+    # segmentation (privileged, at training time only; the nets still see colour and depth and
+    # learn from the push reward alone), a random one where it has none inside the mask.
+    explore: str = "random"
     angle_reward: bool = True              # eq. (9)'s -lambda dTheta term (Model 1: off)
     # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
     # objects) first, then difficult (tightly packed) ones. The paper gives no switch point:
@@ -251,6 +258,8 @@ class TrainConfig:
             raise ValueError(f"unknown push reward {self.reward!r}; choose from {REWARD_SOURCES}")
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
+        if self.explore not in EXPLORATION:
+            raise ValueError(f"unknown exploration {self.explore!r}; choose from {EXPLORATION}")
         if self.method == "supervised" and self.reward == "local":
             raise ValueError("the supervised method's targets are the push reward's separation "
                              "judgements; the local reward of [16] judges by the net's own Q, "

@@ -42,7 +42,7 @@ import torch
 from chid.config import from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
 from policy.actions import GRASP, PUSH, Action, action_angle
-from policy.baselines import DQNPolicy
+from policy.baselines import DQNPolicy, SeparationHeuristic
 from policy.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
 from policy.curves import CURVE_LABELS, curve_points, running_mean
 from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
@@ -124,6 +124,9 @@ class Trainer:
         # no learned stop in the held-out evaluations: the threshold is fitted after training
         self.policy = DQNPolicy(self.envs["difficult"].config, self.sim.workspace,
                                 nets=self.nets, config=config, stop=False)
+        # epsilon-greedy's exploring actions: random (None), or the scripted heuristic's
+        self.guide = (SeparationHeuristic(self.envs["difficult"].config, self.sim.workspace)
+                      if config.explore == "heuristic" else None)
 
     def _timed(self, fn):
         def timed(*args):
@@ -157,12 +160,17 @@ class Trainer:
         return self._mask[2]
 
     def act(self, obs, kind: str, eps: float) -> Action | None:
-        """Epsilon-greedy over eq. (2): a random pixel of the action mask and a random heading
-        with probability ``eps``, else the policy's masked (PolicyNMS-suppressed) choice."""
+        """Epsilon-greedy over eq. (2): with probability ``eps`` an exploring action (the
+        guide's, ``TrainConfig.explore = "heuristic"``, where it gives one inside the action
+        mask; else a random pixel of the mask and a random heading), else the policy's masked
+        (PolicyNMS-suppressed) choice."""
         mask = self.mask(obs, kind)
         if not mask.any():
             return None
         if self.rng.random() < eps:
+            guided = self.guide.select(obs, kind) if self.guide is not None else None
+            if guided is not None and mask[guided.pixel]:
+                return guided
             pixels = np.argwhere(mask)
             r, c = pixels[self.rng.integers(len(pixels))]
             return Action(kind, (int(r), int(c)), int(self.rng.integers(len(self.angles[kind]))))
@@ -207,6 +215,8 @@ class Trainer:
         n = int(self.rng.integers(cfg.objects[0], cfg.objects[1] + 1))
         t_start = time.perf_counter()
         obs = env.reset(cfg.seed, n, s.episode % cfg.train_scenes if cfg.train_scenes else s.episode)
+        if self.guide is not None:
+            self.guide.reset(self.rng)
         s.episode += 1
         budget = n * (cfg.pushes_per_object if kind == PUSH else cfg.grasps_per_object)
         actions, ret, grasped, after, losses, tds, end = 0, 0.0, 0, 0, [], [], ""
@@ -433,7 +443,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
 def get_args_parser():
     from chid.cli import OneLineParser
     from chid.config import field_default
-    from policy.dqn_config import METHODS, REWARD_SOURCES
+    from policy.dqn_config import EXPLORATION, METHODS, REWARD_SOURCES
 
     p = OneLineParser(prog="policy-train", description="Train Action-PNet, then Action-GNet, "
                       "by deep Q-learning on chid's training scenes (paper section IV-A).")
@@ -454,6 +464,10 @@ def get_args_parser():
                         "the separating push, Model 1), local ([16]: the rise of the largest Q "
                         "near the push point); default %(default)s")
     lo, hi = field_default(TrainConfig, "objects")
+    p.add_argument("--explore", choices=EXPLORATION, default=field_default(TrainConfig, "explore"),
+                   help="epsilon-greedy's exploring actions: random (the paper) or heuristic (the "
+                        "scripted heuristic's push or grasp, which reads the simulator's "
+                        "segmentation; training only); default %(default)s")
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=(lo, hi),
                    help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
                         f"ablations of Figs. 9-10: 6 6)")
@@ -502,7 +516,7 @@ def config_from_args(args) -> TrainConfig:
     if args.after_separation < 0:
         raise ValueError(f"--after-separation must be non-negative, got {args.after_separation}")
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
-                       reward=args.reward, prnet=args.prnet, pretrained=args.pretrained,
+                       reward=args.reward, explore=args.explore, prnet=args.prnet, pretrained=args.pretrained,
                        nms=not args.no_nms,
                        angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
                        after_separation=args.after_separation, eval_objects=args.eval_objects,

@@ -356,3 +356,30 @@ def test_best_pt_holds_each_net_at_its_own_phases_best_evaluation(tmp_path):
                    for k, v in trainer.nets[GRASP].state_dict().items())
     finally:
         trainer.close()
+
+
+@pytest.mark.slow
+def test_heuristic_exploration_takes_the_heuristics_action_inside_the_mask(tmp_path):
+    from policy.baselines import SeparationHeuristic
+
+    assert Trainer(tiny(1, 0), tmp_path / "plain").guide is None     # the paper: random
+    trainer = Trainer(tiny(1, 0, explore="heuristic"), tmp_path / "guided")
+    try:
+        env = trainer.envs["difficult"]
+        obs = env.reset(0, 4, 0)
+        mask = trainer.mask(obs, PUSH)
+        expected = SeparationHeuristic(env.config, trainer.sim.workspace).select(obs, PUSH)
+        assert expected is not None and mask[expected.pixel]
+        trainer.guide.reset(trainer.rng)
+        assert trainer.act(obs, PUSH, eps=1.0) == expected          # every action explores
+        greedy = trainer.act(obs, PUSH, eps=0.0)
+        assert greedy == trainer.policy.choose(obs, PUSH, trainer.policy.q_maps(obs, PUSH), mask)
+        # no heuristic action (it sees nothing crowded), or one outside the mask: a random one
+        for other in (None, dataclasses.replace(expected, pixel=(0, 0))):
+            trainer.guide.select = lambda o, k, a=other: a
+            picks = {trainer.act(obs, PUSH, eps=1.0) for _ in range(5)}
+            assert len(picks) > 1 and all(mask[a.pixel] for a in picks)
+    finally:
+        trainer.close()
+    with pytest.raises(ValueError, match="unknown exploration"):
+        tiny(1, 0, explore="expert")
