@@ -50,6 +50,7 @@ class Policy:
         """Start an episode; every random choice of the policy draws from ``rng``."""
         self.rng = rng
         self._last, self.stuck = None, 0
+        self.tried: list[Action] = []     # actions taken since the scene last changed
 
     def _seen(self, obs: Observation) -> int:
         """How many times in a row the policy has been asked about a scene that its last action did
@@ -73,9 +74,16 @@ class Policy:
 
 class QMapPolicy(Policy):
     """Eqs. (1)-(2): argmax over the dynamic mask of Q x pi_NMS. Subclasses give the Q maps.
-    ``use_nms`` False takes the masked argmax of Q alone (the paper's Model 1)."""
+    ``use_nms`` False takes the masked argmax of Q alone (the paper's Model 1).
+
+    An action that changed nothing (the change detection of :meth:`Policy._seen`) leaves the
+    state as it was, so the greedy choice would repeat it until the environment's no-change
+    limit ends the episode. :meth:`select` therefore leaves out, until the scene changes, the
+    actions already taken on it: each one's heading within ``retry_radius_m`` of its pixel (not
+    in the paper; the scripted policies move on to their next candidate the same way)."""
 
     use_nms = True
+    retry_radius_m = 0.02     # 2 cm: a pusher's width (1.6 cm half-diagonal) around a failed start
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         """(16, S, S) Q values of ``kind`` for each direction, in the state map's frame."""
@@ -97,6 +105,28 @@ class QMapPolicy(Policy):
                                  self.workspace)
         return allowed if allowed.any() else mask
 
+    def untried(self, obs: Observation, kind: str, allowed: np.ndarray) -> np.ndarray:
+        """``allowed`` ((S, S) or (16, S, S)) less the actions of ``kind`` taken since ``obs``'s
+        scene last changed: (16, S, S), each such action's heading cleared within
+        ``retry_radius_m`` of its pixel; ``allowed`` itself when nothing was tried or when that
+        would leave no action. Call once per decision: it updates the change count."""
+        if self._seen(obs) == 0:
+            self.tried = []
+        tried = [a for a in getattr(self, "tried", ()) if a.kind == kind]
+        if not tried:
+            return allowed
+        left = np.broadcast_to(allowed, (NUM_DIRECTIONS, *allowed.shape[-2:])).copy()
+        rows, cols = np.ogrid[:left.shape[1], :left.shape[2]]
+        radius = self.retry_radius_m / self.workspace.resolution
+        for a in tried:
+            left[a.direction] &= (rows - a.pixel[0]) ** 2 + (cols - a.pixel[1]) ** 2 > radius ** 2
+        return left if left.any() else allowed
+
+    def taken(self, action: Action) -> Action:
+        """Record ``action`` as tried on the current scene (:meth:`untried`); returns it."""
+        self.tried = [*getattr(self, "tried", ()), action]
+        return action
+
     def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray,
                allowed: np.ndarray | None = None) -> Action:
         """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask`` ((S, S)), less the
@@ -114,7 +144,8 @@ class QMapPolicy(Policy):
         mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
-        return self.choose(obs, kind, self.q_maps(obs, kind), mask)
+        allowed = self.untried(obs, kind, self.direction_mask(mask, kind))
+        return self.taken(self.choose(obs, kind, self.q_maps(obs, kind), mask, allowed))
 
 
 def best_grasp(obs: Observation, masks: MaskConfig, nms: NMSConfig, rank: int = 0,
@@ -289,6 +320,8 @@ class DQNPolicy(QMapPolicy):
         mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
+        allowed = self.direction_mask(mask, kind)
+        untried = self.untried(obs, kind, allowed)
         if kind == PUSH and self.separation is not None:
             from policy.separation_net import separated_probability
 
@@ -298,13 +331,12 @@ class DQNPolicy(QMapPolicy):
             if self.last_p_separated >= stop_p:
                 return None
         q = self.q_maps(obs, kind)
-        allowed = self.direction_mask(mask, kind)
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())
-        action = self.choose(obs, kind, q, mask, allowed)
+        action = self.choose(obs, kind, q, mask, untried)
         self.last_q_action = float(q[action.direction, action.pixel[0], action.pixel[1]])
         if kind == PUSH and self.last_q_action < self.stop_q:
             return None
-        return action
+        return self.taken(action)
 
 
 POLICIES = {p.name: p for p in (GraspOnly, RandomPusher, SeparationHeuristic)}   # scripted

@@ -259,3 +259,44 @@ def test_policy_nms_with_a_mask_per_direction_never_picks_an_excluded_direction(
     assert choice.direction == 4 and choice.pixel == (16, 16) and not choice.fallback
     with pytest.raises(ValueError, match="mask"):
         policy_nms(PUSH, q, mask[:3], objects)
+
+
+def test_q_map_policies_do_not_repeat_an_action_that_changed_nothing():
+    from policy.baselines import DQNPolicy, QMapPolicy
+    from policy.env import Observation
+
+    rows, cols = np.mgrid[:S, :S]
+    q = np.stack([0.01 * d - 1e-4 * np.hypot(rows - 110, cols - 95) for d in range(16)])
+
+    class Fixed(QMapPolicy):
+        use_nms = False              # the masked argmax alone: known answers
+
+        def q_maps(self, obs, kind):
+            return q
+
+    depth = heightmap((100, 120, 100, 114), (100, 120, 114, 126))
+    color = np.zeros((S, S, 3), np.uint8)
+    scene = Observation(color, depth, np.zeros((S, S), np.uint8), np.zeros(0), 0.0, False, 2)
+    policy = Fixed()
+    policy.reset(np.random.default_rng(0))
+    radius = policy.retry_radius_m / WS.resolution
+    first = policy.select(scene, PUSH)
+    assert first.direction == 15
+    second = policy.select(scene, PUSH)             # the same depth: the push changed nothing
+    assert second.direction == 15 and np.hypot(*np.subtract(second.pixel, first.pixel)) > radius
+    mask = push_mask(depth, workspace=WS)
+    assert mask[first.pixel] and mask[second.pixel]
+    moved = Observation(color, np.roll(depth, 12, axis=1), scene.seg, np.zeros(0), 0.0, False, 2)
+    again = policy.select(moved, PUSH)              # the scene changed: every action is open
+    assert again == Fixed().select(moved, PUSH)
+    # when every action has been tried on an unchanged scene, the first choice comes back
+    policy.retry_radius_m = 1.0                     # one try clears a whole heading
+    picks = [policy.select(moved, PUSH) for _ in range(16)]
+    assert [a.direction for a in picks[:15]] == list(range(14, -1, -1))   # next best headings
+    assert picks[15] == again                       # none left untried: eq. (2) as it is
+
+    # the DQN policy (the shipped nets) moves on the same way
+    dqn = DQNPolicy(stop=False)
+    dqn.reset(np.random.default_rng(0))
+    a, b = dqn.select(scene, PUSH), dqn.select(scene, PUSH)
+    assert a.direction != b.direction or np.hypot(*np.subtract(a.pixel, b.pixel)) > radius
