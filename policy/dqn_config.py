@@ -8,6 +8,7 @@ the paper's setting and a CPU one. Serialise with :func:`chid.config.to_dict` /
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -193,6 +194,16 @@ PRESETS: dict[str, DQNPreset] = {
                      dqn=DQNConfig(optimizer="adam", lr=1e-3, batch_size=2, learning_starts=2,
                                    push_steps=10_000, grasp_steps=3_000, epsilon_steps=10_000)),
 }
+# The cpu preset with a trunk and head twice as wide (32-64-128 channels, a 64-channel head;
+# 104,513 parameters against 27,169). Its 16-rotation forward costs 2.6x (105 against 40 ms on
+# one thread), so a push step takes about twice as long: 10,000 push steps in 27 min on one
+# thread. On two seeds its push net separated 59 and 94 test scenes of 150 with the oracle stop,
+# against 39 and 70 for the cpu preset's (docs/policy.md, "A wider trunk").
+PRESETS["cpu-wide"] = DQNPreset(
+    qnet=dataclasses.replace(PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64),
+    replay=PRESETS["cpu"].replay, dqn=PRESETS["cpu"].dqn)
+
+
 def get_preset(name: str) -> DQNPreset:
     try:
         return PRESETS[name]
