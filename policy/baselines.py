@@ -45,18 +45,19 @@ class Policy:
         self.env, self.workspace, self.nms = env, workspace, nms
         self.masks = env.masks
         self.rng = np.random.default_rng(0)
+        # the last scene asked about, the asks since it last changed, the actions taken since
+        self._last, self.stuck, self.tried = None, 0, []
 
     def reset(self, rng: np.random.Generator) -> None:
         """Start an episode; every random choice of the policy draws from ``rng``."""
         self.rng = rng
-        self._last, self.stuck = None, 0
-        self.tried: list[Action] = []     # actions taken since the scene last changed
+        self._last, self.stuck, self.tried = None, 0, []
 
     def _seen(self, obs: Observation) -> int:
         """How many times in a row the policy has been asked about a scene that its last action did
         not change (the change detection, :func:`policy.rewards.scene_changed`; 0 after a change): an action that changed
         nothing should not simply be repeated."""
-        same = (getattr(self, "_last", None) is not None
+        same = (self._last is not None
                 and not scene_changed(self._last, obs.depth, self.env.rewards, self.workspace))
         self.stuck, self._last = (self.stuck + 1 if same else 0), obs.depth
         return self.stuck
@@ -112,7 +113,7 @@ class QMapPolicy(Policy):
         would leave no action. Call once per decision: it updates the change count."""
         if self._seen(obs) == 0:
             self.tried = []
-        tried = [a for a in getattr(self, "tried", ()) if a.kind == kind]
+        tried = [a for a in self.tried if a.kind == kind]
         if not tried:
             return allowed
         left = np.broadcast_to(allowed, (NUM_DIRECTIONS, *allowed.shape[-2:])).copy()
@@ -124,7 +125,7 @@ class QMapPolicy(Policy):
 
     def taken(self, action: Action) -> Action:
         """Record ``action`` as tried on the current scene (:meth:`untried`); returns it."""
-        self.tried = [*getattr(self, "tried", ()), action]
+        self.tried = [*self.tried, action]
         return action
 
     def choose(self, obs: Observation, kind: str, q: np.ndarray, mask: np.ndarray,
