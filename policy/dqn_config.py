@@ -197,8 +197,9 @@ PRESETS: dict[str, DQNPreset] = {
 # The cpu preset with a trunk and head twice as wide (32-64-128 channels, a 64-channel head;
 # 104,513 parameters against 27,169). Its 16-rotation forward costs 2.6x (105 against 40 ms on
 # one thread), so a push step takes about twice as long: 10,000 push steps in 27 min on one
-# thread. On two seeds its push net separated 59 and 94 test scenes of 150 with the oracle stop,
-# against 39 and 70 for the cpu preset's (docs/policy.md, "A wider trunk").
+# thread. At seeds 0, 1, 2 its push net separated 59, 94 and 54 test scenes of 150 with the
+# oracle stop, the cpu preset's 39, 70 and 86: no gain beyond the spread between seeds
+# (docs/policy.md, "A wider trunk"). The shipped policy is its seed 1 (data_cards/dqn-cpu.md).
 PRESETS["cpu-wide"] = DQNPreset(
     qnet=dataclasses.replace(PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64),
     replay=PRESETS["cpu"].replay, dqn=PRESETS["cpu"].dqn)
