@@ -26,7 +26,7 @@ from policy.actions import GRASP, PUSH, Action, action_angle, grasp_angle
 from policy.env import EnvConfig, Observation
 from policy.grasp import opening_px
 from policy.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask,
-                          push_edge_mask, push_mask, pusher_band_px, to_pixels)
+                          push_edge_mask, push_mask, pusher_band_px, to_pixels, within)
 from policy.nms import NMSConfig, nms_confidence, policy_nms
 from policy.rewards import angle_difference, ring_occupancy, ring_px, scene_changed
 
@@ -116,11 +116,11 @@ class QMapPolicy(Policy):
         tried = [a for a in self.tried if a.kind == kind]
         if not tried:
             return allowed
-        left = np.broadcast_to(allowed, (NUM_DIRECTIONS, *allowed.shape[-2:])).copy()
-        rows, cols = np.ogrid[:left.shape[1], :left.shape[2]]
+        shape = allowed.shape[-2:]
+        left = np.broadcast_to(allowed, (NUM_DIRECTIONS, *shape)).copy()
         radius = self.retry_radius_m / self.workspace.resolution
         for a in tried:
-            left[a.direction] &= (rows - a.pixel[0]) ** 2 + (cols - a.pixel[1]) ** 2 > radius ** 2
+            left[a.direction] &= ~within(shape, a.pixel, radius)
         return left if left.any() else allowed
 
     def taken(self, action: Action) -> Action:

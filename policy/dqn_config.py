@@ -200,9 +200,8 @@ PRESETS: dict[str, DQNPreset] = {
 # thread. At seeds 0, 1, 2 its push net separated 59, 94 and 54 test scenes of 150 with the
 # oracle stop, the cpu preset's 39, 70 and 86: no gain beyond the spread between seeds
 # (docs/policy.md, "A wider trunk"). The shipped policy is its seed 1 (data_cards/dqn-cpu.md).
-PRESETS["cpu-wide"] = DQNPreset(
-    qnet=dataclasses.replace(PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64),
-    replay=PRESETS["cpu"].replay, dqn=PRESETS["cpu"].dqn)
+PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.replace(
+    PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64))
 
 
 def get_preset(name: str) -> DQNPreset:

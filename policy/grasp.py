@@ -19,6 +19,7 @@ import numpy as np
 
 from chid.geometry import quat_yaw
 from chid.sim import Simulation, pb
+from policy.masks import within
 
 PARKED = (0.0, 1.0, 5.0)  # where the gripper waits: far above the table, apart from the pusher
 
@@ -167,11 +168,9 @@ def plan_grasp(depth: np.ndarray, objects: np.ndarray, pixel, angle: float, reso
     point. ``approach_top`` is the highest point within the open fingers' reach of the pixel.
     """
     depth = np.asarray(depth)
-    h, w = depth.shape
     half, top = _jaw_line(depth, objects, pixel, angle, resolution, config)
     out_px = (half + 2 * config.finger_half_extents[0]) / resolution + 1
-    rr, cc = np.ogrid[:h, :w]
-    near = (rr - pixel[0]) ** 2 + (cc - pixel[1]) ** 2 <= out_px ** 2
+    near = within(depth.shape, pixel, out_px)
     return GraspPlan(top, float(depth[near].max(initial=0.0)), half)
 
 

@@ -48,6 +48,13 @@ def to_pixels(meters: float, workspace: Workspace) -> int:
     return int(round(meters / workspace.resolution))
 
 
+def within(shape: tuple[int, int], pixel, radius_px: float) -> np.ndarray:
+    """(H, W) bool of a map of ``shape``: the pixels within ``radius_px`` (Euclidean, the edge
+    included) of ``pixel`` (row, col)."""
+    rows, cols = np.ogrid[:shape[0], :shape[1]]
+    return (rows - pixel[0]) ** 2 + (cols - pixel[1]) ** 2 <= radius_px ** 2
+
+
 def object_mask(depth: np.ndarray, config: MaskConfig = MaskConfig()) -> np.ndarray:
     """Pixels higher than the object threshold, the insides of vessels filled, opened with a
     small ellipse."""

@@ -378,8 +378,7 @@ def tables_markdown(runs: list[EvalRun]) -> str:
             f"{row_name(run)}: {len(run.members)}" for run in several) + "; one method trained "
             "apart, evaluated on the same scenes): separation and grasp success are the mean "
             f"over its runs +- their standard deviation (ddof {SD_DDOF}); pushes the mean and "
-            "spread "
-            "over all its tests; push-outs and multi-lifts summed over its runs.")
+            "spread over all its tests; push-outs and multi-lifts summed over its runs.")
     if len(pushing) < len(runs):
         notes.append("Rows that never push (`--max-pushes 0`: "
                      + ", ".join(row_name(run) for run in runs if not run.pushes)

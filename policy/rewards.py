@@ -34,7 +34,7 @@ import numpy as np
 from chid.config import LabelConfig
 from chid.separation import push_label
 from chid.workspace import Workspace
-from policy.masks import to_pixels
+from policy.masks import to_pixels, within
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
 PUSH_REWARD_NAMES = ("prnet", "ground_truth", "ring", "final")   # the keys of PUSH_REWARDS below
@@ -163,9 +163,7 @@ def local_max_q(q_maps: np.ndarray, pixel, radius_px: int) -> float:
     """The largest Q over every heading and every pixel within ``radius_px`` (Euclidean) of
     ``pixel`` (row, col). q_maps: (R, S, S) Q values of one state (:func:`policy.qnet.q_maps`)."""
     q = np.asarray(q_maps)
-    r0, c0 = int(pixel[0]), int(pixel[1])
-    rows, cols = np.ogrid[:q.shape[1], :q.shape[2]]
-    near = (rows - r0) ** 2 + (cols - c0) ** 2 <= radius_px ** 2
+    near = within(q.shape[1:], (int(pixel[0]), int(pixel[1])), radius_px)
     if not near.any():
         raise ValueError(f"pixel {tuple(pixel)} is not within {radius_px} px of a "
                          f"{q.shape[1]} x {q.shape[2]} map")

@@ -516,8 +516,8 @@ def config_from_args(args) -> TrainConfig:
     if args.after_separation < 0:
         raise ValueError(f"--after-separation must be non-negative, got {args.after_separation}")
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
-                       reward=args.reward, explore=args.explore, prnet=args.prnet, pretrained=args.pretrained,
-                       nms=not args.no_nms,
+                       reward=args.reward, explore=args.explore, prnet=args.prnet,
+                       pretrained=args.pretrained, nms=not args.no_nms,
                        angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
                        after_separation=args.after_separation, eval_objects=args.eval_objects,
                        seed=args.seed)
