@@ -22,7 +22,7 @@ from scipy.spatial import ConvexHull
 
 from chid.files import atomic_path, write_text
 from chid.geometry import hull_planes
-from chid.meshes import BUILTIN_KINDS, convex_decomposition
+from chid.meshes import BUILTIN_KINDS, convex_decomposition, random_kind
 
 SPLITS = ("train", "test")
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
@@ -50,7 +50,7 @@ class ObjectKind:
     friction: float
     colors: tuple[tuple[float, float, float], ...]
     size_jitter: float
-    source: str                    # "builtin" or the mesh file it came from
+    source: str                    # "builtin", "random" (chid.meshes.random_kind) or the mesh file
 
     @property
     def extents(self) -> np.ndarray:
@@ -170,15 +170,30 @@ def _kind(name, split, parts, visual: trimesh.Trimesh, mass_kg, friction, colors
                       size_jitter=float(size_jitter), source=source)
 
 
+def _built(specs, source: str) -> Catalogue:
+    kinds = []
+    for spec in specs:
+        mesh = spec.build()
+        kinds.append(_kind(spec.name, spec.split, [p.vertices for p in mesh.parts], mesh.visual,
+                           spec.mass_kg, spec.friction, spec.colors, spec.size_jitter, source))
+    return Catalogue(tuple(kinds))
+
+
 @functools.lru_cache(maxsize=None)
 def builtin_catalogue() -> Catalogue:
     """The 30 procedural household kinds of :mod:`chid.meshes` (15 train, 15 test)."""
-    kinds = []
-    for spec in BUILTIN_KINDS.values():
-        mesh = spec.build()
-        kinds.append(_kind(spec.name, spec.split, [p.vertices for p in mesh.parts], mesh.visual,
-                           spec.mass_kg, spec.friction, spec.colors, spec.size_jitter, "builtin"))
-    return Catalogue(tuple(kinds))
+    return _built(BUILTIN_KINDS.values(), "builtin")
+
+
+@functools.lru_cache(maxsize=None)
+def random_catalogue(count: int, seed: int, split: str = "train") -> Catalogue:
+    """``count`` randomised primitive kinds of ``split`` (:func:`chid.meshes.random_kind`),
+    named ``random_<seed>_<i>``, the same for the same seed. ``Catalogue(a.kinds + b.kinds)``
+    adds them to another catalogue."""
+    if count < 0:
+        raise ValueError(f"count must be non-negative, got {count}")
+    rng = np.random.default_rng([seed, 0x7A4D])
+    return _built([random_kind(rng, f"random_{seed}_{i}", split) for i in range(count)], "random")
 
 
 def load_catalogue(manifest: str | os.PathLike | None = None) -> Catalogue:

@@ -526,6 +526,72 @@ def computer_mouse() -> KindMesh:
     return placed(ellipsoid((0.0575, 0.031, 0.038), z_cut=0.0, rings=12))
 
 
+# --- randomised kinds ----------------------------------------------------------------------------
+
+RANDOM_FAMILIES = ("box", "cylinder", "lying_cylinder", "ellipsoid", "frustum")
+
+
+def random_kind(rng: np.random.Generator, name: str, split: str = "train") -> BuiltinKind:
+    """One randomised kind (not in the paper): a primitive household-sized solid drawn from
+    ``rng``, for training what must carry to kinds never seen (domain randomisation of shape
+    and colour).
+
+    The family is one of :data:`RANDOM_FAMILIES`, its dimensions drawn within the range of the
+    built-in kinds (footprint 3-19 cm, height 2-15 cm; meters below); the mass is its hull's
+    volume at a density of 150-900 kg/m^3, clipped to the built-in kinds' 0.015-0.6 kg; friction
+    0.4-0.8; a palette of three colours uniform in RGB, so colour says nothing about the kind.
+    """
+    family = RANDOM_FAMILIES[int(rng.integers(len(RANDOM_FAMILIES)))]
+    u = rng.uniform
+    if family == "box":
+        extents = (u(0.04, 0.19), u(0.03, 0.12), u(0.02, 0.15))
+        params = (extents, u(0.0, 0.25) * min(extents))
+        build = _random_box
+    elif family == "cylinder":
+        params = (u(0.02, 0.05), u(0.03, 0.15), u(0.6, 1.0))
+        build = _random_cylinder
+    elif family == "lying_cylinder":
+        params = (u(0.06, 0.15), u(0.012, 0.03))
+        build = _random_lying_cylinder
+    elif family == "ellipsoid":
+        a = u(0.025, 0.06)
+        params = ((a, a * u(0.6, 1.0), u(0.02, 0.05)), u(-0.95, -0.5))
+        build = _random_ellipsoid
+    else:
+        r0 = u(0.02, 0.05)
+        params = (r0, r0 * u(0.6, 1.5), u(0.03, 0.12))
+        build = _random_frustum
+    mesh = build(*params)
+    volume = float(mesh.visual.convex_hull.volume)
+    mass = float(np.clip(volume * u(150.0, 900.0), 0.015, 0.6))
+    colors = tuple(tuple(float(c) for c in rgb) for rgb in u(0.05, 0.95, size=(3, 3)))
+    return BuiltinKind(name, split, lambda: build(*params), mass, float(u(0.4, 0.8)), colors, 0.05)
+
+
+def _random_box(extents, radius: float) -> KindMesh:
+    return placed(rounded_box(extents, radius))
+
+
+def _random_cylinder(radius: float, height: float, taper: float) -> KindMesh:
+    """An upright can, its top edge chamfered by ``1 - taper`` of 5 mm."""
+    chamfer = 0.005 * (1.0 - taper)
+    return placed(revolved_solid([(radius - chamfer, 0.0), (radius, chamfer),
+                                  (radius, height - chamfer), (radius - chamfer, height)]))
+
+
+def _random_lying_cylinder(length: float, radius: float) -> KindMesh:
+    path = np.column_stack([np.linspace(0.0, length, 3), np.zeros(3), np.zeros(3)])
+    return placed(tube(path, [radius] * 3, sides=16))
+
+
+def _random_ellipsoid(radii, z_cut: float) -> KindMesh:
+    return placed(ellipsoid(radii, z_cut=z_cut))
+
+
+def _random_frustum(r_bottom: float, r_top: float, height: float) -> KindMesh:
+    return placed(revolved_solid([(r_bottom, 0.0), (r_top, height)]))
+
+
 # --- collision decomposition of user meshes -----------------------------------------------------
 
 def convex_decomposition(src: str | os.PathLike, dst: str | os.PathLike,

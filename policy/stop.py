@@ -285,7 +285,8 @@ def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
 
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None, separation_scenes: int = 0,
-              separation_config=None, held_kinds: int = 0, folds: bool = False) -> dict:
+              separation_config=None, held_kinds: int = 0, folds: bool = False,
+              random_kinds: int = 0) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
@@ -303,8 +304,13 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     of :func:`held_out_kinds` is held out in turn: a net trained without the group judges
     ``scenes`` episodes of the group's kinds, the threshold is fitted on all K groups' episodes
     together (so on every training kind, each judged by a net that never saw it), and the net
-    written is trained on scenes of every training kind; the fit records the groups."""
-    from chid.catalogue import load_catalogue
+    written is trained on scenes of every training kind; the fit records the groups.
+    ``random_kinds`` R > 0: SeparationNet's training scenes also draw from R randomised kinds
+    (:func:`chid.catalogue.random_catalogue`, seeded by the fit's seed; not in the paper), so
+    that it learns the gap between objects on more shapes and colours than the training kinds'
+    (docs/policy.md, Randomised kinds); the threshold is fitted on the training kinds as
+    above."""
+    from chid.catalogue import Catalogue, load_catalogue, random_catalogue
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
     from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
@@ -330,10 +336,13 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         raise ValueError("held-out kinds fit SeparationNet's threshold: they need separation scenes")
     if folds and held_kinds < 2:
         raise ValueError(f"folds over the kinds need held_kinds >= 2, got {held_kinds}")
+    if random_kinds and not separation_scenes:
+        raise ValueError("randomised kinds train SeparationNet: they need separation scenes")
     catalogue = load_catalogue(env_config.catalogue)
     groups = ([held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)]
               if held_kinds else [])
     train_kinds = {k.name for k in catalogue.in_split("train")}
+    extra_kinds = random_catalogue(random_kinds, seed).kinds
     net = None
     sim = Simulation()
     try:
@@ -341,7 +350,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
             return PushGraspEnv(sim, kinds, env_config, make_push_reward("ground_truth"))
 
         def separation_net(without):
-            return train_on_episodes(environment(catalogue.without(without)), policy, seed,
+            kinds = Catalogue(catalogue.without(without).kinds + extra_kinds)
+            return train_on_episodes(environment(kinds), policy, seed,
                                      separation_scenes, config.objects, config.pushes_per_object,
                                      separation_config or SeparationNetConfig())
 
@@ -369,7 +379,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
            "command": command, "push_net": source,
            "held_kinds": groups[0] if groups and not folds else [],
-           "folds": groups if folds else None,
+           "folds": groups if folds else None, "random_kinds": random_kinds,
            "statistic": "q" if net is None else "1 - p(separated)"}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
     extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
@@ -415,6 +425,9 @@ def main(argv=None) -> int:
                    help="with --separation-held-kinds K: hold out each of the K groups of kinds "
                         "in turn, fit the threshold on all their episodes, and train the net "
                         "written on every kind")
+    p.add_argument("--separation-random-kinds", type=int, default=0, metavar="R",
+                   help="add R randomised primitive kinds (chid.catalogue.random_catalogue) to "
+                        "SeparationNet's training scenes (default 0: none)")
     p.add_argument("--separation-head", choices=("pool", "contact"),
                    default=SeparationNetConfig().head,
                    help="SeparationNet's judgement: pool (one logit from the pooled features) "
@@ -435,6 +448,10 @@ def main(argv=None) -> int:
     if args.separation_folds and args.separation_held_kinds < 2:
         return usage_error(prog, f"--separation-folds needs --separation-held-kinds K >= 2, got "
                                  f"{args.separation_held_kinds}")
+    if args.separation_random_kinds < 0 or (args.separation_random_kinds
+                                            and not args.separation):
+        return usage_error(prog, f"--separation-random-kinds needs --separation and R >= 1, "
+                                 f"got {args.separation_random_kinds}")
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
@@ -447,7 +464,8 @@ def main(argv=None) -> int:
                             epochs=args.separation_epochs,
                             color_augment=args.separation_color_augment,
                             head=args.separation_head),
-                        held_kinds=args.separation_held_kinds, folds=args.separation_folds)
+                        held_kinds=args.separation_held_kinds, folds=args.separation_folds,
+                        random_kinds=args.separation_random_kinds)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"
