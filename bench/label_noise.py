@@ -32,7 +32,7 @@ import sys
 import numpy as np
 
 from chid import schema
-from chid.catalogue import load_catalogue
+from chid.generate import file_catalogue
 from chid.config import GenerateConfig
 from chid.files import atomic_path, write_json
 from chid.observation import SceneObserver
@@ -88,7 +88,7 @@ def measure(path, pairs: int, repeats: int, seed: int) -> dict:
                                               "separation/before", "separation/after")}
     n = len(a["label"])
     rows = np.sort(rng.choice(n, min(pairs, n), replace=False))
-    catalogue = load_catalogue(config.catalogue)
+    catalogue = file_catalogue(config)
     sim = Simulation(config.workspace, config.physics)
     out = {"distance": [], "label": [], "repeats": [], "not_reproduced": 0, "label_differs": 0,
            "void_repeats": 0}

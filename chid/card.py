@@ -117,6 +117,7 @@ def generate_command(config: GenerateConfig, out: str) -> tuple[str, bool]:
          field_default(GenerateConfig, "pushes_per_scene")),
         ("--shard-size", config.shard_size, field_default(GenerateConfig, "shard_size")),
         ("--catalogue", config.catalogue, field_default(GenerateConfig, "catalogue")),
+        ("--random-kinds", config.random_kinds, field_default(GenerateConfig, "random_kinds")),
     ]
     args = ["chid-generate", "--split", config.split, "--out", out]
     for flag, value, default in options:
@@ -126,7 +127,7 @@ def generate_command(config: GenerateConfig, out: str) -> tuple[str, bool]:
         config.split, pairs=config.pairs, objects=(scene.objects_min, scene.objects_max),
         difficulty=scene.difficulty, easy_share=scene.easy_share, seed=config.seed,
         pushes_per_scene=config.pushes_per_scene, shard_size=config.shard_size,
-        catalogue=config.catalogue)
+        catalogue=config.catalogue, random_kinds=config.random_kinds)
     return shlex.join(args), rebuilt.to_json() == config.to_json()
 
 

@@ -68,6 +68,10 @@ def generate_parser() -> argparse.ArgumentParser:
                    help="pairs per shard, the unit of work and of resuming (default %(default)s)")
     p.add_argument("--catalogue", type=Path, default=None,
                    help="JSON manifest of your own meshes instead of the built-in 30 kinds")
+    p.add_argument("--random-kinds", type=int, metavar="R",
+                   default=field_default(GenerateConfig, "random_kinds"),
+                   help="add R randomised primitive kinds of the split, drawn from --seed "
+                        "(not in the paper; default %(default)s)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run of the same command")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -119,15 +123,16 @@ def generate_main(argv=None) -> int:
             args.split, pairs=args.pairs, objects=tuple(args.objects) if args.objects else None,
             difficulty=args.difficulty, easy_share=args.easy_share, seed=args.seed,
             pushes_per_scene=args.pushes_per_scene, shard_size=args.shard_size,
-            catalogue=str(args.catalogue.resolve()) if args.catalogue else None)
+            catalogue=str(args.catalogue.resolve()) if args.catalogue else None,
+            random_kinds=args.random_kinds)
     except ValueError as e:
         return usage_error(prog, str(e))
     problem = _check_output(args.out)
     if problem:
         return fail(prog, problem)
 
-    from chid.catalogue import ManifestError, load_catalogue
-    from chid.generate import GenerateError, LocalPool, generate
+    from chid.catalogue import ManifestError
+    from chid.generate import GenerateError, LocalPool, file_catalogue, generate
 
     if args.backend == "ray":
         from chid.ray_backend import RayCluster
@@ -143,7 +148,7 @@ def generate_main(argv=None) -> int:
         backend = LocalPool(workers)
         ran_on = f"with {workers} worker{'s' if workers > 1 else ''}"
     try:
-        catalogue = load_catalogue(config.catalogue)
+        catalogue = file_catalogue(config)
         if not catalogue.in_split(config.split):
             raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
     except ManifestError as e:

@@ -188,6 +188,9 @@ class GenerateConfig:
     pushes_per_scene: int = 5       # pushes chained in one scene; each after is the next before
     shard_size: int = 100           # pairs per shard (part of the output's definition)
     catalogue: str | None = None    # manifest path, None = the built-in 30 kinds
+    # Not in the paper: this many randomised primitive kinds (chid.meshes.random_kind) of the
+    # file's split join the catalogue, drawn from the file's seed (chid.generate.file_catalogue).
+    random_kinds: int = 0
     scene: SceneConfig = field(default_factory=SceneConfig)
     push: PushConfig = field(default_factory=PushConfig)
     label: LabelConfig = field(default_factory=LabelConfig)
@@ -203,6 +206,8 @@ class GenerateConfig:
             raise ValueError(f"seed must be non-negative, got {self.seed}")
         if self.pushes_per_scene < 1 or self.shard_size < 1:
             raise ValueError("pushes_per_scene and shard_size must be at least 1")
+        if self.random_kinds < 0:
+            raise ValueError(f"random_kinds must be non-negative, got {self.random_kinds}")
         if self.scene.objects_max > 255:
             raise ValueError("at most 255 objects per scene")
 

@@ -26,7 +26,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from chid import schema
-from chid.catalogue import load_catalogue
+from chid.catalogue import Catalogue, load_catalogue, random_catalogue
 from chid.config import DIFFICULTIES, GenerateConfig
 from chid.files import atomic_path, write_text
 from chid.observation import SceneObserver
@@ -51,8 +51,18 @@ def scene_id(shard: int, scene: int) -> int:
 
 
 @functools.lru_cache(maxsize=4)
-def _catalogue(manifest: str | None):
-    return load_catalogue(manifest)
+def _catalogue(manifest: str | None, random_kinds: int, seed: int, split: str) -> Catalogue:
+    catalogue = load_catalogue(manifest)
+    if not random_kinds:
+        return catalogue
+    return Catalogue(catalogue.kinds + random_catalogue(random_kinds, seed, split).kinds)
+
+
+def file_catalogue(config: GenerateConfig) -> Catalogue:
+    """The catalogue a file of ``config`` draws its objects from: the built-in kinds or the
+    manifest's, and ``config.random_kinds`` randomised kinds of its split drawn from its seed
+    (:func:`chid.catalogue.random_catalogue`); the file's ``kinds`` attribute lists its names."""
+    return _catalogue(config.catalogue, config.random_kinds, config.seed, config.split)
 
 
 # --- one shard ---------------------------------------------------------------------------------
@@ -96,7 +106,7 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
     """Make shard ``index``'s pairs in ``sim``: stacked arrays of the schema, and counts."""
     if not 0 <= index < config.num_shards:
         raise ValueError(f"shard {index} does not exist; the plan has shards 0..{config.num_shards - 1}")
-    catalogue = _catalogue(config.catalogue)
+    catalogue = file_catalogue(config)
     want, stats, records = config.shard_pairs(index), ShardStats(), []
     steps0 = sim.steps
     local = 0
@@ -171,7 +181,7 @@ def run_shard(config: GenerateConfig, index: int, directory: str | os.PathLike,
     finally:
         if own:
             sim.close()
-    names = _catalogue(config.catalogue).names
+    names = file_catalogue(config).names
     write_pairs(shard_path(directory, index), arrays, config, names,
            {"shard_index": index, "stats": json.dumps(dataclasses.asdict(stats)),
             schema.SOFTWARE_ATTR: json.dumps(schema.software_versions())})
@@ -239,7 +249,7 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
     """Concatenate the shards into ``out`` (atomic); image chunks are copied still compressed.
 
     The root attribute ``checksums`` (:func:`chid.schema.add_checksums`) is written last."""
-    names = _catalogue(config.catalogue).names
+    names = file_catalogue(config).names
     with atomic_path(out) as tmp:
         _merge_into(tmp, config, directory, names, stats)
         # Checksums as a separate step on the closed file, so that adding them to a file merged
@@ -319,7 +329,7 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
         # plan, the merged file.
         for stale in [*parts.glob("*.tmp"), *out.parent.glob(glob.escape(out.name) + ".*.tmp")]:
             stale.unlink()
-        _catalogue(config.catalogue)  # build mesh caches once, before the workers need them
+        file_catalogue(config)  # build mesh caches once, before the workers need them
         todo = [k for k in range(config.num_shards) if not shard_path(parts, k).exists()]
         stats = ShardStats()
         for k in set(range(config.num_shards)) - set(todo):

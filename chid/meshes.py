@@ -16,6 +16,7 @@ canonical frame: z up, resting on the plane z = 0, footprint bounding box centre
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -565,7 +566,8 @@ def random_kind(rng: np.random.Generator, name: str, split: str = "train") -> Bu
     volume = float(mesh.visual.convex_hull.volume)
     mass = float(np.clip(volume * u(150.0, 900.0), 0.015, 0.6))
     colors = tuple(tuple(float(c) for c in rgb) for rgb in u(0.05, 0.95, size=(3, 3)))
-    return BuiltinKind(name, split, lambda: build(*params), mass, float(u(0.4, 0.8)), colors, 0.05)
+    return BuiltinKind(name, split, functools.partial(build, *params), mass, float(u(0.4, 0.8)),
+                       colors, 0.05)
 
 
 def _random_box(extents, radius: float) -> KindMesh:

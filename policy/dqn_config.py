@@ -123,6 +123,11 @@ class DQNConfig:
     # halved the overestimation of the greedy pushes' Q (+0.39 against +0.67) but separated
     # fewer test scenes than the max (docs/policy.md, "The cpu preset").
     double: bool = False
+    # Not in the paper: > 0 keeps an exponential moving average of each net's online weights
+    # (and BatchNorm statistics), updated after every gradient step with this decay
+    # (torch.optim.swa_utils.AveragedModel), and policy-train writes it as ema.pt beside last.pt;
+    # acting, targets and best.pt use the online net as before. 0: none.
+    ema_decay: float = 0.0
     optimizer: str = "sgd"                 # "sgd" (the paper) or "adam"
     lr: float = 1e-4                       # fixed learning rate
     momentum: float = 0.95                 # SGD only
@@ -155,6 +160,8 @@ class DQNConfig:
             raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
         if self.optimizer not in ("sgd", "adam"):
             raise ValueError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
         if self.lr <= 0 or self.huber_delta <= 0 or self.push_steps < 0 or self.grasp_steps < 0:
             raise ValueError("need lr > 0, huber_delta > 0 and non-negative step counts")
 

@@ -17,7 +17,8 @@ Files in ``--out``: ``config.json`` (the command line and the config), ``metrics
 episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomically every
 ``checkpoint_every`` steps, at the end of an episode, and at the end) and ``best.pt`` (the nets
 of each phase's best held-out evaluation: Action-PNet by separation success, Action-GNet by
-grasp success). Checkpoints load with ``torch.load(weights_only=True)``
+grasp success), and with ``--ema DECAY`` ``ema.pt`` (each net's exponential moving average of
+its weights, written with ``last.pt``). Checkpoints load with ``torch.load(weights_only=True)``
 (:mod:`policy.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
 both nets, their target nets and optimizers, the replay buffer of the current phase (saved, not
 refilled), the counters, the metrics rows and the numpy and torch RNG states. A run killed
@@ -38,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from chid.config import from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
@@ -100,6 +102,10 @@ class Trainer:
         self.nets = {k: net.to(self.device) for k, net in self.nets.items()}
         self.targets = {k: make_target(self.nets[k]) for k in KINDS}
         self.optimizers = {k: make_optimizer(self.nets[k], preset.dqn) for k in KINDS}
+        # the nets' weight averages (DQNConfig.ema_decay; none at 0), written as ema.pt
+        self.averages = ({k: AveragedModel(self.nets[k], use_buffers=True,
+                                           multi_avg_fn=get_ema_multi_avg_fn(preset.dqn.ema_decay))
+                          for k in KINDS} if preset.dqn.ema_decay else {})
         self.replay = PrioritizedReplay(preset.replay)
         self.angles = {k: action_angle(k, np.arange(preset.qnet.rotations)) for k in KINDS}
         self.state = RunState()
@@ -195,6 +201,8 @@ class Trainer:
         net.eval()
         t2 = time.perf_counter()
         self.replay.update_priorities(sample["index"], out["td_error"].cpu().numpy())
+        if self.averages:
+            self.averages[kind].update_parameters(net)
         self.state.updates[kind] += 1
         sync_target(net, self.targets[kind], self.state.updates[kind], dqn)
         self.timings["update"] += t2 - t1
@@ -302,7 +310,9 @@ class Trainer:
             run={"step": s.step, "phase": s.phase, "phase_step": s.phase_step,
                  "episode": s.episode, "updates": dict(s.updates), "best": dict(s.best),
                  "next_checkpoint": s.next_checkpoint, "next_eval": s.next_eval},
-            rows=s.rows, rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state())
+            rows=s.rows, rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+            **({"averages": {k: a.state_dict() for k, a in self.averages.items()}}
+               if self.averages else {}))
 
     def save_best(self) -> None:
         """``best.pt``: each net as it was at its own phase's best held-out evaluation (a net
@@ -316,6 +326,8 @@ class Trainer:
             self.nets[k].load_state_dict(state["nets"][k])
             self.targets[k].load_state_dict(state["targets"][k])
             self.optimizers[k].load_state_dict(state["optimizers"][k])
+            if self.averages:
+                self.averages[k].load_state_dict(state["averages"][k])
         self.replay.load_state_dict(state["replay"])
         run = state["run"]
         self.state = RunState(step=run["step"], phase=run["phase"], phase_step=run["phase_step"],
@@ -380,6 +392,9 @@ class Trainer:
 
     def checkpoint(self) -> None:
         self.save(self.out / "last.pt")
+        if self.averages:         # the averaged nets, a checkpoint like best.pt
+            save_checkpoint(self.out / "ema.pt", self.config,
+                            {k: a.module for k, a in self.averages.items()})
         self.write_outputs()
 
 
@@ -455,6 +470,9 @@ def get_args_parser():
     p.add_argument("--target", choices=TD_TARGETS, help="the next state's value in the TD target: "
                    "max (the target net's max, DQN as in the paper) or double (the target net "
                    "at the online net's argmax, Double DQN); default: the preset's (max)")
+    p.add_argument("--ema", type=float, metavar="DECAY",
+                   help="also keep an exponential moving average of each net's weights with "
+                        "this decay per update, written as ema.pt (default: the preset's, none)")
     p.add_argument("--method", choices=METHODS, default=field_default(TrainConfig, "method"),
                    help="how Action-PNet learns: dqn, or supervised (the paper's Non-RL pushing "
                         "baseline: binary cross-entropy towards the push reward's separation "
@@ -510,6 +528,10 @@ def config_from_args(args) -> TrainConfig:
             dqn = dataclasses.replace(dqn, **{name: value})
     if args.target is not None:
         dqn = dataclasses.replace(dqn, double=args.target == "double")
+    if args.ema is not None:
+        if not 0 < args.ema < 1:
+            raise ValueError(f"--ema must lie in (0, 1), got {args.ema}")
+        dqn = dataclasses.replace(dqn, ema_decay=args.ema)
     preset = dataclasses.replace(preset, dqn=dqn)
     if args.eval_objects < 1:
         raise ValueError(f"--eval-objects must be at least 1, got {args.eval_objects}")

@@ -87,3 +87,36 @@ def test_bad_manifest_files_are_refused(tmp_path):
     bad.write_text(json.dumps({"objects": []}))
     with pytest.raises(ManifestError, match="at least one entry"):
         load_manifest(bad)
+
+
+def test_random_catalogue_draws_household_sized_primitives_reproducibly():
+    from chid.catalogue import random_catalogue
+    from chid.meshes import RANDOM_FAMILIES, random_kind
+
+    cat = random_catalogue(30, 7)
+    assert random_catalogue(30, 7) is cat                      # cached: built once per seed
+    again = random_catalogue.__wrapped__(30, 7)                # and rebuilt, the same kinds
+    assert again.names == cat.names == [f"random_7_{i}" for i in range(30)]
+    assert all(np.array_equal(a.visual_vertices, b.visual_vertices) and a.colors == b.colors
+               for a, b in zip(cat.kinds, again.kinds))
+    other = random_catalogue(30, 8)
+    assert not any(np.allclose(a.extents, b.extents) for a, b in zip(cat.kinds, other.kinds))
+    assert {k.split for k in cat.kinds} == {"train"} and {k.source for k in cat.kinds} == {"random"}
+    assert random_catalogue(2, 7, "test").in_split("test") and random_catalogue(0, 7).kinds == ()
+    for kind in cat.kinds:
+        assert 0.03 <= kind.extents[:2].max() <= 0.21 and 0.02 <= kind.extents[2] <= 0.15
+        assert 0.015 <= kind.mass_kg <= 0.6 and 0.4 <= kind.friction <= 0.8
+        assert len(kind.colors) == 3 and len(kind.parts) >= 1
+        assert np.concatenate(kind.parts)[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+        with open(kind.collision_file) as f:
+            assert sum(line.startswith("o ") for line in f) == len(kind.parts)
+    rng = np.random.default_rng(0)          # every family is drawn, each a closed solid
+    builders = set()
+    for i in range(40):
+        spec = random_kind(rng, f"k{i}")
+        mesh = spec.build()
+        assert mesh.visual.is_watertight and all(p.is_convex for p in mesh.parts)
+        builders.add(spec.build.func)
+    assert len(builders) == len(RANDOM_FAMILIES) == 5
+    with pytest.raises(ValueError, match="non-negative"):
+        random_catalogue(-1, 0)

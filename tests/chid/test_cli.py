@@ -52,6 +52,7 @@ def test_help_shows_the_config_defaults(run_cli):
     (["--split", "train", "--pairs", "4", "--easy-share", "2"], "easy_share", USAGE_ERROR),
     (["--split", "train", "--pairs", "4", "--shard-size", "0"], "shard_size", USAGE_ERROR),
     (["--split", "train", "--pairs", "4", "--catalogue", "missing.json"], "does not exist", FAILURE),
+    (["--split", "train", "--pairs", "4", "--random-kinds", "-1"], "random_kinds", USAGE_ERROR),
 ])
 def test_bad_arguments_fail_in_one_line_and_write_nothing(tmp_path, monkeypatch, run_cli, args,
                                                           message, status):
@@ -103,3 +104,29 @@ def test_generate_with_a_user_catalogue(tmp_path, run_cli):
     assert r.returncode == 0, r.stderr
     with open_pairs(out) as f:
         assert json.loads(f.attrs["kinds"]) == ["cube", "brick"]
+
+
+@pytest.mark.slow
+def test_generate_with_randomised_kinds(tmp_path, run_cli):
+    from chid.card import generate_command
+    from chid.catalogue import builtin_catalogue, random_catalogue
+    from chid.config import GenerateConfig
+    from chid.generate import file_catalogue
+    from chid.validate import validate
+
+    out = tmp_path / "random.h5"
+    r = run_cli(generate_main, "--split", "train", "--pairs", "10", "--objects", "4", "5",
+                "--random-kinds", "12", "--seed", "4", "--out", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    with open_pairs(out) as f:
+        names = json.loads(f.attrs["kinds"])
+        config = GenerateConfig.from_json(f.attrs["config"])
+        kinds = f["objects/kind"][...]
+    randomised = random_catalogue(12, 4).names
+    assert names == builtin_catalogue().names + randomised      # appended after the built-in 30
+    assert config.random_kinds == 12 and file_catalogue(config).names == names
+    drawn = {names[k] for k in kinds[kinds >= 0]}
+    assert drawn & set(randomised) and drawn <= {k.name for k in file_catalogue(config).in_split("train")}
+    assert validate(out).ok
+    command, exact = generate_command(config, "random.h5")
+    assert "--random-kinds 12" in command and exact

@@ -219,6 +219,9 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
                  "--separation-folds"]) == 2
     assert "--separation-folds needs --separation-held-kinds K >= 2" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
+                 "--separation-random-kinds", "4"]) == 2
+    assert "--separation-random-kinds needs --separation" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
 
 
@@ -319,3 +322,41 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
     net, stop_p = load_separation(tmp_path / "sep.pt")
     assert stop_p == pytest.approx(1 - fit["threshold"])
     assert read_checkpoint(tmp_path / "sep.pt")["separation_net"]["scenes"] == 3
+
+
+@pytest.mark.slow
+def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, monkeypatch):
+    import policy.stop as stop
+    from chid.catalogue import builtin_catalogue, random_catalogue
+    from policy.separation_config import SeparationNetConfig
+
+    tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
+    played, trained_on, drawn = [], [], []
+    samples, train = stop.stop_samples, stop.train_on_episodes
+
+    def spy_samples(env, *args, **kw):
+        played.append({k.name for k in env.catalogue.in_split("train")})
+        return samples(env, *args, **kw)
+
+    def spy_train(env, *args):
+        trained_on.append({k.name for k in env.catalogue.in_split("train")})
+        net, trained = train(env, *args)
+        drawn.extend(env.catalogue.kinds[o.kind].name for o in env.spec.objects)
+        return net, trained
+
+    monkeypatch.setattr(stop, "stop_samples", spy_samples)
+    monkeypatch.setattr(stop, "train_on_episodes", spy_train)
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
+    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2,
+                         separation_scenes=6, separation_config=small, held_kinds=3,
+                         random_kinds=20)
+    cat = builtin_catalogue()
+    randomised = set(random_catalogue(20, fit["seed"]).names)
+    held = set(stop.held_out_kinds(cat, 3))
+    every = {k.name for k in cat.in_split("train")}
+    assert trained_on == [(every - held) | randomised]     # the net: 10 kinds and 20 random
+    assert played[-1] == held                               # the threshold: held-out kinds alone
+    assert set(drawn) & randomised                          # its scenes hold randomised objects
+    assert fit["random_kinds"] == 20 and fit["held_kinds"] == sorted(held)
+    with pytest.raises(ValueError, match="randomised kinds train SeparationNet"):
+        stop.calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, random_kinds=3)

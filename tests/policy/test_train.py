@@ -108,11 +108,20 @@ def assert_same_run(a: Trainer, b: Trainer):
         [{k: v for k, v in r.items() if k not in drop} for r in b.state.rows]
     assert a.state.updates == b.state.updates and a.state.step == b.state.step
     assert a.rng.bit_generator.state == b.rng.bit_generator.state
+    assert set(a.averages) == set(b.averages)
+    for k in a.averages:
+        for x, y in zip(a.averages[k].state_dict().values(), b.averages[k].state_dict().values()):
+            assert torch.equal(x, y)
+
+
+def with_ema(config: TrainConfig, decay: float) -> TrainConfig:
+    dqn = dataclasses.replace(config.preset.dqn, ema_decay=decay)
+    return dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
 
 
 @pytest.mark.slow
 def test_resume_after_an_interruption_is_the_uninterrupted_run(tmp_path):
-    config = tiny(14, 6, checkpoint_every=5)
+    config = with_ema(tiny(14, 6, checkpoint_every=5), 0.9)     # the weight averages resume too
     whole = train(config, tmp_path / "whole", progress=False)
     # interrupted right after its first checkpoint past step 5, as a kill -9 leaves it, then resumed
     part = train(config, tmp_path / "cut", progress=False, stop_after=5)
@@ -383,3 +392,49 @@ def test_heuristic_exploration_takes_the_heuristics_action_inside_the_mask(tmp_p
         trainer.close()
     with pytest.raises(ValueError, match="unknown exploration"):
         tiny(1, 0, explore="expert")
+
+
+@pytest.mark.slow
+def test_ema_pt_holds_the_moving_average_of_each_nets_weights(tmp_path, monkeypatch):
+    import policy.train as train_module
+
+    decay = 0.5
+    seen = {PUSH: [], GRASP: []}            # each net's weights after each of its updates
+    update = train_module.update
+
+    def spy(online, *args):
+        out = update(online, *args)
+        kind = PUSH if online is trainer_nets[PUSH] else GRASP
+        seen[kind].append({k: v.detach().double() for k, v in online.state_dict().items()
+                           if v.is_floating_point()})
+        return out
+
+    trainer_nets = {}
+    real_init = Trainer.__init__
+
+    def init(self, *args, **kw):
+        real_init(self, *args, **kw)
+        trainer_nets.update(self.nets)
+
+    monkeypatch.setattr(train_module, "update", spy)
+    monkeypatch.setattr(Trainer, "__init__", init)
+    out = tmp_path / "run"
+    train(with_ema(tiny(6, 4), decay), out, progress=False)
+    assert (out / "ema.pt").is_file() and len(seen[PUSH]) == 5 and len(seen[GRASP]) == 3
+    saved, nets = load_nets(out / "ema.pt")
+    for kind in (PUSH, GRASP):
+        expected = seen[kind][0]
+        for w in seen[kind][1:]:            # e_1 = w_1, e_t = decay e_(t-1) + (1 - decay) w_t
+            expected = {k: decay * expected[k] + (1 - decay) * w[k] for k in w}
+        averaged = nets[kind].state_dict()
+        weights = list(expected)            # the float parameters and buffers
+        for name in weights:
+            torch.testing.assert_close(averaged[name].double(), expected[name], rtol=1e-5,
+                                       atol=1e-6, msg=name)
+        assert any(not torch.allclose(averaged[k].double(), seen[kind][-1][k]) for k in weights)
+    _, online = load_nets(out / "last.pt")  # last.pt keeps the online nets
+    last = online[PUSH].state_dict()
+    assert all(torch.equal(last[k].double(), v) for k, v in seen[PUSH][-1].items())
+    assert not (tmp_path / "plain").exists()
+    train(tiny(2, 0), tmp_path / "plain", progress=False)
+    assert not (tmp_path / "plain" / "ema.pt").exists()         # no average unless asked
