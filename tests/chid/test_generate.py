@@ -29,7 +29,10 @@ def _same_arrays(a, b):
 # code was restructured (commit 0b00e11, pybullet 3.2.7, numpy 2.4.6): any change of a stored
 # value, dtype or root attribute changes it. The ``software`` record is left out (it names the
 # versions, not the data) and so are the ``checksums``, which hash the compressed bytes.
-SMALL_FILE_DIGEST = "502c857973d34f6b881cdc9cd33ea9c363bced0cbfbc6730d9d2170231a8882e"
+# Recorded again when GenerateConfig gained ``random_kinds``: the file made at commit 871ca67
+# (digest 502c8579...) and the one made after differ only in the ``config`` attribute's new
+# entry "random_kinds": 0; every dataset and every other attribute is equal.
+SMALL_FILE_DIGEST = "d5423b07cdf0c4a63a4174454c77e92b29e7276566ef62a2014ca8c8ea80587b"
 
 
 def content_digest(path) -> str:
