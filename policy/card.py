@@ -107,6 +107,9 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
         held, folds = fit.get("held_kinds") or [], fit.get("folds") or []
         kinds = (f"training scenes without the kinds {', '.join(held)}" if held
                  else "training scenes")
+        if fit.get("random_kinds"):
+            kinds += (f", whose objects were also drawn from {fit['random_kinds']} randomised "
+                      f"primitive kinds (`chid.catalogue.random_catalogue`, seed {fit['seed']})")
         fitted = (f"greedy push episodes on scenes of those {len(held)} kinds alone, kinds the "
                   f"net never saw" if held else
                   f"greedy push episodes in {len(folds)} folds over the training kinds, each "
