@@ -8,6 +8,7 @@ Every kind is composed from a handful of small, pure, deterministic primitives:
 * :func:`rounded_box`, :func:`ellipsoid` - single convex solids;
 * :func:`tube` - a swept circular tube along a planar path (bananas, tools, cup handles).
 
+:func:`random_kind` draws a randomised primitive kind (not in the paper) from a generator.
 :func:`convex_decomposition` splits a user's non-convex mesh into convex parts (V-HACD).
 
 All lengths are meters, masses kilograms. Each builder returns a :class:`KindMesh` in the
@@ -538,7 +539,7 @@ def random_kind(rng: np.random.Generator, name: str, split: str = "train") -> Bu
     and colour).
 
     The family is one of :data:`RANDOM_FAMILIES`, its dimensions drawn within the range of the
-    built-in kinds (footprint 3-19 cm, height 2-15 cm; meters below); the mass is its hull's
+    built-in kinds (footprint 3-21 cm, height 2-15 cm; meters below); the mass is its hull's
     volume at a density of 150-900 kg/m^3, clipped to the built-in kinds' 0.015-0.6 kg; friction
     0.4-0.8; a palette of three colours uniform in RGB, so colour says nothing about the kind.
     """
@@ -575,7 +576,7 @@ def _random_box(extents, radius: float) -> KindMesh:
 
 
 def _random_cylinder(radius: float, height: float, taper: float) -> KindMesh:
-    """An upright can, its top edge chamfered by ``1 - taper`` of 5 mm."""
+    """An upright can whose bottom and top edges are chamfered by (1 - ``taper``) x 5 mm."""
     chamfer = 0.005 * (1.0 - taper)
     return placed(revolved_solid([(radius - chamfer, 0.0), (radius, chamfer),
                                   (radius, height - chamfer), (radius - chamfer, height)]))
