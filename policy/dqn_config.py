@@ -126,7 +126,9 @@ class DQNConfig:
     # Not in the paper: > 0 keeps an exponential moving average of each net's online weights
     # (and BatchNorm statistics), updated after every gradient step with this decay
     # (torch.optim.swa_utils.AveragedModel), and policy-train writes it as ema.pt beside last.pt;
-    # acting, targets and best.pt use the online net as before. 0: none.
+    # acting, targets and best.pt use the online net as before. 0: none. At 0.999 the cpu
+    # preset's push nets separated 268 test scenes of 600 over four seeds against 254 for
+    # last.pt, +12/-10/-4/+16 per seed: no measurable gain (docs/policy.md, "Averaged weights").
     ema_decay: float = 0.0
     optimizer: str = "sgd"                 # "sgd" (the paper) or "adam"
     lr: float = 1e-4                       # fixed learning rate
