@@ -109,6 +109,8 @@ def generate_main(argv=None) -> int:
         return usage_error(prog, f"--pairs must be at least 1, got {args.pairs}")
     if args.workers is not None and args.workers < 1:
         return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
+    if args.random_kinds < 0:
+        return usage_error(prog, f"--random-kinds must be non-negative, got {args.random_kinds}")
     if args.backend == "ray" and args.workers is not None:
         return usage_error(prog, "--workers is for --backend local; on Ray every CPU of the "
                                  "cluster runs a shard")

@@ -52,7 +52,8 @@ def test_help_shows_the_config_defaults(run_cli):
     (["--split", "train", "--pairs", "4", "--easy-share", "2"], "easy_share", USAGE_ERROR),
     (["--split", "train", "--pairs", "4", "--shard-size", "0"], "shard_size", USAGE_ERROR),
     (["--split", "train", "--pairs", "4", "--catalogue", "missing.json"], "does not exist", FAILURE),
-    (["--split", "train", "--pairs", "4", "--random-kinds", "-1"], "random_kinds", USAGE_ERROR),
+    (["--split", "train", "--pairs", "4", "--random-kinds", "-1"],
+     "--random-kinds must be non-negative", USAGE_ERROR),
 ])
 def test_bad_arguments_fail_in_one_line_and_write_nothing(tmp_path, monkeypatch, run_cli, args,
                                                           message, status):
