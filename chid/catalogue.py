@@ -188,12 +188,21 @@ def builtin_catalogue() -> Catalogue:
 @functools.lru_cache(maxsize=None)
 def random_catalogue(count: int, seed: int, split: str = "train") -> Catalogue:
     """``count`` randomised primitive kinds of ``split`` (:func:`chid.meshes.random_kind`),
-    named ``random_<seed>_<i>``, the same for the same seed. ``Catalogue(a.kinds + b.kinds)``
-    adds them to another catalogue."""
+    named ``random_<seed>_<i>``, the same for the same seed (:func:`with_random_kinds` adds them
+    to another catalogue)."""
     if count < 0:
         raise ValueError(f"count must be non-negative, got {count}")
     rng = np.random.default_rng([seed, 0x7A4D])
     return _built([random_kind(rng, f"random_{seed}_{i}", split) for i in range(count)], "random")
+
+
+def with_random_kinds(catalogue: Catalogue, count: int, seed: int,
+                      split: str = "train") -> Catalogue:
+    """``catalogue`` followed by the kinds of :func:`random_catalogue` (``count``, ``seed``,
+    ``split``); ``catalogue`` itself when ``count`` is 0."""
+    if not count:
+        return catalogue
+    return Catalogue(catalogue.kinds + random_catalogue(count, seed, split).kinds)
 
 
 def load_catalogue(manifest: str | os.PathLike | None = None) -> Catalogue:

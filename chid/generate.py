@@ -26,7 +26,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from chid import schema
-from chid.catalogue import Catalogue, load_catalogue, random_catalogue
+from chid.catalogue import Catalogue, load_catalogue, with_random_kinds
 from chid.config import DIFFICULTIES, GenerateConfig
 from chid.files import atomic_path, write_text
 from chid.observation import SceneObserver
@@ -52,16 +52,13 @@ def scene_id(shard: int, scene: int) -> int:
 
 @functools.lru_cache(maxsize=4)
 def _catalogue(manifest: str | None, random_kinds: int, seed: int, split: str) -> Catalogue:
-    catalogue = load_catalogue(manifest)
-    if not random_kinds:
-        return catalogue
-    return Catalogue(catalogue.kinds + random_catalogue(random_kinds, seed, split).kinds)
+    return with_random_kinds(load_catalogue(manifest), random_kinds, seed, split)
 
 
 def file_catalogue(config: GenerateConfig) -> Catalogue:
     """The catalogue a file of ``config`` draws its objects from: the built-in kinds or the
     manifest's, and ``config.random_kinds`` randomised kinds of its split drawn from its seed
-    (:func:`chid.catalogue.random_catalogue`); the file's ``kinds`` attribute lists its names."""
+    (:func:`chid.catalogue.with_random_kinds`); the file's ``kinds`` attribute lists its names."""
     return _catalogue(config.catalogue, config.random_kinds, config.seed, config.split)
 
 

@@ -310,7 +310,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     that it learns the gap between objects on more shapes and colours than the training kinds'
     (docs/policy.md, Randomised kinds); the threshold is fitted on the training kinds as
     above."""
-    from chid.catalogue import Catalogue, load_catalogue, random_catalogue
+    from chid.catalogue import load_catalogue, with_random_kinds
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
     from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
@@ -342,7 +342,6 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     groups = ([held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)]
               if held_kinds else [])
     train_kinds = {k.name for k in catalogue.in_split("train")}
-    extra_kinds = random_catalogue(random_kinds, seed).kinds
     net = None
     sim = Simulation()
     try:
@@ -350,7 +349,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
             return PushGraspEnv(sim, kinds, env_config, make_push_reward("ground_truth"))
 
         def separation_net(without):
-            kinds = Catalogue(catalogue.without(without).kinds + extra_kinds)
+            kinds = with_random_kinds(catalogue.without(without), random_kinds, seed)
             return train_on_episodes(environment(kinds), policy, seed,
                                      separation_scenes, config.objects, config.pushes_per_object,
                                      separation_config or SeparationNetConfig())
