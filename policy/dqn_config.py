@@ -211,6 +211,13 @@ PRESETS: dict[str, DQNPreset] = {
 # (docs/policy.md, "A wider trunk"). The shipped policy is its seed 1 (data_cards/dqn-cpu.md).
 PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.replace(
     PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64))
+# The cpu preset on 112 px maps instead of 64 (0.0070 m/px against 0.0123: a 4 cm object is 6 px,
+# a Q cell 4 px = 2.8 cm against 4.9 cm), the rest as it is; the replay stores 112 px maps
+# (2,000 transitions, 250 MiB). Its 16-rotation forward of two states takes 92 ms against 50 ms
+# on one thread.
+PRESETS["cpu-112"] = dataclasses.replace(
+    PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
+    replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
 
 
 def get_preset(name: str) -> DQNPreset:
