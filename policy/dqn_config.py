@@ -214,7 +214,9 @@ PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.repla
 # The cpu preset on 112 px maps instead of 64 (0.0070 m/px against 0.0123: a 4 cm object is 6 px,
 # a Q cell 4 px = 2.8 cm against 4.9 cm), the rest as it is; the replay stores 112 px maps
 # (2,000 transitions, 250 MiB). Its 16-rotation forward of two states takes 92 ms against 50 ms
-# on one thread.
+# on one thread; 10,000 push steps took 50 min, two runs at a time. At seeds 0, 1, 2 its push
+# net separated 77, 105 and 103 test scenes of 150 with the oracle stop, the cpu preset's 38, 71
+# and 88 (docs/policy.md, "A finer input").
 PRESETS["cpu-112"] = dataclasses.replace(
     PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
     replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
