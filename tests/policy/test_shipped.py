@@ -21,7 +21,7 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert state["format"] == "policy-dqn-checkpoint"
     assert not {"targets", "optimizers", "replay", "rng", "torch_rng"} & set(state)
     config, _ = load_nets(path)
-    assert config.preset_name == "cpu-wide" and config.reward == "prnet"    # data_cards/dqn-cpu.md
+    assert config.preset_name == "cpu-112" and config.reward == "prnet"    # data_cards/dqn-cpu.md
     fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.stop --separation)
     assert fit["statistic"] == "1 - p(separated)" and 0 < fit["success"] <= fit["oracle_success"]
     net, stop_p = load_separation(path)
