@@ -208,7 +208,7 @@ PRESETS: dict[str, DQNPreset] = {
 # one thread), so a push step takes about twice as long: 10,000 push steps in 27 min on one
 # thread. At seeds 0, 1, 2 its push net separated 59, 94 and 54 test scenes of 150 with the
 # oracle stop, the cpu preset's 39, 70 and 86: no gain beyond the spread between seeds
-# (docs/policy.md, "A wider trunk"). The shipped policy is its seed 1 (data_cards/dqn-cpu.md).
+# (docs/policy.md, "A wider trunk"). Its seed 1 was the shipped policy until 2026-12-23.
 PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.replace(
     PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64))
 # The cpu preset on 112 px maps instead of 64 (0.0070 m/px against 0.0123: a 4 cm object is 6 px,
@@ -216,7 +216,8 @@ PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.repla
 # (2,000 transitions, 250 MiB). Its 16-rotation forward of two states takes 92 ms against 50 ms
 # on one thread; 10,000 push steps took 50 min, two runs at a time. At seeds 0, 1, 2 its push
 # net separated 77, 105 and 103 test scenes of 150 with the oracle stop, the cpu preset's 38, 71
-# and 88 (docs/policy.md, "A finer input").
+# and 88 (docs/policy.md, "A finer input"). The shipped policy is its seed 1
+# (data_cards/dqn-cpu.md).
 PRESETS["cpu-112"] = dataclasses.replace(
     PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
     replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
