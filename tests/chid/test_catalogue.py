@@ -90,7 +90,7 @@ def test_bad_manifest_files_are_refused(tmp_path):
 
 
 def test_random_catalogue_draws_household_sized_primitives_reproducibly():
-    from chid.catalogue import random_catalogue
+    from chid.catalogue import random_catalogue, with_random_kinds
     from chid.meshes import RANDOM_FAMILIES, random_kind
 
     cat = random_catalogue(30, 7)
@@ -120,6 +120,5 @@ def test_random_catalogue_draws_household_sized_primitives_reproducibly():
     assert len(builders) == len(RANDOM_FAMILIES) == 5
     with pytest.raises(ValueError, match="non-negative"):
         random_catalogue(-1, 0)
-    from chid.catalogue import with_random_kinds
     assert with_random_kinds(builtin_catalogue(), 0, 7) is builtin_catalogue()
     assert with_random_kinds(builtin_catalogue(), 30, 7).names == builtin_catalogue().names + cat.names
