@@ -470,6 +470,9 @@ def get_args_parser():
     p.add_argument("--target", choices=TD_TARGETS, help="the next state's value in the TD target: "
                    "max (the target net's max, DQN as in the paper) or double (the target net "
                    "at the online net's argmax, Double DQN); default: the preset's (max)")
+    p.add_argument("--gamma", type=float, help="the discount of the TD target, in [0, 1) (default: "
+                   "the preset's, the paper's 0.5; 0 regresses each action's own reward); both "
+                   "nets learn with it")
     p.add_argument("--ema", type=float, metavar="DECAY",
                    help="also keep an exponential moving average of each net's weights with "
                         "this decay per update, written as ema.pt (default: the preset's, none)")
@@ -528,6 +531,10 @@ def config_from_args(args) -> TrainConfig:
             dqn = dataclasses.replace(dqn, **{name: value})
     if args.target is not None:
         dqn = dataclasses.replace(dqn, double=args.target == "double")
+    if args.gamma is not None:
+        if not 0 <= args.gamma < 1:
+            raise ValueError(f"--gamma must lie in [0, 1), got {args.gamma}")
+        dqn = dataclasses.replace(dqn, gamma=args.gamma)
     if args.ema is not None:
         if not 0 < args.ema < 1:
             raise ValueError(f"--ema must lie in (0, 1), got {args.ema}")

@@ -198,6 +198,8 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
         (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
         (["--out", out, "--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
         (["--out", out, "--reward", "final", "--eval-objects", "0"], 2, "--eval-objects"),
+        (["--out", out, "--reward", "final", "--gamma", "1"], 2, "--gamma must lie in [0, 1)"),
+        (["--out", out, "--reward", "final", "--gamma", "-0.1"], 2, "--gamma must lie in [0, 1)"),
         (["--out", out, "--reward", "final", "--after-separation", "-1"], 2, "--after-separation"),
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
@@ -236,6 +238,16 @@ def test_the_td_target_follows_the_preset_unless_given():
     assert double() is False and double("--preset", "paper") is False
     assert double("--target", "double") is True
     assert double("--preset", "paper", "--target", "max") is False
+
+
+def test_gamma_follows_the_preset_unless_given():
+    from policy.train import config_from_args, get_args_parser
+
+    def gamma(*argv):
+        args = get_args_parser().parse_args(["--out", "run", *argv])
+        return config_from_args(args).preset.dqn.gamma
+    assert gamma() == PRESETS["cpu"].dqn.gamma == 0.5 and gamma("--preset", "paper") == 0.5
+    assert gamma("--gamma", "0") == 0.0 and gamma("--preset", "cpu-112", "--gamma", "0.9") == 0.9
 
 
 @pytest.mark.slow
