@@ -112,7 +112,10 @@ class ReplayConfig:
 class DQNConfig:
     """The DQN update [33] and exploration (section IV-A)."""
 
-    gamma: float = 0.5                     # future discount factor
+    # Future discount factor (policy-train --gamma). At 0, the target the reward alone, the
+    # cpu-112 push nets separated 183 test scenes of 300 at seeds 0-1 against 182 at 0.5
+    # (docs/results.md, "The rows at 112 px").
+    gamma: float = 0.5
     target_update: int = 200               # gradient steps between target-network syncs
     # Not in the paper: DQN [33] clips the TD error to [-1, 1], i.e. a Huber loss with delta 1;
     # VPG uses the same loss.
