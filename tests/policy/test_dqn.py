@@ -36,6 +36,9 @@ def test_td_target_bootstraps_unless_done():
     y = td_target(torch.tensor([1.0, 0.0, 0.5]), torch.tensor([True, False, False]),
                   torch.tensor([3.0, 2.0, -1.0]), gamma=0.5)
     assert torch.allclose(y, torch.tensor([1.0, 1.0, 0.0]))
+    y = td_target(torch.tensor([1.0, 0.0, 0.5]), torch.tensor([True, False, False]),
+                  torch.tensor([3.0, 2.0, -1.0]), gamma=0.0)       # policy-train --gamma 0
+    assert torch.allclose(y, torch.tensor([1.0, 0.0, 0.5]))
 
 
 def test_next_q_max_respects_a_mask():
