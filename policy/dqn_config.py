@@ -112,8 +112,8 @@ class ReplayConfig:
 class DQNConfig:
     """The DQN update [33] and exploration (section IV-A)."""
 
-    # Future discount factor (policy-train --gamma). At 0, the target the reward alone, the
-    # cpu-112 push nets separated 183 test scenes of 300 at seeds 0-1 against 182 at 0.5
+    # Future discount factor (policy-train --gamma). At 0 (the target the reward alone) the
+    # cpu-112 push nets separated 183 test scenes of 300 at seeds 0 and 1, against 182 at 0.5
     # (docs/results.md, "The rows at 112 px").
     gamma: float = 0.5
     target_update: int = 200               # gradient steps between target-network syncs
