@@ -13,7 +13,7 @@ from policy.actions import GRASP, PUSH
 from policy.baselines import DQNPolicy
 from policy.checkpoint import CheckpointError, load_nets, read_checkpoint, save_checkpoint
 from policy.dqn import batch_target, executed_q, to_tensors
-from policy.dqn_config import PRESETS, TrainConfig
+from policy.dqn_config import PRESETS, DQNConfig, TrainConfig
 from policy.env import Observation
 from policy.masks import grasp_mask, push_mask
 from policy.qnet import QNet
@@ -228,26 +228,24 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
     assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
 
 
-def test_the_td_target_follows_the_preset_unless_given():
+def dqn_of(*argv) -> DQNConfig:
+    """The DQNConfig that policy-train builds from ``argv`` (after ``--out run``)."""
     from policy.train import config_from_args, get_args_parser
+    return config_from_args(get_args_parser().parse_args(["--out", "run", *argv])).preset.dqn
 
-    def double(*argv):
-        args = get_args_parser().parse_args(["--out", "run", *argv])
-        return config_from_args(args).preset.dqn.double
+
+def test_the_td_target_follows_the_preset_unless_given():
     assert not PRESETS["cpu"].dqn.double and not PRESETS["paper"].dqn.double
-    assert double() is False and double("--preset", "paper") is False
-    assert double("--target", "double") is True
-    assert double("--preset", "paper", "--target", "max") is False
+    assert dqn_of().double is False and dqn_of("--preset", "paper").double is False
+    assert dqn_of("--target", "double").double is True
+    assert dqn_of("--preset", "paper", "--target", "max").double is False
 
 
 def test_gamma_follows_the_preset_unless_given():
-    from policy.train import config_from_args, get_args_parser
-
-    def gamma(*argv):
-        args = get_args_parser().parse_args(["--out", "run", *argv])
-        return config_from_args(args).preset.dqn.gamma
-    assert gamma() == PRESETS["cpu"].dqn.gamma == 0.5 and gamma("--preset", "paper") == 0.5
-    assert gamma("--gamma", "0") == 0.0 and gamma("--preset", "cpu-112", "--gamma", "0.9") == 0.9
+    assert dqn_of().gamma == PRESETS["cpu"].dqn.gamma == 0.5
+    assert dqn_of("--preset", "paper").gamma == 0.5
+    assert dqn_of("--gamma", "0").gamma == 0.0
+    assert dqn_of("--preset", "cpu-112", "--gamma", "0.9").gamma == 0.9
 
 
 @pytest.mark.slow
