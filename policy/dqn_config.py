@@ -12,7 +12,9 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from chid.config import field_default
 from chid.push import NUM_DIRECTIONS
+from policy.rewards import RewardConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -266,6 +268,13 @@ class TrainConfig:
     # learn from the push reward alone), a random one where it has none inside the mask.
     explore: str = "random"
     angle_reward: bool = True              # eq. (9)'s -lambda dTheta term (Model 1: off)
+    # The push reward for a push that changes nothing and for one that pushes an object out of
+    # the workspace (section III-C: -0.1 and -5, policy.rewards.RewardConfig's). Both at most 0,
+    # so that a positive reward still means a separating push (the supervised method's target).
+    # Set both to -0.5, the aggregation reward, and every push that does not separate earns the
+    # same: a diagnostic of the reward's values (docs/results.md, "The rows at 112 px").
+    no_change_reward: float = field_default(RewardConfig, "no_change")
+    push_out_reward: float = field_default(RewardConfig, "push_out")
     # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
     # objects) first, then difficult (tightly packed) ones. The paper gives no switch point:
     # the first easy_share of each phase's steps.
@@ -293,6 +302,11 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
         if self.explore not in EXPLORATION:
             raise ValueError(f"unknown exploration {self.explore!r}; choose from {EXPLORATION}")
+        for name in ("no_change_reward", "push_out_reward"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value <= 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be a number at most 0, "
+                                 f"got {value}")
         if self.method == "supervised" and self.reward == "local":
             raise ValueError("the supervised method's targets are the push reward's separation "
                              "judgements; the local reward of [16] judges by the net's own Q, "

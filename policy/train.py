@@ -114,7 +114,8 @@ class Trainer:
         self._mask = (None, None, None)
         base = EnvConfig(split="train")
         rewards = dataclasses.replace(
-            base.rewards, push=config.reward,
+            base.rewards, push=config.reward, no_change=config.no_change_reward,
+            push_out=config.push_out_reward,
             angle_weight=base.rewards.angle_weight if config.angle_reward else 0.0)
         fn = push_reward_fn or (self.local_push_reward if config.reward == "local" else
                                 make_push_reward(config.reward, config.prnet, str(self.device)))
@@ -500,6 +501,12 @@ def get_args_parser():
     p.add_argument("--eval-objects", type=int, default=n_eval, metavar="N",
                    help=f"objects in the held-out evaluation scenes that choose best.pt "
                         f"(default {n_eval})")
+    for name, what in (("no_change_reward", "a push that changes nothing"),
+                       ("push_out_reward", "a push that pushes an object out of the workspace")):
+        value = field_default(TrainConfig, name)
+        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=value, metavar="R",
+                       help=f"the push reward of {what}, at most 0 (default {value:g}, the "
+                            f"paper's)")
     p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
     p.add_argument("--pretrained", metavar="PTH", help="local torchvision DenseNet-121 ImageNet "
                    "weights for the paper preset's trunks (e.g. densenet121-a639ec97.pth)")
@@ -547,7 +554,9 @@ def config_from_args(args) -> TrainConfig:
     return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
                        reward=args.reward, explore=args.explore, prnet=args.prnet,
                        pretrained=args.pretrained, nms=not args.no_nms,
-                       angle_reward=not args.no_angle_reward, objects=tuple(args.objects),
+                       angle_reward=not args.no_angle_reward,
+                       no_change_reward=args.no_change_reward,
+                       push_out_reward=args.push_out_reward, objects=tuple(args.objects),
                        after_separation=args.after_separation, eval_objects=args.eval_objects,
                        seed=args.seed)
 

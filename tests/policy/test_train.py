@@ -201,6 +201,10 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
         (["--out", out, "--reward", "final", "--gamma", "1"], 2, "--gamma must lie in [0, 1)"),
         (["--out", out, "--reward", "final", "--gamma", "-0.1"], 2, "--gamma must lie in [0, 1)"),
         (["--out", out, "--reward", "final", "--after-separation", "-1"], 2, "--after-separation"),
+        (["--out", out, "--reward", "final", "--no-change-reward", "0.1"], 2,
+         "--no-change-reward must be a number at most 0"),
+        (["--out", out, "--reward", "final", "--push-out-reward", "nan"], 2,
+         "--push-out-reward must be a number at most 0"),
         (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
         (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
         (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
@@ -246,6 +250,24 @@ def test_gamma_follows_the_preset_unless_given():
     assert dqn_of("--preset", "paper").gamma == 0.5
     assert dqn_of("--gamma", "0").gamma == 0.0
     assert dqn_of("--preset", "cpu-112", "--gamma", "0.9").gamma == 0.9
+
+
+def test_the_push_reward_values_follow_the_paper_unless_given(tmp_path):
+    from policy.train import config_from_args, get_args_parser
+
+    def config_of(*argv) -> TrainConfig:
+        return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
+
+    plain = config_of()
+    assert (plain.no_change_reward, plain.push_out_reward) == (-0.1, -5.0)    # section III-C
+    given = config_of("--no-change-reward", "-0.5", "--push-out-reward", "-0.5")
+    assert (given.no_change_reward, given.push_out_reward) == (-0.5, -0.5)
+    trainer = Trainer(tiny(1, 0, no_change_reward=-0.5, push_out_reward=-0.25), tmp_path)
+    try:                         # what the environments pay (policy.rewards.push_reward reads it)
+        assert {(e.config.rewards.no_change, e.config.rewards.push_out)
+                for e in trainer.envs.values()} == {(-0.5, -0.25)}
+    finally:
+        trainer.close()
 
 
 @pytest.mark.slow
