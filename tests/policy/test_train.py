@@ -232,10 +232,15 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
     assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
 
 
-def dqn_of(*argv) -> DQNConfig:
-    """The DQNConfig that policy-train builds from ``argv`` (after ``--out run``)."""
+def config_of(*argv) -> TrainConfig:
+    """The TrainConfig that policy-train builds from ``argv`` (after ``--out run``)."""
     from policy.train import config_from_args, get_args_parser
-    return config_from_args(get_args_parser().parse_args(["--out", "run", *argv])).preset.dqn
+    return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
+
+
+def dqn_of(*argv) -> DQNConfig:
+    """The DQNConfig that policy-train builds from ``argv``."""
+    return config_of(*argv).preset.dqn
 
 
 def test_the_td_target_follows_the_preset_unless_given():
@@ -253,11 +258,6 @@ def test_gamma_follows_the_preset_unless_given():
 
 
 def test_the_push_reward_values_follow_the_paper_unless_given(tmp_path):
-    from policy.train import config_from_args, get_args_parser
-
-    def config_of(*argv) -> TrainConfig:
-        return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
-
     plain = config_of()
     assert (plain.no_change_reward, plain.push_out_reward) == (-0.1, -5.0)    # section III-C
     given = config_of("--no-change-reward", "-0.5", "--push-out-reward", "-0.5")
