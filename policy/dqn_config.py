@@ -272,8 +272,8 @@ class TrainConfig:
     # the workspace (section III-C: -0.1 and -5, policy.rewards.RewardConfig's). Both at most 0,
     # so that a positive reward still means a separating push (the supervised method's target).
     # Set both to -0.5, the aggregation reward, and every push that does not separate earns the
-    # same: the cpu-112 push nets then separated 239 test scenes of 300 at seeds 0 and 1 (oracle
-    # stop), against 182 at the paper's values and Non-RL pushing's 226 (docs/results.md, "The
+    # same: the cpu-112 push nets then separated 352 test scenes of 450 at seeds 0-2 (oracle
+    # stop), against 285 at the paper's values and Non-RL pushing's 336 (docs/results.md, "The
     # rows at 112 px"); the paper's values stay the default until the stop is fitted on them.
     no_change_reward: float = field_default(RewardConfig, "no_change")
     push_out_reward: float = field_default(RewardConfig, "push_out")
