@@ -9,6 +9,7 @@ from __future__ import annotations
 from chid.card import to_yaml
 from chid.files import markdown_table
 from policy.actions import GRASP, PUSH
+from policy.rewards import RewardConfig
 
 
 def _pct(v: float) -> str:
@@ -19,6 +20,18 @@ def _pct(v: float) -> str:
 
 def _share(v: float | None) -> str:
     return "none (no such states)" if v is None else f"{v:.1%}"
+
+
+def _fixed_rewards(config: dict) -> str:
+    """The push reward's two fixed values (section III-C), saying where they are not the paper's;
+    checkpoints written before they were options carry the paper's."""
+    paper = RewardConfig()
+    values = (config.get("no_change_reward", paper.no_change),
+              config.get("push_out_reward", paper.push_out))
+    text = f"{values[0]:g} for a push that changes nothing, {values[1]:g} for a push-out"
+    if values == (paper.no_change, paper.push_out):
+        return text + " (the paper's)"
+    return text + f" (the paper's: {paper.no_change:g}, {paper.push_out:g})"
 
 
 def model_card(state: dict, parameters: dict, command: str, paper: dict | None = None,
@@ -77,7 +90,8 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
               *markdown_table(["", "value"], [
                   ["push reward", config["reward"] + (f" (PR-Net weights sha256 "
                                                       f"`{weights['sha256'][:12]}...`)"
-                                                      if weights.get("sha256") else "")],
+                                                      if weights.get("sha256") else "")
+                   + f"; {_fixed_rewards(config)}"],
                   ["grasp reward", "eq. (9), G - lambda dTheta" if config["angle_reward"]
                    else "eq. (9) without the angle term"],
                   *[[f"{label} phase", f"{t['steps']:,} steps, {t['episodes']:,} episodes, "

@@ -111,6 +111,20 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert text.startswith("---\n") and "separation success" in text and "| 96 |" in text
     assert "python -m policy.shipped --checkpoint" in text
     assert "TD target max of the target net" in text   # the cpu preset's target
+    assert "-0.1 for a push that changes nothing, -5 for a push-out (the paper's)" in text
+
+
+def test_the_card_says_where_the_push_reward_values_are_not_the_papers(tmp_path):
+    torch.manual_seed(0)
+    p = PRESETS["cpu"]
+    ckpt = tmp_path / "last.pt"
+    save_checkpoint(ckpt, TrainConfig(preset=p, no_change_reward=-0.5, push_out_reward=-0.5),
+                    {k: QNet(p.qnet) for k in KINDS})
+    card = tmp_path / "dqn.md"
+    assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
+                 "--out", str(tmp_path / "shipped.pt"), "--card", str(card)]) == 0
+    assert ("-0.5 for a push that changes nothing, -0.5 for a push-out (the paper's: -0.1, -5)"
+            in card.read_text())
 
 
 @pytest.mark.parametrize("contact,folds", [(False, False), (True, False), (True, True)],
