@@ -221,8 +221,8 @@ PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.repla
 # (2,000 transitions, 250 MiB). Its 16-rotation forward of two states takes 92 ms against 50 ms
 # on one thread; 10,000 push steps took 50 min, two runs at a time. At seeds 0, 1, 2 its push
 # net separated 77, 105 and 103 test scenes of 150 with the oracle stop, the cpu preset's 38, 71
-# and 88 (docs/policy.md, "A finer input"). The shipped policy is its seed 1
-# (data_cards/dqn-cpu.md).
+# and 88 (docs/policy.md, "A finer input"). The shipped policy is its seed 1, trained with
+# policy-train --no-change-reward -0.5 --push-out-reward -0.5 (data_cards/dqn-cpu.md).
 PRESETS["cpu-112"] = dataclasses.replace(
     PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
     replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
@@ -274,7 +274,8 @@ class TrainConfig:
     # Set both to -0.5, the aggregation reward, and every push that does not separate earns the
     # same: the cpu-112 push nets then separated 352 test scenes of 450 at seeds 0-2 (oracle
     # stop), against 285 at the paper's values and Non-RL pushing's 336 (docs/results.md, "The
-    # rows at 112 px"); the paper's values stay the default until the stop is fitted on them.
+    # rows at 112 px"). The shipped policy is trained with -0.5 for both (data_cards/dqn-cpu.md);
+    # the defaults stay the paper's, as the rows of docs/results.md do.
     no_change_reward: float = field_default(RewardConfig, "no_change")
     push_out_reward: float = field_default(RewardConfig, "push_out")
     # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
