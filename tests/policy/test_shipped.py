@@ -71,10 +71,11 @@ def test_the_shipped_policy_acts_inside_its_masks():
         sim.close()
 
 
-def tiny_checkpoint(path):
+def tiny_checkpoint(path, **config):
+    """A cpu-preset checkpoint with untrained nets; ``config``: TrainConfig fields to set."""
     torch.manual_seed(0)
     p = PRESETS["cpu"]
-    save_checkpoint(path, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS},
+    save_checkpoint(path, TrainConfig(preset=p, **config), {k: QNet(p.qnet) for k in KINDS},
                     replay={"x": torch.zeros(3)}, rng={"state": 1})
     return path
 
@@ -115,11 +116,7 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
 
 
 def test_the_card_says_where_the_push_reward_values_are_not_the_papers(tmp_path):
-    torch.manual_seed(0)
-    p = PRESETS["cpu"]
-    ckpt = tmp_path / "last.pt"
-    save_checkpoint(ckpt, TrainConfig(preset=p, no_change_reward=-0.5, push_out_reward=-0.5),
-                    {k: QNet(p.qnet) for k in KINDS})
+    ckpt = tiny_checkpoint(tmp_path / "last.pt", no_change_reward=-0.5, push_out_reward=-0.5)
     card = tmp_path / "dqn.md"
     assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
                  "--out", str(tmp_path / "shipped.pt"), "--card", str(card)]) == 0
