@@ -84,11 +84,18 @@ def prepare(color: np.ndarray, depth: np.ndarray, config: SeparationNetConfig) -
 
 @torch.no_grad()
 def separated_probability(net: SeparationNet, color: np.ndarray, depth: np.ndarray,
-                          batch: int = 64) -> np.ndarray:
-    """p(s) of each of the (B, ...) states (:func:`prepare`'s inputs), float64 (B,)."""
+                          batch: int = 64, views: int = 1) -> np.ndarray:
+    """p(s) of each of the (B, ...) states (:func:`prepare`'s inputs), float64 (B,); with
+    ``views`` = 8, the mean of p over the 8 flips and quarter turns of the maps (which keep a
+    scene's separation, and which training draws from)."""
+    if views not in (1, 8):
+        raise ValueError(f"views must be 1 or 8, got {views}")
     net.eval()
-    out = [torch.sigmoid(net(prepare(color[i:i + batch], depth[i:i + batch], net.config)))
-           for i in range(0, len(color), batch)]
+    out = []
+    for i in range(0, len(color), batch):
+        x = prepare(color[i:i + batch], depth[i:i + batch], net.config)
+        out.append(torch.stack([torch.sigmoid(net(_dihedral(x, k)))
+                                for k in range(views)]).mean(0))
     return torch.cat(out).double().numpy() if out else np.zeros(0)
 
 

@@ -165,34 +165,43 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
     from tqdm import tqdm
 
-    from chid.separation import contact_map
-
-    def contact(o):
-        return contact_map(o.seg, o.clearance, env.config.label.clearance_cap,
-                           env.sim.workspace.resolution)
-
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(first,)))
     episodes = []
     for k in tqdm(range(scenes), desc=progress, unit="episode", disable=progress is None):
         n = int(rng.integers(objects[0], objects[1] + 1))
-        maps = [env.reset(seed, n, first + k)]
+        first_maps = env.reset(seed, n, first + k)
         policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
-        q, separated = [], []
-        for sep, _, result in greedy_push_episode(env, policy, n, pushes_per_object,
-                                                  after_separation=pushes_per_object * n):
-            q.append(policy.last_q_action)
-            separated.append(sep)
-            maps.append(result.observation)
-        # the state after the last push: the push phase ends there if the episode did (a
-        # push-out) or the push mask is empty (NaN); else the policy must stop there to succeed
-        last = None if env.done else policy.select(env.observation, PUSH)
-        q.append(float("nan") if last is None else policy.last_q_action)
-        separated.append(bool(env.separated()) and not env.observation.out)
-        kept = ([np.stack([o.color for o in maps]), np.stack([o.depth for o in maps]),
-                 np.stack([contact(o) for o in maps]) if keep_contact else None]
-                if keep_maps else [])
-        episodes.append(StopEpisode(n, np.array(q, float), np.array(separated, bool), *kept))
+        episodes.append(record_episode(env, policy, n, first_maps, pushes_per_object,
+                                       keep_maps, keep_contact))
     return episodes
+
+
+def record_episode(env, policy, n: int, observation, pushes_per_object: int = 2,
+                   keep_maps: bool = False, keep_contact: bool = False) -> StopEpisode:
+    """The :class:`StopEpisode` of one greedy push episode of ``policy`` (reset by the caller)
+    from ``env``'s scene of ``n`` objects, just reset to ``observation``: the whole budget of
+    ``pushes_per_object`` * n pushes, past separation too (:func:`greedy_push_episode`), its
+    maps (and contact maps) kept as :func:`stop_samples` says."""
+    from chid.separation import contact_map
+
+    maps = [observation]
+    q, separated = [], []
+    for sep, _, result in greedy_push_episode(env, policy, n, pushes_per_object,
+                                              after_separation=pushes_per_object * n):
+        q.append(policy.last_q_action)
+        separated.append(sep)
+        maps.append(result.observation)
+    # the state after the last push: the push phase ends there if the episode did (a
+    # push-out) or the push mask is empty (NaN); else the policy must stop there to succeed
+    last = None if env.done else policy.select(env.observation, PUSH)
+    q.append(float("nan") if last is None else policy.last_q_action)
+    separated.append(bool(env.separated()) and not env.observation.out)
+    kept = ([np.stack([o.color for o in maps]), np.stack([o.depth for o in maps]),
+             np.stack([contact_map(o.seg, o.clearance, env.config.label.clearance_cap,
+                                   env.sim.workspace.resolution) for o in maps])
+             if keep_contact else None]
+            if keep_maps else [])
+    return StopEpisode(n, np.array(q, float), np.array(separated, bool), *kept)
 
 
 def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,

@@ -148,3 +148,24 @@ def test_colour_augmentation_permutes_and_scales_colour_and_keeps_depth():
         level = float(y[0, lit[0], 0, 0] + 1) / 2
         assert 0.7 - 1e-6 <= level <= 1.0                 # gain 0.7 .. 1.3, clipped at 1
     assert seen == {0, 1, 2}
+
+
+def test_eight_views_average_the_flips_and_turns_and_are_invariant_to_them():
+    rng = np.random.default_rng(3)
+    torch.manual_seed(0)
+    net = SeparationNet(SMALL).eval()
+    color, depth = two_boxes(2, rng)
+    color, depth = color[None], depth[None]
+    one = separated_probability(net, color, depth)
+    eight = separated_probability(net, color, depth, views=8)
+    x = prepare(color, depth, SMALL)
+    with torch.no_grad():
+        each = [float(torch.sigmoid(net(_dihedral(x, k)))[0]) for k in range(8)]
+    assert one[0] == pytest.approx(each[0], abs=1e-6)
+    assert eight[0] == pytest.approx(np.mean(each), abs=1e-6)
+    assert np.ptp(each) > 1e-4           # an untrained net is not invariant by itself
+    turned = separated_probability(net, np.rot90(color, 1, (1, 2)).copy(),
+                                   np.rot90(depth, 1, (1, 2)).copy(), views=8)
+    assert turned[0] == pytest.approx(eight[0], abs=1e-5)
+    with pytest.raises(ValueError, match="views must be 1 or 8"):
+        separated_probability(net, color, depth, views=4)

@@ -1,0 +1,165 @@
+"""Which reading of the learned stop carries to the test kinds, measured on full-budget episodes
+of the ``policy-eval --seed S`` scenes (S = 1 by default: not the test split's seed 0).
+
+A checkpoint whose stop reads SeparationNet (``python -m policy.stop --separation``) records how
+its threshold was fitted (``stop_fit``: the held-out kinds, the seed, the scenes). This script
+records those fit episodes again (the same scenes and pushes, so the one-view SeparationNet row
+reproduces the checkpoint's threshold), and greedy push episodes of the policy on the
+evaluation scenes of ``policy-eval --seed S`` (n = 3..8, test kinds, each for the whole budget
+of 2n pushes, past separation too). Each rule is fitted on the fit episodes alone, as
+``policy.stop`` fits one (the best success less 0.01 per push), and replayed on the evaluation
+episodes (a replay of ``policy-eval``'s learned stop on them):
+
+* Q: Action-PNet's Q of the chosen push below t (the paper's reading);
+* p: SeparationNet's p(s) at least t (the checkpoint's stop, fitted again);
+* p, 8 views: the mean p over the 8 flips and quarter turns of the maps;
+* p or Q: stop when either says so; p and Q: only when both do (a threshold for each, the pair
+  fitted jointly over a grid of Q thresholds).
+
+Beside each rule: the evaluation episodes replayed at a threshold fitted on them (in-sample, an
+upper bound of what the rule's statistic can give there), and the oracle stop.
+
+    python bench/stop_rules.py                                  # the shipped policy
+    python bench/stop_rules.py --checkpoint runs/dqn/contact.pt --seed 2
+"""
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from chid.catalogue import load_catalogue
+from chid.sim import Simulation
+from policy.baselines import DQNPolicy
+from policy.checkpoint import load_nets, load_separation, read_checkpoint
+from policy.env import EnvConfig, PushGraspEnv
+from policy.evaluate import POLICY_STREAM
+from policy.rewards import make_push_reward
+from policy.separation_net import separated_probability
+from policy.shipped import shipped_checkpoint
+from policy.stop import STOP_SCENES, fit_threshold, record_episode, stop_outcome, stop_samples
+
+NEVER, ALWAYS = -1.0, 2.0       # statistic values outside 1 - p's [0, 1]: stop at once / never
+
+
+def with_statistic(episodes, values):
+    """``episodes`` with their per-state statistic replaced by ``values`` (one array each), NaN
+    (an empty push mask, which ends a push phase) kept."""
+    return [e._replace(q=np.where(np.isnan(e.q), np.nan, v)) for e, v in zip(episodes, values)]
+
+
+def combined(episodes, p, t_q, rule):
+    """The statistic of "p or Q" / "p and Q" at Q threshold ``t_q``, on the 1 - p scale that
+    :func:`policy.stop.fit_threshold` thresholds from below."""
+    if rule == "or":
+        return with_statistic(episodes, [np.where(e.q < t_q, NEVER, 1 - pe)
+                                         for e, pe in zip(episodes, p)])
+    return with_statistic(episodes, [np.where(e.q < t_q, 1 - pe, ALWAYS)
+                                     for e, pe in zip(episodes, p)])
+
+
+def fit_combined(episodes, p, ppo, rule, grid=40):
+    """(t_q, fit) of the best pair over ``grid`` quantiles of the recorded Q."""
+    q = np.concatenate([e.q for e in episodes])
+    best = None
+    for t_q in np.unique(np.nanquantile(q, np.linspace(0, 1, grid))):
+        fit = fit_threshold(combined(episodes, p, t_q, rule), ppo)
+        score = fit["success"] - fit["push_cost"] * fit["pushes_mean"]
+        if best is None or score > best[0] + 1e-12:
+            best = (score, float(t_q), fit)
+    return best[1], best[2]
+
+
+def outcome(episodes, t, ppo):
+    """Separated episodes in all, per n, and mean pushes of ``episodes`` stopped below t."""
+    res = [stop_outcome(e, t, ppo) for e in episodes]
+    per_n = {}
+    for e, (ok, _) in zip(episodes, res):
+        per_n.setdefault(e.n, []).append(ok)
+    return (sum(ok for ok, _ in res), {n: round(100 * np.mean(v)) for n, v in sorted(per_n.items())},
+            np.mean([k for _, k in res]))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", help="a checkpoint whose stop reads SeparationNet "
+                                        "(default: the shipped policy)")
+    p.add_argument("--seed", type=int, default=1, help="policy-eval's root seed of the scenes")
+    p.add_argument("--scenes-per-n", type=int, default=25)
+    p.add_argument("--fit-scenes", type=int, help="fit episodes (default: the checkpoint's)")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    checkpoint = args.checkpoint or shipped_checkpoint()
+    config, nets = load_nets(checkpoint)
+    separation = load_separation(checkpoint)
+    if separation is None:
+        raise SystemExit(f"{checkpoint}: its stop does not read SeparationNet")
+    net, stop_p = separation
+    fit_record = read_checkpoint(checkpoint)["stop_fit"]
+    ppo = config.pushes_per_object
+    catalogue = load_catalogue()
+    train_kinds = {k.name for k in catalogue.in_split("train")}
+    held = set(fit_record.get("held_kinds") or [])
+    fit_env_config = EnvConfig(split="train", difficulty="difficult",
+                               max_actions=config.objects[1] * ppo + 2)
+    eval_env_config = EnvConfig(max_actions=8 * ppo + 2)
+    t0 = time.perf_counter()
+    sim = Simulation()
+    try:
+        env = PushGraspEnv(sim, catalogue.without(train_kinds - held) if held else catalogue,
+                           fit_env_config, make_push_reward("ground_truth"))  # no reward used
+        policy = DQNPolicy(fit_env_config, sim.workspace, nets=nets, config=config, stop=False)
+        fit_eps = stop_samples(env, policy, fit_record["seed"],
+                               args.fit_scenes or fit_record["scenes"],
+                               config.objects, ppo, first=STOP_SCENES, keep_maps=True,
+                               progress="fit episodes")
+        env = PushGraspEnv(sim, catalogue, eval_env_config, make_push_reward("ground_truth"))
+        policy = DQNPolicy(eval_env_config, sim.workspace, nets=nets, config=config, stop=False)
+        eval_eps = []
+        for n in range(3, 9):
+            for scene in range(args.scenes_per_n):
+                obs = env.reset(args.seed, n, scene)
+                policy.reset(np.random.default_rng(np.random.SeedSequence(
+                    args.seed, spawn_key=(n, scene, POLICY_STREAM))))
+                eval_eps.append(record_episode(env, policy, n, obs, ppo, keep_maps=True))
+            print(f"evaluation episodes, n = {n}: {time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        sim.close()
+    views = {v: [[separated_probability(net, e.color, e.depth, views=v) for e in eps]
+                 for eps in (fit_eps, eval_eps)] for v in (1, 8)}
+    fit_eps = [e._replace(color=None, depth=None) for e in fit_eps]
+    eval_eps = [e._replace(color=None, depth=None) for e in eval_eps]
+    oracle = sum(bool(np.any(e.separated[:ppo * e.n + 1])) for e in eval_eps)
+    print(f"checkpoint {checkpoint} (its stop: p >= {stop_p:.4f}); fit episodes: "
+          f"{len(fit_eps)}, kinds {', '.join(sorted(held)) or 'all training'}; evaluation "
+          f"episodes: {len(eval_eps)} (policy-eval --seed {args.seed}), oracle stop "
+          f"{oracle}; recorded in {time.perf_counter() - t0:.0f} s")
+    print("| rule | fitted | fit: success (oracle) | evaluation scenes separated | n = 3..8 (%) "
+          "| mean pushes | in-sample on the evaluation scenes |")
+    print("|---|---|---|---|---|---|---|")
+
+    def report(name, rule, fit, eval_stat, in_sample):
+        sep, per_n, pushes = outcome(eval_stat, fit["threshold"], ppo)
+        best = outcome(eval_stat, fit_threshold(in_sample, ppo)["threshold"], ppo)[0]
+        print(f"| {name} | {rule} | {fit['success']:.1%} ({fit['oracle_success']:.1%}) | "
+              f"{sep} | {', '.join(str(v) for v in per_n.values())} | {pushes:.2f} | {best} |",
+              flush=True)
+
+    q_fit = fit_threshold(fit_eps, ppo)
+    report("Q", f"q < {q_fit['threshold']:.4f}", q_fit, eval_eps, eval_eps)
+    for v, name in ((1, "p"), (8, "p, 8 views")):
+        fit_p, eval_p = views[v]
+        fit = fit_threshold(with_statistic(fit_eps, [1 - x for x in fit_p]), ppo)
+        stat = with_statistic(eval_eps, [1 - x for x in eval_p])
+        report(name, f"p >= {1 - fit['threshold']:.4f}", fit, stat, stat)
+    for rule in ("or", "and"):
+        fit_p, eval_p = views[1]
+        t_q, fit = fit_combined(fit_eps, fit_p, ppo, rule)
+        stat = combined(eval_eps, eval_p, t_q, rule)
+        report(f"p {rule} Q", f"p >= {1 - fit['threshold']:.4f} {rule} q < {t_q:.4f}", fit,
+               stat, stat)
+
+
+if __name__ == "__main__":
+    main()
