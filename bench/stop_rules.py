@@ -14,7 +14,11 @@ episodes (a replay of ``policy-eval``'s learned stop on them):
 * p: SeparationNet's p(s) at least t (the checkpoint's stop, fitted again);
 * p, 8 views: the mean p over the 8 flips and quarter turns of the maps;
 * p or Q: stop when either says so; p and Q: only when both do (a threshold for each, the pair
-  fitted jointly over a grid of Q thresholds).
+  fitted jointly over a grid of Q thresholds);
+* p's rise: logit p(s) - logit p(s_0) at least t, p against the episode's first state, so that
+  a shift of p that a kind's shapes and palette give every state of its scenes cancels.
+
+``--save FILE.npz`` keeps every state's statistics (n, Q, separated, both p) for other rules.
 
 Beside each rule: the evaluation episodes replayed at a threshold fitted on them (in-sample, an
 upper bound of what the rule's statistic can give there), and the oracle stop.
@@ -70,6 +74,12 @@ def fit_combined(episodes, p, ppo, rule, grid=40):
     return best[1], best[2]
 
 
+def rise(p):
+    """logit p(s) - logit p(s_0) along one episode's states (p clipped to [1e-6, 1 - 1e-6])."""
+    logit = np.log(np.clip(p, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(p, 1e-6, 1 - 1e-6))
+    return logit - logit[0]
+
+
 def outcome(episodes, t, ppo):
     """Separated episodes in all, per n, and mean pushes of ``episodes`` stopped below t."""
     res = [stop_outcome(e, t, ppo) for e in episodes]
@@ -88,6 +98,7 @@ def main():
     p.add_argument("--scenes-per-n", type=int, default=25)
     p.add_argument("--fit-scenes", type=int, help="fit episodes (default: the checkpoint's)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--save", help="an .npz of every state's statistics")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     checkpoint = args.checkpoint or shipped_checkpoint()
@@ -130,6 +141,15 @@ def main():
                  for eps in (fit_eps, eval_eps)] for v in (1, 8)}
     fit_eps = [e._replace(color=None, depth=None) for e in fit_eps]
     eval_eps = [e._replace(color=None, depth=None) for e in eval_eps]
+    if args.save:
+        np.savez_compressed(args.save, **{
+            f"{part}_{key}": np.concatenate(values) for part, eps, p1, p8 in (
+                ("fit", fit_eps, *[views[v][0] for v in (1, 8)]),
+                ("eval", eval_eps, *[views[v][1] for v in (1, 8)]))
+            for key, values in (("episode", [np.full(len(e.q), i) for i, e in enumerate(eps)]),
+                                ("n", [np.full(len(e.q), e.n) for e in eps]),
+                                ("q", [e.q for e in eps]), ("separated", [e.separated for e in eps]),
+                                ("p", p1), ("p8", p8))})
     oracle = sum(bool(np.any(e.separated[:ppo * e.n + 1])) for e in eval_eps)
     print(f"checkpoint {checkpoint} (its stop: p >= {stop_p:.4f}); fit episodes: "
           f"{len(fit_eps)}, kinds {', '.join(sorted(held)) or 'all training'}; evaluation "
@@ -153,6 +173,10 @@ def main():
         fit = fit_threshold(with_statistic(fit_eps, [1 - x for x in fit_p]), ppo)
         stat = with_statistic(eval_eps, [1 - x for x in eval_p])
         report(name, f"p >= {1 - fit['threshold']:.4f}", fit, stat, stat)
+    fit_p, eval_p = views[1]
+    fit = fit_threshold(with_statistic(fit_eps, [-rise(x) for x in fit_p]), ppo)
+    stat = with_statistic(eval_eps, [-rise(x) for x in eval_p])
+    report("p's rise", f"logit p - logit p(s_0) >= {-fit['threshold']:.3f}", fit, stat, stat)
     for rule in ("or", "and"):
         fit_p, eval_p = views[1]
         t_q, fit = fit_combined(fit_eps, fit_p, ppo, rule)

@@ -279,9 +279,11 @@ class DQNPolicy(QMapPolicy):
 
     The learned stop (section III-A): a push is declined (None) when the Q of the push eq. (2)
     chooses is below ``config.preset.dqn.stop_q`` (:mod:`policy.stop` fits it); or, for a
-    checkpoint whose stop reads SeparationNet (``separation``: (net, stop_p), loaded from the
-    checkpoint when not given; False: the Q threshold even so), when the net's p(s) that the
-    scene is separated reaches stop_p, before any Q is computed. With ``stop=False`` never (an
+    checkpoint whose stop reads SeparationNet (``separation``: a
+    :class:`policy.separation_net.SeparationStop` (net, stop_p, window), loaded from the
+    checkpoint when not given; False: the Q threshold even so), when the mean of the net's p(s)
+    that the scene is separated over the push phase's last ``window`` states reaches stop_p,
+    before any Q is computed. With ``stop=False`` never (an
     evaluation whose push phase the simulator ends, ``EvalConfig.stop = "oracle"``, and the
     training loop's held-out evaluations, made before the threshold is fitted). PolicyNMS is
     on unless the run trained without it (``config.nms``).
@@ -304,13 +306,22 @@ class DQNPolicy(QMapPolicy):
             separation = load_separation(checkpoint) if separation is None else separation
         self.config, self.nets = config, nets
         self.use_nms = config.nms
-        self.separation = separation if stop and separation else None
+        if stop and separation:
+            from policy.separation_net import SeparationStop
+            self.separation = SeparationStop(*separation)
+        else:
+            self.separation = None
         self.stop_q = (config.preset.dqn.stop_q if stop and self.separation is None
                        else -math.inf)
         self.angles = {k: action_angle(k, np.arange(NUM_DIRECTIONS)) for k in (PUSH, GRASP)}
         self.last_q_max = float("nan")     # the largest masked Q of the last select()
         self.last_q_action = float("nan")  # the Q of the action the last select() chose
         self.last_p_separated = float("nan")   # SeparationNet's p(s) in the last push select()
+        self.p_separated = []                  # ... and in each push select() of this episode
+
+    def reset(self, rng: np.random.Generator) -> None:
+        super().reset(rng)
+        self.p_separated = []
 
     def q_maps(self, obs: Observation, kind: str) -> np.ndarray:
         from policy.qnet import q_maps
@@ -326,10 +337,11 @@ class DQNPolicy(QMapPolicy):
         if kind == PUSH and self.separation is not None:
             from policy.separation_net import separated_probability
 
-            net, stop_p = self.separation
+            net, stop_p, window = self.separation
             self.last_p_separated = float(separated_probability(net, obs.color[None],
                                                                 obs.depth[None])[0])
-            if self.last_p_separated >= stop_p:
+            self.p_separated.append(self.last_p_separated)
+            if np.mean(self.p_separated[-window:]) >= stop_p:
                 return None
         q = self.q_maps(obs, kind)
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())

@@ -130,9 +130,12 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   f"fold's scenes of its kinds alone ({'; '.join(', '.join(g) for g in folds)}) "
                   f"judged by a net trained like this one but without them" if folds
                   else "other greedy push episodes")
-        lines += [f"Pushing stops once SeparationNet (not in the paper: "
-                  f"[docs/differences.md](../docs/differences.md)) judges the scene separated with "
-                  f"p >= {separation['stop_p']:.4f}. It reads the {net['input_size']} px "
+        lines += ["Pushing stops once SeparationNet (not in the paper: "
+                  "[docs/differences.md](../docs/differences.md)) judges the scene separated with "
+                  + (f"p >= {separation['stop_p']:.4f}" if separation.get("window", 1) == 1 else
+                     f"a mean p over the push phase's last {separation['window']} states of at "
+                     f"least {separation['stop_p']:.4f}")
+                  + f". It reads the {net['input_size']} px "
                   f"{inputs} (conv stages {tuple(net['channels'])}, strides "
                   f"{tuple(net['strides'])}, {head}) and was trained "
                   f"by `python -m policy.stop --separation` on the {separation['states']:,} states "

@@ -65,9 +65,10 @@ def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
 
 
 def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu"):
-    """(SeparationNet in eval mode on ``device``, stop_p) of a checkpoint whose stop reads it
-    (``python -m policy.stop --separation``), else None."""
-    from policy.separation_net import separation_net_from_state
+    """The :class:`policy.separation_net.SeparationStop` (SeparationNet in eval mode on
+    ``device``, stop_p, window) of a checkpoint whose stop reads it (``python -m policy.stop
+    --separation``), else None; a checkpoint from before the window reads one state."""
+    from policy.separation_net import SeparationStop, separation_net_from_state
 
     entry = read_checkpoint(path).get("separation_net")
     if entry is None:
@@ -78,4 +79,8 @@ def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu")
         net = separation_net_from_state(entry, os.fspath(path))
     except ValueError as e:
         raise CheckpointError(str(e)) from None
-    return net.to(device), float(entry["stop_p"])
+    window = entry.get("window", 1)
+    if not isinstance(window, int) or window < 1:
+        raise CheckpointError(f"{path}: damaged DQN checkpoint (its separation_net window is "
+                              f"{window!r})")
+    return SeparationStop(net.to(device), float(entry["stop_p"]), window)

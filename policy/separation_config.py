@@ -7,6 +7,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 SEPARATION_SCENES = 4_000_000   # its training episodes' scene indices (policy.stop's fit: 2_000_000)
+# The stop reads the mean p(s) over the last STOP_WINDOW states of the push phase, so that one
+# state misread as separated does not end it (docs/policy.md, A window over the last states:
+# on 300 fresh episodes of the test kinds, 3 states separated 185 where one separated 164).
+# A checkpoint's separation_net entry records its own ("window"; absent: 1, the stops before).
+STOP_WINDOW = 3
 
 
 @dataclass(frozen=True)

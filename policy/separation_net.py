@@ -28,6 +28,8 @@ episodes, trains the net, fits its threshold and embeds both in the checkpoint i
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from torch import nn
@@ -80,6 +82,24 @@ def prepare(color: np.ndarray, depth: np.ndarray, config: SeparationNetConfig) -
         return d
     c = torch.from_numpy(color).permute(0, 3, 1, 2).float() / 127.5 - 1
     return torch.cat([c, d], 1)
+
+
+class SeparationStop(NamedTuple):
+    """The stop that reads SeparationNet: the policy declines a push once the mean of p(s) over
+    the last ``window`` states of the push phase (:func:`windowed_mean`) reaches ``stop_p``."""
+    net: SeparationNet
+    stop_p: float
+    window: int = 1
+
+
+def windowed_mean(p: np.ndarray, window: int) -> np.ndarray:
+    """At each state of an episode's (P,) values ``p``, the mean of that state's and the
+    ``window`` - 1 before it (fewer at the start: the first state's own value)."""
+    p = np.asarray(p, float)
+    c = np.r_[0.0, np.cumsum(p)]
+    end = np.arange(1, len(p) + 1)
+    start = np.maximum(0, end - window)
+    return (c[end] - c[start]) / (end - start)
 
 
 @torch.no_grad()

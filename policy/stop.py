@@ -28,7 +28,9 @@ With ``--separation`` the statistic is 1 - p(s), p(s) SeparationNet's probabilit
 separated (:mod:`policy.separation_net`, not in the paper): the net is trained first on the
 policy's greedy push episodes of other held-out scenes, then the same replay fits its
 threshold, and the copy carries both in its ``separation_net`` entry (``stop_p`` = 1 - t);
-``stop_q`` stays as it was. With ``--separation-held-kinds K`` the net never sees every K-th
+``stop_q`` stays as it was. That stop reads the mean p over the push phase's last
+``--separation-window`` states (default 3), and the replay reads it so; ``--separation-refit``
+fits the threshold of a checkpoint's SeparationNet again without training it. With ``--separation-held-kinds K`` the net never sees every K-th
 training kind, and the threshold is fitted on scenes of those kinds alone: the threshold for
 kinds the net never saw, as the test split's are (the shipped policy's stop, with
 ``--separation-head contact``; docs/policy.md, A threshold for unseen kinds). With
@@ -281,21 +283,23 @@ def held_out_kinds(catalogue, every: int, fold: int = 0) -> list[str]:
     return sorted(k.name for k in catalogue.in_split("train"))[fold::every]
 
 
-def separation_episodes(net, episodes: list[StopEpisode]) -> list[StopEpisode]:
+def separation_episodes(net, episodes: list[StopEpisode], window: int = 1) -> list[StopEpisode]:
     """``episodes`` with q(s) replaced by 1 - p(s), SeparationNet's chance that s is not
-    separated, so that "stop below t" reads "stop once p(s) > 1 - t" (NaN, an empty push mask,
-    kept); the maps dropped."""
-    from policy.separation_net import separated_probability
+    separated, averaged over the last ``window`` states (:func:`policy.separation_net.windowed_mean`,
+    as the policy reads it), so that "stop below t" reads "stop once the mean p reaches 1 - t"
+    (NaN, an empty push mask, kept); the maps dropped."""
+    from policy.separation_net import separated_probability, windowed_mean
 
     return [e._replace(q=np.where(np.isnan(e.q), np.nan,
-                                  1 - separated_probability(net, e.color, e.depth)),
+                                  1 - windowed_mean(separated_probability(net, e.color, e.depth),
+                                                    window)),
                        color=None, depth=None, contact=None) for e in episodes]
 
 
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None, separation_scenes: int = 0,
               separation_config=None, held_kinds: int = 0, folds: bool = False,
-              random_kinds: int = 0) -> dict:
+              random_kinds: int = 0, window: int | None = None, refit: bool = False) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
@@ -318,16 +322,24 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     (:func:`chid.catalogue.random_catalogue`, seeded by the fit's seed; not in the paper), so
     that it learns the gap between objects on more shapes and colours than the training kinds'
     (docs/policy.md, Randomised kinds); the threshold is fitted on the training kinds as
-    above."""
+    above. ``window``: the stop reads the mean p(s) over the last that many states
+    (:class:`policy.separation_net.SeparationStop`; default
+    :data:`policy.separation_config.STOP_WINDOW`); the fit replays it so. ``refit``: keep
+    ``checkpoint``'s SeparationNet and fit its threshold again (say, for another ``window``), on
+    the held-out kinds its fit recorded; the net's training options do not apply."""
     from chid.catalogue import load_catalogue, with_random_kinds
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
-    from policy.checkpoint import KINDS, load_nets, read_checkpoint, save_checkpoint
+    from policy.checkpoint import (KINDS, load_nets, load_separation, read_checkpoint,
+                                   save_checkpoint)
     from policy.env import EnvConfig, PushGraspEnv
     from policy.rewards import make_push_reward
-    from policy.separation_config import SeparationNetConfig
+    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
     from policy.separation_net import separation_net_state
 
+    window = STOP_WINDOW if window is None else window
+    if window < 1:
+        raise ValueError(f"the stop's window must be at least 1 state, got {window}")
     config, nets = load_nets(checkpoint)
     source = None
     if push_net is not None:
@@ -350,6 +362,19 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     catalogue = load_catalogue(env_config.catalogue)
     groups = ([held_out_kinds(catalogue, held_kinds, f) for f in range(held_kinds if folds else 1)]
               if held_kinds else [])
+    kept = None
+    if refit:
+        state = read_checkpoint(checkpoint)
+        kept = load_separation(checkpoint)
+        if kept is None:
+            raise ValueError(f"{checkpoint}: its stop does not read SeparationNet; nothing to re-fit")
+        if (state.get("stop_fit") or {}).get("folds"):
+            raise ValueError(f"{checkpoint}: its threshold was fitted in folds, by several nets; "
+                             f"it cannot be re-fitted with one")
+        groups = [state["stop_fit"]["held_kinds"]] if state["stop_fit"].get("held_kinds") else []
+        folds = False
+        trained = {k: v for k, v in state["separation_net"].items()
+                   if k not in ("config", "weights", "stop_p", "window")}
     train_kinds = {k.name for k in catalogue.in_split("train")}
     net = None
     sim = Simulation()
@@ -368,18 +393,24 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
                                 config.pushes_per_object, first=first,
                                 keep_maps=bool(separation_scenes), progress="stop fit's episodes")
 
+        def own_kinds(f, group):          # scenes of the group's kinds alone
+            return fit_episodes(catalogue.without(train_kinds - set(group)), STOP_SCENES + f * scenes)
+
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
-        if not separation_scenes:
+        if kept is not None:
+            net = kept.net
+            episodes = separation_episodes(net, own_kinds(0, groups[0]) if groups
+                                           else fit_episodes(catalogue), window)
+        elif not separation_scenes:
             episodes = fit_episodes(catalogue)
         elif not groups:
             net, trained = separation_net([])
-            episodes = separation_episodes(net, fit_episodes(catalogue))
+            episodes = separation_episodes(net, fit_episodes(catalogue), window)
         else:                             # each group's kinds judged by a net without them
             episodes = []
             for f, group in enumerate(groups):
                 net, trained = separation_net(group)
-                episodes += separation_episodes(net, fit_episodes(
-                    catalogue.without(train_kinds - set(group)), STOP_SCENES + f * scenes))
+                episodes += separation_episodes(net, own_kinds(f, group), window)
             if folds:                     # the net written sees every training kind
                 net, trained = separation_net([])
     finally:
@@ -387,8 +418,11 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     fit = {**fit_threshold(episodes, config.pushes_per_object), "scenes": scenes, "seed": seed,
            "command": command, "push_net": source,
            "held_kinds": groups[0] if groups and not folds else [],
-           "folds": groups if folds else None, "random_kinds": random_kinds,
-           "statistic": "q" if net is None else "1 - p(separated)"}
+           "folds": groups if folds else None,
+           "random_kinds": (read_checkpoint(checkpoint)["stop_fit"].get("random_kinds", 0)
+                            if kept is not None else random_kinds),
+           "statistic": "q" if net is None else "1 - p(separated)",
+           "window": window if net is not None else None, "refit": kept is not None}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
     extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
     if net is None:
@@ -396,7 +430,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))
     else:
         extra["separation_net"] = separation_net_state(net, stop_p=1 - fit["threshold"],
-                                                       **trained)
+                                                       window=window, **trained)
     save_checkpoint(out, config, {k: nets[k] for k in KINDS}, stop_fit=fit, **extra)
     if png is not None:
         plot_fit(episodes, fit, Path(png), config.pushes_per_object,
@@ -406,7 +440,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
 
 def main(argv=None) -> int:
     from chid.cli import OneLineParser, fail, usage_error
-    from policy.separation_config import SeparationNetConfig
+    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
 
     prog = "python -m policy.stop"
     p = OneLineParser(prog=prog, description="Fit Action-PNet's stop threshold on held-out "
@@ -441,7 +475,16 @@ def main(argv=None) -> int:
                    help="SeparationNet's judgement: pool (one logit from the pooled features) "
                         "or contact (a logit per cell of where objects touch, learnt from the "
                         f"simulator's segmentation); default {SeparationNetConfig().head}")
+    p.add_argument("--separation-window", type=int, default=STOP_WINDOW, metavar="W",
+                   help="the stop reads the mean p(separated) over the push phase's last W "
+                        f"states (default {STOP_WINDOW}; 1: each state alone)")
+    p.add_argument("--separation-refit", action="store_true",
+                   help="keep the checkpoint's SeparationNet and fit its threshold again, on "
+                        "the held-out kinds its fit recorded (say, for another "
+                        "--separation-window)")
     args = p.parse_args(argv)
+    if args.separation_refit:
+        args.separation = True
     if args.scenes < 1:
         return usage_error(prog, f"--scenes must be at least 1, got {args.scenes}")
     if args.separation_scenes < 2:
@@ -456,6 +499,13 @@ def main(argv=None) -> int:
     if args.separation_folds and args.separation_held_kinds < 2:
         return usage_error(prog, f"--separation-folds needs --separation-held-kinds K >= 2, got "
                                  f"{args.separation_held_kinds}")
+    if args.separation_window < 1:
+        return usage_error(prog, f"--separation-window must be at least 1, got "
+                                 f"{args.separation_window}")
+    if args.separation_refit and (args.separation_held_kinds or args.separation_folds
+                                  or args.separation_random_kinds):
+        return usage_error(prog, "--separation-refit keeps the checkpoint's net and its held-out "
+                                 "kinds: no --separation-held-kinds, -folds or -random-kinds")
     if args.separation_random_kinds < 0 or (args.separation_random_kinds
                                             and not args.separation):
         return usage_error(prog, f"--separation-random-kinds needs --separation and R >= 1, "
@@ -473,11 +523,13 @@ def main(argv=None) -> int:
                             color_augment=args.separation_color_augment,
                             head=args.separation_head),
                         held_kinds=args.separation_held_kinds, folds=args.separation_folds,
-                        random_kinds=args.separation_random_kinds)
+                        random_kinds=args.separation_random_kinds,
+                        window=args.separation_window, refit=args.separation_refit)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
         return fail(prog, str(e))
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"
-            else f"p(separated) >= {1 - fit['threshold']:.4f}")
+            else f"p(separated) >= {1 - fit['threshold']:.4f}"
+                 + (f" (mean of the last {fit['window']} states)" if fit["window"] > 1 else ""))
     print(f"stop at {rule}: {fit['success']:.1%} of {fit['episodes']} "
           f"greedy episodes separated within 2n pushes ({fit['pushes_mean']:.2f} pushes; oracle "
           f"stop {fit['oracle_success']:.1%}) "

@@ -24,7 +24,7 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert config.preset_name == "cpu-112" and config.reward == "prnet"    # data_cards/dqn-cpu.md
     fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.stop --separation)
     assert fit["statistic"] == "1 - p(separated)" and 0 < fit["success"] <= fit["oracle_success"]
-    net, stop_p = load_separation(path)
+    net, stop_p, _ = load_separation(path)
     assert stop_p == pytest.approx(1 - fit["threshold"]) and 0 < stop_p < 1
     assert sum(p.numel() for p in net.parameters()) < 1e5
     assert [r["n"] for r in state["evaluation"]] == [3, 4, 5, 6, 7, 8]
@@ -147,20 +147,22 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     save_checkpoint(ckpt, TrainConfig(preset=p), {k: QNet(p.qnet) for k in KINDS}, stop_fit=fit,
                     separation_net=separation_net_state(net, stop_p=0.6, history=history,
                                                         scenes=12, states=120,
-                                                        separated_states=40))
+                                                        separated_states=40,
+                                                        window=3 if contact and not folds else 1))
     out, card = tmp_path / "shipped.pt", tmp_path / "dqn.md"
     assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
                  "--out", str(out), "--card", str(card)]) == 0
     assert "SeparationNet stop_p 0.6000" in capsys.readouterr().out
-    shipped_net, stop_p = load_separation(out)
-    assert stop_p == 0.6
+    shipped_net, stop_p, window = load_separation(out)
+    assert stop_p == 0.6 and window == (3 if contact and not folds else 1)
     check = read_checkpoint(out)["check"]
     assert check["separated_p"] == check_values(load_nets(ckpt)[1], net)["separated_p"]
     assert 0 < check["separated_p"] < 1
     assert check["separated_p"] == check_values(load_nets(out)[1], shipped_net)["separated_p"]
     text = card.read_text()
     assert "stops pushing once SeparationNet judges the scene separated" in text
-    assert "p >= 0.6000" in text and "validation accuracy 87.5%" in text
+    assert ("a mean p over the push phase's last 3 states of at least 0.6000" if window == 3
+            else "p >= 0.6000") in text and "validation accuracy 87.5%" in text
     assert "120 states (40 separated)" in text
     if folds:
         assert "12 held-out training scenes," in text

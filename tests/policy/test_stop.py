@@ -141,6 +141,19 @@ def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
     np.testing.assert_allclose(out.q[:2], 1 - p[:2])
     assert math.isnan(out.q[2]) and out.color is None and out.depth is None
     np.testing.assert_array_equal(out.separated, e.separated)
+    (two,) = separation_episodes(net, [e], window=2)     # the mean of each state's and the last
+    np.testing.assert_allclose(two.q[:2], [1 - p[0], 1 - (p[0] + p[1]) / 2])
+    assert math.isnan(two.q[2])
+
+
+def test_the_windowed_mean_averages_each_state_with_those_before_it():
+    from policy.separation_net import windowed_mean
+
+    p = np.array([0.2, 0.8, 0.5, 0.1])
+    np.testing.assert_allclose(windowed_mean(p, 1), p)
+    np.testing.assert_allclose(windowed_mean(p, 2), [0.2, 0.5, 0.65, 0.3])
+    np.testing.assert_allclose(windowed_mean(p, 3), [0.2, 0.5, 0.5, 1.4 / 3])
+    np.testing.assert_allclose(windowed_mean(p, 10), np.cumsum(p) / np.arange(1, 5))
 
 
 @pytest.mark.slow
@@ -149,7 +162,7 @@ def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp
     from policy.baselines import DQNPolicy
     from policy.checkpoint import load_nets, load_separation, read_checkpoint
     from policy.env import EnvConfig, PushGraspEnv
-    from policy.separation_config import SeparationNetConfig
+    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
     from policy.stop import calibrate
 
     config = tiny_checkpoint(tmp_path / "net.pt")
@@ -160,8 +173,9 @@ def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp
     state = read_checkpoint(tmp_path / "sep.pt")
     assert state["stop_fit"] == fit and state["separation_net"]["scenes"] == 4
     assert state["separation_net"]["states"] >= 4 and len(state["separation_net"]["history"]) == 1
-    net, stop_p = load_separation(tmp_path / "sep.pt")
+    net, stop_p, window = load_separation(tmp_path / "sep.pt")
     assert net.config == small and stop_p == pytest.approx(1 - fit["threshold"])
+    assert window == fit["window"] == STOP_WINDOW and state["separation_net"]["window"] == window
     assert load_nets(tmp_path / "sep.pt")[0] == config             # stop_q left as it was
     assert load_separation(tmp_path / "net.pt") is None
     assert (tmp_path / "sep.png").stat().st_size > 0
@@ -188,6 +202,87 @@ def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp
         assert unstopped.separation is None and unstopped.select(obs, PUSH) is not None
     finally:
         sim.close()
+
+
+@pytest.mark.slow
+def test_the_policy_stops_on_the_mean_p_of_its_last_states_and_forgets_them_at_reset(tmp_path):
+    import torch
+
+    from chid.catalogue import load_catalogue
+    from chid.sim import Simulation
+    from policy.actions import PUSH
+    from policy.baselines import DQNPolicy
+    from policy.checkpoint import load_nets
+    from policy.env import EnvConfig, PushGraspEnv
+    from policy.separation_config import SeparationNetConfig
+    from policy.separation_net import SeparationNet
+
+    class Scripted(SeparationNet):         # p(s) from a list, one per call
+        def __init__(self, ps):
+            super().__init__(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,)))
+            self.ps = list(ps)
+
+        def forward(self, x):
+            return torch.logit(torch.tensor([self.ps.pop(0)] * len(x)))
+
+    tiny_checkpoint(tmp_path / "net.pt")
+    config, nets = load_nets(tmp_path / "net.pt")
+    sim = Simulation()
+    try:
+        env = PushGraspEnv(sim, load_catalogue(EnvConfig().catalogue), EnvConfig(split="train"))
+        obs = env.reset(0, 2)
+        rng = np.random.default_rng(0)
+
+        def decisions(ps, window, resets=()):
+            policy = DQNPolicy(nets=nets, config=config, separation=(Scripted(ps), 0.5, window))
+            out = []
+            for i in range(len(ps)):
+                if i in resets:
+                    policy.reset(rng)
+                out.append(policy.select(obs, PUSH) is None)
+            return out
+
+        # one state's p of 0.9 stops at once; over two states it needs the one before too
+        assert decisions([0.2, 0.9], 1) == [False, True]
+        assert decisions([0.2, 0.7, 0.4], 2) == [False, False, True]     # 0.45, then 0.55
+        assert decisions([0.2, 0.9], 2) == [False, True]                 # (0.2 + 0.9) / 2
+        assert decisions([0.1, 0.7, 0.6], 3, resets=(1,)) == [False, True, True]   # 0.7 alone
+        assert DQNPolicy(nets=nets, config=config,
+                         separation=(Scripted([]), 0.5)).separation.window == 1
+    finally:
+        sim.close()
+
+
+@pytest.mark.slow
+def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp_path, capsys):
+    import torch
+
+    from policy.checkpoint import load_separation, read_checkpoint
+    from policy.separation_config import SeparationNetConfig
+    from policy.stop import calibrate, main
+
+    tiny_checkpoint(tmp_path / "net.pt")
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
+                                head="contact")
+    first = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=3, separation_scenes=4,
+                      separation_config=small, held_kinds=3, window=1)
+    assert first["window"] == 1 and not first["refit"]
+    assert main(["--checkpoint", str(tmp_path / "sep.pt"), "--out", str(tmp_path / "re.pt"),
+                 "--scenes", "3", "--separation-refit", "--separation-window", "2"]) == 0
+    assert "(mean of the last 2 states)" in capsys.readouterr().out
+    fit = read_checkpoint(tmp_path / "re.pt")["stop_fit"]
+    assert fit["refit"] and fit["window"] == 2 and fit["held_kinds"] == first["held_kinds"]
+    old, new = load_separation(tmp_path / "sep.pt"), load_separation(tmp_path / "re.pt")
+    assert new.window == 2 and old.window == 1
+    assert all(torch.equal(a, b) for a, b in zip(old.net.state_dict().values(),
+                                                 new.net.state_dict().values()))
+    entry = read_checkpoint(tmp_path / "re.pt")["separation_net"]
+    assert entry["scenes"] == 4 and entry["history"] == read_checkpoint(tmp_path / "sep.pt")[
+        "separation_net"]["history"]
+    # a checkpoint whose stop reads Q has no net to re-fit
+    assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "x.pt"),
+                 "--scenes", "3", "--separation-refit"]) == 1
+    assert "nothing to re-fit" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
 
 
 def test_a_damaged_separation_entry_is_refused(tmp_path):
@@ -222,6 +317,12 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
                  "--separation-random-kinds", "4"]) == 2
     assert "--separation-random-kinds needs --separation" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
+                 "--separation-window", "0"]) == 2
+    assert "--separation-window must be at least 1" in capsys.readouterr().err
+    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation-refit",
+                 "--separation-held-kinds", "3"]) == 2
+    assert "--separation-refit keeps the checkpoint's net" in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
 
 
@@ -278,7 +379,7 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     from chid.catalogue import builtin_catalogue
     from policy.checkpoint import load_separation
     from policy.stop import held_out_kinds
-    net, _ = load_separation(tmp_path / "sep.pt")
+    net = load_separation(tmp_path / "sep.pt").net
     assert net.config.head == "contact"
     assert fit["held_kinds"] == held_out_kinds(builtin_catalogue(), 3)
     with pytest.raises(ValueError, match="need separation scenes"):
@@ -319,7 +420,7 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
     assert trained_on == [every - set(g) for g in groups] + [every]
     fit_calls = [c for c in played if c[1] != SEPARATION_SCENES]
     assert fit_calls == [(set(g), stop.STOP_SCENES + 2 * f) for f, g in enumerate(groups)]
-    net, stop_p = load_separation(tmp_path / "sep.pt")
+    net, stop_p, _ = load_separation(tmp_path / "sep.pt")
     assert stop_p == pytest.approx(1 - fit["threshold"])
     assert read_checkpoint(tmp_path / "sep.pt")["separation_net"]["scenes"] == 3
 
