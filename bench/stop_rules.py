@@ -16,9 +16,12 @@ episodes (a replay of ``policy-eval``'s learned stop on them):
 * p or Q: stop when either says so; p and Q: only when both do (a threshold for each, the pair
   fitted jointly over a grid of Q thresholds);
 * p's rise: logit p(s) - logit p(s_0) at least t, p against the episode's first state, so that
-  a shift of p that a kind's shapes and palette give every state of its scenes cancels.
+  a shift of p that a kind's shapes and palette give every state of its scenes cancels;
+* p over the last W states: their mean p at least t (W = 2, 3: ``python -m policy.stop
+  --separation-window W``), so that one state misread as separated does not end the phase.
 
-``--save FILE.npz`` keeps every state's statistics (n, Q, separated, both p) for other rules.
+``--save FILE.npz`` keeps every state's statistics (n, Q, separated, both p) and ``--load
+FILE.npz`` reports from them again without recording (the same table).
 
 Beside each rule: the evaluation episodes replayed at a threshold fitted on them (in-sample, an
 upper bound of what the rule's statistic can give there), and the oracle stop.
@@ -39,9 +42,10 @@ from policy.checkpoint import load_nets, load_separation, read_checkpoint
 from policy.env import EnvConfig, PushGraspEnv
 from policy.evaluate import POLICY_STREAM
 from policy.rewards import make_push_reward
-from policy.separation_net import separated_probability
+from policy.separation_net import separated_probability, windowed_mean
 from policy.shipped import shipped_checkpoint
-from policy.stop import STOP_SCENES, fit_threshold, record_episode, stop_outcome, stop_samples
+from policy.stop import (STOP_SCENES, StopEpisode, fit_threshold, record_episode, stop_outcome,
+                         stop_samples)
 
 NEVER, ALWAYS = -1.0, 2.0       # statistic values outside 1 - p's [0, 1]: stop at once / never
 
@@ -90,23 +94,14 @@ def outcome(episodes, t, ppo):
             np.mean([k for _, k in res]))
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", help="a checkpoint whose stop reads SeparationNet "
-                                        "(default: the shipped policy)")
-    p.add_argument("--seed", type=int, default=1, help="policy-eval's root seed of the scenes")
-    p.add_argument("--scenes-per-n", type=int, default=25)
-    p.add_argument("--fit-scenes", type=int, help="fit episodes (default: the checkpoint's)")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--save", help="an .npz of every state's statistics")
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
+def record(args):
+    """(fit episodes, evaluation episodes, {views: (fit p, evaluation p)}, header) recorded
+    with ``args.checkpoint``'s nets (module docstring)."""
     checkpoint = args.checkpoint or shipped_checkpoint()
     config, nets = load_nets(checkpoint)
     separation = load_separation(checkpoint)
     if separation is None:
         raise SystemExit(f"{checkpoint}: its stop does not read SeparationNet")
-    net, stop_p = separation
     fit_record = read_checkpoint(checkpoint)["stop_fit"]
     ppo = config.pushes_per_object
     catalogue = load_catalogue()
@@ -137,24 +132,62 @@ def main():
             print(f"evaluation episodes, n = {n}: {time.perf_counter() - t0:.0f} s", flush=True)
     finally:
         sim.close()
-    views = {v: [[separated_probability(net, e.color, e.depth, views=v) for e in eps]
+    views = {v: [[separated_probability(separation.net, e.color, e.depth, views=v) for e in eps]
                  for eps in (fit_eps, eval_eps)] for v in (1, 8)}
-    fit_eps = [e._replace(color=None, depth=None) for e in fit_eps]
-    eval_eps = [e._replace(color=None, depth=None) for e in eval_eps]
-    if args.save:
-        np.savez_compressed(args.save, **{
-            f"{part}_{key}": np.concatenate(values) for part, eps, p1, p8 in (
-                ("fit", fit_eps, *[views[v][0] for v in (1, 8)]),
-                ("eval", eval_eps, *[views[v][1] for v in (1, 8)]))
-            for key, values in (("episode", [np.full(len(e.q), i) for i, e in enumerate(eps)]),
-                                ("n", [np.full(len(e.q), e.n) for e in eps]),
-                                ("q", [e.q for e in eps]), ("separated", [e.separated for e in eps]),
-                                ("p", p1), ("p8", p8))})
+    header = (f"checkpoint {checkpoint} (its stop: p >= {separation.stop_p:.4f}, window "
+              f"{separation.window}); fit episodes: {len(fit_eps)}, kinds "
+              f"{', '.join(sorted(held)) or 'all training'}; evaluation episodes: "
+              f"{len(eval_eps)} (policy-eval --seed {args.seed}); recorded in "
+              f"{time.perf_counter() - t0:.0f} s")
+    return ([e._replace(color=None, depth=None) for e in fit_eps],
+            [e._replace(color=None, depth=None) for e in eval_eps], views, header, ppo)
+
+
+def save(path, fit_eps, eval_eps, views, header, ppo):
+    parts = (("fit", fit_eps, views[1][0], views[8][0]), ("eval", eval_eps, views[1][1], views[8][1]))
+    np.savez_compressed(path, header=header, ppo=ppo, **{
+        f"{part}_{key}": np.concatenate(values) for part, eps, p1, p8 in parts
+        for key, values in (("episode", [np.full(len(e.q), i) for i, e in enumerate(eps)]),
+                            ("n", [np.full(len(e.q), e.n) for e in eps]),
+                            ("q", [e.q for e in eps]), ("separated", [e.separated for e in eps]),
+                            ("p", p1), ("p8", p8))})
+
+
+def load(path):
+    """What :func:`save` wrote, as :func:`record` returns it."""
+    data = np.load(path, allow_pickle=False)
+    out = {}
+    for part in ("fit", "eval"):
+        ep = data[f"{part}_episode"]
+        cuts = np.flatnonzero(np.diff(ep)) + 1
+        split = {k: np.split(data[f"{part}_{k}"], cuts) for k in ("n", "q", "separated", "p", "p8")}
+        out[part] = ([StopEpisode(int(n[0]), q, s.astype(bool))
+                      for n, q, s in zip(split["n"], split["q"], split["separated"])],
+                     split["p"], split["p8"])
+    views = {1: (out["fit"][1], out["eval"][1]), 8: (out["fit"][2], out["eval"][2])}
+    return out["fit"][0], out["eval"][0], views, str(data["header"]), int(data["ppo"])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", help="a checkpoint whose stop reads SeparationNet "
+                                        "(default: the shipped policy)")
+    p.add_argument("--seed", type=int, default=1, help="policy-eval's root seed of the scenes")
+    p.add_argument("--scenes-per-n", type=int, default=25)
+    p.add_argument("--fit-scenes", type=int, help="fit episodes (default: the checkpoint's)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--save", help="an .npz of every state's statistics")
+    p.add_argument("--load", help="report from a --save file instead of recording")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.load:
+        fit_eps, eval_eps, views, header, ppo = load(args.load)
+    else:
+        fit_eps, eval_eps, views, header, ppo = record(args)
+        if args.save:
+            save(args.save, fit_eps, eval_eps, views, header, ppo)
     oracle = sum(bool(np.any(e.separated[:ppo * e.n + 1])) for e in eval_eps)
-    print(f"checkpoint {checkpoint} (its stop: p >= {stop_p:.4f}); fit episodes: "
-          f"{len(fit_eps)}, kinds {', '.join(sorted(held)) or 'all training'}; evaluation "
-          f"episodes: {len(eval_eps)} (policy-eval --seed {args.seed}), oracle stop "
-          f"{oracle}; recorded in {time.perf_counter() - t0:.0f} s")
+    print(f"{header}; oracle stop on the evaluation episodes: {oracle}")
     print("| rule | fitted | fit: success (oracle) | evaluation scenes separated | n = 3..8 (%) "
           "| mean pushes | in-sample on the evaluation scenes |")
     print("|---|---|---|---|---|---|---|")
@@ -166,21 +199,24 @@ def main():
               f"{sep} | {', '.join(str(v) for v in per_n.values())} | {pushes:.2f} | {best} |",
               flush=True)
 
+    def p_rule(name, transform, rule):
+        fit = fit_threshold(with_statistic(fit_eps, [transform(x) for x in views[1][0]]), ppo)
+        stat = with_statistic(eval_eps, [transform(x) for x in views[1][1]])
+        report(name, rule(fit["threshold"]), fit, stat, stat)
+
     q_fit = fit_threshold(fit_eps, ppo)
     report("Q", f"q < {q_fit['threshold']:.4f}", q_fit, eval_eps, eval_eps)
-    for v, name in ((1, "p"), (8, "p, 8 views")):
-        fit_p, eval_p = views[v]
-        fit = fit_threshold(with_statistic(fit_eps, [1 - x for x in fit_p]), ppo)
-        stat = with_statistic(eval_eps, [1 - x for x in eval_p])
-        report(name, f"p >= {1 - fit['threshold']:.4f}", fit, stat, stat)
-    fit_p, eval_p = views[1]
-    fit = fit_threshold(with_statistic(fit_eps, [-rise(x) for x in fit_p]), ppo)
-    stat = with_statistic(eval_eps, [-rise(x) for x in eval_p])
-    report("p's rise", f"logit p - logit p(s_0) >= {-fit['threshold']:.3f}", fit, stat, stat)
+    p_rule("p", lambda x: 1 - x, lambda t: f"p >= {1 - t:.4f}")
+    fit = fit_threshold(with_statistic(fit_eps, [1 - x for x in views[8][0]]), ppo)
+    stat = with_statistic(eval_eps, [1 - x for x in views[8][1]])
+    report("p, 8 views", f"p >= {1 - fit['threshold']:.4f}", fit, stat, stat)
+    p_rule("p's rise", lambda x: -rise(x), lambda t: f"logit p - logit p(s_0) >= {-t:.3f}")
+    for w in (2, 3):
+        p_rule(f"p over the last {w} states", lambda x, w=w: 1 - windowed_mean(x, w),
+               lambda t: f"mean p >= {1 - t:.4f}")
     for rule in ("or", "and"):
-        fit_p, eval_p = views[1]
-        t_q, fit = fit_combined(fit_eps, fit_p, ppo, rule)
-        stat = combined(eval_eps, eval_p, t_q, rule)
+        t_q, fit = fit_combined(fit_eps, views[1][0], ppo, rule)
+        stat = combined(eval_eps, views[1][1], t_q, rule)
         report(f"p {rule} Q", f"p >= {1 - fit['threshold']:.4f} {rule} q < {t_q:.4f}", fit,
                stat, stat)
 
