@@ -59,7 +59,12 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                  "task": {"type": "robotics", "name": "push apart, then grasp, tightly packed objects"},
                  "dataset": {"type": "chid", "name": "CHID test kinds, seeded difficult scenes"},
                  "metrics": metrics}]}]}
-    made = [c for c in (training.get("command"), (fit or {}).get("command"),
+    refits, f = [], fit or {}             # the fits a --separation-refit replaced, oldest first
+    while f.get("refit_of"):
+        f = f["refit_of"]
+        refits.insert(0, f)
+    made = [c for c in (training.get("command"), *[r.get("command") for r in refits],
+                        (fit or {}).get("command"),
                         state.get("evaluation_command"), command) if c]
     lines = ["---", to_yaml(front).rstrip(), "---", "", f"# {name}", "",
              "Made by, in order:", "", "```bash", *made, "```", "",
@@ -154,6 +159,12 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   "compares it with the paper's stop on Action-PNet's Q, which this checkpoint "
                   f"keeps at {dqn['stop_q']:.4f}: `policy-eval --policy dqn --stop q` evaluates "
                   "that one).", ""]
+        if refits:
+            old = refits[-1]
+            lines[-2] += (f" The net is the one the stop fit before it trained; "
+                          f"`--separation-refit` fitted its threshold again (that fit's: p >= "
+                          f"{1 - old['threshold']:.4f} over {old['window']} state"
+                          f"{'s' if old['window'] > 1 else ''}).")
     elif fit:
         lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
                   f"included) is below {fit['threshold']:.4f}, "

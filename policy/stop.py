@@ -423,6 +423,11 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
                             if kept is not None else random_kinds),
            "statistic": "q" if net is None else "1 - p(separated)",
            "window": window if net is not None else None, "refit": kept is not None}
+    if kept is not None:                  # the fit that trained the net, for the card
+        old = read_checkpoint(checkpoint)["stop_fit"]
+        fit["refit_of"] = {"command": old.get("command", ""), "threshold": old["threshold"],
+                           "window": old.get("window") or 1,
+                           **({"refit_of": old["refit_of"]} if old.get("refit_of") else {})}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
     extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
     if net is None:

@@ -272,6 +272,7 @@ def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp
     assert "(mean of the last 2 states)" in capsys.readouterr().out
     fit = read_checkpoint(tmp_path / "re.pt")["stop_fit"]
     assert fit["refit"] and fit["window"] == 2 and fit["held_kinds"] == first["held_kinds"]
+    assert fit["refit_of"] == {"command": "", "threshold": first["threshold"], "window": 1}
     old, new = load_separation(tmp_path / "sep.pt"), load_separation(tmp_path / "re.pt")
     assert new.window == 2 and old.window == 1
     assert all(torch.equal(a, b) for a, b in zip(old.net.state_dict().values(),
@@ -279,6 +280,17 @@ def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp
     entry = read_checkpoint(tmp_path / "re.pt")["separation_net"]
     assert entry["scenes"] == 4 and entry["history"] == read_checkpoint(tmp_path / "sep.pt")[
         "separation_net"]["history"]
+    # the card gives the refit beside the net's fit
+    from policy.shipped import main as ship
+
+    state = read_checkpoint(tmp_path / "re.pt")
+    assert ship(["--checkpoint", str(tmp_path / "re.pt"), "--out", str(tmp_path / "ship.pt"),
+                 "--card", str(tmp_path / "card.md")]) == 0
+    card = (tmp_path / "card.md").read_text()
+    assert state["stop_fit"]["command"] in card and "--separation-window 2" in card
+    assert (f"fitted its threshold again (that fit's: p >= {1 - first['threshold']:.4f} over 1 "
+            f"state)") in card
+    assert "a mean p over the push phase's last 2 states of at least" in card
     # a checkpoint whose stop reads Q has no net to re-fit
     assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "x.pt"),
                  "--scenes", "3", "--separation-refit"]) == 1
