@@ -49,6 +49,8 @@ CASES = {
     "separation_transfer.py": (["--scenes", 6, "--fit-scenes", 2, "--transfer-scenes", 2,
                                 "--epochs", 1, "--threads", 1], "b states right"),
     "storage.py": (["--file", "{file}"], "identical"),
+    "stop_rules.py": (["--scenes-per-n", 1, "--fit-scenes", 3, "--save", "{tmp}/stats.npz"],
+                      "p over the last 3 states"),
 }
 
 
@@ -96,3 +98,14 @@ def test_replay_fit_takes_the_pushes_of_a_chid_file(small_file):
     out = run_bench("replay_fit.py", "--chid", small_file, "--pairs", 24, "--size", 32,
                     "--held-out", 8, "--steps", 4, "--settings", "adam-s4")
     assert "24 transitions (8 held out)" in out and "roc-auc" in out.lower()
+
+
+@pytest.mark.slow
+def test_stop_rules_reports_the_same_table_from_its_saved_statistics(tmp_path):
+    recorded = run_bench("stop_rules.py", "--scenes-per-n", 1, "--fit-scenes", 3,
+                         "--save", tmp_path / "stats.npz")
+    loaded = run_bench("stop_rules.py", "--load", tmp_path / "stats.npz")
+    table = [line for line in recorded.splitlines() if line.startswith("|")]
+    assert len(table) == 10 and table == [line for line in loaded.splitlines()
+                                          if line.startswith("|")]
+    assert "(policy-eval --seed 1)" in loaded and "oracle stop on the evaluation episodes" in loaded
