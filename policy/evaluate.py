@@ -49,6 +49,12 @@ from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import BenchmarkScene, ScenesFile, ScenesFileError, scene_from_sim
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
+
+
+def policy_rng(seed: int, n: int, scene: int) -> np.random.Generator:
+    """The generator a policy is reset with for episode (n, scene) under root ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM)))
+
 STOPS = ("oracle", "learned", "q")
 # The paper reports "the mean and standard variance of pushing times in 25 tests" (section IV)
 # without an estimator; we describe the tests themselves: the population standard deviation
@@ -147,8 +153,7 @@ def play_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: i
             raise ScenesFileError(f"{config.scenes}: scene {start.name!r}: {e}") from None
         name, source = start.name, start.source
     settled = scene_from_sim(env.sim, env.spec, env.catalogue, name, source)
-    policy.reset(np.random.default_rng(np.random.SeedSequence(config.seed,
-                                                              spawn_key=(n, scene, POLICY_STREAM))))
+    policy.reset(policy_rng(config.seed, n, scene))
     row = {"policy": policy.name, "n": n, "scene": scene, "name": name, "seed": env.seed,
            "score_start": obs.score, "pushes": 0, "blocked_pushes": 0, "grasp_attempts": 0,
            "grasped": 0, "multi_lifts": 0, "push_reward": 0.0, "grasp_reward": 0.0, "end": ""}

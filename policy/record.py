@@ -45,7 +45,7 @@ from chid.separation import push_label
 from policy.actions import PUSH
 from policy.baselines import POLICIES, make_policy
 from policy.env import EnvConfig, Observation, PushGraspEnv
-from policy.evaluate import POLICY_STREAM, EvalConfig
+from policy.evaluate import EvalConfig, policy_rng
 
 RECORD_ATTR = "policy_record"     # root attribute: JSON {"command", "config"} of the recording
 
@@ -148,8 +148,7 @@ def record_episode(env: PushGraspEnv, policy, config: RecordConfig, i: int, n: i
     ev = config.eval_config(i)
     m, ws, margin = config.objects[1], env.sim.workspace, env.config.label.margin
     env.reset(ev.seed, n, scene)
-    policy.reset(np.random.default_rng(np.random.SeedSequence(ev.seed,
-                                                              spawn_key=(n, scene, POLICY_STREAM))))
+    policy.reset(policy_rng(ev.seed, n, scene))
     kinds = np.full(m, -1, np.int16)
     kinds[:n] = [o.kind for o in env.spec.objects]
     sid = scene_id(i * (config.objects[1] + 1) + n, scene)
