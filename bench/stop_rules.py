@@ -40,7 +40,7 @@ from chid.sim import Simulation
 from policy.baselines import DQNPolicy
 from policy.checkpoint import load_nets, load_separation, read_checkpoint
 from policy.env import EnvConfig, PushGraspEnv
-from policy.evaluate import POLICY_STREAM
+from policy.evaluate import policy_rng
 from policy.rewards import make_push_reward
 from policy.separation_net import separated_probability, windowed_mean
 from policy.shipped import shipped_checkpoint
@@ -126,8 +126,7 @@ def record(args):
         for n in range(3, 9):
             for scene in range(args.scenes_per_n):
                 obs = env.reset(args.seed, n, scene)
-                policy.reset(np.random.default_rng(np.random.SeedSequence(
-                    args.seed, spawn_key=(n, scene, POLICY_STREAM))))
+                policy.reset(policy_rng(args.seed, n, scene))
                 eval_eps.append(record_episode(env, policy, n, obs, ppo, keep_maps=True))
             print(f"evaluation episodes, n = {n}: {time.perf_counter() - t0:.0f} s", flush=True)
     finally:
@@ -199,17 +198,15 @@ def main():
               f"{sep} | {', '.join(str(v) for v in per_n.values())} | {pushes:.2f} | {best} |",
               flush=True)
 
-    def p_rule(name, transform, rule):
-        fit = fit_threshold(with_statistic(fit_eps, [transform(x) for x in views[1][0]]), ppo)
-        stat = with_statistic(eval_eps, [transform(x) for x in views[1][1]])
+    def p_rule(name, transform, rule, view=1):
+        fit = fit_threshold(with_statistic(fit_eps, [transform(x) for x in views[view][0]]), ppo)
+        stat = with_statistic(eval_eps, [transform(x) for x in views[view][1]])
         report(name, rule(fit["threshold"]), fit, stat, stat)
 
     q_fit = fit_threshold(fit_eps, ppo)
     report("Q", f"q < {q_fit['threshold']:.4f}", q_fit, eval_eps, eval_eps)
     p_rule("p", lambda x: 1 - x, lambda t: f"p >= {1 - t:.4f}")
-    fit = fit_threshold(with_statistic(fit_eps, [1 - x for x in views[8][0]]), ppo)
-    stat = with_statistic(eval_eps, [1 - x for x in views[8][1]])
-    report("p, 8 views", f"p >= {1 - fit['threshold']:.4f}", fit, stat, stat)
+    p_rule("p, 8 views", lambda x: 1 - x, lambda t: f"p >= {1 - t:.4f}", view=8)
     p_rule("p's rise", lambda x: -rise(x), lambda t: f"logit p - logit p(s_0) >= {-t:.3f}")
     for w in (2, 3):
         p_rule(f"p over the last {w} states", lambda x, w=w: 1 - windowed_mean(x, w),

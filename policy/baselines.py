@@ -335,13 +335,13 @@ class DQNPolicy(QMapPolicy):
         allowed = self.direction_mask(mask, kind)
         untried = self.untried(obs, kind, allowed)
         if kind == PUSH and self.separation is not None:
-            from policy.separation_net import separated_probability
+            from policy.separation_net import separated_probability, windowed_mean
 
             net, stop_p, window = self.separation
             self.last_p_separated = float(separated_probability(net, obs.color[None],
                                                                 obs.depth[None])[0])
             self.p_separated.append(self.last_p_separated)
-            if np.mean(self.p_separated[-window:]) >= stop_p:
+            if windowed_mean(self.p_separated, window)[-1] >= stop_p:   # as policy.stop fits it
                 return None
         q = self.q_maps(obs, kind)
         self.last_q_max = float(q[np.broadcast_to(allowed, q.shape)].max())

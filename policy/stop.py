@@ -341,6 +341,8 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     if window < 1:
         raise ValueError(f"the stop's window must be at least 1 state, got {window}")
     config, nets = load_nets(checkpoint)
+    state = read_checkpoint(checkpoint)
+    old = state.get("stop_fit") or {}     # the fit this one replaces, if any
     source = None
     if push_net is not None:
         other, other_nets = load_nets(push_net)
@@ -364,14 +366,13 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
               if held_kinds else [])
     kept = None
     if refit:
-        state = read_checkpoint(checkpoint)
         kept = load_separation(checkpoint)
         if kept is None:
             raise ValueError(f"{checkpoint}: its stop does not read SeparationNet; nothing to re-fit")
-        if (state.get("stop_fit") or {}).get("folds"):
+        if old.get("folds"):
             raise ValueError(f"{checkpoint}: its threshold was fitted in folds, by several nets; "
                              f"it cannot be re-fitted with one")
-        groups = [state["stop_fit"]["held_kinds"]] if state["stop_fit"].get("held_kinds") else []
+        groups = [old["held_kinds"]] if old.get("held_kinds") else []
         folds = False
         trained = {k: v for k, v in state["separation_net"].items()
                    if k not in ("config", "weights", "stop_p", "window")}
@@ -419,17 +420,15 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
            "command": command, "push_net": source,
            "held_kinds": groups[0] if groups and not folds else [],
            "folds": groups if folds else None,
-           "random_kinds": (read_checkpoint(checkpoint)["stop_fit"].get("random_kinds", 0)
-                            if kept is not None else random_kinds),
+           "random_kinds": old.get("random_kinds", 0) if kept is not None else random_kinds,
            "statistic": "q" if net is None else "1 - p(separated)",
            "window": window if net is not None else None, "refit": kept is not None}
     if kept is not None:                  # the fit that trained the net, for the card
-        old = read_checkpoint(checkpoint)["stop_fit"]
         fit["refit_of"] = {"command": old.get("command", ""), "threshold": old["threshold"],
                            "window": old.get("window") or 1,
                            **({"refit_of": old["refit_of"]} if old.get("refit_of") else {})}
     # a re-fit of an exported checkpoint (the shipped one) keeps its run's training summary
-    extra = {k: v for k, v in read_checkpoint(checkpoint).items() if k == "training"}
+    extra = {k: v for k, v in state.items() if k == "training"}
     if net is None:
         dqn = dataclasses.replace(config.preset.dqn, stop_q=fit["threshold"])
         config = dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn))

@@ -314,27 +314,18 @@ def test_a_damaged_separation_entry_is_refused(tmp_path):
 def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
     from policy.stop import main
 
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
-                 "--separation-scenes", "1"]) == 2
-    assert "--separation-scenes must be at least 2" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
-                 "--separation-epochs", "0"]) == 2
-    assert "--separation-epochs must be at least 1" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
-                 "--separation-held-kinds", "3"]) == 2
-    assert "--separation-held-kinds needs --separation" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
-                 "--separation-folds"]) == 2
-    assert "--separation-folds needs --separation-held-kinds K >= 2" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"),
-                 "--separation-random-kinds", "4"]) == 2
-    assert "--separation-random-kinds needs --separation" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation",
-                 "--separation-window", "0"]) == 2
-    assert "--separation-window must be at least 1" in capsys.readouterr().err
-    assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), "--separation-refit",
-                 "--separation-held-kinds", "3"]) == 2
-    assert "--separation-refit keeps the checkpoint's net" in capsys.readouterr().err
+    for args, message in (
+            (["--separation", "--separation-scenes", "1"], "--separation-scenes must be at least 2"),
+            (["--separation", "--separation-epochs", "0"], "--separation-epochs must be at least 1"),
+            (["--separation-held-kinds", "3"], "--separation-held-kinds needs --separation"),
+            (["--separation", "--separation-folds"],
+             "--separation-folds needs --separation-held-kinds K >= 2"),
+            (["--separation-random-kinds", "4"], "--separation-random-kinds needs --separation"),
+            (["--separation", "--separation-window", "0"], "--separation-window must be at least 1"),
+            (["--separation-refit", "--separation-held-kinds", "3"],
+             "--separation-refit keeps the checkpoint's net")):
+        assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), *args]) == 2, args
+        assert message in capsys.readouterr().err
     assert not (tmp_path / "o.pt").exists()
 
 
