@@ -37,6 +37,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def parts_dir(out: str | os.PathLike) -> Path:
+    """``OUT.parts``, the folder beside ``out`` where an interrupted job keeps its finished
+    parts until ``out`` is complete (``chid-generate``'s shards, ``policy-eval``'s episodes)."""
+    out = Path(out)
+    return out.with_name(out.name + ".parts")
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a new temporary folder beside ``path`` (``.NAME.PID.tmp``); rename it onto ``path``

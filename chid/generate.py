@@ -28,7 +28,7 @@ import numpy as np
 from chid import schema
 from chid.catalogue import Catalogue, load_catalogue, with_random_kinds
 from chid.config import DIFFICULTIES, GenerateConfig
-from chid.files import atomic_path, write_text
+from chid.files import atomic_path, parts_dir, write_text
 from chid.observation import SceneObserver
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
@@ -280,10 +280,6 @@ def _merge_into(tmp: Path, config: GenerateConfig, directory: Path, names, stats
             raise GenerateError(f"shards hold {offset} pairs, expected {config.pairs}")
         if software:
             f.attrs[schema.SOFTWARE_ATTR] = json.dumps(schema.merge_software(software))
-
-
-def parts_dir(out: Path) -> Path:
-    return out.with_name(out.name + ".parts")
 
 
 def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, resume: bool = False,

@@ -28,12 +28,19 @@ scene and ``SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM))`` for the po
 depend on the seed alone, never on the number of workers. With a benchmark scene file
 (``EvalConfig.scenes``, :mod:`policy.scenes_file`) the scenes come from the file instead: scene j
 of those with n objects, in file order, is episode (n, j), placed at the file's poses and settled.
+
+An interrupted run resumes (``policy-eval --resume``): every finished episode is kept in a folder
+beside the output (:func:`keep_episode`, ``OUT.parts``, with the run's settings in ``plan.json``),
+and a resumed run plays only the episodes missing there. As episodes do not depend on each other,
+the resumed results are those of an uninterrupted run.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing
 import shlex
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -43,10 +50,11 @@ from pathlib import Path
 import numpy as np
 
 from chid.config import PAPER_OBJECTS, to_dict
-from chid.files import atomic_dir, markdown_table, write_csv, write_json, write_text
+from chid.files import atomic_dir, markdown_table, parts_dir, write_csv, write_json, write_text
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
-from policy.scenes_file import BenchmarkScene, ScenesFile, ScenesFileError, scene_from_sim
+from policy.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
+                                scene_from_sim, scenes_document)
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
 
@@ -340,14 +348,44 @@ def config_for_scenes(config: EvalConfig, path: str, scenes: ScenesFile) -> Eval
                                env=dataclasses.replace(config.env, catalogue=scenes.catalogue))
 
 
+def keep_episode(parts: Path, i: int, result: tuple[dict, BenchmarkScene]) -> None:
+    """Keep episode ``i`` of the plan (its row and settled scene) in the folder ``parts`` as
+    ``episode-I.json``, atomically."""
+    row, scene = result
+    write_json(parts / f"episode-{i:05d}.json",
+               {"row": {k: v.item() if isinstance(v, np.generic) else v for k, v in row.items()},
+                "scene": scenes_document([scene])["scenes"][0]})
+
+
+def kept_episodes(parts: Path, plan: list) -> dict[int, tuple[dict, BenchmarkScene]]:
+    """The episodes :func:`keep_episode` kept in ``parts``, by their index in ``plan``
+    (:func:`episode_plan`); ValueError for a file that is not one of them."""
+    kept = {}
+    for path in sorted(parts.glob("episode-*.json")):
+        try:
+            i = int(path.stem.removeprefix("episode-"))
+            doc = json.loads(path.read_text())
+            row, scene = doc["row"], scene_from_entry(doc["scene"])
+            n, k, _ = plan[i]
+            if (row["n"], row["scene"]) != (n, k):
+                raise ValueError(f"it holds n = {row['n']}, scene {row['scene']}, not the "
+                                 f"plan's n = {n}, scene {k}")
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise ValueError(f"{path}: not an episode of this run ({e})") from None
+        kept[i] = (row, scene)
+    return kept
+
+
 def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = True,
-                      scenes: ScenesFile | None = None, backend=None
+                      scenes: ScenesFile | None = None, backend=None, parts: Path | None = None
                       ) -> list[tuple[dict, BenchmarkScene]]:
     """Every episode's row and its scene after the initial settle, in :func:`episode_plan`'s
     order. ``scenes``: the loaded ``config.scenes`` (read here when not given). ``backend``:
     None for this process (``workers`` 1) or a pool of ``workers`` processes, or a
     :class:`chid.ray_tasks.RayTasks`, each episode a task on a Ray cluster. The rows do not
-    depend on which, apart from their ``wall_s``."""
+    depend on which, apart from their ``wall_s``. ``parts``: a folder (existing) in which each
+    finished episode is kept (:func:`keep_episode`); the episodes already kept there are read,
+    not played again."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
@@ -363,56 +401,62 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
                          "(policy.evaluate.config_for_scenes)")
     make_policy(config.policy, **policy_arguments(config))   # fail on a bad policy before any work
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
-    todo = episode_plan(config, scenes)
-    bar = tqdm(total=len(todo), unit="scene", disable=not progress, desc=f"policy-eval {config.policy}")
-    results = []
+    plan = episode_plan(config, scenes)
+    results = {} if parts is None else kept_episodes(parts, plan)
+    todo = {i: episode for i, episode in enumerate(plan) if i not in results}
+    bar = tqdm(total=len(plan), initial=len(results), unit="scene", disable=not progress,
+               desc=f"policy-eval {config.policy}")
+
+    def finished(i, result):
+        results[i] = result
+        if parts is not None:
+            keep_episode(parts, i, result)
+        bar.update()
+
     try:
         if backend is not None:
-            results = _ray_episodes(backend, config, todo, bar)
+            _ray_episodes(backend, config, todo, finished)
         elif workers == 1:
             env, policy = _make_runner(config)
             try:
-                for n, k, start in todo:
-                    results.append(play_episode(env, policy, config, n, k, start))
-                    bar.update()
+                for i, (n, k, start) in todo.items():
+                    finished(i, play_episode(env, policy, config, n, k, start))
             finally:
                 env.sim.close()
         else:
             # fork on Linux (workers inherit the catalogue; the parent holds no PyBullet client)
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context()) as pool:
-                futures = [pool.submit(_pool_episode, config, n, k, start) for n, k, start in todo]
+                futures = {i: pool.submit(_pool_episode, config, n, k, start)
+                           for i, (n, k, start) in todo.items()}
                 try:
-                    for fut in futures:
-                        results.append(fut.result())
-                        bar.update()
+                    for i, fut in futures.items():
+                        finished(i, fut.result())
                 except BaseException:
                     pool.shutdown(cancel_futures=True)   # a bad scene stops the run at once
                     raise
     finally:
         bar.close()
-    return results
+    return [results[i] for i in range(len(plan))]
 
 
-def _ray_episodes(backend, config: EvalConfig, todo: list, bar) -> list[tuple[dict, BenchmarkScene]]:
-    """``todo``'s episodes as tasks of ``backend`` (a :class:`chid.ray_tasks.RayTasks`), in
-    ``todo``'s order. Each worker keeps one simulation and policy (:func:`_pool_episode`); an
-    episode whose worker died runs again from its seeds, and only its one result is kept."""
+def _ray_episodes(backend, config: EvalConfig, todo: dict, finished) -> None:
+    """``todo``'s episodes ({plan index: (n, scene, start)}) as tasks of ``backend`` (a
+    :class:`chid.ray_tasks.RayTasks`), ``finished(i, result)`` called as each one ends. Each
+    worker keeps one simulation and policy (:func:`_pool_episode`); an episode whose worker died
+    runs again from its seeds, and only its one result is kept."""
     from chid.ray_tasks import ClusterError, TaskFailed
 
-    results = [None] * len(todo)
     with backend.connect() as tasks:
         try:
             for i, result in tasks.run(_pool_episode, {i: (config, n, k, start)
-                                                       for i, (n, k, start) in enumerate(todo)}):
-                results[i] = result
-                bar.update()
+                                                       for i, (n, k, start) in todo.items()}):
+                finished(i, result)
         except TaskFailed as e:
             if e.cause is not None:
                 raise e.cause from e             # the episode's own error, as the local pool's
             n, k, _ = todo[e.key]
             raise ClusterError(f"episode n = {n}, scene {k} failed on the Ray cluster "
                                f"({e.reason})") from None
-    return results
 
 
 def evaluate(config: EvalConfig, workers: int = 1, progress: bool = True,
@@ -438,6 +482,14 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
 
 
 # --- policy-eval ---------------------------------------------------------------------------------
+
+def _drop_if_empty(parts: Path) -> bool:
+    """Remove ``parts`` if it keeps no finished episode (nothing to resume); whether it did."""
+    if any(parts.glob("episode-*.json")):
+        return False
+    shutil.rmtree(parts, ignore_errors=True)
+    return True
+
 
 def get_args_parser():
     from chid.cli import OneLineParser
@@ -489,6 +541,9 @@ def get_args_parser():
                         "head's HOST:PORT (default: RAY_ADDRESS, else a cluster on this machine, "
                         "else a new local one)")
     p.add_argument("--out", required=True, type=Path, help="new directory for the results")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same command: play only the episodes "
+                        "missing from OUT.parts")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -570,6 +625,25 @@ def cli(argv=None) -> int:
             return fail(prog, f"--scenes {e}")
         config = config_for_scenes(config, str(args.scenes), scenes)
         provenance["scenes_sha256"] = scenes.sha256
+    parts = parts_dir(args.out)
+    plan = json.loads(json.dumps({"config": to_dict(config), **provenance}))   # as read back
+    if parts.exists():
+        if not args.resume:
+            return fail(prog, f"{parts} holds an unfinished run; pass --resume to continue it, "
+                              f"or remove it")
+        try:
+            started = json.loads((parts / "plan.json").read_text())
+        except (OSError, ValueError):
+            started = None
+        if started != plan:
+            return fail(prog, f"{parts} was started with other settings; rerun with the same "
+                              f"arguments or remove it")
+        try:
+            kept = kept_episodes(parts, episode_plan(config, scenes))
+        except ValueError as e:
+            return fail(prog, str(e))
+        print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
+              file=sys.stderr)
     from chid.ray_tasks import ClusterError, RayTasks, import_ray
     backend, ran_on = None, f"{args.workers or 1} workers"
     if args.backend == "ray":
@@ -578,14 +652,29 @@ def cli(argv=None) -> int:
         except ClusterError as e:
             return fail(prog, str(e))
         backend, ran_on = RayTasks(address=args.address), "on the Ray cluster"
+    if not parts.exists():
+        parts.mkdir()
+        write_json(parts / "plan.json", plan)
+    for stale in parts.glob("*.tmp"):            # what a killed run left half-written
+        stale.unlink()
     t0 = time.perf_counter()
     try:
         results = evaluate_episodes(config, args.workers or 1, progress=not args.no_progress,
-                                    scenes=scenes, backend=backend)
+                                    scenes=scenes, backend=backend, parts=parts)
+    except KeyboardInterrupt:
+        if _drop_if_empty(parts):
+            print(f"{prog}: interrupted before an episode finished; nothing kept", file=sys.stderr)
+        else:
+            print(f"{prog}: interrupted; the finished episodes are kept in {parts}, rerun with "
+                  f"--resume", file=sys.stderr)
+        return 130
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
+        shutil.rmtree(parts, ignore_errors=True)   # it fails again: nothing to resume
         return fail(prog, f"--scenes {e}")
     except ClusterError as e:                    # no cluster at --address, a task Ray gave up on
-        return fail(prog, str(e))
+        if _drop_if_empty(parts):
+            return fail(prog, str(e))
+        return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
     rows = [row for row, _ in results]
     if save is not None:
         from policy.scenes_file import write_scenes
@@ -598,7 +687,9 @@ def cli(argv=None) -> int:
     except OSError as e:
         if save is not None:
             save.unlink(missing_ok=True)         # no half of the run's output stays behind
-        return fail(prog, f"cannot write the results to {args.out}: {e}")
+        return fail(prog, f"cannot write the results to {args.out}: {e} (the episodes are kept "
+                          f"in {parts} for --resume)")
+    shutil.rmtree(parts)
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")
     print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "

@@ -293,10 +293,8 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
         if s["name"] in names:
             raise ScenesFileError(f"{path}: scenes[{i}].name: {s['name']!r} names two scenes")
         names.add(s["name"])
-        objects = []
-        for j, o in enumerate(s["objects"]):
-            obj = SceneObject(o["kind"], *(tuple(float(v) for v in o[k])
-                                           for k in ("scale", "color", "pose")))
+        scene = scene_from_entry(s)
+        for j, obj in enumerate(scene.objects):
             at = f"{path}: scenes[{i}].objects[{j}]"
             if obj.kind not in catalogue.names:
                 raise ScenesFileError(f"{at}.kind: unknown kind {obj.kind!r}; known: "
@@ -305,8 +303,7 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
                 raise ScenesFileError(
                     f"{at}.pose: the object reaches off the mapped table (x in [{workspace.x_min}, "
                     f"{workspace.x_max}] m, y in [{workspace.y_min}, {workspace.y_max}] m)")
-            objects.append(obj)
-        scenes.append(BenchmarkScene(s["name"], tuple(objects), s.get("source")))
+        scenes.append(scene)
     if check_overlap:
         from chid.sim import COLLISION_MARGIN, Simulation
 
@@ -356,6 +353,15 @@ def scenes_document(scenes, catalogue: str | None = None, relative_to: Path | No
             entry["source"] = s.source
         doc["scenes"].append(entry)
     return doc
+
+
+def scene_from_entry(entry: dict) -> BenchmarkScene:
+    """One entry of a document's ``scenes`` (as :func:`scenes_document` writes it) as a
+    :class:`BenchmarkScene`; the fields are not checked here (:func:`load_scenes` checks them)."""
+    objects = tuple(SceneObject(o["kind"], *(tuple(float(v) for v in o[k])
+                                             for k in ("scale", "color", "pose")))
+                    for o in entry["objects"])
+    return BenchmarkScene(entry["name"], objects, entry.get("source"))
 
 
 def format_document(doc: dict) -> str:

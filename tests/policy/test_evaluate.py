@@ -97,6 +97,81 @@ def test_an_existing_output_is_refused(tmp_path, capsys):
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
 
 
+RESUME_ARGV = ["--policy", "random", "--objects", "3", "4", "--scenes-per-n", "2", "--max-pushes",
+               "2", "--grasps-per-object", "1", "--no-progress"]
+
+
+def interrupt_at(monkeypatch, call):
+    """policy.evaluate.play_episode raising KeyboardInterrupt (Ctrl-C) at its ``call``-th call;
+    returns the list of the (n, scene) it was called with."""
+    import policy.evaluate as evaluate
+
+    played, play = [], evaluate.play_episode
+
+    def wrapped(env, policy, config, n, scene, start=None):
+        played.append((n, scene))
+        if len(played) == call:
+            raise KeyboardInterrupt
+        return play(env, policy, config, n, scene, start)
+    monkeypatch.setattr(evaluate, "play_episode", wrapped)
+    return played
+
+
+def without_wall(path):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(open(path))]
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_to_the_uninterrupted_results(tmp_path, capsys, monkeypatch):
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    assert cli(RESUME_ARGV + ["--out", str(whole), "--save-scenes", str(tmp_path / "whole.json")]) == 0
+    argv = RESUME_ARGV + ["--out", str(resumed), "--save-scenes", str(tmp_path / "resumed.json")]
+    interrupt_at(monkeypatch, 3)
+    assert cli(argv) == 130
+    assert "rerun with --resume" in capsys.readouterr().err
+    parts = tmp_path / "resumed.parts"
+    assert not resumed.exists() and not (tmp_path / "resumed.json").exists()
+    assert sorted(p.name for p in parts.iterdir()) == ["episode-00000.json", "episode-00001.json",
+                                                       "plan.json"]
+    (parts / "episode-00002.json.999.tmp").write_text("{")     # what kill -9 can leave
+    played = interrupt_at(monkeypatch, 0)
+    assert cli(argv + ["--resume"]) == 0
+    assert "2 finished episodes kept" in capsys.readouterr().err
+    assert played == [(4, 0), (4, 1)]                           # only the missing ones
+    assert not parts.exists()
+    assert without_wall(resumed / "episodes.csv") == without_wall(whole / "episodes.csv")
+    assert (resumed / "results.csv").read_text() == (whole / "results.csv").read_text()
+    assert (tmp_path / "resumed.json").read_text() == (tmp_path / "whole.json").read_text()
+
+
+@pytest.mark.slow
+def test_an_unfinished_run_resumes_only_with_its_own_settings_and_episodes(tmp_path, capsys,
+                                                                         monkeypatch):
+    out = tmp_path / "eval"
+    parts = tmp_path / "eval.parts"
+    interrupt_at(monkeypatch, 1)
+    assert cli(RESUME_ARGV + ["--out", str(out)]) == 130    # no episode finished: nothing kept
+    assert "nothing kept" in capsys.readouterr().err and not parts.exists()
+    interrupt_at(monkeypatch, 2)
+    assert cli(RESUME_ARGV + ["--out", str(out)]) == 130
+    capsys.readouterr()
+    kept = {p.name: p.read_bytes() for p in parts.iterdir()}
+    other = list(RESUME_ARGV)
+    other[other.index("--max-pushes") + 1] = "3"
+    for argv, message in ((RESUME_ARGV, "holds an unfinished run; pass --resume"),
+                          (other + ["--resume"], "was started with other settings")):
+        assert cli(argv + ["--out", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+        assert not out.exists() and {p.name: p.read_bytes() for p in parts.iterdir()} == kept
+    row = json.loads((parts / "episode-00000.json").read_text())
+    (parts / "episode-00003.json").write_text(json.dumps(row))     # n = 3, scene 0 as (4, 1)
+    assert cli(RESUME_ARGV + ["--resume", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "episode-00003.json: not an episode of this run" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
 def test_policy_registry():
     assert set(POLICIES) == {"grasp-only", "random", "heuristic"}       # the scripted ones
     assert set(LEARNED_POLICIES) == {"dqn"}
