@@ -39,9 +39,49 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 def parts_dir(out: str | os.PathLike) -> Path:
     """``OUT.parts``, the folder beside ``out`` where an interrupted job keeps its finished
-    parts until ``out`` is complete (``chid-generate``'s shards, ``policy-eval``'s episodes)."""
+    parts until ``out`` is complete (``chid-generate``'s shards, ``policy-eval``'s and
+    ``policy-record``'s episodes)."""
     out = Path(out)
     return out.with_name(out.name + ".parts")
+
+
+class PartsError(ValueError):
+    """An ``OUT.parts`` folder that this job cannot use (one line)."""
+
+
+def resume_parts(out: str | os.PathLike, plan: dict, resume: bool) -> Path:
+    """``OUT.parts`` (:func:`parts_dir`) ready for the job whose settings are ``plan`` (a JSON
+    document): made, with ``plan.json``, where it does not exist; where it does, kept for the same
+    job resumed (``resume`` and an equal plan), with what a killed job left half-written
+    (``*.tmp``) removed, and a :class:`PartsError` otherwise."""
+    parts = parts_dir(out)
+    plan = json.loads(json.dumps(plan))          # as it reads back (tuples are lists)
+    if not parts.exists():
+        parts.mkdir(parents=True)
+        write_json(parts / "plan.json", plan)
+        return parts
+    if not resume:
+        raise PartsError(f"{parts} holds an unfinished run; pass --resume to continue it, or "
+                         f"remove it")
+    try:
+        started = json.loads((parts / "plan.json").read_text())
+    except (OSError, ValueError):
+        started = None
+    if started != plan:
+        raise PartsError(f"{parts} was started with other settings; rerun with the same "
+                         f"arguments or remove it")
+    for stale in parts.glob("*.tmp"):
+        stale.unlink()
+    return parts
+
+
+def remove_if_empty(parts: Path, pattern: str) -> bool:
+    """Remove the folder ``parts`` if it holds no finished part (no file matching ``pattern``):
+    there is nothing to resume. Whether it was removed."""
+    if any(parts.glob(pattern)):
+        return False
+    shutil.rmtree(parts, ignore_errors=True)
+    return True
 
 
 @contextlib.contextmanager

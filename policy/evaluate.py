@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from chid.config import PAPER_OBJECTS, to_dict
-from chid.files import atomic_dir, markdown_table, parts_dir, write_csv, write_json, write_text
+from chid.files import (PartsError, atomic_dir, markdown_table, remove_if_empty, resume_parts,
+                        write_csv, write_json, write_text)
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
@@ -483,13 +484,6 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
 
 # --- policy-eval ---------------------------------------------------------------------------------
 
-def _drop_if_empty(parts: Path) -> bool:
-    """Remove ``parts`` if it keeps no finished episode (nothing to resume); whether it did."""
-    if any(parts.glob("episode-*.json")):
-        return False
-    shutil.rmtree(parts, ignore_errors=True)
-    return True
-
 
 def get_args_parser():
     from chid.cli import OneLineParser
@@ -625,25 +619,6 @@ def cli(argv=None) -> int:
             return fail(prog, f"--scenes {e}")
         config = config_for_scenes(config, str(args.scenes), scenes)
         provenance["scenes_sha256"] = scenes.sha256
-    parts = parts_dir(args.out)
-    plan = json.loads(json.dumps({"config": to_dict(config), **provenance}))   # as read back
-    if parts.exists():
-        if not args.resume:
-            return fail(prog, f"{parts} holds an unfinished run; pass --resume to continue it, "
-                              f"or remove it")
-        try:
-            started = json.loads((parts / "plan.json").read_text())
-        except (OSError, ValueError):
-            started = None
-        if started != plan:
-            return fail(prog, f"{parts} was started with other settings; rerun with the same "
-                              f"arguments or remove it")
-        try:
-            kept = kept_episodes(parts, episode_plan(config, scenes))
-        except ValueError as e:
-            return fail(prog, str(e))
-        print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
-              file=sys.stderr)
     from chid.ray_tasks import ClusterError, RayTasks, import_ray
     backend, ran_on = None, f"{args.workers or 1} workers"
     if args.backend == "ray":
@@ -652,17 +627,23 @@ def cli(argv=None) -> int:
         except ClusterError as e:
             return fail(prog, str(e))
         backend, ran_on = RayTasks(address=args.address), "on the Ray cluster"
-    if not parts.exists():
-        parts.mkdir()
-        write_json(parts / "plan.json", plan)
-    for stale in parts.glob("*.tmp"):            # what a killed run left half-written
-        stale.unlink()
+    try:
+        parts = resume_parts(args.out, {"config": to_dict(config), **provenance}, args.resume)
+    except (PartsError, OSError) as e:
+        return fail(prog, str(e))
+    try:
+        kept = kept_episodes(parts, episode_plan(config, scenes))
+    except ValueError as e:
+        return fail(prog, str(e))
+    if kept:
+        print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
+              file=sys.stderr)
     t0 = time.perf_counter()
     try:
         results = evaluate_episodes(config, args.workers or 1, progress=not args.no_progress,
                                     scenes=scenes, backend=backend, parts=parts)
     except KeyboardInterrupt:
-        if _drop_if_empty(parts):
+        if remove_if_empty(parts, "episode-*.json"):
             print(f"{prog}: interrupted before an episode finished; nothing kept", file=sys.stderr)
         else:
             print(f"{prog}: interrupted; the finished episodes are kept in {parts}, rerun with "
@@ -672,7 +653,7 @@ def cli(argv=None) -> int:
         shutil.rmtree(parts, ignore_errors=True)   # it fails again: nothing to resume
         return fail(prog, f"--scenes {e}")
     except ClusterError as e:                    # no cluster at --address, a task Ray gave up on
-        if _drop_if_empty(parts):
+        if remove_if_empty(parts, "episode-*.json"):
             return fail(prog, str(e))
         return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
     rows = [row for row, _ in results]

@@ -22,6 +22,10 @@ n from ``objects``), push, label and physics that made the pairs (its ``seed`` i
 ``pushes_per_scene`` the push budget), and the root attribute ``policy_record`` holds the
 :class:`RecordConfig` and the command line. All pairs are held in memory until written: about
 0.6 MB per pair at 224 px.
+
+An interrupted run resumes (``policy-record --resume``): every finished episode's pairs are kept in
+``OUT.parts`` (:func:`keep_episode`), and a resumed run records only the episodes missing there;
+the file's pairs are those of an uninterrupted run.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ import dataclasses
 import json
 import multiprocessing
 import shlex
+import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -39,7 +44,7 @@ import numpy as np
 from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
-from chid.files import atomic_path
+from chid.files import atomic_path, remove_if_empty, resume_parts
 from chid.generate import scene_id, write_pairs
 from chid.separation import push_label
 from policy.actions import PUSH
@@ -217,40 +222,82 @@ def _pool_episode(config: RecordConfig, i: int, n: int, k: int):
     return _run(_worker, config, i, n, k)
 
 
-def record(config: RecordConfig, workers: int = 1, progress: bool = True) -> tuple[dict, RecordStats]:
-    """Every episode's pairs as stacked schema arrays, in episode order, and the counts."""
+def keep_episode(parts: Path, i: int, arrays: dict, stats: RecordStats) -> None:
+    """Keep episode ``i`` (of :meth:`RecordConfig.episodes`), its pairs' stacked ``arrays`` and
+    its counts, in the folder ``parts`` as ``episode-I.npz``, atomically."""
+    with atomic_path(parts / f"episode-{i:05d}.npz") as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, stats=json.dumps(dataclasses.asdict(stats)), **arrays)
+
+
+def kept_episodes(parts: Path, episodes: int) -> dict[int, tuple[dict, RecordStats]]:
+    """The episodes :func:`keep_episode` kept in ``parts``, by index (of ``episodes``), read
+    without pickle; ValueError for a file that is not one of them."""
+    kept = {}
+    for path in sorted(parts.glob("episode-*.npz")):
+        try:
+            i = int(path.stem.removeprefix("episode-"))
+            if not 0 <= i < episodes:
+                raise ValueError(f"the run has episodes 0..{episodes - 1}")
+            with np.load(path, allow_pickle=False) as data:
+                stats = RecordStats(**json.loads(str(data["stats"])))
+                kept[i] = ({k: data[k] for k in data.files if k != "stats"}, stats)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not an episode of this run ({e})") from None
+    return kept
+
+
+def record(config: RecordConfig, workers: int = 1, progress: bool = True,
+           parts: Path | None = None) -> tuple[dict, RecordStats]:
+    """Every episode's pairs as stacked schema arrays, in episode order, and the counts.
+    ``parts``: a folder (existing) in which each finished episode is kept (:func:`keep_episode`);
+    the episodes already kept there are read, not recorded again."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
 
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
-    todo = config.episodes()
-    bar = tqdm(total=len(todo), unit="episode", disable=not progress, desc="policy-record")
-    results = []
+    episodes = config.episodes()
+    results = {} if parts is None else kept_episodes(parts, len(episodes))
+    todo = {i: task for i, task in enumerate(episodes) if i not in results}
+    bar = tqdm(total=len(episodes), initial=len(results), unit="episode", disable=not progress,
+               desc="policy-record")
+
+    def finished(i, result):
+        records, stats = result
+        results[i] = ({name: np.stack([r[name] for r in records]) for name in records[0]}
+                      if records else {}, stats)
+        if parts is not None:
+            keep_episode(parts, i, *results[i])
+        bar.update()
+
     try:
         if workers == 1:
             runner = _make_runner(config)
             try:
-                for task in todo:
-                    results.append(_run(runner, config, *task))
-                    bar.update()
+                for i, task in todo.items():
+                    finished(i, _run(runner, config, *task))
             finally:
                 runner[0].sim.close()
         else:
             # fork on Linux (workers inherit the catalogue; the parent holds no PyBullet client)
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context()) as pool:
-                for fut in [pool.submit(_pool_episode, config, *task) for task in todo]:
-                    results.append(fut.result())
-                    bar.update()
+                futures = {i: pool.submit(_pool_episode, config, *task) for i, task in todo.items()}
+                try:
+                    for i, fut in futures.items():
+                        finished(i, fut.result())
+                except BaseException:
+                    pool.shutdown(cancel_futures=True)
+                    raise
     finally:
         bar.close()
-    stats, records = RecordStats(), []
-    for r, s in results:
-        records += r
-        stats.add(s)
-    if not records:
+    stats, arrays = RecordStats(), []
+    for i in range(len(episodes)):
+        stats.add(results[i][1])
+        if results[i][0]:
+            arrays.append(results[i][0])
+    if not arrays:
         raise RuntimeError("the episodes made no push that could be recorded")
-    return {name: np.stack([r[name] for r in records]) for name in records[0]}, stats
+    return {name: np.concatenate([a[name] for a in arrays]) for name in arrays[0]}, stats
 
 
 def write_record(path, arrays: dict, stats: RecordStats, config: RecordConfig,
@@ -294,13 +341,17 @@ def get_args_parser():
                    help="pushes per episode at most (default %(default)s)")
     p.add_argument("--out", required=True, type=Path, help="the CHID file to write (must not exist)")
     p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same command: record only the "
+                        "episodes missing from OUT.parts")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def cli(argv=None) -> int:
     """policy-record. Exit status 2 for option values that make no sense, 1 for an output that
-    exists or cannot be written, or episodes that record nothing (chid.cli's rule)."""
+    exists or cannot be written, an unfinished run that cannot be resumed, or episodes that
+    record nothing, 130 when interrupted (chid.cli's rule)."""
     from chid.cli import fail, usage_error
 
     prog = "policy-record"
@@ -315,11 +366,32 @@ def cli(argv=None) -> int:
         return usage_error(prog, str(e))
     if args.out.exists():
         return fail(prog, f"--out {args.out} exists; choose a new file or remove it")
+    if not args.out.parent.is_dir():
+        return fail(prog, f"--out {args.out}: its folder does not exist")
     try:
-        arrays, stats = record(config, args.workers, progress=not args.no_progress)
-        write_record(args.out, arrays, stats, config, shlex.join([prog, *argv]))
-    except (OSError, RuntimeError) as e:
+        parts = resume_parts(args.out, {"config": to_dict(config)}, args.resume)
+        kept = len(kept_episodes(parts, len(config.episodes())))
+    except (OSError, ValueError) as e:           # PartsError is a ValueError
         return fail(prog, str(e))
+    if kept:
+        print(f"{prog}: resuming {args.out}: {kept} finished episodes kept in {parts}",
+              file=sys.stderr)
+    try:
+        arrays, stats = record(config, args.workers, progress=not args.no_progress, parts=parts)
+        write_record(args.out, arrays, stats, config, shlex.join([prog, *argv]))
+    except KeyboardInterrupt:
+        if remove_if_empty(parts, "episode-*.npz"):
+            print(f"{prog}: interrupted before an episode finished; nothing kept", file=sys.stderr)
+        else:
+            print(f"{prog}: interrupted; the finished episodes are kept in {parts}, rerun with "
+                  f"--resume", file=sys.stderr)
+        return 130
+    except RuntimeError as e:                    # nothing to record: the same again on a rerun
+        shutil.rmtree(parts, ignore_errors=True)
+        return fail(prog, str(e))
+    except OSError as e:
+        return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
+    shutil.rmtree(parts)
     print(f"{stats.pairs} pairs ({stats.separations} separations) from {stats.episodes} episodes "
           f"of {', '.join(config.policies)}; {stats.blocked_pushes} blocked pushes not recorded; "
           f"wrote {args.out}")

@@ -70,3 +70,45 @@ def test_bad_options_are_usage_errors(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown policies"):
         RecordConfig(policies=("dqn",))
+
+
+@pytest.mark.slow
+def test_an_interrupted_recording_resumes_to_the_same_pairs(recorded, tmp_path, capsys,
+                                                            monkeypatch):
+    import h5py
+
+    import policy.record as record
+
+    calls, run = [], record._run
+
+    def interrupted_at_the_third(runner, config, i, n, k):
+        calls.append((i, n, k))
+        if len(calls) == 3:
+            raise KeyboardInterrupt             # Ctrl-C in the third episode
+        return run(runner, config, i, n, k)
+    monkeypatch.setattr(record, "_run", interrupted_at_the_third)
+    out = tmp_path / "onpolicy.h5"
+    assert cli([*TINY, "--out", str(out)]) == 130
+    assert "rerun with --resume" in capsys.readouterr().err
+    parts = tmp_path / "onpolicy.h5.parts"
+    assert not out.exists()
+    assert sorted(p.name for p in parts.iterdir()) == ["episode-00000.npz", "episode-00001.npz",
+                                                       "plan.json"]
+    other = [*TINY[:-2], "2", "--no-progress"]            # --pushes 2
+    for argv, message in (([*TINY], "pass --resume"), ([*other, "--resume"], "other settings")):
+        assert cli([*argv, "--out", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and not out.exists()
+    calls.clear()
+    assert cli([*TINY, "--resume", "--out", str(out)]) == 0
+    assert calls == [(1, 3, 0), (1, 3, 1)]               # the heuristic's episodes alone
+    assert not parts.exists()
+    with h5py.File(out, "r") as a, h5py.File(recorded, "r") as b:
+        names = []
+
+        def dataset(name, obj):             # visititems stops at a callback's first non-None
+            if isinstance(obj, h5py.Dataset):
+                names.append(name)
+        a.visititems(dataset)
+        assert names and all(np.array_equal(a[name][...], b[name][...]) for name in names)
+        assert a.attrs["stats"] == b.attrs["stats"]
