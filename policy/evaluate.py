@@ -652,8 +652,8 @@ def cli(argv=None) -> int:
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
         shutil.rmtree(parts, ignore_errors=True)   # it fails again: nothing to resume
         return fail(prog, f"--scenes {e}")
-    except ClusterError as e:                    # no cluster at --address, a task Ray gave up on
-        if remove_if_empty(parts, "episode-*.json"):
+    except (ClusterError, OSError) as e:         # no cluster at --address, a task Ray gave up
+        if remove_if_empty(parts, "episode-*.json"):  # on, an episode that cannot be kept
             return fail(prog, str(e))
         return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
     rows = [row for row, _ in results]
