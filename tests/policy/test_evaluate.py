@@ -2,7 +2,12 @@
 the protocol's statistics on scripted episodes and constructed rows (exact numbers)."""
 import csv
 import json
+import os
 import shlex
+import signal
+import subprocess
+import sys
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -142,6 +147,29 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_results(tmp_path, capsy
     assert without_wall(resumed / "episodes.csv") == without_wall(whole / "episodes.csv")
     assert (resumed / "results.csv").read_text() == (whole / "results.csv").read_text()
     assert (tmp_path / "resumed.json").read_text() == (tmp_path / "whole.json").read_text()
+
+
+@pytest.mark.slow
+def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_results(tmp_path):
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert cli(RESUME_ARGV + ["--out", str(whole)]) == 0
+    cmd = [sys.executable, "-m", "policy.evaluate", *RESUME_ARGV, "--out", str(killed)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    target = tmp_path / "killed.parts" / "episode-00001.json"
+    deadline = time.time() + 120
+    while not target.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not killed.exists(), "the run finished before it could be killed"
+    assert target.exists()
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "finished episodes kept" in done.stderr
+    assert without_wall(killed / "episodes.csv") == without_wall(whole / "episodes.csv")
+    assert (killed / "results.csv").read_text() == (whole / "results.csv").read_text()
+    assert not (tmp_path / "killed.parts").exists()
 
 
 @pytest.mark.slow
