@@ -68,6 +68,9 @@ def test_bad_options_are_usage_errors(tmp_path, capsys):
     out.write_bytes(b"")
     assert cli(["--out", str(out)]) == 1
     assert "exists" in capsys.readouterr().err
+    assert cli(["--out", str(tmp_path / "missing" / "x.h5")]) == 1
+    assert "its folder does not exist" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.h5"]
     with pytest.raises(ValueError, match="unknown policies"):
         RecordConfig(policies=("dqn",))
 
