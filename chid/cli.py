@@ -19,6 +19,7 @@ RAY_TRANSFERS = ("object-store", "shared-fs")   # chid.ray_backend.TRANSFERS, wi
 # FAILURE when valid arguments meet a file or a run that cannot be read, written or continued.
 USAGE_ERROR = 2
 FAILURE = 1
+INTERRUPTED = 130       # Ctrl-C: what the shell reports for SIGINT; finished work is kept
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -37,6 +38,23 @@ def fail(prog: str, message: str, status: int = FAILURE) -> int:
 def usage_error(prog: str, message: str) -> int:
     """:func:`fail` for an argument value that the parser accepted but that makes no sense."""
     return fail(prog, message, USAGE_ERROR)
+
+
+def stopped_keeping(prog: str, parts: Path, pattern: str, message: str | None = None) -> int:
+    """A resumable job (``policy-eval``, ``policy-record``) that stopped with its finished
+    episodes (files ``pattern``) in ``parts`` (:func:`chid.files.resume_parts`): interrupted
+    (``message`` None, status :data:`INTERRUPTED`) or failing with ``message``. Says that they
+    are kept for ``--resume``; with none, removes the folder and says nothing is kept."""
+    from chid.files import remove_if_empty
+
+    empty = remove_if_empty(parts, pattern)
+    if message is not None:
+        return fail(prog, message if empty else
+                    f"{message} (the finished episodes are kept in {parts} for --resume)")
+    print(f"{prog}: interrupted; " + ("nothing finished, nothing kept" if empty else
+                                      f"the finished episodes are kept in {parts}, rerun with "
+                                      f"--resume"), file=sys.stderr)
+    return INTERRUPTED
 
 
 def _per_split(values: dict) -> str:
@@ -163,7 +181,7 @@ def generate_main(argv=None) -> int:
         return fail(prog, str(e))
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; finished shards are kept, rerun with --resume", file=sys.stderr)
-        return 130
+        return INTERRUPTED
     seconds = time.perf_counter() - t0
     size = args.out.stat().st_size
     sep = stats.separations / max(stats.pairs, 1)

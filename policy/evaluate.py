@@ -50,8 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from chid.config import PAPER_OBJECTS, to_dict
-from chid.files import (PartsError, atomic_dir, markdown_table, remove_if_empty, resume_parts,
-                        write_csv, write_json, write_text)
+from chid.files import (PartsError, atomic_dir, markdown_table, resume_parts, write_csv,
+                        write_json, write_text)
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
@@ -543,7 +543,7 @@ def get_args_parser():
 
 
 def cli(argv=None) -> int:
-    from chid.cli import fail, usage_error
+    from chid.cli import fail, stopped_keeping, usage_error
     from chid.config import field_default
 
     prog = "policy-eval"
@@ -643,19 +643,12 @@ def cli(argv=None) -> int:
         results = evaluate_episodes(config, args.workers or 1, progress=not args.no_progress,
                                     scenes=scenes, backend=backend, parts=parts)
     except KeyboardInterrupt:
-        if remove_if_empty(parts, "episode-*.json"):
-            print(f"{prog}: interrupted before an episode finished; nothing kept", file=sys.stderr)
-        else:
-            print(f"{prog}: interrupted; the finished episodes are kept in {parts}, rerun with "
-                  f"--resume", file=sys.stderr)
-        return 130
+        return stopped_keeping(prog, parts, "episode-*.json")
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
         shutil.rmtree(parts, ignore_errors=True)   # it fails again: nothing to resume
         return fail(prog, f"--scenes {e}")
     except (ClusterError, OSError) as e:         # no cluster at --address, a task Ray gave up
-        if remove_if_empty(parts, "episode-*.json"):  # on, an episode that cannot be kept
-            return fail(prog, str(e))
-        return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
+        return stopped_keeping(prog, parts, "episode-*.json", str(e))   # on, a disk error
     rows = [row for row, _ in results]
     if save is not None:
         from policy.scenes_file import write_scenes
@@ -668,8 +661,8 @@ def cli(argv=None) -> int:
     except OSError as e:
         if save is not None:
             save.unlink(missing_ok=True)         # no half of the run's output stays behind
-        return fail(prog, f"cannot write the results to {args.out}: {e} (the episodes are kept "
-                          f"in {parts} for --resume)")
+        return stopped_keeping(prog, parts, "episode-*.json",
+                               f"cannot write the results to {args.out}: {e}")
     shutil.rmtree(parts)
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")

@@ -44,7 +44,7 @@ import numpy as np
 from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
-from chid.files import atomic_path, remove_if_empty, resume_parts
+from chid.files import atomic_path, resume_parts
 from chid.generate import scene_id, write_pairs
 from chid.separation import push_label
 from policy.actions import PUSH
@@ -352,7 +352,7 @@ def cli(argv=None) -> int:
     """policy-record. Exit status 2 for option values that make no sense, 1 for an output that
     exists or cannot be written, an unfinished run that cannot be resumed, or episodes that
     record nothing, 130 when interrupted (chid.cli's rule)."""
-    from chid.cli import fail, usage_error
+    from chid.cli import fail, stopped_keeping, usage_error
 
     prog = "policy-record"
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -380,17 +380,12 @@ def cli(argv=None) -> int:
         arrays, stats = record(config, args.workers, progress=not args.no_progress, parts=parts)
         write_record(args.out, arrays, stats, config, shlex.join([prog, *argv]))
     except KeyboardInterrupt:
-        if remove_if_empty(parts, "episode-*.npz"):
-            print(f"{prog}: interrupted before an episode finished; nothing kept", file=sys.stderr)
-        else:
-            print(f"{prog}: interrupted; the finished episodes are kept in {parts}, rerun with "
-                  f"--resume", file=sys.stderr)
-        return 130
+        return stopped_keeping(prog, parts, "episode-*.npz")
     except RuntimeError as e:                    # nothing to record: the same again on a rerun
         shutil.rmtree(parts, ignore_errors=True)
         return fail(prog, str(e))
     except OSError as e:
-        return fail(prog, f"{e} (the finished episodes are kept in {parts} for --resume)")
+        return stopped_keeping(prog, parts, "episode-*.npz", str(e))
     shutil.rmtree(parts)
     print(f"{stats.pairs} pairs ({stats.separations} separations) from {stats.episodes} episodes "
           f"of {', '.join(config.policies)}; {stats.blocked_pushes} blocked pushes not recorded; "

@@ -709,7 +709,7 @@ def cli(argv=None) -> int:
 
     Under torchrun every process runs this; the errors that every process meets alike (options,
     input files) are printed by rank 0 alone, the others by the process they happened in."""
-    from chid.cli import FAILURE, USAGE_ERROR, fail
+    from chid.cli import FAILURE, INTERRUPTED, USAGE_ERROR, fail
     from chid.schema import open_pairs
 
     prog = "prnet-train"
@@ -737,7 +737,7 @@ def cli(argv=None) -> int:
         return fail(prog, where + str(e))
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; rerun with --resume to continue", file=sys.stderr)
-        return 130
+        return INTERRUPTED
     return 0
 
 

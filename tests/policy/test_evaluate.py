@@ -179,7 +179,7 @@ def test_an_unfinished_run_resumes_only_with_its_own_settings_and_episodes(tmp_p
     parts = tmp_path / "eval.parts"
     interrupt_at(monkeypatch, 1)
     assert cli(RESUME_ARGV + ["--out", str(out)]) == 130    # no episode finished: nothing kept
-    assert "nothing kept" in capsys.readouterr().err and not parts.exists()
+    assert "nothing finished, nothing kept" in capsys.readouterr().err and not parts.exists()
     interrupt_at(monkeypatch, 2)
     assert cli(RESUME_ARGV + ["--out", str(out)]) == 130
     capsys.readouterr()
