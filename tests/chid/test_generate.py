@@ -1,9 +1,6 @@
 import hashlib
-import os
-import signal
 import subprocess
 import sys
-import time
 
 import h5py
 import numpy as np
@@ -14,6 +11,7 @@ from chid.config import GenerateConfig
 from chid.generate import (GenerateError, LocalPool, generate, parts_dir, run_shard, scene_seed,
                            shard_path)
 from chid.schema import FIELDS, open_pairs
+from tests.kill import kill_9_when
 
 
 def _same_arrays(a, b):
@@ -161,14 +159,8 @@ def test_resume_after_kill_9_gives_the_uninterrupted_result(tmp_path, small_file
     out = tmp_path / "killed.h5"
     cmd = [sys.executable, "-m", "chid.cli", "--split", "train", "--pairs", "24", "--shard-size",
            "8", "--seed", "3", "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
     target = parts_dir(out) / wait_for
-    deadline = time.time() + 120
-    while not target.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_9_when(cmd, target, 120)
     assert not out.exists(), "the run finished before it could be killed"
     assert target.exists()
     refused = subprocess.run(cmd, capture_output=True, text=True)

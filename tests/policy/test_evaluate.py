@@ -2,12 +2,9 @@
 the protocol's statistics on scripted episodes and constructed rows (exact numbers)."""
 import csv
 import json
-import os
 import shlex
-import signal
 import subprocess
 import sys
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -18,6 +15,7 @@ from policy.actions import Action
 from policy.baselines import LEARNED_POLICIES, POLICIES, make_policy
 from policy.evaluate import (PUSHES_STD_DDOF, EvalConfig, cli, evaluate, grasp_ratio,
                              policy_arguments, results_table, run_episode, summarize)
+from tests.kill import kill_9_when
 
 
 @pytest.mark.slow
@@ -154,14 +152,8 @@ def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_results(tmp_path
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert cli(RESUME_ARGV + ["--out", str(whole)]) == 0
     cmd = [sys.executable, "-m", "policy.evaluate", *RESUME_ARGV, "--out", str(killed)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
     target = tmp_path / "killed.parts" / "episode-00001.json"
-    deadline = time.time() + 120
-    while not target.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_9_when(cmd, target, 120)
     assert not killed.exists(), "the run finished before it could be killed"
     assert target.exists()
     done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)

@@ -292,25 +292,17 @@ def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, caps
 
 @pytest.mark.slow
 def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
-    import os
-    import signal
     import subprocess
     import sys
-    import time
 
     from policy.train import config_from_args, get_args_parser
+    from tests.kill import kill_9_when
 
     out = tmp_path / "killed"
     argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
             "--grasp-steps", "2", "--no-progress", "--threads", "1"]
     cmd = [sys.executable, "-m", "policy.train", *argv]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    deadline = time.time() + 300
-    while not (out / "last.pt").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_9_when(cmd, out / "last.pt", 300)
     killed_at = read_checkpoint(out / "last.pt")["run"]["step"]
     assert killed_at < 12, "the run finished before it could be killed"
     refused = subprocess.run(cmd, capture_output=True, text=True)
