@@ -365,6 +365,8 @@ def kept_episodes(parts: Path, plan: list) -> dict[int, tuple[dict, BenchmarkSce
     for path in sorted(parts.glob("episode-*.json")):
         try:
             i = int(path.stem.removeprefix("episode-"))
+            if not 0 <= i < len(plan):
+                raise ValueError(f"the run has episodes 0..{len(plan) - 1}")
             doc = json.loads(path.read_text())
             row, scene = doc["row"], scene_from_entry(doc["scene"])
             n, k, _ = plan[i]

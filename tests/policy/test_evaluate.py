@@ -185,11 +185,14 @@ def test_an_unfinished_run_resumes_only_with_its_own_settings_and_episodes(tmp_p
         assert message in err and err.count("\n") == 1
         assert not out.exists() and {p.name: p.read_bytes() for p in parts.iterdir()} == kept
     row = json.loads((parts / "episode-00000.json").read_text())
-    (parts / "episode-00003.json").write_text(json.dumps(row))     # n = 3, scene 0 as (4, 1)
-    assert cli(RESUME_ARGV + ["--resume", "--out", str(out)]) == 1
-    err = capsys.readouterr().err
-    assert "episode-00003.json: not an episode of this run" in err and err.count("\n") == 1
-    assert not out.exists()
+    for name, why in (("episode-00003.json", "not the plan's n = 4, scene 1"),   # n = 3, scene 0
+                      ("episode-00009.json", "the run has episodes 0..3")):
+        (parts / name).write_text(json.dumps(row))
+        assert cli(RESUME_ARGV + ["--resume", "--out", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert f"{name}: not an episode of this run" in err and why in err
+        assert err.count("\n") == 1 and not out.exists()
+        (parts / name).unlink()
 
 
 def test_policy_registry():
