@@ -75,6 +75,29 @@ def resume_parts(out: str | os.PathLike, plan: dict, resume: bool) -> Path:
     return parts
 
 
+def part_path(parts: str | os.PathLike, i: int, suffix: str) -> Path:
+    """The file in which a resumable job keeps its finished episode ``i``: ``episode-I`` +
+    ``suffix`` in ``parts``."""
+    return Path(parts) / f"episode-{i:05d}{suffix}"
+
+
+def read_parts(parts: str | os.PathLike, suffix: str, count: int, read) -> dict:
+    """Every episode kept in ``parts`` (:func:`part_path` files with ``suffix``), by index, as
+    ``read(path, i)`` returns it; a :class:`PartsError` for a file that is not an episode
+    0 .. ``count`` - 1 of this job, or that ``read`` refuses (ValueError, KeyError, TypeError,
+    OSError)."""
+    kept = {}
+    for path in sorted(Path(parts).glob(f"episode-*{suffix}")):
+        try:
+            i = int(path.name[len("episode-"):-len(suffix)])
+            if not 0 <= i < count:
+                raise ValueError(f"the run has episodes 0..{count - 1}")
+            kept[i] = read(path, i)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise PartsError(f"{path}: not an episode of this run ({e})") from None
+    return kept
+
+
 def remove_if_empty(parts: Path, pattern: str) -> bool:
     """Remove the folder ``parts`` if it holds no finished part (no file matching ``pattern``):
     there is nothing to resume. Whether it was removed."""

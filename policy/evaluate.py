@@ -50,8 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from chid.config import PAPER_OBJECTS, to_dict
-from chid.files import (PartsError, atomic_dir, markdown_table, resume_parts, write_csv,
-                        write_json, write_text)
+from chid.files import (PartsError, atomic_dir, markdown_table, part_path, read_parts,
+                        resume_parts, write_csv, write_json, write_text)
 from policy.actions import GRASP, PUSH
 from policy.env import EnvConfig, PushGraspEnv
 from policy.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
@@ -353,42 +353,35 @@ def keep_episode(parts: Path, i: int, result: tuple[dict, BenchmarkScene]) -> No
     """Keep episode ``i`` of the plan (its row and settled scene) in the folder ``parts`` as
     ``episode-I.json``, atomically."""
     row, scene = result
-    write_json(parts / f"episode-{i:05d}.json",
+    write_json(part_path(parts, i, ".json"),
                {"row": {k: v.item() if isinstance(v, np.generic) else v for k, v in row.items()},
                 "scene": scenes_document([scene])["scenes"][0]})
 
 
 def kept_episodes(parts: Path, plan: list) -> dict[int, tuple[dict, BenchmarkScene]]:
     """The episodes :func:`keep_episode` kept in ``parts``, by their index in ``plan``
-    (:func:`episode_plan`); ValueError for a file that is not one of them."""
-    kept = {}
-    for path in sorted(parts.glob("episode-*.json")):
-        try:
-            i = int(path.stem.removeprefix("episode-"))
-            if not 0 <= i < len(plan):
-                raise ValueError(f"the run has episodes 0..{len(plan) - 1}")
-            doc = json.loads(path.read_text())
-            row, scene = doc["row"], scene_from_entry(doc["scene"])
-            n, k, _ = plan[i]
-            if (row["n"], row["scene"]) != (n, k):
-                raise ValueError(f"it holds n = {row['n']}, scene {row['scene']}, not the "
-                                 f"plan's n = {n}, scene {k}")
-        except (ValueError, KeyError, TypeError, IndexError) as e:
-            raise ValueError(f"{path}: not an episode of this run ({e})") from None
-        kept[i] = (row, scene)
-    return kept
+    (:func:`episode_plan`); :class:`chid.files.PartsError` for a file that is not one of them."""
+    def read(path, i):
+        doc = json.loads(path.read_text())
+        row, scene = doc["row"], scene_from_entry(doc["scene"])
+        n, k, _ = plan[i]
+        if (row["n"], row["scene"]) != (n, k):
+            raise ValueError(f"it holds n = {row['n']}, scene {row['scene']}, not the plan's "
+                             f"n = {n}, scene {k}")
+        return row, scene
+    return read_parts(parts, ".json", len(plan), read)
 
 
 def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = True,
-                      scenes: ScenesFile | None = None, backend=None, parts: Path | None = None
-                      ) -> list[tuple[dict, BenchmarkScene]]:
+                      scenes: ScenesFile | None = None, backend=None, parts: Path | None = None,
+                      kept: dict | None = None) -> list[tuple[dict, BenchmarkScene]]:
     """Every episode's row and its scene after the initial settle, in :func:`episode_plan`'s
     order. ``scenes``: the loaded ``config.scenes`` (read here when not given). ``backend``:
     None for this process (``workers`` 1) or a pool of ``workers`` processes, or a
     :class:`chid.ray_tasks.RayTasks`, each episode a task on a Ray cluster. The rows do not
     depend on which, apart from their ``wall_s``. ``parts``: a folder (existing) in which each
-    finished episode is kept (:func:`keep_episode`); the episodes already kept there are read,
-    not played again."""
+    finished episode is kept (:func:`keep_episode`); ``kept``: the episodes already finished
+    ({plan index: result}, :func:`kept_episodes` of that folder), not played again."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
@@ -405,7 +398,7 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
     make_policy(config.policy, **policy_arguments(config))   # fail on a bad policy before any work
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
     plan = episode_plan(config, scenes)
-    results = {} if parts is None else kept_episodes(parts, plan)
+    results = dict(kept or {})
     todo = {i: episode for i, episode in enumerate(plan) if i not in results}
     bar = tqdm(total=len(plan), initial=len(results), unit="scene", disable=not progress,
                desc=f"policy-eval {config.policy}")
@@ -643,7 +636,7 @@ def cli(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         results = evaluate_episodes(config, args.workers or 1, progress=not args.no_progress,
-                                    scenes=scenes, backend=backend, parts=parts)
+                                    scenes=scenes, backend=backend, parts=parts, kept=kept)
     except KeyboardInterrupt:
         return stopped_keeping(prog, parts, "episode-*.json")
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled

@@ -44,7 +44,7 @@ import numpy as np
 from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
-from chid.files import atomic_path, resume_parts
+from chid.files import atomic_path, part_path, read_parts, resume_parts
 from chid.generate import scene_id, write_pairs
 from chid.separation import push_label
 from policy.actions import PUSH
@@ -225,39 +225,33 @@ def _pool_episode(config: RecordConfig, i: int, n: int, k: int):
 def keep_episode(parts: Path, i: int, arrays: dict, stats: RecordStats) -> None:
     """Keep episode ``i`` (of :meth:`RecordConfig.episodes`), its pairs' stacked ``arrays`` and
     its counts, in the folder ``parts`` as ``episode-I.npz``, atomically."""
-    with atomic_path(parts / f"episode-{i:05d}.npz") as tmp, open(tmp, "wb") as f:
+    with atomic_path(part_path(parts, i, ".npz")) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, stats=json.dumps(dataclasses.asdict(stats)), **arrays)
 
 
 def kept_episodes(parts: Path, episodes: int) -> dict[int, tuple[dict, RecordStats]]:
     """The episodes :func:`keep_episode` kept in ``parts``, by index (of ``episodes``), read
-    without pickle; ValueError for a file that is not one of them."""
-    kept = {}
-    for path in sorted(parts.glob("episode-*.npz")):
-        try:
-            i = int(path.stem.removeprefix("episode-"))
-            if not 0 <= i < episodes:
-                raise ValueError(f"the run has episodes 0..{episodes - 1}")
-            with np.load(path, allow_pickle=False) as data:
-                stats = RecordStats(**json.loads(str(data["stats"])))
-                kept[i] = ({k: data[k] for k in data.files if k != "stats"}, stats)
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"{path}: not an episode of this run ({e})") from None
-    return kept
+    without pickle; :class:`chid.files.PartsError` for a file that is not one of them."""
+    def read(path, i):
+        with np.load(path, allow_pickle=False) as data:
+            return ({k: data[k] for k in data.files if k != "stats"},
+                    RecordStats(**json.loads(str(data["stats"]))))
+    return read_parts(parts, ".npz", episodes, read)
 
 
 def record(config: RecordConfig, workers: int = 1, progress: bool = True,
-           parts: Path | None = None) -> tuple[dict, RecordStats]:
+           parts: Path | None = None, kept: dict | None = None) -> tuple[dict, RecordStats]:
     """Every episode's pairs as stacked schema arrays, in episode order, and the counts.
     ``parts``: a folder (existing) in which each finished episode is kept (:func:`keep_episode`);
-    the episodes already kept there are read, not recorded again."""
+    ``kept``: the episodes already finished ({index: (arrays, counts)}, :func:`kept_episodes` of
+    that folder), not recorded again."""
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
 
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
     episodes = config.episodes()
-    results = {} if parts is None else kept_episodes(parts, len(episodes))
+    results = dict(kept or {})
     todo = {i: task for i, task in enumerate(episodes) if i not in results}
     bar = tqdm(total=len(episodes), initial=len(results), unit="episode", disable=not progress,
                desc="policy-record")
@@ -370,14 +364,15 @@ def cli(argv=None) -> int:
         return fail(prog, f"--out {args.out}: its folder does not exist")
     try:
         parts = resume_parts(args.out, {"config": to_dict(config)}, args.resume)
-        kept = len(kept_episodes(parts, len(config.episodes())))
+        kept = kept_episodes(parts, len(config.episodes()))
     except (OSError, ValueError) as e:           # PartsError is a ValueError
         return fail(prog, str(e))
     if kept:
-        print(f"{prog}: resuming {args.out}: {kept} finished episodes kept in {parts}",
+        print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
               file=sys.stderr)
     try:
-        arrays, stats = record(config, args.workers, progress=not args.no_progress, parts=parts)
+        arrays, stats = record(config, args.workers, progress=not args.no_progress, parts=parts,
+                               kept=kept)
         write_record(args.out, arrays, stats, config, shlex.join([prog, *argv]))
     except KeyboardInterrupt:
         return stopped_keeping(prog, parts, "episode-*.npz")
