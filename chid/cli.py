@@ -40,9 +40,10 @@ def usage_error(prog: str, message: str) -> int:
     return fail(prog, message, USAGE_ERROR)
 
 
-def stopped_keeping(prog: str, parts: Path, pattern: str, message: str | None = None) -> int:
-    """A resumable job (``policy-eval``, ``policy-record``) that stopped with its finished
-    episodes (files ``pattern``) in ``parts`` (:func:`chid.files.resume_parts`): interrupted
+def stopped_keeping(prog: str, parts: Path, pattern: str | tuple[str, ...],
+                    message: str | None = None) -> int:
+    """A resumable job (``policy-eval``, ``policy-record``, ``python -m policy.stop``) that
+    stopped with its finished episodes (files ``pattern``, or any of several) in ``parts`` (:func:`chid.files.resume_parts`): interrupted
     (``message`` None, status :data:`INTERRUPTED`) or failing with ``message``. Says that they
     are kept for ``--resume``; with none, removes the folder and says nothing is kept."""
     from chid.files import remove_if_empty

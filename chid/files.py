@@ -98,10 +98,10 @@ def read_parts(parts: str | os.PathLike, suffix: str, count: int, read) -> dict:
     return kept
 
 
-def remove_if_empty(parts: Path, pattern: str) -> bool:
-    """Remove the folder ``parts`` if it holds no finished part (no file matching ``pattern``):
-    there is nothing to resume. Whether it was removed."""
-    if any(parts.glob(pattern)):
+def remove_if_empty(parts: Path, pattern: str | tuple[str, ...]) -> bool:
+    """Remove the folder ``parts`` if it holds no finished part (no file matching ``pattern``,
+    or any of several): there is nothing to resume. Whether it was removed."""
+    if any(any(parts.glob(g)) for g in ((pattern,) if isinstance(pattern, str) else pattern)):
         return False
     shutil.rmtree(parts, ignore_errors=True)
     return True

@@ -37,17 +37,25 @@ kinds the net never saw, as the test split's are (the shipped policy's stop, wit
 ``--separation-folds`` as well, each of the K groups of kinds is held out in turn and the
 threshold is fitted on all of them, so that it does not rest on one draw of kinds; the net
 written then trains on every kind.
+
+An interrupted fit resumes (``--resume``): every finished greedy episode is kept in
+``OUT.parts`` (:func:`stop_samples`), and so is every trained SeparationNet (which lets go of its
+training episodes there); the same command with ``--resume`` plays only the missing episodes and
+trains only the missing nets. Episodes do not depend on each other, so the fit equals an
+uninterrupted one's.
 """
 from __future__ import annotations
 
 import dataclasses
 import shlex
+import shutil
 import sys
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from chid.files import PartsError, atomic_path, part_path, read_parts
 from policy.actions import PUSH
 
 STOP_SCENES = 2_000_000       # scene indices of the fit (policy.train.HELD_OUT is 1_000_000)
@@ -156,26 +164,56 @@ def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
 def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
                  pushes_per_object: int = 2, first: int = STOP_SCENES,
                  keep_maps: bool = False, keep_contact: bool = False,
-                 progress: str | None = None) -> list[StopEpisode]:
+                 progress: str | None = None, parts: Path | None = None,
+                 tag: str = "fit") -> list[StopEpisode]:
     """The :class:`StopEpisode` of greedy push episodes on ``scenes`` scenes (indices ``first``
     + k, n drawn per scene from ``objects``), each for the whole budget of ``pushes_per_object``
     * n pushes, past separation too (:func:`greedy_push_episode`); ``keep_maps`` keeps every
     state's maps, and ``keep_contact`` (with them) its contact map; ``progress``: a progress
-    bar's label.
+    bar's label. ``parts``: a folder (:func:`chid.files.resume_parts`) in which each finished
+    episode k is kept as ``episode-K.TAG.npz`` (:func:`keep_stop_episode`), and from which those
+    already there are taken instead of played again.
 
     ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
     from tqdm import tqdm
 
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(first,)))
+    kept = kept_stop_episodes(parts, tag, scenes) if parts is not None else {}
     episodes = []
     for k in tqdm(range(scenes), desc=progress, unit="episode", disable=progress is None):
-        n = int(rng.integers(objects[0], objects[1] + 1))
+        n = int(rng.integers(objects[0], objects[1] + 1))   # drawn for kept scenes too
+        if k in kept:
+            if kept[k].n != n or (kept[k].color is None) == keep_maps:
+                raise PartsError(f"{part_path(parts, k, '.' + tag + '.npz')}: not an episode "
+                                 f"of this fit")
+            episodes.append(kept[k])
+            continue
         first_maps = env.reset(seed, n, first + k)
         policy.reset(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, k))))
         episodes.append(record_episode(env, policy, n, first_maps, pushes_per_object,
                                        keep_maps, keep_contact))
+        if parts is not None:
+            keep_stop_episode(parts, tag, k, episodes[-1])
     return episodes
+
+
+def keep_stop_episode(parts: Path, tag: str, k: int, episode: StopEpisode) -> None:
+    """Keep the finished ``episode`` k of the :func:`stop_samples` call ``tag`` in ``parts``, as
+    ``episode-K.TAG.npz`` (its arrays, compressed), atomically."""
+    arrays = {f: v for f, v in episode._asdict().items() if v is not None}
+    with atomic_path(part_path(parts, k, f".{tag}.npz")) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def kept_stop_episodes(parts: Path, tag: str, scenes: int) -> dict[int, StopEpisode]:
+    """The episodes :func:`keep_stop_episode` kept in ``parts`` for the call ``tag`` of
+    ``scenes`` episodes, by index (read without pickle)."""
+    def read(path, k):
+        with np.load(path, allow_pickle=False) as f:
+            return StopEpisode(**{name: f[name] for name in f.files})._replace(n=int(f["n"]))
+
+    return read_parts(parts, f".{tag}.npz", scenes, read)
 
 
 def record_episode(env, policy, n: int, observation, pushes_per_object: int = 2,
@@ -214,8 +252,6 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from chid.files import atomic_path
-
     q = np.concatenate([e.q for e in episodes])
     separated = np.concatenate([e.separated for e in episodes])
     q, separated = q[~np.isnan(q)], separated[~np.isnan(q)]      # NaN: an empty push mask
@@ -244,18 +280,38 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
 
 
 def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, int],
-                      pushes_per_object: int, config):
+                      pushes_per_object: int, config, parts: Path | None = None,
+                      tag: str = "net"):
     """SeparationNet trained (:func:`policy.separation_net.train_separation_net`, ``config``)
     on every state of ``policy``'s greedy push episodes (:func:`stop_samples`, maps kept) on
     ``scenes`` scenes from :data:`policy.separation_config.SEPARATION_SCENES`, and the entries
-    the checkpoint records of it (history, scenes, state counts); the maps are let go here."""
-    from policy.separation_config import SEPARATION_SCENES
+    the checkpoint records of it (history, scenes, state counts); the maps are let go here.
+    ``parts``: the episodes are kept there as :func:`stop_samples` says, and the trained net as
+    ``net-TAG.pt`` (then its episodes are removed); a net already there is read instead."""
+    import torch
 
+    from policy.separation_config import SEPARATION_SCENES
+    from policy.separation_net import separation_net_from_state, separation_net_state
+
+    kept = None if parts is None else parts / f"net-{tag}.pt"
+    if kept is not None and kept.exists():
+        try:
+            state = torch.load(kept, map_location="cpu", weights_only=True)
+            return (separation_net_from_state(state, str(kept)),
+                    {k: state[k] for k in ("history", "scenes", "states", "separated_states")})
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            raise PartsError(f"{kept}: not a SeparationNet of this fit ({e})") from None
     episodes = stop_samples(env, policy, seed, scenes, objects, pushes_per_object,
                             first=SEPARATION_SCENES, keep_maps=True,
                             keep_contact=config.head == "contact",
-                            progress="SeparationNet's episodes")
-    return fit_separation_net(episodes, config, seed)
+                            progress="SeparationNet's episodes", parts=parts, tag=tag)
+    net, trained = fit_separation_net(episodes, config, seed)
+    if kept is not None:
+        with atomic_path(kept) as tmp:
+            torch.save(separation_net_state(net, **trained), tmp)
+        for done in parts.glob(f"episode-*.{tag}.npz"):
+            done.unlink()
+    return net, trained
 
 
 def fit_separation_net(episodes: list[StopEpisode], config, seed: int):
@@ -299,7 +355,8 @@ def separation_episodes(net, episodes: list[StopEpisode], window: int = 1) -> li
 def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = None,
               command: str = "", push_net=None, separation_scenes: int = 0,
               separation_config=None, held_kinds: int = 0, folds: bool = False,
-              random_kinds: int = 0, window: int | None = None, refit: bool = False) -> dict:
+              random_kinds: int = 0, window: int | None = None, refit: bool = False,
+              parts: Path | None = None) -> dict:
     """Fit the stop threshold of ``checkpoint``'s Action-PNet (module docstring) and write the
     checkpoint with it to ``out``; returns the fit. ``push_net``: take Action-PNet from this
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
@@ -326,7 +383,9 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     (:class:`policy.separation_net.SeparationStop`; default
     :data:`policy.separation_config.STOP_WINDOW`); the fit replays it so. ``refit``: keep
     ``checkpoint``'s SeparationNet and fit its threshold again (say, for another ``window``), on
-    the held-out kinds its fit recorded; the net's training options do not apply."""
+    the held-out kinds its fit recorded; the net's training options do not apply. ``parts``: a
+    folder (:func:`chid.files.resume_parts`) that keeps every finished episode and trained net,
+    and from which a resumed fit takes them (:func:`stop_samples`, :func:`train_on_episodes`)."""
     from chid.catalogue import load_catalogue, with_random_kinds
     from chid.sim import Simulation
     from policy.baselines import DQNPolicy
@@ -383,19 +442,21 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         def environment(kinds):           # the reward plays no part here
             return PushGraspEnv(sim, kinds, env_config, make_push_reward("ground_truth"))
 
-        def separation_net(without):
+        def separation_net(without, tag="all"):
             kinds = with_random_kinds(catalogue.without(without), random_kinds, seed)
             return train_on_episodes(environment(kinds), policy, seed,
                                      separation_scenes, config.objects, config.pushes_per_object,
-                                     separation_config or SeparationNetConfig())
+                                     separation_config or SeparationNetConfig(), parts, tag)
 
-        def fit_episodes(kinds, first=STOP_SCENES):
+        def fit_episodes(kinds, first=STOP_SCENES, tag="fit"):
             return stop_samples(environment(kinds), policy, seed, scenes, config.objects,
                                 config.pushes_per_object, first=first,
-                                keep_maps=bool(separation_scenes), progress="stop fit's episodes")
+                                keep_maps=bool(separation_scenes), progress="stop fit's episodes",
+                                parts=parts, tag=tag)
 
         def own_kinds(f, group):          # scenes of the group's kinds alone
-            return fit_episodes(catalogue.without(train_kinds - set(group)), STOP_SCENES + f * scenes)
+            return fit_episodes(catalogue.without(train_kinds - set(group)), STOP_SCENES + f * scenes,
+                                f"fit{f}")
 
         policy = DQNPolicy(env_config, sim.workspace, nets=nets, config=config, stop=False)
         if kept is not None:
@@ -410,7 +471,7 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
         else:                             # each group's kinds judged by a net without them
             episodes = []
             for f, group in enumerate(groups):
-                net, trained = separation_net(group)
+                net, trained = separation_net(group, f"without{f}")
                 episodes += separation_episodes(net, own_kinds(f, group), window)
             if folds:                     # the net written sees every training kind
                 net, trained = separation_net([])
@@ -443,7 +504,9 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
 
 
 def main(argv=None) -> int:
-    from chid.cli import OneLineParser, fail, usage_error
+    from chid.card import file_sha256
+    from chid.cli import OneLineParser, fail, stopped_keeping, usage_error
+    from chid.files import resume_parts
     from policy.separation_config import STOP_WINDOW, SeparationNetConfig
 
     prog = "python -m policy.stop"
@@ -486,6 +549,9 @@ def main(argv=None) -> int:
                    help="keep the checkpoint's SeparationNet and fit its threshold again, on "
                         "the held-out kinds its fit recorded (say, for another "
                         "--separation-window)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted fit: play only the episodes and train only the "
+                        "nets missing from OUT.parts")
     args = p.parse_args(argv)
     if args.separation_refit:
         args.separation = True
@@ -517,9 +583,25 @@ def main(argv=None) -> int:
     out = Path(args.out)
     if out.exists():
         return fail(prog, f"--out {out} exists; choose a new file name")
+    # the job OUT.parts belongs to: its arguments (but where the plot goes) and its inputs' bytes
+    plan = {"arguments": {k: v for k, v in vars(args).items() if k not in ("png", "resume")}}
+    try:
+        plan["checkpoint_sha256"] = file_sha256(args.checkpoint)
+        if args.push_net is not None:
+            plan["push_net_sha256"] = file_sha256(args.push_net)
+        if not out.parent.is_dir():
+            raise OSError(f"--out {out}: its folder does not exist")
+        parts = resume_parts(out, plan, args.resume)
+    except (OSError, ValueError) as e:        # PartsError is a ValueError
+        return fail(prog, str(e))
+    kept = ("episode-*.npz", "net-*.pt")
+    if args.resume:
+        print(f"{prog}: resuming {out}: {sum(1 for g in kept for _ in parts.glob(g))} finished "
+              f"episodes and nets kept in {parts}", file=sys.stderr)
+    command = [a for a in (sys.argv[1:] if argv is None else argv) if a != "--resume"]
     try:
         fit = calibrate(args.checkpoint, out, args.scenes, args.png or out.with_suffix(".png"),
-                        command=f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}",
+                        command=f"{prog} {shlex.join(command)}",
                         push_net=args.push_net,
                         separation_scenes=args.separation_scenes if args.separation else 0,
                         separation_config=SeparationNetConfig(
@@ -528,9 +610,13 @@ def main(argv=None) -> int:
                             head=args.separation_head),
                         held_kinds=args.separation_held_kinds, folds=args.separation_folds,
                         random_kinds=args.separation_random_kinds,
-                        window=args.separation_window, refit=args.separation_refit)
+                        window=args.separation_window, refit=args.separation_refit,
+                        parts=parts)
+    except KeyboardInterrupt:
+        return stopped_keeping(prog, parts, kept)
     except (OSError, ValueError) as e:        # CheckpointError is a ValueError
-        return fail(prog, str(e))
+        return stopped_keeping(prog, parts, kept, str(e))
+    shutil.rmtree(parts)
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"
             else f"p(separated) >= {1 - fit['threshold']:.4f}"
                  + (f" (mean of the last {fit['window']} states)" if fit["window"] > 1 else ""))

@@ -464,3 +464,95 @@ def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, mo
     assert fit["random_kinds"] == 20 and fit["held_kinds"] == sorted(held)
     with pytest.raises(ValueError, match="randomised kinds train SeparationNet"):
         stop.calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, random_kinds=3)
+
+
+def interrupting(monkeypatch, at: int | None):
+    """Count policy.stop.record_episode's calls, raising KeyboardInterrupt at call ``at``."""
+    import policy.stop as stop
+
+    calls, record = [], stop.record_episode
+
+    def counted(*args, **kw):
+        calls.append(1)
+        if len(calls) == at:
+            raise KeyboardInterrupt
+        return record(*args, **kw)
+
+    monkeypatch.setattr(stop, "record_episode", counted)
+    return calls
+
+
+def test_an_interrupted_fit_resumes_playing_only_the_missing_episodes(tmp_path, monkeypatch, capsys):
+    from chid.files import parts_dir
+    from policy.checkpoint import read_checkpoint
+    from policy.stop import main
+
+    tiny_checkpoint(tmp_path / "net.pt")
+    args = ["--checkpoint", str(tmp_path / "net.pt"), "--scenes", "4"]
+    assert main([*args, "--out", str(tmp_path / "whole.pt")]) == 0
+    whole = read_checkpoint(tmp_path / "whole.pt")["stop_fit"]
+    out, parts = tmp_path / "part.pt", parts_dir(tmp_path / "part.pt")
+    capsys.readouterr()
+
+    interrupting(monkeypatch, at=3)
+    assert main([*args, "--out", str(out)]) == 130
+    assert "kept in" in capsys.readouterr().err and not out.exists()
+    kept = sorted(p.name for p in parts.iterdir())
+    assert kept == ["episode-00000.fit.npz", "episode-00001.fit.npz", "plan.json"]
+    before = {p.name: p.read_bytes() for p in parts.iterdir()}
+    # without --resume, or with other settings: one line each, the kept episodes untouched
+    for again in ([*args, "--out", str(out)],
+                  [*args[:-1], "5", "--out", str(out), "--resume"]):
+        assert main(again) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and ("--resume" in err or "other settings" in err)
+        assert {p.name: p.read_bytes() for p in parts.iterdir()} == before
+
+    calls = interrupting(monkeypatch, at=None)
+    assert main([*args, "--out", str(out), "--resume"]) == 0
+    assert len(calls) == 2                                  # episodes 2 and 3 alone
+    fit = read_checkpoint(out)["stop_fit"]
+    assert "--resume" not in fit["command"]
+    assert {**fit, "command": ""} == {**whole, "command": ""}
+    assert not parts.exists()
+
+
+def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypatch):
+    import torch
+
+    import policy.separation_net as separation_net
+    from chid.files import parts_dir, resume_parts
+    from policy.checkpoint import read_checkpoint
+    from policy.separation_config import SeparationNetConfig
+    from policy.stop import calibrate
+
+    tiny_checkpoint(tmp_path / "net.pt")
+    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
+    options = dict(scenes=3, separation_scenes=4, separation_config=small)
+    whole = calibrate(tmp_path / "net.pt", tmp_path / "whole.pt", **options)
+
+    out = tmp_path / "part.pt"
+    interrupting(monkeypatch, at=4 + 2)      # the net's 4 episodes, then 1 of the fit's
+    with pytest.raises(KeyboardInterrupt):
+        calibrate(tmp_path / "net.pt", out, **options, parts=resume_parts(out, {}, False))
+    # the trained net is kept and its episodes let go; the fit's first episode is kept
+    kept = sorted(p.name for p in parts_dir(out).iterdir())
+    assert kept == ["episode-00000.fit.npz", "net-all.pt", "plan.json"]
+
+    def untrained(*args, **kw):
+        raise AssertionError("a kept net was trained again")
+
+    monkeypatch.setattr(separation_net, "train_separation_net", untrained)
+    calls = interrupting(monkeypatch, at=None)
+    fit = calibrate(tmp_path / "net.pt", out, **options, parts=resume_parts(out, {}, True))
+    assert len(calls) == 2 and fit == whole
+    a, b = (read_checkpoint(p)["separation_net"] for p in (tmp_path / "whole.pt", out))
+    assert a["weights"].keys() == b["weights"].keys()
+    assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])
+    assert {k: v for k, v in a.items() if k != "weights"} == {k: v for k, v in b.items()
+                                                                if k != "weights"}
+
+    # a kept file that is not the fit's is refused with the file named
+    (parts_dir(out) / "episode-00001.fit.npz").write_bytes(b"not an episode")
+    with pytest.raises(ValueError, match="episode-00001.fit.npz: not an episode"):
+        calibrate(tmp_path / "net.pt", out, **options, parts=parts_dir(out))
