@@ -43,8 +43,9 @@ def usage_error(prog: str, message: str) -> int:
 def stopped_keeping(prog: str, parts: Path, pattern: str | tuple[str, ...],
                     message: str | None = None) -> int:
     """A resumable job (``policy-eval``, ``policy-record``, ``python -m policy.stop``) that
-    stopped with its finished episodes (files ``pattern``, or any of several) in ``parts`` (:func:`chid.files.resume_parts`): interrupted
-    (``message`` None, status :data:`INTERRUPTED`) or failing with ``message``. Says that they
+    stopped with its finished work (files ``pattern``, or any of several) in ``parts``
+    (:func:`chid.files.resume_parts`): interrupted (``message`` None, status
+    :data:`INTERRUPTED`) or failing with ``message``. Says that they
     are kept for ``--resume``; with none, removes the folder and says nothing is kept."""
     from chid.files import remove_if_empty
 

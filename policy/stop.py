@@ -60,6 +60,7 @@ from policy.actions import PUSH
 
 STOP_SCENES = 2_000_000       # scene indices of the fit (policy.train.HELD_OUT is 1_000_000)
 PUSH_COST = 0.01              # success given up for one push fewer (policy.train's best score)
+KEPT_NET = "policy-stop-kept-separation-net"     # the format of a net an interrupted fit keeps
 
 
 class StopEpisode(NamedTuple):
@@ -179,14 +180,11 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
     from tqdm import tqdm
 
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(first,)))
-    kept = kept_stop_episodes(parts, tag, scenes) if parts is not None else {}
+    ns = [int(rng.integers(objects[0], objects[1] + 1)) for _ in range(scenes)]
+    kept = kept_stop_episodes(parts, tag, ns, keep_maps) if parts is not None else {}
     episodes = []
-    for k in tqdm(range(scenes), desc=progress, unit="episode", disable=progress is None):
-        n = int(rng.integers(objects[0], objects[1] + 1))   # drawn for kept scenes too
+    for k, n in enumerate(tqdm(ns, desc=progress, unit="episode", disable=progress is None)):
         if k in kept:
-            if kept[k].n != n or (kept[k].color is None) == keep_maps:
-                raise PartsError(f"{part_path(parts, k, '.' + tag + '.npz')}: not an episode "
-                                 f"of this fit")
             episodes.append(kept[k])
             continue
         first_maps = env.reset(seed, n, first + k)
@@ -206,14 +204,20 @@ def keep_stop_episode(parts: Path, tag: str, k: int, episode: StopEpisode) -> No
         np.savez_compressed(f, **arrays)
 
 
-def kept_stop_episodes(parts: Path, tag: str, scenes: int) -> dict[int, StopEpisode]:
-    """The episodes :func:`keep_stop_episode` kept in ``parts`` for the call ``tag`` of
-    ``scenes`` episodes, by index (read without pickle)."""
+def kept_stop_episodes(parts: Path, tag: str, ns: list[int],
+                       keep_maps: bool) -> dict[int, StopEpisode]:
+    """The episodes :func:`keep_stop_episode` kept in ``parts`` for the call ``tag`` whose
+    episode k has ``ns[k]`` objects (and maps where ``keep_maps``), by index, read without
+    pickle; :class:`chid.files.PartsError` for a file that is not one of them."""
     def read(path, k):
         with np.load(path, allow_pickle=False) as f:
-            return StopEpisode(**{name: f[name] for name in f.files})._replace(n=int(f["n"]))
+            episode = StopEpisode(**{name: f[name] for name in f.files})._replace(n=int(f["n"]))
+        if episode.n != ns[k] or (episode.color is not None) != keep_maps:
+            raise ValueError(f"it holds n = {episode.n}{' with maps' * (episode.color is not None)}, "
+                             f"not n = {ns[k]}{' with maps' * keep_maps}")
+        return episode
 
-    return read_parts(parts, f".{tag}.npz", scenes, read)
+    return read_parts(parts, f".{tag}.npz", len(ns), read)
 
 
 def record_episode(env, policy, n: int, observation, pushes_per_object: int = 2,
@@ -292,15 +296,15 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
 
     from policy.separation_config import SEPARATION_SCENES
     from policy.separation_net import separation_net_from_state, separation_net_state
+    from prnet.checkpoint import read_plain_checkpoint
 
     kept = None if parts is None else parts / f"net-{tag}.pt"
     if kept is not None and kept.exists():
-        try:
-            state = torch.load(kept, map_location="cpu", weights_only=True)
-            return (separation_net_from_state(state, str(kept)),
-                    {k: state[k] for k in ("history", "scenes", "states", "separated_states")})
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            raise PartsError(f"{kept}: not a SeparationNet of this fit ({e})") from None
+        state = read_plain_checkpoint(kept, KEPT_NET, 1, "SeparationNet kept by a stop fit",
+                                      "python -m policy.stop", PartsError)
+        if not isinstance(state.get("net"), dict) or not isinstance(state.get("trained"), dict):
+            raise PartsError(f"{kept}: a damaged SeparationNet (no net or no training record)")
+        return separation_net_from_state(state["net"], str(kept)), state["trained"]
     episodes = stop_samples(env, policy, seed, scenes, objects, pushes_per_object,
                             first=SEPARATION_SCENES, keep_maps=True,
                             keep_contact=config.head == "contact",
@@ -308,7 +312,8 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
     net, trained = fit_separation_net(episodes, config, seed)
     if kept is not None:
         with atomic_path(kept) as tmp:
-            torch.save(separation_net_state(net, **trained), tmp)
+            torch.save({"format": KEPT_NET, "version": 1, "net": separation_net_state(net),
+                        "trained": trained}, tmp)
         for done in parts.glob(f"episode-*.{tag}.npz"):
             done.unlink()
     return net, trained

@@ -552,7 +552,19 @@ def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypat
     assert {k: v for k, v in a.items() if k != "weights"} == {k: v for k, v in b.items()
                                                                 if k != "weights"}
 
-    # a kept file that is not the fit's is refused with the file named
+    # a kept file that is not the fit's is refused with the file named: another n, or damaged
+    first = parts_dir(out) / "episode-00000.fit.npz"
+    with np.load(first) as f:
+        arrays = {k: f[k] for k in f.files}
+    good = first.read_bytes()
+    np.savez(first, **{**arrays, "n": arrays["n"] + 1})
+    with pytest.raises(ValueError, match="episode-00000.fit.npz: not an episode .*it holds n ="):
+        calibrate(tmp_path / "net.pt", out, **options, parts=parts_dir(out))
+    first.write_bytes(good)
     (parts_dir(out) / "episode-00001.fit.npz").write_bytes(b"not an episode")
     with pytest.raises(ValueError, match="episode-00001.fit.npz: not an episode"):
+        calibrate(tmp_path / "net.pt", out, **options, parts=parts_dir(out))
+    # and so is a damaged kept net, read before any episode
+    (parts_dir(out) / "net-all.pt").write_bytes(b"not a net")
+    with pytest.raises(ValueError, match=r"net-all\.pt: (refused|not a readable)"):
         calibrate(tmp_path / "net.pt", out, **options, parts=parts_dir(out))
