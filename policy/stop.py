@@ -590,6 +590,9 @@ def main(argv=None) -> int:
         return fail(prog, f"--out {out} exists; choose a new file name")
     # the job OUT.parts belongs to: its arguments (but where the plot goes) and its inputs' bytes
     plan = {"arguments": {k: v for k, v in vars(args).items() if k not in ("png", "resume")}}
+    for flag, path in (("--checkpoint", args.checkpoint), ("--push-net", args.push_net)):
+        if path is not None and not Path(path).is_file():
+            return fail(prog, f"{flag} {path}: no such checkpoint")
     try:
         plan["checkpoint_sha256"] = file_sha256(args.checkpoint)
         if args.push_net is not None:

@@ -568,3 +568,20 @@ def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypat
     (parts_dir(out) / "net-all.pt").write_bytes(b"not a net")
     with pytest.raises(ValueError, match=r"net-all\.pt: (refused|not a readable)"):
         calibrate(tmp_path / "net.pt", out, **options, parts=parts_dir(out))
+
+
+def test_a_missing_checkpoint_or_out_folder_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    from policy.stop import main
+
+    tiny_checkpoint(tmp_path / "net.pt")
+    for argv, message in (
+            (["--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o.pt")],
+             "--checkpoint " + str(tmp_path / "none.pt") + ": no such checkpoint"),
+            (["--checkpoint", str(tmp_path / "net.pt"), "--push-net", str(tmp_path / "none.pt"),
+              "--out", str(tmp_path / "o.pt")], "--push-net " + str(tmp_path / "none.pt")),
+            (["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "no" / "o.pt")],
+             "its folder does not exist")):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["net.pt"]
