@@ -6,7 +6,7 @@ this machine, one process, policy-train's torch threads (``--threads``, default 
     python bench/dqn_step.py --push-steps 100 --grasp-steps 0 --reward prnet
 
 ``--reward prnet`` uses an untrained PR-Net of the prnet CPU presets' architecture (its cost is
-that of a trained one). Steps run through :class:`policy.train.Trainer`, the loop policy-train
+that of a trained one). Steps run through :class:`policy.learning.trainer.Trainer`, the loop policy-train
 runs; the update's parts are then timed one by one on replayed batches.
 """
 import argparse
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from policy.dqn import batch_target, executed_q, to_tensors
-from policy.dqn_config import PRESETS, TrainConfig
-from policy.train import DEFAULT_THREADS, KINDS, Trainer
+from policy.learning.dqn import batch_target, executed_q, to_tensors
+from policy.config import PRESETS, TrainConfig
+from policy.learning.trainer import DEFAULT_THREADS, KINDS, Trainer
 
 
 def main():

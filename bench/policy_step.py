@@ -10,10 +10,10 @@ import numpy as np
 
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
-from policy.actions import GRASP, PUSH
-from policy.baselines import make_policy
-from policy.env import EnvConfig, PushGraspEnv
-from policy.evaluate import EvalConfig, run_episode
+from policy.task.actions import GRASP, PUSH
+from policy.agents.registry import make_policy
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.evaluation.protocol import EvalConfig, run_episode
 
 
 def main():

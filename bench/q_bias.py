@@ -20,19 +20,19 @@ import torch
 
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
-from policy.baselines import DQNPolicy
-from policy.checkpoint import load_nets
-from policy.env import EnvConfig, PushGraspEnv
-from policy.rewards import make_push_reward
-from policy.shipped import shipped_checkpoint
-from policy.stop import greedy_push_episode
+from policy.agents.learned import DQNPolicy
+from policy.nets.checkpoint import load_nets
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.rewards import make_push_reward
+from policy.release.shipped import shipped_checkpoint
+from policy.learning.stop_fit import greedy_push_episode
 
 SCENES = 3_000_000      # scene indices past training's, the evaluation's and the stop fit's
 
 
 def episode_rows(env, policy, n: int, scene: int, seed: int, config) -> list[tuple]:
     """(Q(s, a), max masked Q, reward, separated before the push, G) per push of one episode,
-    the episode as a training one (:func:`policy.stop.greedy_push_episode`)."""
+    the episode as a training one (:func:`policy.learning.stop_fit.greedy_push_episode`)."""
     env.reset(seed, n, scene)
     policy.reset(np.random.default_rng(scene))
     rows = [[policy.last_q_action, policy.last_q_max, step.reward, separated]

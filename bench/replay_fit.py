@@ -33,11 +33,11 @@ import torch
 import torch.nn.functional as F
 
 from chid.schema import DEPTH_SCALE_M
-from policy.actions import PUSH, action_angle
-from policy.checkpoint import read_checkpoint
-from policy.dqn import make_optimizer
-from policy.dqn_config import DQNConfig, QNetConfig
-from policy.qnet import QNet
+from policy.task.actions import PUSH, action_angle
+from policy.nets.checkpoint import read_checkpoint
+from policy.learning.dqn import make_optimizer
+from policy.config import DQNConfig, QNetConfig
+from policy.nets.qnet import QNet
 
 STRIDE8 = QNetConfig(trunk="compact", input_size=64, compact_channels=(8, 16, 32), head_channels=32)
 STRIDE4 = dataclasses.replace(STRIDE8, compact_channels=(16, 32, 64), compact_strides=(2, 2, 1))
@@ -92,7 +92,7 @@ def fit(name, data, train, test, seed: int, steps: int | None = None
 def trained_q(checkpoint, data) -> None:
     """The run's own Action-PNet on its replay: mean Q at the executed pixel per reward value,
     and the in-sample ROC-AUC (what the trained net has learned of the rewards it was fed)."""
-    from policy.checkpoint import load_nets
+    from policy.nets.checkpoint import load_nets
 
     net = load_nets(checkpoint)[1][PUSH]
     angles = torch.as_tensor(action_angle(PUSH, np.arange(net.config.rotations)), dtype=torch.float32)

@@ -3,7 +3,7 @@ never saw, measured without the test split.
 
 The 15 training kinds are split in two: SeparationNet trains on greedy push episodes of scenes
 made of 10 of them (kinds A) and its threshold is fitted on other A scenes, as ``python -m
-policy.stop --separation`` does on all 15; it is then judged on scenes made of the other 5
+policy.learning.stop_fit --separation`` does on all 15; it is then judged on scenes made of the other 5
 (kinds B), which the push net saw in training but SeparationNet did not. The test split's kinds
 are unseen by both nets; B is the nearest check that leaves them unseen. For each variant of
 the net's config the report gives, on the A fit episodes and on the B episodes, the share of
@@ -24,13 +24,13 @@ import torch
 
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
-from policy.baselines import DQNPolicy
-from policy.checkpoint import load_nets
-from policy.env import EnvConfig, PushGraspEnv
-from policy.rewards import make_push_reward
-from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
-from policy.shipped import shipped_checkpoint
-from policy.stop import (STOP_SCENES, fit_separation_net, fit_threshold, held_out_kinds,
+from policy.agents.learned import DQNPolicy
+from policy.nets.checkpoint import load_nets
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.rewards import make_push_reward
+from policy.config import SEPARATION_SCENES, SeparationNetConfig
+from policy.release.shipped import shipped_checkpoint
+from policy.learning.stop_fit import (STOP_SCENES, fit_separation_net, fit_threshold, held_out_kinds,
                          replayed, separation_episodes, stop_samples)
 
 TRANSFER_SCENES = 5_000_000     # the B episodes' scene indices (past SeparationNet's and the fit's)

@@ -59,10 +59,10 @@ def replay_checkpoint(path):
     import numpy as np
     import torch
 
-    from policy.checkpoint import save_checkpoint
-    from policy.dqn_config import PRESETS, TrainConfig
-    from policy.qnet import QNet
-    from policy.replay import PrioritizedReplay
+    from policy.nets.checkpoint import save_checkpoint
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
+    from policy.learning.replay import PrioritizedReplay
 
     p = PRESETS["cpu"]
     replay = PrioritizedReplay(p.replay)

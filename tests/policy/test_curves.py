@@ -1,8 +1,8 @@
 """Training curves from metrics rows: the phase's own steps, the running mean."""
 import numpy as np
 
-from policy.actions import GRASP, PUSH
-from policy.curves import curve_points, running_mean
+from policy.task.actions import GRASP, PUSH
+from policy.evaluation.curves import curve_points, running_mean
 
 
 def test_curve_points_count_the_phases_own_steps():

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from chid.push import direction_angle
-from policy.dqn import (
+from policy.learning.dqn import (
     dqn_loss,
     epsilon,
     make_optimizer,
@@ -19,9 +19,9 @@ from policy.dqn import (
     to_tensors,
     update,
 )
-from policy.dqn_config import PRESETS, DQNConfig, QNetConfig, ReplayConfig
-from policy.qnet import QNet
-from policy.replay import PrioritizedReplay
+from policy.config import PRESETS, DQNConfig, QNetConfig, ReplayConfig
+from policy.nets.qnet import QNet
+from policy.learning.replay import PrioritizedReplay
 
 
 def test_epsilon_anneals_from_0_4_to_0_1():

@@ -5,13 +5,13 @@ import pytest
 from chid.catalogue import load_catalogue
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
-from policy.actions import GRASP, PUSH, Action
-from policy.env import EnvConfig, PushGraspEnv
-from policy.grasp import GraspConfig, plan_grasp
-from policy.grasp_trials import main as grasp_trials_main
-from policy.grasp_trials import run_trials
-from policy.masks import object_mask
-from policy.nms import nms_confidence
+from policy.task.actions import GRASP, PUSH, Action
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.grasp import GraspConfig, plan_grasp
+from policy.evaluation.grasp_trials import main as grasp_trials_main
+from policy.evaluation.grasp_trials import run_trials
+from policy.task.masks import object_mask
+from policy.task.nms import nms_confidence
 
 
 @pytest.fixture(scope="module")
@@ -147,8 +147,8 @@ def test_push_mask_starts_are_not_blocked_on_packed_scenes(env):
     start in eight does (26 of 200)."""
     from chid.push import push_band_mask
     from chid.sim import pb
-    from policy.actions import action_angle
-    from policy.masks import push_mask
+    from policy.task.actions import action_angle
+    from policy.task.masks import push_mask
 
     sim, rng = env.sim, np.random.default_rng(0)
     train = PushGraspEnv(sim, env.catalogue, EnvConfig(split="train"))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from chid.config import from_dict
-from policy.actions import Action
-from policy.baselines import LEARNED_POLICIES, POLICIES, make_policy
-from policy.evaluate import (PUSHES_STD_DDOF, EvalConfig, cli, evaluate, grasp_ratio,
+from policy.task.actions import Action
+from policy.agents.registry import LEARNED, SCRIPTED, make_policy
+from policy.evaluation.protocol import (PUSHES_STD_DDOF, EvalConfig, cli, evaluate, grasp_ratio,
                              policy_arguments, results_table, run_episode, summarize)
 from tests.kill import kill_9_when
 
@@ -80,7 +80,7 @@ def test_a_foreign_or_damaged_dqn_checkpoint_is_one_line(tmp_path, capsys):
     import torch
 
     from chid.config import to_dict
-    from policy.dqn_config import TrainConfig
+    from policy.config import TrainConfig
     torch.save({"format": "prnet-checkpoint", "version": 1}, tmp_path / "prnet.pt")
     torch.save({"format": "policy-dqn-checkpoint", "version": 1, "config": to_dict(TrainConfig()),
                 "nets": {"push": {}, "grasp": {}}}, tmp_path / "empty.pt")
@@ -105,9 +105,9 @@ RESUME_ARGV = ["--policy", "random", "--objects", "3", "4", "--scenes-per-n", "2
 
 
 def interrupt_at(monkeypatch, call):
-    """policy.evaluate.play_episode raising KeyboardInterrupt (Ctrl-C) at its ``call``-th call;
+    """policy.evaluation.protocol.play_episode raising KeyboardInterrupt (Ctrl-C) at its ``call``-th call;
     returns the list of the (n, scene) it was called with."""
-    import policy.evaluate as evaluate
+    import policy.evaluation.protocol as evaluate
 
     played, play = [], evaluate.play_episode
 
@@ -151,7 +151,7 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_results(tmp_path, capsy
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_results(tmp_path):
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert cli(RESUME_ARGV + ["--out", str(whole)]) == 0
-    cmd = [sys.executable, "-m", "policy.evaluate", *RESUME_ARGV, "--out", str(killed)]
+    cmd = [sys.executable, "-m", "policy.evaluation.protocol", *RESUME_ARGV, "--out", str(killed)]
     target = tmp_path / "killed.parts" / "episode-00001.json"
     kill_9_when(cmd, target, 120)
     assert not killed.exists(), "the run finished before it could be killed"
@@ -196,8 +196,8 @@ def test_an_unfinished_run_resumes_only_with_its_own_settings_and_episodes(tmp_p
 
 
 def test_policy_registry():
-    assert set(POLICIES) == {"grasp-only", "random", "heuristic"}       # the scripted ones
-    assert set(LEARNED_POLICIES) == {"dqn"}
+    assert set(SCRIPTED) == {"grasp-only", "random", "heuristic"}       # the scripted ones
+    assert set(LEARNED) == {"dqn"}
     with pytest.raises(ValueError, match="choose from"):
         make_policy("nonsense")
 
@@ -206,9 +206,9 @@ def test_policy_registry():
 def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsys):
     import dataclasses
 
-    from policy.checkpoint import save_checkpoint
-    from policy.dqn_config import PRESETS, TrainConfig
-    from policy.qnet import QNet
+    from policy.nets.checkpoint import save_checkpoint
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
 
     # untrained nets, a stop threshold below every Q: the learned stop never fires, so the
     # push phase runs to --max-pushes even where the oracle would have stopped
@@ -244,11 +244,11 @@ def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_pus
                                                                                     capsys):
     import dataclasses
 
-    from policy.checkpoint import save_checkpoint
-    from policy.dqn_config import PRESETS, TrainConfig
-    from policy.qnet import QNet
-    from policy.separation_config import SeparationNetConfig
-    from policy.separation_net import SeparationNet, separation_net_state
+    from policy.nets.checkpoint import save_checkpoint
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
+    from policy.config import SeparationNetConfig
+    from policy.nets.separation_net import SeparationNet, separation_net_state
 
     # Q never stops (stop_q below every Q), SeparationNet always does (stop_p = 0)
     p = PRESETS["cpu"]

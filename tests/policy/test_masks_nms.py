@@ -4,10 +4,10 @@ import pytest
 
 from chid.config import LabelConfig, PhysicsConfig, PushConfig
 from chid.workspace import Workspace
-from policy.actions import GRASP, PUSH
-from policy.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
+from policy.task.actions import GRASP, PUSH
+from policy.task.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
                           push_mask, pusher_band_px)
-from policy.nms import NMSConfig, box_occupancy, nms_confidence, policy_nms
+from policy.task.nms import NMSConfig, box_occupancy, nms_confidence, policy_nms
 
 S = 224
 WS = Workspace()
@@ -87,8 +87,8 @@ def test_jaw_axis_crosses_a_square_at_its_faces():
 
 
 def test_heuristic_distances_come_from_the_configs():
-    from policy.baselines import SeparationHeuristic
-    from policy.env import EnvConfig
+    from policy.agents.scripted import SeparationHeuristic
+    from policy.task.env import EnvConfig
 
     h = SeparationHeuristic()
     # chid's clearance cap 0.02 m, the push length 0.15 m and the 8 cm edge margin at 0.0035 m/px
@@ -100,7 +100,7 @@ def test_heuristic_distances_come_from_the_configs():
 
 
 def test_heuristic_pushes_away_from_the_crowd_but_not_off_the_table():
-    from policy.baselines import SeparationHeuristic
+    from policy.agents.scripted import SeparationHeuristic
 
     h = SeparationHeuristic()
     away = np.array([0.0, 1.0])                      # +col, +x
@@ -201,8 +201,8 @@ def test_policy_nms_rejects_an_empty_mask():
 def test_finger_boxes_go_where_the_planned_fingers_go():
     # a tissue box (11.5 cm square = 33 px) alone: the released boxes, 10-16 px from the centre,
     # lie on the box itself at every angle; the fingers open to its extent and stand free
-    from policy.grasp import GraspConfig, opening_px
-    from policy.actions import grasp_angle
+    from policy.task.grasp import GraspConfig, opening_px
+    from policy.task.actions import grasp_angle
     d = heightmap((96, 129, 96, 129), h=0.125)
     obj = object_mask(d)
     centre = [(112, 112)]
@@ -228,7 +228,7 @@ def test_finger_boxes_go_where_the_planned_fingers_go():
 
 def test_push_edge_mask_keeps_pushes_whose_pusher_ends_inside_the_margin():
     from chid.push import direction_angle
-    from policy.masks import push_edge_mask
+    from policy.task.masks import push_edge_mask
 
     ws = Workspace()
     mask = np.zeros((ws.size, ws.size), bool)
@@ -262,8 +262,9 @@ def test_policy_nms_with_a_mask_per_direction_never_picks_an_excluded_direction(
 
 
 def test_q_map_policies_do_not_repeat_an_action_that_changed_nothing():
-    from policy.baselines import DQNPolicy, QMapPolicy
-    from policy.env import Observation
+    from policy.agents.learned import DQNPolicy
+    from policy.agents.base import QMapPolicy
+    from policy.task.env import Observation
 
     rows, cols = np.mgrid[:S, :S]
     q = np.stack([0.01 * d - 1e-4 * np.hypot(rows - 110, cols - 95) for d in range(16)])

@@ -7,8 +7,8 @@ from torch import nn
 from torchvision import models
 
 from chid.push import NUM_DIRECTIONS, direction_angle
-from policy.dqn_config import PRESETS, QNetConfig
-from policy.qnet import (
+from policy.config import PRESETS, QNetConfig
+from policy.nets.qnet import (
     QNet,
     load_pretrained,
     parameter_count,
@@ -38,7 +38,7 @@ def test_rotating_and_rotating_back_keeps_a_map_within_interpolation_error():
 def test_the_cached_rotation_grids_are_affine_grid_of_the_headings_in_any_order():
     import torch.nn.functional as F
 
-    from policy.qnet import _rotation_grid
+    from policy.nets.qnet import _rotation_grid
 
     def direct(angles, inverse):
         c, s = torch.cos(angles), torch.sin(angles)

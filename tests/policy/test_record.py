@@ -8,7 +8,7 @@ from chid import schema
 from chid.config import GenerateConfig
 from chid.separation import push_label
 from chid.validate import validate
-from policy.record import RECORD_ATTR, RecordConfig, cli
+from policy.evaluation.record import RECORD_ATTR, RecordConfig, cli
 
 TINY = ["--policy", "random", "heuristic", "--objects", "3", "3", "--scenes-per-n", "2",
         "--pushes", "3", "--no-progress"]
@@ -80,7 +80,7 @@ def test_an_interrupted_recording_resumes_to_the_same_pairs(recorded, tmp_path, 
                                                             monkeypatch):
     import h5py
 
-    import policy.record as record
+    import policy.evaluation.record as record
 
     calls, run = [], record._run
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy.dqn_config import ReplayConfig
-from policy.replay import FIELDS, PrioritizedReplay, SumTree, beta
+from policy.config import ReplayConfig
+from policy.learning.replay import FIELDS, PrioritizedReplay, SumTree, beta
 
 SIZE = 16
 

@@ -7,11 +7,11 @@ import pytest
 
 from chid.config import to_dict
 from chid.files import write_csv, write_json
-from policy import paper_tables
-from policy.dqn_config import TrainConfig
-from policy.evaluate import EvalConfig, write_results
-from policy.results import cli
-from policy.train import METRIC_FIELDS
+from policy.evaluation import paper_tables
+from policy.config import TrainConfig
+from policy.evaluation.protocol import EvalConfig, write_results
+from policy.evaluation.results import cli
+from policy.learning.trainer import METRIC_FIELDS
 
 OUT_FILES = ["grasp.png", "pushes.png", "results.csv", "separation.png", "sources.json",
              "tables.md"]
@@ -246,8 +246,8 @@ def test_folders_it_cannot_use_are_refused_in_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_tiny_policy_eval_and_policy_train_runs(tmp_path, capsys):
-    from policy.evaluate import cli as policy_eval
-    from policy.train import cli as policy_train
+    from policy.evaluation.protocol import cli as policy_eval
+    from policy.learning.trainer import cli as policy_train
 
     folders = []
     for policy in ("random", "heuristic", "grasp-only"):

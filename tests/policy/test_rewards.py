@@ -4,9 +4,9 @@ import pytest
 
 from chid.config import LabelConfig
 from chid.workspace import Workspace
-from policy.actions import PUSH, Action
-from policy.env import Observation
-from policy.rewards import (RewardConfig, angle_difference, change_pixels, grasp_reward,
+from policy.task.actions import PUSH, Action
+from policy.task.env import Observation
+from policy.task.rewards import (RewardConfig, angle_difference, change_pixels, grasp_reward,
                             ground_truth_reward, local_max_q, local_q_reward, local_radius_px,
                             make_push_reward, push_reward, ring_occupancy, ring_px, ring_reward,
                             scene_changed)
@@ -188,16 +188,16 @@ def test_an_episode_with_the_ground_truth_reward_does_not_import_torch():
 
     code = """
 import sys
-import policy.baselines, policy.env, policy.evaluate
+import policy.agents.registry, policy.task.env, policy.evaluation.protocol
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
-from policy.rewards import make_push_reward
-config = policy.evaluate.EvalConfig(policy="heuristic", objects=(3, 3), scenes_per_n=1,
+from policy.task.rewards import make_push_reward
+config = policy.evaluation.protocol.EvalConfig(policy="heuristic", objects=(3, 3), scenes_per_n=1,
                                     max_pushes=2, grasps_per_object=1)
 sim = Simulation()
-env = policy.env.PushGraspEnv(sim, load_catalogue(None), config.env_config(),
+env = policy.task.env.PushGraspEnv(sim, load_catalogue(None), config.env_config(),
                               make_push_reward("ground_truth"))
-row = policy.evaluate.run_episode(env, policy.baselines.make_policy("heuristic"), config, 3, 0)
+row = policy.evaluation.protocol.run_episode(env, policy.agents.registry.make_policy("heuristic"), config, 3, 0)
 assert row["pushes"] + row["grasp_attempts"] > 0, row
 print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision")))
 """
@@ -207,7 +207,7 @@ print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision
 
 
 def test_final_reward_is_model_1():
-    from policy.rewards import final_reward
+    from policy.task.rewards import final_reward
     cfg = RewardConfig()
     assert final_reward(obs(0.4), obs(1.0), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.5  # the separating push
     assert final_reward(obs(0.4), obs(0.9), PUSH_ACTION, 0, cfg, LABEL, WS) == 0.0  # progress: no reward

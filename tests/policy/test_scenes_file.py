@@ -11,9 +11,9 @@ import pytest
 from chid.catalogue import load_catalogue
 from chid.geometry import quaternion_matrix
 from chid.sim import Simulation
-from policy.env import EnvConfig, PushGraspEnv
-from policy.evaluate import cli
-from policy.scenes_file import (FIELD_BY_PATH, FIELDS, FORMAT, SAMPLE, TYPES, VERSION,
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.evaluation.protocol import cli
+from policy.task.scenes_file import (FIELD_BY_PATH, FIELDS, FORMAT, SAMPLE, TYPES, VERSION,
                                 BenchmarkScene, SceneObject, ScenesFileError, fields_markdown,
                                 load_scenes, scene_from_sim, write_scenes)
 
@@ -202,7 +202,7 @@ def test_policy_eval_refuses_bad_scene_files_in_one_line(tmp_path, capsys):
 
 def test_a_scene_that_fails_to_settle_stops_the_run_with_its_name():
     """play_episode turns reset_to's ValueError into a ScenesFileError naming file and scene."""
-    from policy.evaluate import EvalConfig, play_episode
+    from policy.evaluation.protocol import EvalConfig, play_episode
 
     class Env:
         sim = type("Sim", (), {"steps": 0})()
@@ -222,7 +222,7 @@ def test_a_mesh_of_ones_own_enters_through_the_files_catalogue(tmp_path):
     manifest reachable."""
     import trimesh
 
-    from policy.evaluate import EvalConfig, config_for_scenes
+    from policy.evaluation.protocol import EvalConfig, config_for_scenes
 
     (tmp_path / "meshes").mkdir()
     trimesh.creation.box((0.05, 0.04, 0.03)).export(tmp_path / "meshes" / "brick.obj")

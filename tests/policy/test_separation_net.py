@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from policy.separation_config import SeparationNetConfig
-from policy.separation_net import (
+from policy.config import SeparationNetConfig
+from policy.nets.separation_net import (
     SeparationNet,
     _dihedral,
     prepare,
@@ -130,7 +130,7 @@ def test_only_the_contact_head_trains_on_contact_maps():
 
 
 def test_colour_augmentation_permutes_and_scales_colour_and_keeps_depth():
-    from policy.separation_net import _color_augment
+    from policy.nets.separation_net import _color_augment
 
     rng = np.random.default_rng(3)
     color = np.zeros((2, 16, 16, 3), np.uint8)

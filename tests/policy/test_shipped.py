@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from policy.checkpoint import (KINDS, CheckpointError, load_nets, load_separation,
+from policy.nets.checkpoint import (KINDS, CheckpointError, load_nets, load_separation,
                                read_checkpoint, save_checkpoint)
-from policy.dqn_config import PRESETS, TrainConfig
-from policy.qnet import QNet
-from policy.shipped import (EVAL_COLUMNS, check_observation, check_values, export, main,
+from policy.config import PRESETS, TrainConfig
+from policy.nets.qnet import QNet
+from policy.release.shipped import (EVAL_COLUMNS, check_observation, check_values, export, main,
                             read_eval, shipped_checkpoint)
 
 
@@ -22,7 +22,7 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert not {"targets", "optimizers", "replay", "rng", "torch_rng"} & set(state)
     config, _ = load_nets(path)
     assert config.preset_name == "cpu-112" and config.reward == "prnet"    # data_cards/dqn-cpu.md
-    fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.stop --separation)
+    fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.learning.stop_fit --separation)
     assert fit["statistic"] == "1 - p(separated)" and 0 < fit["success"] <= fit["oracle_success"]
     net, stop_p, _ = load_separation(path)
     assert stop_p == pytest.approx(1 - fit["threshold"]) and 0 < stop_p < 1
@@ -52,9 +52,10 @@ def test_the_shipped_nets_reproduce_their_recorded_q_values():
 def test_the_shipped_policy_acts_inside_its_masks():
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
-    from policy.baselines import DQNPolicy, make_policy
-    from policy.env import EnvConfig, PushGraspEnv
-    from policy.rewards import make_push_reward
+    from policy.agents.learned import DQNPolicy
+    from policy.agents.registry import make_policy
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.task.rewards import make_push_reward
 
     sim = Simulation()
     try:
@@ -110,7 +111,7 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
         assert state["check"][kind] == check_values(load_nets(ckpt)[1])[kind]
     text = card.read_text()
     assert text.startswith("---\n") and "separation success" in text and "| 96 |" in text
-    assert "python -m policy.shipped --checkpoint" in text
+    assert "python -m policy.release.shipped --checkpoint" in text
     assert "TD target max of the target net" in text   # the cpu preset's target
     assert "-0.1 for a push that changes nothing, -5 for a push-out (the paper's)" in text
 
@@ -128,8 +129,8 @@ def test_the_card_says_where_the_push_reward_values_are_not_the_papers(tmp_path)
                          ids=["pool", "contact+held-kinds", "contact+folds"])
 def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys, contact,
                                                                  folds):
-    from policy.separation_config import SeparationNetConfig
-    from policy.separation_net import SeparationNet, separation_net_state
+    from policy.config import SeparationNetConfig
+    from policy.nets.separation_net import SeparationNet, separation_net_state
 
     p = PRESETS["cpu"]
     torch.manual_seed(0)
@@ -139,7 +140,7 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
                 "val_accuracy": 0.875}]
     fit = {"threshold": 0.4, "success": 0.5, "pushes_mean": 5.0, "oracle_success": 0.6,
            "separated_recall": 0.9, "unseparated_recall": 0.95, "states": 100,
-           "separated_states": 30, "episodes": 10, "command": "python -m policy.stop --separation",
+           "separated_states": 30, "episodes": 10, "command": "python -m policy.learning.stop_fit --separation",
            "statistic": "1 - p(separated)",
            "held_kinds": ["apple", "mug"] if contact and not folds else [],
            "folds": [["apple", "mug"], ["bowl"]] if folds else None}

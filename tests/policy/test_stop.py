@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from policy.stop import StopEpisode, fit_threshold, stop_outcome
+from policy.learning.stop_fit import StopEpisode, fit_threshold, stop_outcome
 
 
 def episode(n, q, separated):
@@ -72,9 +72,9 @@ def test_no_episodes_are_refused():
 def tiny_checkpoint(path, objects=(1, 2)):
     import torch
 
-    from policy.checkpoint import save_checkpoint
-    from policy.dqn_config import PRESETS, TrainConfig
-    from policy.qnet import QNet
+    from policy.nets.checkpoint import save_checkpoint
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
 
     torch.manual_seed(0)
     p = PRESETS["cpu"]
@@ -85,9 +85,9 @@ def tiny_checkpoint(path, objects=(1, 2)):
 
 @pytest.mark.slow
 def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path, capsys):
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import load_nets, read_checkpoint
-    from policy.stop import main
+    from policy.agents.learned import DQNPolicy
+    from policy.nets.checkpoint import load_nets, read_checkpoint
+    from policy.learning.stop_fit import main
 
     config = tiny_checkpoint(tmp_path / "net.pt")     # n = 1 is separated from the start
     out = tmp_path / "stopped.pt"
@@ -107,10 +107,10 @@ def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path
 
 
 def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
-    from policy.checkpoint import save_checkpoint
-    from policy.dqn_config import PRESETS, TrainConfig
-    from policy.qnet import QNet
-    from policy.stop import main
+    from policy.nets.checkpoint import save_checkpoint
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
+    from policy.learning.stop_fit import main
 
     p = PRESETS["cpu"]
     nets = {k: QNet(p.qnet) for k in ("push", "grasp")}
@@ -126,9 +126,9 @@ def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
 def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
     import torch
 
-    from policy.separation_config import SeparationNetConfig
-    from policy.separation_net import SeparationNet, separated_probability
-    from policy.stop import separation_episodes
+    from policy.config import SeparationNetConfig
+    from policy.nets.separation_net import SeparationNet, separated_probability
+    from policy.learning.stop_fit import separation_episodes
 
     torch.manual_seed(0)
     net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,))).eval()
@@ -147,7 +147,7 @@ def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
 
 
 def test_the_windowed_mean_averages_each_state_with_those_before_it():
-    from policy.separation_net import windowed_mean
+    from policy.nets.separation_net import windowed_mean
 
     p = np.array([0.2, 0.8, 0.5, 0.1])
     np.testing.assert_allclose(windowed_mean(p, 1), p)
@@ -158,12 +158,12 @@ def test_the_windowed_mean_averages_each_state_with_those_before_it():
 
 @pytest.mark.slow
 def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp_path):
-    from policy.actions import GRASP, PUSH
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import load_nets, load_separation, read_checkpoint
-    from policy.env import EnvConfig, PushGraspEnv
-    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
-    from policy.stop import calibrate
+    from policy.task.actions import GRASP, PUSH
+    from policy.agents.learned import DQNPolicy
+    from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.config import STOP_WINDOW, SeparationNetConfig
+    from policy.learning.stop_fit import calibrate
 
     config = tiny_checkpoint(tmp_path / "net.pt")
     small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
@@ -210,12 +210,12 @@ def test_the_policy_stops_on_the_mean_p_of_its_last_states_and_forgets_them_at_r
 
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
-    from policy.actions import PUSH
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import load_nets
-    from policy.env import EnvConfig, PushGraspEnv
-    from policy.separation_config import SeparationNetConfig
-    from policy.separation_net import SeparationNet
+    from policy.task.actions import PUSH
+    from policy.agents.learned import DQNPolicy
+    from policy.nets.checkpoint import load_nets
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.config import SeparationNetConfig
+    from policy.nets.separation_net import SeparationNet
 
     class Scripted(SeparationNet):         # p(s) from a list, one per call
         def __init__(self, ps):
@@ -257,9 +257,9 @@ def test_the_policy_stops_on_the_mean_p_of_its_last_states_and_forgets_them_at_r
 def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp_path, capsys):
     import torch
 
-    from policy.checkpoint import load_separation, read_checkpoint
-    from policy.separation_config import SeparationNetConfig
-    from policy.stop import calibrate, main
+    from policy.nets.checkpoint import load_separation, read_checkpoint
+    from policy.config import SeparationNetConfig
+    from policy.learning.stop_fit import calibrate, main
 
     tiny_checkpoint(tmp_path / "net.pt")
     small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
@@ -281,7 +281,7 @@ def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp
     assert entry["scenes"] == 4 and entry["history"] == read_checkpoint(tmp_path / "sep.pt")[
         "separation_net"]["history"]
     # the card gives the refit beside the net's fit
-    from policy.shipped import main as ship
+    from policy.release.shipped import main as ship
 
     state = read_checkpoint(tmp_path / "re.pt")
     assert ship(["--checkpoint", str(tmp_path / "re.pt"), "--out", str(tmp_path / "ship.pt"),
@@ -298,7 +298,7 @@ def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp
 
 
 def test_a_damaged_separation_entry_is_refused(tmp_path):
-    from policy.checkpoint import CheckpointError, load_separation, read_checkpoint, save_checkpoint
+    from policy.nets.checkpoint import CheckpointError, load_separation, read_checkpoint, save_checkpoint
 
     config = tiny_checkpoint(tmp_path / "net.pt")
     state = read_checkpoint(tmp_path / "net.pt")
@@ -312,7 +312,7 @@ def test_a_damaged_separation_entry_is_refused(tmp_path):
 
 
 def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
-    from policy.stop import main
+    from policy.learning.stop_fit import main
 
     for args, message in (
             (["--separation", "--separation-scenes", "1"], "--separation-scenes must be at least 2"),
@@ -331,7 +331,7 @@ def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
 
 def test_every_third_training_kind_is_held_out():
     from chid.catalogue import builtin_catalogue
-    from policy.stop import held_out_kinds
+    from policy.learning.stop_fit import held_out_kinds
 
     cat = builtin_catalogue()
     train = sorted(k.name for k in cat.in_split("train"))
@@ -348,11 +348,11 @@ def test_every_third_training_kind_is_held_out():
 def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_path):
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import load_nets
-    from policy.env import EnvConfig, PushGraspEnv
-    from policy.separation_config import SeparationNetConfig
-    from policy.stop import calibrate, stop_samples
+    from policy.agents.learned import DQNPolicy
+    from policy.nets.checkpoint import load_nets
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.config import SeparationNetConfig
+    from policy.learning.stop_fit import calibrate, stop_samples
 
     config = tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     _, nets = load_nets(tmp_path / "net.pt")
@@ -380,8 +380,8 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2, separation_scenes=3,
                     separation_config=small, held_kinds=3)
     from chid.catalogue import builtin_catalogue
-    from policy.checkpoint import load_separation
-    from policy.stop import held_out_kinds
+    from policy.nets.checkpoint import load_separation
+    from policy.learning.stop_fit import held_out_kinds
     net = load_separation(tmp_path / "sep.pt").net
     assert net.config.head == "contact"
     assert fit["held_kinds"] == held_out_kinds(builtin_catalogue(), 3)
@@ -391,10 +391,10 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
 
 @pytest.mark.slow
 def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch):
-    import policy.stop as stop
+    import policy.learning.stop_fit as stop
     from chid.catalogue import builtin_catalogue
-    from policy.checkpoint import load_separation, read_checkpoint
-    from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+    from policy.nets.checkpoint import load_separation, read_checkpoint
+    from policy.config import SEPARATION_SCENES, SeparationNetConfig
 
     tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     played, trained_on = [], []            # (kinds, first scene) of each call
@@ -430,9 +430,9 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
 
 @pytest.mark.slow
 def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, monkeypatch):
-    import policy.stop as stop
+    import policy.learning.stop_fit as stop
     from chid.catalogue import builtin_catalogue, random_catalogue
-    from policy.separation_config import SeparationNetConfig
+    from policy.config import SeparationNetConfig
 
     tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     played, trained_on, drawn = [], [], []
@@ -467,8 +467,8 @@ def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, mo
 
 
 def interrupting(monkeypatch, at: int | None):
-    """Count policy.stop.record_episode's calls, raising KeyboardInterrupt at call ``at``."""
-    import policy.stop as stop
+    """Count policy.learning.stop_fit.record_episode's calls, raising KeyboardInterrupt at call ``at``."""
+    import policy.learning.stop_fit as stop
 
     calls, record = [], stop.record_episode
 
@@ -484,8 +484,8 @@ def interrupting(monkeypatch, at: int | None):
 
 def test_an_interrupted_fit_resumes_playing_only_the_missing_episodes(tmp_path, monkeypatch, capsys):
     from chid.files import parts_dir
-    from policy.checkpoint import read_checkpoint
-    from policy.stop import main
+    from policy.nets.checkpoint import read_checkpoint
+    from policy.learning.stop_fit import main
 
     tiny_checkpoint(tmp_path / "net.pt")
     args = ["--checkpoint", str(tmp_path / "net.pt"), "--scenes", "4"]
@@ -520,11 +520,11 @@ def test_an_interrupted_fit_resumes_playing_only_the_missing_episodes(tmp_path, 
 def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypatch):
     import torch
 
-    import policy.separation_net as separation_net
+    import policy.nets.separation_net as separation_net
     from chid.files import parts_dir, resume_parts
-    from policy.checkpoint import read_checkpoint
-    from policy.separation_config import SeparationNetConfig
-    from policy.stop import calibrate
+    from policy.nets.checkpoint import read_checkpoint
+    from policy.config import SeparationNetConfig
+    from policy.learning.stop_fit import calibrate
 
     tiny_checkpoint(tmp_path / "net.pt")
     small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
@@ -571,7 +571,7 @@ def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypat
 
 
 def test_a_missing_checkpoint_or_out_folder_is_one_line_and_leaves_nothing(tmp_path, capsys):
-    from policy.stop import main
+    from policy.learning.stop_fit import main
 
     tiny_checkpoint(tmp_path / "net.pt")
     for argv, message in (

@@ -9,15 +9,15 @@ import pytest
 import torch
 
 from chid.config import from_dict
-from policy.actions import GRASP, PUSH
-from policy.baselines import DQNPolicy
-from policy.checkpoint import CheckpointError, load_nets, read_checkpoint, save_checkpoint
-from policy.dqn import batch_target, executed_q, to_tensors
-from policy.dqn_config import PRESETS, DQNConfig, TrainConfig
-from policy.env import Observation
-from policy.masks import grasp_mask, push_mask
-from policy.qnet import QNet
-from policy.train import Trainer, cli, train
+from policy.task.actions import GRASP, PUSH
+from policy.agents.learned import DQNPolicy
+from policy.nets.checkpoint import CheckpointError, load_nets, read_checkpoint, save_checkpoint
+from policy.learning.dqn import batch_target, executed_q, to_tensors
+from policy.config import PRESETS, DQNConfig, TrainConfig
+from policy.task.env import Observation
+from policy.task.masks import grasp_mask, push_mask
+from policy.nets.qnet import QNet
+from policy.learning.trainer import Trainer, cli, train
 
 S = 224
 
@@ -234,7 +234,7 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
 
 def config_of(*argv) -> TrainConfig:
     """The TrainConfig that policy-train builds from ``argv`` (after ``--out run``)."""
-    from policy.train import config_from_args, get_args_parser
+    from policy.learning.trainer import config_from_args, get_args_parser
     return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
 
 
@@ -263,7 +263,7 @@ def test_the_push_reward_values_follow_the_paper_unless_given(tmp_path):
     given = config_of("--no-change-reward", "-0.5", "--push-out-reward", "-0.5")
     assert (given.no_change_reward, given.push_out_reward) == (-0.5, -0.5)
     trainer = Trainer(tiny(1, 0, no_change_reward=-0.5, push_out_reward=-0.25), tmp_path)
-    try:                         # what the environments pay (policy.rewards.push_reward reads it)
+    try:                         # what the environments pay (policy.task.rewards.push_reward reads it)
         assert {(e.config.rewards.no_change, e.config.rewards.push_out)
                 for e in trainer.envs.values()} == {(-0.5, -0.25)}
     finally:
@@ -295,13 +295,13 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     import subprocess
     import sys
 
-    from policy.train import config_from_args, get_args_parser
+    from policy.learning.trainer import config_from_args, get_args_parser
     from tests.kill import kill_9_when
 
     out = tmp_path / "killed"
     argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
             "--grasp-steps", "2", "--no-progress", "--threads", "1"]
-    cmd = [sys.executable, "-m", "policy.train", *argv]
+    cmd = [sys.executable, "-m", "policy.learning.trainer", *argv]
     kill_9_when(cmd, out / "last.pt", 300)
     killed_at = read_checkpoint(out / "last.pt")["run"]["step"]
     assert killed_at < 12, "the run finished before it could be killed"
@@ -325,8 +325,8 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
 
 @pytest.mark.slow
 def test_the_local_reward_reads_the_push_nets_q_near_the_push_point(tmp_path):
-    from policy.actions import Action
-    from policy.rewards import RewardConfig
+    from policy.task.actions import Action
+    from policy.task.rewards import RewardConfig
 
     trainer = Trainer(tiny(1, 0, reward="local"), tmp_path)
     try:
@@ -372,7 +372,7 @@ def test_the_supervised_method_trains_the_push_net_by_cross_entropy(tmp_path):
 def test_best_pt_holds_each_net_at_its_own_phases_best_evaluation(tmp_path):
     import math
 
-    from policy.train import _best_scores
+    from policy.learning.trainer import _best_scores
 
     assert _best_scores(0.5) == {PUSH: 0.5, GRASP: -math.inf}     # a checkpoint's old float
     assert _best_scores({PUSH: 0.2, GRASP: 0.9}) == {PUSH: 0.2, GRASP: 0.9}
@@ -393,7 +393,7 @@ def test_best_pt_holds_each_net_at_its_own_phases_best_evaluation(tmp_path):
 
 @pytest.mark.slow
 def test_heuristic_exploration_takes_the_heuristics_action_inside_the_mask(tmp_path):
-    from policy.baselines import SeparationHeuristic
+    from policy.agents.scripted import SeparationHeuristic
 
     assert Trainer(tiny(1, 0), tmp_path / "plain").guide is None     # the paper: random
     trainer = Trainer(tiny(1, 0, explore="heuristic"), tmp_path / "guided")
@@ -420,7 +420,7 @@ def test_heuristic_exploration_takes_the_heuristics_action_inside_the_mask(tmp_p
 
 @pytest.mark.slow
 def test_ema_pt_holds_the_moving_average_of_each_nets_weights(tmp_path, monkeypatch):
-    import policy.train as train_module
+    import policy.learning.trainer as train_module
 
     decay = 0.5
     seen = {PUSH: [], GRASP: []}            # each net's weights after each of its updates

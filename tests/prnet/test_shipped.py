@@ -73,7 +73,7 @@ def test_push_reward_scores_with_batchnorm_folded_into_the_convolutions(small_fi
 
 
 def test_the_policy_push_reward_defaults_to_the_shipped_model():
-    from policy.rewards import PRNetPushReward, RewardConfig, make_push_reward
+    from policy.task.rewards import PRNetPushReward, RewardConfig, make_push_reward
 
     assert RewardConfig().push == "prnet"
     fn = make_push_reward("prnet")

@@ -1,7 +1,7 @@
 """Training curves of ``policy-train`` runs (the paper's Figs. 9-10, section IV-D): pushes per
 push episode and grasp success per grasp episode against the phase's training step, and their
-running mean. numpy only: :mod:`policy.train` draws a run's ``curves.png`` with these, and
-:mod:`policy.results` draws several runs' curves side by side from their ``metrics.csv``.
+running mean. numpy only: :mod:`policy.learning.trainer` draws a run's ``curves.png`` with these, and
+:mod:`policy.evaluation.results` draws several runs' curves side by side from their ``metrics.csv``.
 """
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from policy.actions import GRASP, PUSH
+from policy.task.actions import GRASP, PUSH
 
 CURVE_WINDOW = 10          # episodes in the running mean of the training curves
 CURVE_LABELS = {PUSH: "pushes per episode", GRASP: "grasp success per episode"}
@@ -27,7 +27,7 @@ def phase_start(rows: list[dict], kind: str) -> int | None:
 
 def curve_points(rows: list[dict], kind: str) -> tuple[np.ndarray, np.ndarray]:
     """The training curve of ``kind``'s phase from metrics rows (dicts of
-    :data:`policy.train.METRIC_FIELDS`, e.g. metrics.csv's): x the phase's training step at each
+    :data:`policy.learning.trainer.METRIC_FIELDS`, e.g. metrics.csv's): x the phase's training step at each
     episode's end (steps since the phase began, so a grasp curve starts at 0 whatever the push
     budget), y the episode's pushes (push phase, the paper's Fig. 9) or its objects lifted per
     grasp attempt (grasp phase, Fig. 10)."""

@@ -24,7 +24,7 @@ import torch
 
 from chid.config import from_dict, to_dict
 from chid.schema import DEPTH_SCALE_M, depth_to_units
-from policy.dqn_config import ReplayConfig
+from policy.config import ReplayConfig
 
 FORMAT = "policy-replay"
 VERSION = 2                    # 2: the next state's action mask is stored

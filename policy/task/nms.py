@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from chid.push import NUM_DIRECTIONS
-from policy.actions import PUSH, action_angle
+from policy.task.actions import PUSH, action_angle
 
 Box = tuple[tuple[int, int], tuple[int, int]]  # ((u_min, u_max), (v_min, v_max)), pixels
 
@@ -26,7 +26,7 @@ class NMSConfig:
     push_box: Box = ((-4, 4), (11, 20))             # released: ahead of the pusher
     # A finger's box, from its inner face outwards (v >= 0 away from the grasp centre). The
     # release puts the two boxes at a fixed v = +-(10..16) px, 3.5-5.6 cm out; our gripper opens
-    # to the object's extent (policy.grasp.plan_grasp), so the boxes go where the fingers go:
+    # to the object's extent (policy.task.grasp.plan_grasp), so the boxes go where the fingers go:
     # from the planned inner face ``open`` to ``open + 6`` px, on either side. Without a planned
     # opening, ``open_px`` = 10 px gives the released boxes.
     finger_box: Box = ((-6, 6), (0, 6))
@@ -96,7 +96,7 @@ def nms_confidence(kind: str, object_mask: np.ndarray, pixels, config: NMSConfig
     is good). Grasp: 1 - P^d with P_k^d the fuller of the two finger boxes (room for both
     fingers), each box starting at the finger's inner face ``openings`` px from the centre
     ((N, 16) or, with ``directions``, (N,): the planned jaw opening,
-    :func:`policy.grasp.opening_px`; None: ``config.open_px``).
+    :func:`policy.task.grasp.opening_px`; None: ``config.open_px``).
     """
     one = directions is not None
     d = np.asarray(directions if one else np.arange(NUM_DIRECTIONS))
@@ -129,7 +129,7 @@ def policy_nms(kind: str, q: np.ndarray, action_mask: np.ndarray, object_mask: n
 
     q: (16, S, S) Q values, direction d's map in the state map's frame (a DQN's rotated outputs
     rotated back). action_mask: (S, S) bool, the dynamic mask of eq. (1), with at least one
-    pixel, or (16, S, S) with one mask per direction (e.g. :func:`policy.masks.push_edge_mask`);
+    pixel, or (16, S, S) with one mask per direction (e.g. :func:`policy.task.masks.push_edge_mask`);
     a direction without a pixel is never chosen. openings (grasps only): a function ``(pixels (N, 2), directions (N,)) -> (N,)`` of
     the planned jaw openings in pixels (:func:`nms_confidence`); None: ``config.open_px``.
 

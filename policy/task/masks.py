@@ -28,7 +28,7 @@ class MaskConfig:
     open_px: int = 3                  # ellipse of the opening that removes specks (released: small)
     grasp_min_area_px: int = 10       # contours smaller than this get no grasp point
     grasp_radius_px: int = 2          # grasp mask: filled circles at the contour centres
-    # Not in the paper: the Q-map policies (eq. 2's choice, policy.baselines.QMapPolicy) push in
+    # Not in the paper: the Q-map policies (eq. 2's choice, policy.agents.base.QMapPolicy) push in
     # direction d from pixel p only when the pusher's end, p + the push length along d, stays
     # this far inside the map (:func:`push_edge_mask`), so that a push cannot carry its object
     # off the table (which ends the episode). 5 cm: the pushed object rides ahead of the pusher

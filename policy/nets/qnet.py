@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision import models
 
-from policy.dqn_config import QNetConfig
+from policy.config import QNetConfig
 from prnet.model import stacked
 
 # --- rotations ----------------------------------------------------------------------------------
@@ -197,7 +197,7 @@ class QNet(nn.Module):
 @torch.no_grad()
 def q_maps(net: QNet, color: np.ndarray, depth: np.ndarray, angles) -> np.ndarray:
     """(R, S, S) float32 Q of one observation (``color`` (S, S, 3) uint8, ``depth`` (S, S) m) in
-    the map frame, as :meth:`policy.baselines.QMapPolicy.q_maps` returns them; ``net`` runs in
+    the map frame, as :meth:`policy.agents.base.QMapPolicy.q_maps` returns them; ``net`` runs in
     its current mode on its own device."""
     device = next(net.parameters(), torch.empty(0)).device
     c = torch.as_tensor(np.ascontiguousarray(color), device=device)[None]

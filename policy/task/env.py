@@ -19,10 +19,10 @@ from chid.observation import SceneObserver
 from chid.push import direction_angle
 from chid.scenes import SceneSpec, sample_scene
 from chid.sim import Simulation
-from policy.actions import PUSH, Action, grasp_angle
-from policy.grasp import GraspConfig, ParallelJawGripper, plan_grasp
-from policy.masks import MaskConfig, object_mask, principal_angle
-from policy.rewards import (RewardConfig, angle_difference, grasp_reward, make_push_reward,
+from policy.task.actions import PUSH, Action, grasp_angle
+from policy.task.grasp import GraspConfig, ParallelJawGripper, plan_grasp
+from policy.task.masks import MaskConfig, object_mask, principal_angle
+from policy.task.rewards import (RewardConfig, angle_difference, grasp_reward, make_push_reward,
                             push_reward, scene_changed)
 
 
@@ -76,7 +76,7 @@ class StepResult:
 
 
 class PushGraspEnv:
-    """One episode at a time in ``sim``. ``push_reward``: a function of :data:`policy.rewards.PUSH_REWARDS`
+    """One episode at a time in ``sim``. ``push_reward``: a function of :data:`policy.task.rewards.PUSH_REWARDS`
     (default: the one ``config.rewards.push`` names, built without a checkpoint)."""
 
     def __init__(self, sim: Simulation, catalogue: Catalogue, config: EnvConfig = EnvConfig(),

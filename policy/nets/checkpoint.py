@@ -3,27 +3,30 @@ when loaded (the format of :mod:`prnet.checkpoint`).
 
 A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.save`` and read
 with ``torch.load(weights_only=True)``: ``format``, ``version``, ``config`` (the
-:class:`policy.dqn_config.TrainConfig` of the run, the nets' input normalisation included) and
+:class:`policy.config.TrainConfig` of the run, the nets' input normalisation included) and
 ``nets`` (``{"push": state dict, "grasp": state dict}``); a training checkpoint adds the target
-nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.train`);
-one whose stop reads SeparationNet (:mod:`policy.stop`) adds ``separation_net``.
+nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.learning.trainer`);
+one whose stop reads SeparationNet (:mod:`policy.learning.stop_fit`) adds ``separation_net``.
 """
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import torch
 
 from chid.config import from_dict, to_dict
 from chid.files import atomic_path
-from policy.actions import GRASP, PUSH
-from policy.dqn_config import TrainConfig
-from policy.qnet import QNet
+from policy.task.actions import GRASP, PUSH
+from policy.config import TrainConfig
+from policy.nets.qnet import QNet
 from prnet.checkpoint import read_plain_checkpoint
 
 FORMAT = "policy-dqn-checkpoint"
 VERSION = 1
 KINDS = (PUSH, GRASP)       # Action-PNet, Action-GNet
+SHIPPED_NAME = "dqn-cpu.pt"
+SHIPPED = Path(__file__).with_name("weights") / SHIPPED_NAME   # policy.release.shipped exports it
 
 
 class CheckpointError(ValueError):
@@ -65,10 +68,10 @@ def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
 
 
 def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu"):
-    """The :class:`policy.separation_net.SeparationStop` (SeparationNet in eval mode on
-    ``device``, stop_p, window) of a checkpoint whose stop reads it (``python -m policy.stop
+    """The :class:`policy.nets.separation_net.SeparationStop` (SeparationNet in eval mode on
+    ``device``, stop_p, window) of a checkpoint whose stop reads it (``python -m policy.learning.stop_fit
     --separation``), else None; a checkpoint from before the window reads one state."""
-    from policy.separation_net import SeparationStop, separation_net_from_state
+    from policy.nets.separation_net import SeparationStop, separation_net_from_state
 
     entry = read_checkpoint(path).get("separation_net")
     if entry is None:
@@ -84,3 +87,12 @@ def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu")
         raise CheckpointError(f"{path}: damaged DQN checkpoint (its separation_net window is "
                               f"{window!r})")
     return SeparationStop(net.to(device), float(entry["stop_p"]), window)
+
+
+def shipped_checkpoint() -> Path:
+    """Path of the shipped weights; :class:`CheckpointError` when this install has none."""
+    path = SHIPPED
+    if not path.is_file():
+        raise CheckpointError(f"{path}: the shipped DQN weights are missing from this install; "
+                              f"pass a policy-train checkpoint instead")
+    return path

@@ -22,7 +22,7 @@ The local reward of Yang et al. [16] (paper sections I, II and IV-C: "the maximu
 area around the push point before and after the pushing action") needs a Q network, so it is no
 entry of :data:`PUSH_REWARDS`: :func:`local_q_reward` judges two Q stacks, and ``policy-train
 --reward local`` computes them with the Action-PNet it is training
-(:meth:`policy.train.Trainer.local_push_reward`).
+(:meth:`policy.learning.trainer.Trainer.local_push_reward`).
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ import numpy as np
 from chid.config import LabelConfig
 from chid.separation import push_label
 from chid.workspace import Workspace
-from policy.masks import to_pixels, within
+from policy.task.masks import to_pixels, within
 from prnet.reward_values import AGGREGATION_REWARD, SEPARATION_REWARD
 
 PUSH_REWARD_NAMES = ("prnet", "ground_truth", "ring", "final")   # the keys of PUSH_REWARDS below
@@ -54,7 +54,7 @@ class RewardConfig:
     # pixels changed height by change_band. The release counts 580 px at 0.0035 m/px (71 cm^2),
     # more than the footprint of 26 of chid's 30 kinds: a juice box pushed 42 px changed 446 px,
     # lifting one small object 153 px, read as "no change". Measured on 8 random and heuristic
-    # episodes of 5 objects (policy.env, seed 1): pushes that moved nothing changed 0-23 px,
+    # episodes of 5 objects (policy.task.env, seed 1): pushes that moved nothing changed 0-23 px,
     # nudges of under 2.2 mm 13-59 px, pushes moving an object >= 3.8 cm 317-2148 px, lifts of
     # one object 153-1038 px. 8 cm^2 (65 px at 0.0035 m/px) lies above the nudges and below the
     # smallest footprint (a salt shaker at -10% size, 11 cm^2 = 100 px).
@@ -101,8 +101,8 @@ def grasp_reward(success: bool, dtheta_deg: float, config: RewardConfig = Reward
 
 
 # --- push reward functions: (before, after, action, pushed, config, label, workspace) -> +/-0.5 ---
-# before/after are :class:`policy.env.Observation`; action is the executed push
-# (:class:`policy.actions.Action`); pushed is the index of the object the push started beside (None
+# before/after are :class:`policy.task.env.Observation`; action is the executed push
+# (:class:`policy.task.actions.Action`); pushed is the index of the object the push started beside (None
 # when the push met no object); label and workspace are the environment's.
 
 def ground_truth_reward(before, after, action, pushed, config: RewardConfig, label: LabelConfig,
@@ -144,7 +144,7 @@ def ring_reward(before, after, action, pushed, config: RewardConfig, label: Labe
 def final_reward(before, after, action, pushed, config: RewardConfig, label: LabelConfig,
                  workspace: Workspace) -> float:
     """The paper's Model 1: a reward only when the separation is done: +0.5 for the push that
-    makes every clearance reach chid's cap (S = 1, :attr:`policy.env.EnvConfig.separated_score`),
+    makes every clearance reach chid's cap (S = 1, :attr:`policy.task.env.EnvConfig.separated_score`),
     0 for any other change (no judgement of the pushes before it)."""
     done = after.score >= 1.0 - 1e-9 and before.score < 1.0 - 1e-9
     return SEPARATION_REWARD if done else 0.0
@@ -161,7 +161,7 @@ def local_radius_px(push_length: float, workspace: Workspace) -> int:
 
 def local_max_q(q_maps: np.ndarray, pixel, radius_px: int) -> float:
     """The largest Q over every heading and every pixel within ``radius_px`` (Euclidean) of
-    ``pixel`` (row, col). q_maps: (R, S, S) Q values of one state (:func:`policy.qnet.q_maps`)."""
+    ``pixel`` (row, col). q_maps: (R, S, S) Q values of one state (:func:`policy.nets.qnet.q_maps`)."""
     q = np.asarray(q_maps)
     near = within(q.shape[1:], (int(pixel[0]), int(pixel[1])), radius_px)
     if not near.any():
@@ -204,7 +204,7 @@ def make_push_reward(name: str, checkpoint=None, device: str = "cpu"):
     weights that ship with the package)."""
     if name == "local":
         raise ValueError("the local reward of [16] reads a Q network: policy-train --reward local "
-                         "builds it from the Action-PNet it trains (policy.train.Trainer)")
+                         "builds it from the Action-PNet it trains (policy.learning.trainer.Trainer)")
     if name not in PUSH_REWARDS:
         raise ValueError(f"unknown push reward {name!r}; choose from {PUSH_REWARD_NAMES}")
     if name == "prnet":

@@ -2,16 +2,16 @@
 learned stop's second reading (not in the paper, docs/differences.md).
 
 The paper's policy stops pushing when Action-PNet's Q "decreases to a low level" (section III-A;
-:mod:`policy.stop`). For the nets trained here that Q overlaps between separated and unseparated
+:mod:`policy.learning.stop_fit`). For the nets trained here that Q overlaps between separated and unseparated
 scenes (docs/policy.md, The learned stop), so the stop can read a net trained for the question
 itself: p(s), the probability that every object of s has 2 cm of clearance, from the same state
 maps the Q nets see (never the simulator's segmentation). The policy then declines a push when
-p(s) reaches a threshold that :mod:`policy.stop` fits by replaying whole episodes, as it fits Q's.
+p(s) reaches a threshold that :mod:`policy.learning.stop_fit` fits by replaying whole episodes, as it fits Q's.
 
 Its training states are those the stop will judge: the policy's own greedy push episodes on
 held-out difficult training scenes (training kinds, n in the run's range, scene indices from
-:data:`policy.separation_config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
-fit's), each pushed for the whole budget of 2n pushes (:func:`policy.stop.stop_samples`),
+:data:`policy.config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
+fit's), each pushed for the whole budget of 2n pushes (:func:`policy.learning.stop_fit.stop_samples`),
 labelled by the simulator's separation check. An episode's states go to training or validation
 together; the epoch with the lowest validation loss is kept.
 
@@ -23,7 +23,7 @@ a logit per cell of whether an object there is short of its 2 cm of room, traine
 scene's label on :func:`chid.separation.contact_map` of the simulator's segmentation (a
 target, never an input), and the scene's logit is minus the largest cell's.
 
-``python -m policy.stop --checkpoint best.pt --out stopped.pt --separation`` records those
+``python -m policy.learning.stop_fit --checkpoint best.pt --out stopped.pt --separation`` records those
 episodes, trains the net, fits its threshold and embeds both in the checkpoint it writes.
 """
 from __future__ import annotations
@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from chid.config import from_dict, to_dict
-from policy.separation_config import SEPARATION_SCENES, SeparationNetConfig
+from policy.config import SEPARATION_SCENES, SeparationNetConfig
 
 
 class SeparationNet(nn.Module):
@@ -229,7 +229,7 @@ def train_separation_net(color: np.ndarray, depth: np.ndarray, separated: np.nda
 
 def separation_net_state(net: SeparationNet, **extra) -> dict:
     """The net's config and weights (and JSON-like ``extra``) as a plain dict, the entry a DQN
-    checkpoint embeds (:mod:`policy.stop`); read back by :func:`separation_net_from_state`."""
+    checkpoint embeds (:mod:`policy.learning.stop_fit`); read back by :func:`separation_net_from_state`."""
     return {"config": to_dict(net.config), "weights": net.state_dict(), **extra}
 
 

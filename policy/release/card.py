@@ -1,5 +1,5 @@
 """The model card of the shipped DQN policy (data_cards/dqn-cpu.md), written from the shipped
-file alone (:mod:`policy.shipped`): YAML front matter with ``model-index`` metrics, the nets, how
+file alone (:mod:`policy.release.shipped`): YAML front matter with ``model-index`` metrics, the nets, how
 they were trained (command, reward weights, steps, wall time), the fitted stop, the evaluation on
 the paper's protocol beside the paper's Tables I-II, and the limits. No timestamps: the same file
 gives the same card.
@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from chid.card import to_yaml
 from chid.files import markdown_table
-from policy.actions import GRASP, PUSH
-from policy.rewards import RewardConfig
+from policy.task.actions import GRASP, PUSH
+from policy.task.rewards import RewardConfig
 
 
 def _pct(v: float) -> str:
@@ -143,7 +143,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   + f". It reads the {net['input_size']} px "
                   f"{inputs} (conv stages {tuple(net['channels'])}, strides "
                   f"{tuple(net['strides'])}, {head}) and was trained "
-                  f"by `python -m policy.stop --separation` on the {separation['states']:,} states "
+                  f"by `python -m policy.learning.stop_fit --separation` on the {separation['states']:,} states "
                   f"({separation['separated_states']:,} separated) of this policy's greedy push "
                   f"episodes on {separation['scenes']} held-out {kinds}, labelled by the "
                   f"simulator; epoch {best['epoch']} of {len(separation['history'])} kept, "
@@ -168,7 +168,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
     elif fit:
         lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
                   f"included) is below {fit['threshold']:.4f}, "
-                  f"fitted by `python -m policy.stop` to {fit['episodes']} greedy push episodes "
+                  f"fitted by `python -m policy.learning.stop_fit` to {fit['episodes']} greedy push episodes "
                   f"of the whole 2n-push budget on held-out training scenes: replayed with that "
                   f"stop, {fit['success']:.0%} of them end separated within 2n pushes, after "
                   f"{fit['pushes_mean']:.2f} pushes on average; the simulator's stop would have "

@@ -20,12 +20,12 @@ separation loses the episode, a late stop costs a push. And q(s) is the chosen p
 largest masked one: on held-out training scenes it stops the shipped policy in a separated state
 more often (docs/policy.md, The learned stop, gives both comparisons).
 
-``python -m policy.stop --checkpoint best.pt --out stopped.pt`` writes a copy of the checkpoint
+``python -m policy.learning.stop_fit --checkpoint best.pt --out stopped.pt`` writes a copy of the checkpoint
 whose config carries t as ``DQNConfig.stop_q`` and whose ``stop_fit`` entry records the fit, and
 a PNG of q(s) by class and of the success against t.
 
 With ``--separation`` the statistic is 1 - p(s), p(s) SeparationNet's probability that s is
-separated (:mod:`policy.separation_net`, not in the paper): the net is trained first on the
+separated (:mod:`policy.nets.separation_net`, not in the paper): the net is trained first on the
 policy's greedy push episodes of other held-out scenes, then the same replay fits its
 threshold, and the copy carries both in its ``separation_net`` entry (``stop_p`` = 1 - t);
 ``stop_q`` stays as it was. That stop reads the mean p over the push phase's last
@@ -56,10 +56,10 @@ from typing import NamedTuple
 import numpy as np
 
 from chid.files import PartsError, atomic_path, part_path, read_parts
-from policy.actions import PUSH
+from policy.task.actions import PUSH
 
-STOP_SCENES = 2_000_000       # scene indices of the fit (policy.train.HELD_OUT is 1_000_000)
-PUSH_COST = 0.01              # success given up for one push fewer (policy.train's best score)
+STOP_SCENES = 2_000_000       # scene indices of the fit (policy.learning.trainer.HELD_OUT is 1_000_000)
+PUSH_COST = 0.01              # success given up for one push fewer (policy.learning.trainer's best score)
 KEPT_NET = "policy-stop-kept-separation-net"     # the format of a net an interrupted fit keeps
 
 
@@ -68,7 +68,7 @@ class StopEpisode(NamedTuple):
     P pushes and after the last): q[i], the Q of the push chosen in s_i (NaN where the push mask
     is empty, which ends a push phase), and separated[i], S = 1 with nothing pushed out; with
     ``keep_maps``, color[i] and depth[i], the state maps of s_i (the inputs of
-    :mod:`policy.separation_net`), and contact[i], where its objects short of room touch
+    :mod:`policy.nets.separation_net`), and contact[i], where its objects short of room touch
     (:func:`chid.separation.contact_map` of the simulator's segmentation: a training target)."""
     n: int
     q: np.ndarray
@@ -147,7 +147,7 @@ def greedy_push_episode(env, policy, n: int, pushes_per_object: int = 2,
     (separated before the push, action, step result): at most ``pushes_per_object`` * n pushes,
     ``after_separation`` pushes past separation, ending early at an empty push mask or the
     environment's end. While a tuple is in hand, ``policy.last_q_max`` (and for a
-    :class:`policy.baselines.DQNPolicy`, ``last_q_action``) describe the state it pushed in."""
+    :class:`policy.agents.learned.DQNPolicy`, ``last_q_action``) describe the state it pushed in."""
     pushes = after = 0
     while pushes < pushes_per_object * n and not env.done:
         separated = env.separated()
@@ -175,7 +175,7 @@ def stop_samples(env, policy, seed: int, scenes: int, objects: tuple[int, int],
     episode k is kept as ``episode-K.TAG.npz`` (:func:`keep_stop_episode`), and from which those
     already there are taken instead of played again.
 
-    ``policy`` is a :class:`policy.baselines.DQNPolicy` built without its stop
+    ``policy`` is a :class:`policy.agents.learned.DQNPolicy` built without its stop
     (``stop=False``), so that only an empty push mask or a push-out ends an episode early."""
     from tqdm import tqdm
 
@@ -286,22 +286,22 @@ def plot_fit(episodes: list[StopEpisode], fit: dict, path: Path,
 def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, int],
                       pushes_per_object: int, config, parts: Path | None = None,
                       tag: str = "net"):
-    """SeparationNet trained (:func:`policy.separation_net.train_separation_net`, ``config``)
+    """SeparationNet trained (:func:`policy.nets.separation_net.train_separation_net`, ``config``)
     on every state of ``policy``'s greedy push episodes (:func:`stop_samples`, maps kept) on
-    ``scenes`` scenes from :data:`policy.separation_config.SEPARATION_SCENES`, and the entries
+    ``scenes`` scenes from :data:`policy.config.SEPARATION_SCENES`, and the entries
     the checkpoint records of it (history, scenes, state counts); the maps are let go here.
     ``parts``: the episodes are kept there as :func:`stop_samples` says, and the trained net as
     ``net-TAG.pt`` (then its episodes are removed); a net already there is read instead."""
     import torch
 
-    from policy.separation_config import SEPARATION_SCENES
-    from policy.separation_net import separation_net_from_state, separation_net_state
+    from policy.config import SEPARATION_SCENES
+    from policy.nets.separation_net import separation_net_from_state, separation_net_state
     from prnet.checkpoint import read_plain_checkpoint
 
     kept = None if parts is None else parts / f"net-{tag}.pt"
     if kept is not None and kept.exists():
         state = read_plain_checkpoint(kept, KEPT_NET, 1, "SeparationNet kept by a stop fit",
-                                      "python -m policy.stop", PartsError)
+                                      "python -m policy.learning.stop_fit", PartsError)
         if not isinstance(state.get("net"), dict) or not isinstance(state.get("trained"), dict):
             raise PartsError(f"{kept}: a damaged SeparationNet (no net or no training record)")
         return separation_net_from_state(state["net"], str(kept)), state["trained"]
@@ -320,10 +320,10 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
 
 
 def fit_separation_net(episodes: list[StopEpisode], config, seed: int):
-    """SeparationNet trained (:func:`policy.separation_net.train_separation_net`, ``config``)
+    """SeparationNet trained (:func:`policy.nets.separation_net.train_separation_net`, ``config``)
     on every state of ``episodes`` (maps kept; contact maps too for the contact head), and the
     entries the checkpoint records of it (history, scenes, state counts)."""
-    from policy.separation_net import train_separation_net
+    from policy.nets.separation_net import train_separation_net
 
     separated = np.concatenate([e.separated for e in episodes])
     net, history = train_separation_net(
@@ -346,10 +346,10 @@ def held_out_kinds(catalogue, every: int, fold: int = 0) -> list[str]:
 
 def separation_episodes(net, episodes: list[StopEpisode], window: int = 1) -> list[StopEpisode]:
     """``episodes`` with q(s) replaced by 1 - p(s), SeparationNet's chance that s is not
-    separated, averaged over the last ``window`` states (:func:`policy.separation_net.windowed_mean`,
+    separated, averaged over the last ``window`` states (:func:`policy.nets.separation_net.windowed_mean`,
     as the policy reads it), so that "stop below t" reads "stop once the mean p reaches 1 - t"
     (NaN, an empty push mask, kept); the maps dropped."""
-    from policy.separation_net import separated_probability, windowed_mean
+    from policy.nets.separation_net import separated_probability, windowed_mean
 
     return [e._replace(q=np.where(np.isnan(e.q), np.nan,
                                   1 - windowed_mean(separated_probability(net, e.color, e.depth),
@@ -367,10 +367,10 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     other checkpoint of the same run instead (e.g. the push phase's last checkpoint, when the
     run's later ones push worse on held-out scenes); the fit records which.
 
-    ``separation_scenes`` > 0: the stop reads SeparationNet (:mod:`policy.separation_net`)
+    ``separation_scenes`` > 0: the stop reads SeparationNet (:mod:`policy.nets.separation_net`)
     instead of Q. The net is trained on the greedy push episodes of that many scenes from
-    :data:`policy.separation_config.SEPARATION_SCENES` (``separation_config``, default
-    :class:`policy.separation_config.SeparationNetConfig`), the threshold fitted on the usual
+    :data:`policy.config.SEPARATION_SCENES` (``separation_config``, default
+    :class:`policy.config.SeparationNetConfig`), the threshold fitted on the usual
     episodes, and both written into the checkpoint's ``separation_net`` entry (``stop_p``: the
     policy declines a push once p(s) >= stop_p); ``stop_q`` is left as it was. ``held_kinds``
     K > 0: the net trains on scenes without :func:`held_out_kinds` (K), and the threshold is
@@ -385,21 +385,21 @@ def calibrate(checkpoint, out, scenes: int = 120, png=None, seed: int | None = N
     that it learns the gap between objects on more shapes and colours than the training kinds'
     (docs/policy.md, Randomised kinds); the threshold is fitted on the training kinds as
     above. ``window``: the stop reads the mean p(s) over the last that many states
-    (:class:`policy.separation_net.SeparationStop`; default
-    :data:`policy.separation_config.STOP_WINDOW`); the fit replays it so. ``refit``: keep
+    (:class:`policy.nets.separation_net.SeparationStop`; default
+    :data:`policy.config.STOP_WINDOW`); the fit replays it so. ``refit``: keep
     ``checkpoint``'s SeparationNet and fit its threshold again (say, for another ``window``), on
     the held-out kinds its fit recorded; the net's training options do not apply. ``parts``: a
     folder (:func:`chid.files.resume_parts`) that keeps every finished episode and trained net,
     and from which a resumed fit takes them (:func:`stop_samples`, :func:`train_on_episodes`)."""
     from chid.catalogue import load_catalogue, with_random_kinds
     from chid.sim import Simulation
-    from policy.baselines import DQNPolicy
-    from policy.checkpoint import (KINDS, load_nets, load_separation, read_checkpoint,
+    from policy.agents.learned import DQNPolicy
+    from policy.nets.checkpoint import (KINDS, load_nets, load_separation, read_checkpoint,
                                    save_checkpoint)
-    from policy.env import EnvConfig, PushGraspEnv
-    from policy.rewards import make_push_reward
-    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
-    from policy.separation_net import separation_net_state
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.task.rewards import make_push_reward
+    from policy.config import STOP_WINDOW, SeparationNetConfig
+    from policy.nets.separation_net import separation_net_state
 
     window = STOP_WINDOW if window is None else window
     if window < 1:
@@ -512,9 +512,9 @@ def main(argv=None) -> int:
     from chid.card import file_sha256
     from chid.cli import OneLineParser, fail, stopped_keeping, usage_error
     from chid.files import resume_parts
-    from policy.separation_config import STOP_WINDOW, SeparationNetConfig
+    from policy.config import STOP_WINDOW, SeparationNetConfig
 
-    prog = "python -m policy.stop"
+    prog = "python -m policy.learning.stop_fit"
     p = OneLineParser(prog=prog, description="Fit Action-PNet's stop threshold on held-out "
                                              "training scenes and write the checkpoint with it.")
     p.add_argument("--checkpoint", required=True, help="policy-train checkpoint (best.pt)")

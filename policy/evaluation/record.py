@@ -1,7 +1,7 @@
 """policy-record: the pushes that scripted policies make, written as a CHID file.
 
 PR-Net is trained and tested on the generator's pushes (``chid-generate``); as a reward it judges
-the policy's. This records the push phase of ``policy-eval``'s episodes (:mod:`policy.evaluate`)
+the policy's. This records the push phase of ``policy-eval``'s episodes (:mod:`policy.evaluation.protocol`)
 and writes every push as a CHID pair, labelled by the simulator with chid's rule
 (:func:`chid.separation.push_label`, the environment's margin), so that ``prnet-eval --data
 FILE`` reports on-policy accuracy.
@@ -47,10 +47,10 @@ from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfi
 from chid.files import atomic_path, part_path, read_parts, resume_parts
 from chid.generate import scene_id, write_pairs
 from chid.separation import push_label
-from policy.actions import PUSH
-from policy.baselines import POLICIES, make_policy
-from policy.env import EnvConfig, Observation, PushGraspEnv
-from policy.evaluate import EvalConfig, policy_rng
+from policy.task.actions import PUSH
+from policy.agents.registry import SCRIPTED, make_policy
+from policy.task.env import EnvConfig, Observation, PushGraspEnv
+from policy.evaluation.protocol import EvalConfig, policy_rng
 
 RECORD_ATTR = "policy_record"     # root attribute: JSON {"command", "config"} of the recording
 
@@ -67,9 +67,9 @@ class RecordConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def __post_init__(self):
-        unknown = sorted(set(self.policies) - set(POLICIES))
+        unknown = sorted(set(self.policies) - set(SCRIPTED))
         if not self.policies or unknown:
-            raise ValueError(f"unknown policies {unknown}; choose from {sorted(POLICIES)}")
+            raise ValueError(f"unknown policies {unknown}; choose from {sorted(SCRIPTED)}")
         if len(set(self.policies)) != len(self.policies):
             raise ValueError(f"a policy is named twice in {list(self.policies)}")
         lo, hi = self.objects
@@ -159,7 +159,7 @@ def record_episode(env: PushGraspEnv, policy, config: RecordConfig, i: int, n: i
     sid = scene_id(i * (config.objects[1] + 1) + n, scene)
     before = _state(env.observation, env.sim.poses(), m)
     stats, records, seen, pushes = RecordStats(episodes=1), [], set(), 0
-    # policy-eval's push loop (policy.evaluate.run_episode)
+    # policy-eval's push loop (policy.evaluation.protocol.run_episode)
     while not env.separated() and pushes < ev.max_pushes and not env.done:
         action = policy.select(env.observation, PUSH)
         if action is None:
@@ -322,7 +322,7 @@ def get_args_parser():
 
     p = OneLineParser(prog="policy-record", description="Record the pushes of scripted policies "
                       "in policy-eval's episodes as a CHID file (on-policy pairs for prnet-eval).")
-    p.add_argument("--policy", nargs="+", choices=sorted(POLICIES), default=list(default("policies")),
+    p.add_argument("--policy", nargs="+", choices=sorted(SCRIPTED), default=list(default("policies")),
                    help="one or more policies (default %(default)s)")
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
                    default=list(default("objects")), help="n from MIN to MAX, test kinds "

@@ -2,8 +2,8 @@
 
 Each trial puts one object of a kind alone at the table's centre, with a random yaw and the
 catalogue's per-instance size jitter (drawn as :func:`chid.scenes.sample_scene` draws it), and
-grasps it through :meth:`policy.env.PushGraspEnv.step` at its grasp-mask centre (the minAreaRect
-centre of its contour) with the jaw index nearest its short axis (:func:`policy.masks.jaw_axis`;
+grasps it through :meth:`policy.task.env.PushGraspEnv.step` at its grasp-mask centre (the minAreaRect
+centre of its contour) with the jaw index nearest its short axis (:func:`policy.task.masks.jaw_axis`;
 a random index for a disc). Each failure gets a reason:
 
 * ``landed``: the descent stopped on contact (a finger landed on the object);
@@ -11,7 +11,7 @@ a random index for a disc). Each failure gets a reason:
   wider than the open jaw);
 * ``slipped``: both fingers held it, yet it was not lifted clear at the check.
 
-    python -m policy.grasp_trials --trials 8 --split all      # per kind table, markdown
+    python -m policy.evaluation.grasp_trials --trials 8 --split all      # per kind table, markdown
 """
 from __future__ import annotations
 
@@ -25,10 +25,10 @@ from chid.catalogue import Catalogue, load_catalogue
 from chid.push import NUM_DIRECTIONS
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
-from policy.actions import GRASP, Action
-from policy.env import EnvConfig, PushGraspEnv
-from policy.grasp import GraspConfig
-from policy.masks import contour_centres, jaw_axis
+from policy.task.actions import GRASP, Action
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.grasp import GraspConfig
+from policy.task.masks import contour_centres, jaw_axis
 
 REASONS = ("ok", "landed", "missed", "slipped")
 
@@ -111,7 +111,7 @@ def _override(item: str):
 def main(argv=None) -> int:
     from chid.cli import OneLineParser, usage_error
 
-    prog = "python -m policy.grasp_trials"
+    prog = "python -m policy.evaluation.grasp_trials"
     p = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=8, help="per kind (default %(default)s)")
     p.add_argument("--split", choices=("train", "test", "all"), default="all")

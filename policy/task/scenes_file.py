@@ -1,15 +1,15 @@
 """Fixed benchmark scenes: a JSON file of arrangements, read and written (``policy-eval --scenes``,
 ``--save-scenes``).
 
-Seeded scenes (:meth:`policy.env.PushGraspEnv.reset`) depend on chid's sampler and packing; a
+Seeded scenes (:meth:`policy.task.env.PushGraspEnv.reset`) depend on chid's sampler and packing; a
 scene file pins the arrangement itself, so that methods are compared on identical scenes (as the
 authors' release ships fixed scene files and VPG its hard test cases). Each object is a kind of a
 catalogue, a per-axis size factor, a colour and a pose (x, y, yaw) on the table; the episode
-places the objects there and lets them settle (:meth:`policy.env.PushGraspEnv.reset_to`).
+places the objects there and lets them settle (:meth:`policy.task.env.PushGraspEnv.reset_to`).
 
 The table :data:`FIELDS` is the format: :func:`load_scenes` validates against it, and the table in
 ``docs/policy.md`` ("Benchmark scene files") is :func:`fields_markdown` (``python -m
-policy.scenes_file`` prints it). Files are plain JSON, read with :func:`json.loads` and nothing
+policy.task.scenes_file`` prints it). Files are plain JSON, read with :func:`json.loads` and nothing
 else, so loading one never executes code; they carry a format name and a version, and readers
 refuse other versions. Every problem is a :class:`ScenesFileError` of one line that names the file
 and the field (``scenes[2].objects[0].kind``).
@@ -128,7 +128,7 @@ class BenchmarkScene:
         return np.array([o.pose for o in self.objects], float)
 
     def spec(self, catalogue) -> SceneSpec:
-        """The scene as chid's :class:`SceneSpec` for :meth:`policy.env.PushGraspEnv.reset_to`
+        """The scene as chid's :class:`SceneSpec` for :meth:`policy.task.env.PushGraspEnv.reset_to`
         (with :meth:`poses`); ``bearing`` and ``gap`` are packing parameters and unused here."""
         objects = tuple(ObjectSpec(catalogue.index(o.kind), o.scale, o.color, o.pose[2], 0.0, 0.0)
                         for o in self.objects)
@@ -260,7 +260,7 @@ def _footprint_on_table(kind, obj: SceneObject, workspace: Workspace) -> bool:
 def deepest_overlap(sim, catalogue, scene: BenchmarkScene) -> tuple[int, int, float] | None:
     """Place ``scene`` in ``sim`` (no settling) and return (i, j, depth in m) of the deepest
     interpenetration beyond ``sim.physics.max_penetration``, or None if there is none: the check
-    :meth:`policy.env.PushGraspEnv.reset_to` makes."""
+    :meth:`policy.task.env.PushGraspEnv.reset_to` makes."""
     sim.reset()
     spec = scene.spec(catalogue)
     for o, (x, y, yaw) in zip(spec.objects, scene.poses()):

@@ -5,13 +5,13 @@ Two phases, as the paper: Action-PNet learns on push episodes from the push rewa
 change, -5 for a push-out, otherwise +-0.5 from PR-Net, the simulator's label, the final-only
 reward of Model 1, or the local reward of [16] from Action-PNet's own Q); then Action-GNet learns
 on grasp episodes from eq. (9). ``--method supervised`` trains Action-PNet as the paper's Non-RL
-pushing baseline instead (:func:`policy.dqn.supervised_update`: binary cross-entropy towards the
+pushing baseline instead (:func:`policy.learning.dqn.supervised_update`: binary cross-entropy towards the
 push reward's separation judgement; the same acting, replay and learned stop). Every step is one
-environment step and one DQN update (:mod:`policy.dqn`): the action is epsilon-greedy over
+environment step and one DQN update (:mod:`policy.learning.dqn`): the action is epsilon-greedy over
 eq. (2)'s masked, PolicyNMS-suppressed Q (a random pixel of the mask and a random heading with
 probability epsilon, annealed over each phase), the TD target's max runs over the next state's
 action mask. Scenes: n in [3, 6] training objects, easy scenes first, then difficult ones
-(:class:`policy.dqn_config.TrainConfig`).
+(:class:`policy.config.TrainConfig`).
 
 Files in ``--out``: ``config.json`` (the command line and the config), ``metrics.csv`` (a row per
 episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomically every
@@ -19,7 +19,7 @@ episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomi
 of each phase's best held-out evaluation: Action-PNet by separation success, Action-GNet by
 grasp success), and with ``--ema DECAY`` ``ema.pt`` (each net's exponential moving average of
 its weights, written with ``last.pt``). Checkpoints load with ``torch.load(weights_only=True)``
-(:mod:`policy.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
+(:mod:`policy.nets.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
 both nets, their target nets and optimizers, the replay buffer of the current phase (saved, not
 refilled), the counters, the metrics rows and the numpy and torch RNG states. A run killed
 between two checkpoints repeats the episodes after the last one: episodes start from seeded
@@ -43,16 +43,17 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from chid.config import from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
-from policy.actions import GRASP, PUSH, Action, action_angle
-from policy.baselines import DQNPolicy, SeparationHeuristic
-from policy.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
-from policy.curves import CURVE_LABELS, curve_points, running_mean
-from policy.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
+from policy.task.actions import GRASP, PUSH, Action, action_angle
+from policy.agents.learned import DQNPolicy
+from policy.agents.scripted import SeparationHeuristic
+from policy.nets.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
+from policy.evaluation.curves import CURVE_LABELS, curve_points, running_mean
+from policy.learning.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
                         sync_target, to_tensors, update)
-from policy.dqn_config import PRESETS, TrainConfig, get_preset
-from policy.env import EnvConfig, PushGraspEnv
-from policy.qnet import QNet
-from policy.replay import PrioritizedReplay
+from policy.config import PRESETS, TrainConfig, get_preset
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.nets.qnet import QNet
+from policy.learning.replay import PrioritizedReplay
 
 HELD_OUT = 1_000_000        # scene indices from here on are the held-out evaluation scenes
 TIMED = ("env", "reward", "act", "update", "replay")    # where a step's time goes
@@ -89,14 +90,14 @@ class Trainer:
                  push_reward_fn=None):
         from chid.catalogue import load_catalogue
         from chid.sim import Simulation
-        from policy.rewards import make_push_reward
+        from policy.task.rewards import make_push_reward
 
         self.config, self.out, self.device = config, Path(out), torch.device(device)
         preset = config.preset
         self.rng = seed_everything(config.seed)
         self.nets = {k: QNet(preset.qnet).eval() for k in KINDS}
         if config.pretrained is not None:
-            from policy.qnet import load_pretrained
+            from policy.nets.qnet import load_pretrained
             for net in self.nets.values():
                 load_pretrained(net, config.pretrained)
         self.nets = {k: net.to(self.device) for k, net in self.nets.items()}
@@ -150,8 +151,8 @@ class Trainer:
     def local_push_reward(self, before, after, action, pushed, config, label, workspace) -> float:
         """The local reward of [16] (section IV-C): Action-PNet's largest Q within the push's
         length of the push point of ``action``, over all headings, after the push against before
-        it (:func:`policy.rewards.local_q_reward`); the online net as it acts now."""
-        from policy.rewards import local_q_reward, local_radius_px
+        it (:func:`policy.task.rewards.local_q_reward`); the online net as it acts now."""
+        from policy.task.rewards import local_q_reward, local_radius_px
 
         radius = local_radius_px(self.envs["difficult"].config.push.length, workspace)
         return local_q_reward(self.policy.q_maps(before, PUSH), self.policy.q_maps(after, PUSH),
@@ -272,11 +273,11 @@ class Trainer:
 
     def evaluate(self) -> dict:
         """The greedy policy on ``eval_scenes`` held-out difficult training scenes of
-        ``eval_objects`` objects (the protocol's episode, :func:`policy.evaluate.run_episode`),
+        ``eval_objects`` objects (the protocol's episode, :func:`policy.evaluation.protocol.run_episode`),
         its push phase ended by the simulator's separation check: the stop threshold is fitted
-        to the trained nets afterwards (:mod:`policy.stop`), so the preset's level says nothing
+        to the trained nets afterwards (:mod:`policy.learning.stop_fit`), so the preset's level says nothing
         yet. score = separation success + grasp success - 1% per push."""
-        from policy.evaluate import EvalConfig, run_episode
+        from policy.evaluation.protocol import EvalConfig, run_episode
 
         cfg = self.config
         n = cfg.eval_objects
@@ -420,7 +421,7 @@ def recent_success(rows: list[dict], kind: str, last: int = 10) -> float:
 
 def plot_curves(rows: list[dict], path: Path) -> None:
     """Pushes per push episode and grasp success per grasp episode against the phase's step
-    (the paper's Figs. 9-10), with a :data:`policy.curves.CURVE_WINDOW`-episode running
+    (the paper's Figs. 9-10), with a :data:`policy.evaluation.curves.CURVE_WINDOW`-episode running
     mean."""
     import matplotlib
     matplotlib.use("Agg")
@@ -459,7 +460,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
 def get_args_parser():
     from chid.cli import OneLineParser
     from chid.config import field_default
-    from policy.dqn_config import EXPLORATION, METHODS, REWARD_SOURCES
+    from policy.config import EXPLORATION, METHODS, REWARD_SOURCES
 
     p = OneLineParser(prog="policy-train", description="Train Action-PNet, then Action-GNet, "
                       "by deep Q-learning on chid's training scenes (paper section IV-A).")
@@ -577,7 +578,7 @@ def cli(argv=None) -> int:
     if config.reward != "prnet" and config.prnet is not None:
         return usage_error(prog, f"--prnet is for --reward prnet, not {config.reward}")
     if config.pretrained is not None:
-        from policy.qnet import QNet, load_pretrained
+        from policy.nets.qnet import QNet, load_pretrained
         try:        # checked on a throwaway net before anything is written
             load_pretrained(QNet(config.preset.qnet), config.pretrained)
         except FileNotFoundError as e:

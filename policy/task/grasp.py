@@ -19,7 +19,7 @@ import numpy as np
 
 from chid.geometry import quat_yaw
 from chid.sim import Simulation, pb
-from policy.masks import within
+from policy.task.masks import within
 
 PARKED = (0.0, 1.0, 5.0)  # where the gripper waits: far above the table, apart from the pusher
 
@@ -150,7 +150,7 @@ def opening_px(objects: np.ndarray, pixels, angles, resolution: float,
                config: GraspConfig = GraspConfig()) -> np.ndarray:
     """How far (px) each finger's inner face opens from the grasp centre, for each (pixel,
     heading) pair: the opening :func:`plan_grasp` plans. pixels: (N, 2) (row, col); angles:
-    (N,) rad; returns (N,) float. PolicyNMS (:func:`policy.nms.nms_confidence`) puts the finger
+    (N,) rad; returns (N,) float. PolicyNMS (:func:`policy.task.nms.nms_confidence`) puts the finger
     boxes there."""
     return np.array([_jaw_line(None, objects, p, float(a), resolution, config)[0] / resolution
                      for p, a in zip(np.asarray(pixels).reshape(-1, 2), np.ravel(angles))])
@@ -161,7 +161,7 @@ def plan_grasp(depth: np.ndarray, objects: np.ndarray, pixel, angle: float, reso
     """The heights and the opening of a grasp, from a depth-state-map and its object mask.
 
     depth: (S, S) heights in meters above the table; objects: (S, S) bool object mask
-    (:func:`policy.masks.object_mask`); pixel: (row, col); angle: jaw heading (rad, from +x
+    (:func:`policy.task.masks.object_mask`); pixel: (row, col); angle: jaw heading (rad, from +x
     towards +y); resolution: m/px. Along the jaw line, each side of the pixel up to the full
     stroke, the object is the first run of mask pixels (a neighbour across a gap is not
     included): the jaw opens to its farther end plus ``open_margin``, and ``top`` is its highest

@@ -5,8 +5,8 @@ from ``policy-train`` runs.
     policy-results EVAL_DIR[=LABEL] ... [--curves TRAIN_DIR[=LABEL] ...] --out DIR
 
 An ``EVAL_DIR`` is a ``policy-eval --out`` folder: its ``config.json`` (the command line and
-:class:`policy.evaluate.EvalConfig`) and its ``results.csv`` (a row per n,
-:func:`policy.evaluate.summarize`). A ``TRAIN_DIR`` is a ``policy-train --out`` folder: its
+:class:`policy.evaluation.protocol.EvalConfig`) and its ``results.csv`` (a row per n,
+:func:`policy.evaluation.protocol.summarize`). A ``TRAIN_DIR`` is a ``policy-train --out`` folder: its
 ``config.json`` and ``metrics.csv``. Both are read with ``json`` and ``pandas.read_csv`` only,
 so reading never runs code. A LABEL names the row (default: the folder's name); everything
 before the first ``=`` is the folder. Folders given one LABEL are one row over several runs: one
@@ -31,7 +31,7 @@ nothing behind):
 * ``sources.json``: each folder, its label and the command line that made it;
 * with ``--curves``: ``curves_push.png`` and ``curves_grasp.png`` (pushes per episode and grasp
   success against the phase's training step, each run's episodes and their running mean, and
-  the same measure at each of its held-out evaluations, :mod:`policy.curves`), ``curves.csv``
+  the same measure at each of its held-out evaluations, :mod:`policy.evaluation.curves`), ``curves.csv``
   (the points, :data:`CURVE_FIELDS`) and ``curves.md`` (each run's settings, the running mean at
   its end and its held-out evaluations).
 """
@@ -46,12 +46,12 @@ from pathlib import Path
 import numpy as np
 
 from chid.files import atomic_dir, markdown_table, write_csv, write_json, write_text
-from policy import paper_tables
-from policy.actions import GRASP, PUSH
-from policy.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, eval_points, running_mean
+from policy.evaluation import paper_tables
+from policy.task.actions import GRASP, PUSH
+from policy.evaluation.curves import CURVE_LABELS, CURVE_WINDOW, curve_points, eval_points, running_mean
 
 # Policies whose decisions read the simulator's instance segmentation, which neither a real
-# robot nor the learned policies have (policy/baselines.py: the heuristic pushes the most
+# robot nor the learned policies have (policy/agents/: the heuristic pushes the most
 # crowded object, found on the segmentation).
 PRIVILEGED = {"heuristic": "reads the simulator's instance segmentation"}
 EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_std",

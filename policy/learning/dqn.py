@@ -29,8 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from policy.dqn_config import DQNConfig
-from policy.qnet import QNet
+from policy.config import DQNConfig
+from policy.nets.qnet import QNet
 
 
 def seed_everything(seed: int) -> np.random.Generator:
@@ -127,7 +127,7 @@ def batch_target(online: QNet, target: QNet, batch: dict, config: DQNConfig,
 def update(online: QNet, target: QNet, optimizer: torch.optim.Optimizer, batch: dict,
            config: DQNConfig, angles) -> dict:
     """One gradient step on a replay batch (:func:`to_tensors` of
-    :meth:`policy.replay.PrioritizedReplay.sample`, optionally with a ``next_mask``).
+    :meth:`policy.learning.replay.PrioritizedReplay.sample`, optionally with a ``next_mask``).
 
     ``angles``: the (R,) headings of the net's action kind in rad (push: ``direction_angle``,
     grasp: the jaw headings). Returns ``loss`` (float) and ``td_error`` ((B,) tensor).

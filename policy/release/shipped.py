@@ -3,9 +3,9 @@ self-check.
 
 ``DQNPolicy()`` with no checkpoint, and ``policy-eval --policy dqn`` without ``--checkpoint``,
 load :func:`shipped_checkpoint` (data_cards/dqn-cpu.md is its model card). The file is a DQN
-checkpoint (:mod:`policy.checkpoint`, read with weights-only loading) cut down to what acting
-needs: the run's config (its Q stop threshold included, :mod:`policy.stop`), both nets and,
-where the stop reads it, SeparationNet with its threshold (:mod:`policy.separation_net`),
+checkpoint (:mod:`policy.nets.checkpoint`, read with weights-only loading) cut down to what acting
+needs: the run's config (its Q stop threshold included, :mod:`policy.learning.stop_fit`), both nets and,
+where the stop reads it, SeparationNet with its threshold (:mod:`policy.nets.separation_net`),
 plus the training summary, the evaluation it scored, and a self-check: the nets' largest Q per
 heading on a constructed observation (:func:`check_observation`, numpy only), and SeparationNet's
 p there, so a fresh install can confirm that it computes what the exported nets computed.
@@ -13,9 +13,9 @@ p there, so a fresh install can confirm that it computes what the exported nets 
 Made by (data_cards/dqn-cpu.md gives the whole sequence)::
 
     policy-train --out runs/dqn
-    python -m policy.stop --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt --separation
+    python -m policy.learning.stop_fit --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt --separation
     policy-eval --policy dqn --checkpoint runs/dqn/stopped.pt --out runs/dqn/eval
-    python -m policy.shipped --checkpoint runs/dqn/stopped.pt --run runs/dqn --eval runs/dqn/eval
+    python -m policy.release.shipped --checkpoint runs/dqn/stopped.pt --run runs/dqn --eval runs/dqn/eval
 """
 from __future__ import annotations
 
@@ -23,36 +23,28 @@ import os
 import shlex
 import shutil
 import sys
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from chid.config import to_dict
 from chid.workspace import Workspace
-from policy.actions import GRASP, PUSH, action_angle
-from policy.checkpoint import (
+from policy.task.actions import GRASP, PUSH, action_angle
+from policy.nets.checkpoint import (
     KINDS,
+    SHIPPED,
+    SHIPPED_NAME,
     CheckpointError,
     load_nets,
     load_separation,
     read_checkpoint,
     save_checkpoint,
+    shipped_checkpoint,
 )
 
-SHIPPED_NAME = "dqn-cpu.pt"          # in policy/weights/
 # The results.csv columns of the evaluation that the shipped file records (policy-eval).
 EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_std",
                 "grasp_success_pct", "grasp_success_pooled_pct", "push_outs")
-
-
-def shipped_checkpoint() -> Path:
-    """Path of the shipped weights; :class:`CheckpointError` when this install has none."""
-    path = Path(str(resources.files("policy") / "weights" / SHIPPED_NAME))
-    if not path.is_file():
-        raise CheckpointError(f"{path}: the shipped DQN weights are missing from this install; "
-                              f"pass a policy-train checkpoint instead")
-    return path
 
 
 def check_observation(size: int = Workspace().size) -> tuple[np.ndarray, np.ndarray]:
@@ -73,8 +65,8 @@ def check_observation(size: int = Workspace().size) -> tuple[np.ndarray, np.ndar
 def check_values(nets: dict, separation_net=None) -> dict:
     """{kind: (R,) largest Q of each heading over the whole map} of ``nets`` on
     :func:`check_observation`, rounded to 1e-6; with a ``separation_net``
-    (:mod:`policy.separation_net`), also its p(separated) there as ``separated_p``."""
-    from policy.qnet import q_maps
+    (:mod:`policy.nets.separation_net`), also its p(separated) there as ``separated_p``."""
+    from policy.nets.qnet import q_maps
 
     color, depth = check_observation()
     out = {}
@@ -82,7 +74,7 @@ def check_values(nets: dict, separation_net=None) -> dict:
         q = q_maps(nets[kind], color, depth, action_angle(kind, np.arange(nets[kind].config.rotations)))
         out[kind] = [round(float(v), 6) for v in q.reshape(len(q), -1).max(axis=1)]
     if separation_net is not None:
-        from policy.separation_net import separated_probability
+        from policy.nets.separation_net import separated_probability
 
         out["separated_p"] = round(float(separated_probability(separation_net, color[None],
                                                                depth[None])[0]), 6)
@@ -91,8 +83,8 @@ def check_values(nets: dict, separation_net=None) -> dict:
 
 def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
     """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, a dict of numbers per n,
-    and its command line (read by :func:`policy.results.read_eval_run`)."""
-    from policy.results import ResultsError, read_eval_run
+    and its command line (read by :func:`policy.evaluation.results.read_eval_run`)."""
+    from policy.evaluation.results import ResultsError, read_eval_run
 
     run = read_eval_run(Path(folder), "")
     rows = [row for _, row in sorted(run.by_n.items())]
@@ -106,8 +98,8 @@ def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
 def training_summary(run: str | os.PathLike) -> dict:
     """The totals of a policy-train run folder's metrics.csv (steps per phase, episodes, and the
     wall time those steps took, from the episodes' steps/s), and its config.json's command line
-    and PR-Net weights (read as :mod:`policy.results` reads a run)."""
-    from policy.results import read_csv_columns, read_run_config
+    and PR-Net weights (read as :mod:`policy.evaluation.results` reads a run)."""
+    from policy.evaluation.results import read_csv_columns, read_run_config
 
     folder = Path(run)
     data = read_run_config(folder, "policy-train")
@@ -148,13 +140,13 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
 
 
 def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
-               command: str = "python -m policy.shipped") -> None:
-    """The model card of the shipped file (:func:`policy.card.model_card`) at ``card``; with the
+               command: str = "python -m policy.release.shipped") -> None:
+    """The model card of the shipped file (:func:`policy.release.card.model_card`) at ``card``; with the
     ``run`` folder, its curves.png is copied beside the card and linked; without, the curves
     already beside the card are linked."""
     from chid.files import atomic_path, write_text
-    from policy.card import model_card
-    from policy.qnet import parameter_count
+    from policy.release.card import model_card
+    from policy.nets.qnet import parameter_count
 
     card = Path(card)
     curves = card.with_name(card.stem + "-curves.png")
@@ -170,7 +162,7 @@ def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
 
 def paper_rows() -> dict:
     """{n: (separation %, pushes mean, grasp %)} of the paper's proposed method (Tables I-II)."""
-    from policy.paper_tables import (OBJECTS, TABLE_I_PUSHES, TABLE_I_SEPARATION,
+    from policy.evaluation.paper_tables import (OBJECTS, TABLE_I_PUSHES, TABLE_I_SEPARATION,
                                      TABLE_II_GRASP)
 
     row = "The proposed method"
@@ -181,14 +173,14 @@ def paper_rows() -> dict:
 def main(argv=None) -> int:
     from chid.cli import OneLineParser, fail
 
-    prog = "python -m policy.shipped"
+    prog = "python -m policy.release.shipped"
     p = OneLineParser(prog=prog, description="Write the package's shipped DQN weights from a "
                                              "policy-train checkpoint.")
-    p.add_argument("--checkpoint", required=True, help="DQN checkpoint (best.pt, or policy.stop's)")
+    p.add_argument("--checkpoint", required=True, help="DQN checkpoint (best.pt, or policy.learning.stop_fit's)")
     p.add_argument("--run", help="its policy-train folder (for the training summary)")
     p.add_argument("--eval", help="its policy-eval folder (for the recorded results)")
-    p.add_argument("--out", default=str(Path(__file__).parent / "weights" / SHIPPED_NAME),
-                   help="default: the package's policy/weights/" + SHIPPED_NAME)
+    p.add_argument("--out", default=str(SHIPPED),
+                   help="default: the package's policy/nets/weights/" + SHIPPED_NAME)
     p.add_argument("--card", help="also write the model card here (e.g. data_cards/dqn-cpu.md), "
                                   "with the run's curves.png beside it as <card>-curves.png")
     args = p.parse_args(argv)

@@ -5,7 +5,7 @@ For each n in [3, 8], ``scenes_per_n`` seeded scenes of n tightly stacked test o
 episode has two phases in one environment:
 
 1. push: the policy is asked for pushes until the scene is separated (chid's separation score
-   S = 1, :meth:`policy.env.PushGraspEnv.separated`: with ``stop="oracle"`` the evaluator checks
+   S = 1, :meth:`policy.task.env.PushGraspEnv.separated`: with ``stop="oracle"`` the evaluator checks
    this, so every policy is stopped by the same rule; with ``stop="learned"`` only the policy
    decides), the policy declines (``None``), ``max_pushes`` pushes were made, or the episode ends
    (a push-out, more than 15 actions without change).
@@ -26,7 +26,7 @@ Metrics per n (section IV; docs/policy.md "Evaluation protocol" states each rule
 Episode (n, scene) uses the seeds ``chid.generate.scene_seed(seed, n, scene, attempt)`` for its
 scene and ``SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM))`` for the policy, so results
 depend on the seed alone, never on the number of workers. With a benchmark scene file
-(``EvalConfig.scenes``, :mod:`policy.scenes_file`) the scenes come from the file instead: scene j
+(``EvalConfig.scenes``, :mod:`policy.task.scenes_file`) the scenes come from the file instead: scene j
 of those with n objects, in file order, is episode (n, j), placed at the file's poses and settled.
 
 An interrupted run resumes (``policy-eval --resume``): every finished episode is kept in a folder
@@ -52,9 +52,9 @@ import numpy as np
 from chid.config import PAPER_OBJECTS, to_dict
 from chid.files import (PartsError, atomic_dir, markdown_table, part_path, read_parts,
                         resume_parts, write_csv, write_json, write_text)
-from policy.actions import GRASP, PUSH
-from policy.env import EnvConfig, PushGraspEnv
-from policy.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
+from policy.task.actions import GRASP, PUSH
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.scenes_file import (BenchmarkScene, ScenesFile, ScenesFileError, scene_from_entry,
                                 scene_from_sim, scenes_document)
 
 POLICY_STREAM = 1_000_000   # spawn-key component that keeps policy seeds apart from scene seeds
@@ -91,7 +91,7 @@ class EvalConfig:
     # for the DQN only, its push Q below stop_q even where a SeparationNet is present (the
     # paper's reading). policy-eval's default is "learned" for learned policies.
     stop: str = "oracle"
-    # A benchmark scene file (policy.scenes_file) to play instead of seeded scenes; policy-eval
+    # A benchmark scene file (policy.task.scenes_file) to play instead of seeded scenes; policy-eval
     # then sets ``objects`` to the file's range of n, ``scenes_per_n`` to the most scenes of one
     # n, and ``env.catalogue`` to the file's catalogue.
     scenes: str | None = None
@@ -286,8 +286,8 @@ _worker: tuple | None = None   # (config, (env, policy)) of this worker process
 def _make_runner(config: EvalConfig):
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
-    from policy.baselines import make_policy
-    from policy.rewards import make_push_reward
+    from policy.agents.registry import make_policy
+    from policy.task.rewards import make_push_reward
 
     env_cfg = config.env_config()
     sim = Simulation()
@@ -301,11 +301,11 @@ def policy_arguments(config: EvalConfig) -> dict:
     """The registry's extra arguments for ``config.policy``: a learned policy's checkpoint, and
     whether its own stop ends the push phase (``config.stop``: with the oracle stop only the
     simulator's separation check does, as for every policy)."""
-    from policy.baselines import ALL_POLICIES
+    from policy.agents.registry import NAMES, agent_class
 
     arguments = {} if config.checkpoint is None else {"checkpoint": config.checkpoint}
-    policy = ALL_POLICIES.get(config.policy)        # an unknown name: make_policy says so
-    if policy is not None and policy.learned_stop:
+    # an unknown name: make_policy says so
+    if config.policy in NAMES and agent_class(config.policy).learned_stop:
         arguments["stop"] = config.stop != "oracle"
         if config.stop == "q":
             arguments["separation"] = False
@@ -385,8 +385,8 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
     from tqdm import tqdm
 
     from chid.catalogue import load_catalogue
-    from policy.baselines import make_policy
-    from policy.scenes_file import load_scenes
+    from policy.agents.registry import make_policy
+    from policy.task.scenes_file import load_scenes
 
     if backend is not None and workers != 1:
         raise ValueError("workers is the local pool's; a Ray backend runs an episode per CPU")
@@ -394,7 +394,7 @@ def evaluate_episodes(config: EvalConfig, workers: int = 1, progress: bool = Tru
         scenes = load_scenes(config.scenes)
     if scenes is not None and (config.scenes is None or scenes.catalogue != config.env.catalogue):
         raise ValueError("scenes need config.scenes and the file's catalogue "
-                         "(policy.evaluate.config_for_scenes)")
+                         "(policy.evaluation.protocol.config_for_scenes)")
     make_policy(config.policy, **policy_arguments(config))   # fail on a bad policy before any work
     load_catalogue(config.env.catalogue)             # mesh caches built once, before workers fork
     plan = episode_plan(config, scenes)
@@ -483,22 +483,22 @@ def write_results(rows: list[dict], out: Path, config: EvalConfig, command: str,
 def get_args_parser():
     from chid.cli import OneLineParser
     from chid.config import field_default
-    from policy.baselines import ALL_POLICIES
-    from policy.rewards import PUSH_REWARD_NAMES
+    from policy.agents.registry import NAMES
+    from policy.task.rewards import PUSH_REWARD_NAMES
 
     def default(name):
         return field_default(EvalConfig, name)
 
     p = OneLineParser(prog="policy-eval", description="Score a policy with the paper's protocol "
                       "(Tables I-II): separation success, pushes, grasp success per n.")
-    p.add_argument("--policy", required=True, choices=sorted(ALL_POLICIES))
+    p.add_argument("--policy", required=True, choices=NAMES)
     lo, hi = default("objects")
     p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
                    help=f"n from MIN to MAX (default {lo} {hi}; not with --scenes)")
     p.add_argument("--scenes-per-n", type=int,
                    help=f"seeded scenes per n (default {default('scenes_per_n')}; not with --scenes)")
     p.add_argument("--scenes", type=Path, metavar="FILE",
-                   help="play the fixed scenes of a benchmark scene file (policy/scenes_file.py) "
+                   help="play the fixed scenes of a benchmark scene file (policy/task/scenes_file.py) "
                         "instead of seeded ones; each scene's n is its number of objects")
     p.add_argument("--save-scenes", type=Path, metavar="FILE",
                    help="also write the run's scenes, as they stood after their initial settle, "
@@ -553,12 +553,12 @@ def cli(argv=None) -> int:
         return usage_error(prog, "--address needs --backend ray")
     if args.seed < 0:
         return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
-    from policy.baselines import ALL_POLICIES
+    from policy.agents.registry import agent_class
 
-    learned = ALL_POLICIES[args.policy].learned_stop
+    learned = agent_class(args.policy).learned_stop
     if learned and args.checkpoint is None:
-        from policy.checkpoint import CheckpointError
-        from policy.shipped import shipped_checkpoint
+        from policy.nets.checkpoint import CheckpointError
+        from policy.release.shipped import shipped_checkpoint
         try:
             args.checkpoint = str(shipped_checkpoint())
         except CheckpointError as e:
@@ -591,7 +591,7 @@ def cli(argv=None) -> int:
     provenance = {}
     if args.checkpoint is not None:
         from chid.card import file_sha256
-        from policy.checkpoint import CheckpointError, load_nets
+        from policy.nets.checkpoint import CheckpointError, load_nets
         try:
             load_nets(args.checkpoint)          # the nets rebuild from it, or one line
         except CheckpointError as e:
@@ -607,7 +607,7 @@ def cli(argv=None) -> int:
             return fail(prog, f"--save-scenes {save}: its folder does not exist")
     scenes = None
     if args.scenes is not None:
-        from policy.scenes_file import load_scenes
+        from policy.task.scenes_file import load_scenes
         try:
             scenes = load_scenes(args.scenes)
         except ScenesFileError as e:
@@ -646,7 +646,7 @@ def cli(argv=None) -> int:
         return stopped_keeping(prog, parts, "episode-*.json", str(e))   # on, a disk error
     rows = [row for row, _ in results]
     if save is not None:
-        from policy.scenes_file import write_scenes
+        from policy.task.scenes_file import write_scenes
         try:
             write_scenes(save, [scene for _, scene in results], config.env.catalogue)
         except OSError as e:

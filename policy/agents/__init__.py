@@ -1,0 +1,2 @@
+"""Agents: the Policy interface, the scripted baselines and the learned DQN, by name in
+:mod:`policy.agents.registry`."""

@@ -1,0 +1,1 @@
+"""The nets: Action-PNet / Action-GNet, SeparationNet, and their weights-only checkpoints."""

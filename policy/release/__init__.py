@@ -1,0 +1,1 @@
+"""Release: the shipped weights' export, their self-check and model cards."""
