@@ -1,5 +1,12 @@
 """Command-line tools of the chid package (``[project.scripts]`` entry points): chid-generate,
-chid-info, chid-show, chid-validate and chid-card."""
+chid-info, chid-show, chid-validate and chid-card; and what every command of the toolkit shares.
+
+The naming rule of the entry points: command ``PACKAGE-VERB`` is the function ``VERB_main(argv=None)
+-> int`` (``chid-generate`` is :func:`generate_main`, ``policy-fit-stop`` is
+``policy.cli.fit_stop.fit_stop_main``). Every command checks its ``--out`` with :func:`check_out`,
+keeps its finished work for ``--resume`` in ``OUT.parts`` (:func:`chid.files.resume_parts`,
+:func:`stopped_keeping`) and ends with :func:`closing_line`.
+"""
 from __future__ import annotations
 
 import argparse
@@ -59,6 +66,36 @@ def stopped_keeping(prog: str, parts: Path, pattern: str | tuple[str, ...],
     return INTERRUPTED
 
 
+OUT_KINDS = ("file", "folder")
+
+
+def check_out(flag: str, out: str | os.PathLike, kind: str = "file") -> str | None:
+    """The one check of an output path before a job starts: None when ``out`` can be written,
+    else the problem in one line. ``kind`` "file": not a directory, in an existing, writable
+    folder; "folder": a new or empty directory, in an existing, writable folder."""
+    if kind not in OUT_KINDS:
+        raise ValueError(f"kind must be one of {OUT_KINDS}, got {kind!r}")
+    out = Path(out)
+    if kind == "file" and out.is_dir():
+        return f"{flag} {out} is a directory; give a file name"
+    if kind == "folder" and out.exists() and (not out.is_dir() or any(out.iterdir())):
+        return f"{flag} {out} exists and is not an empty directory; choose a new one"
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        return f"the folder of {flag} ({parent}) does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"cannot write to {parent}"
+    return None
+
+
+def closing_line(count: int, unit: str, seconds: float, out: str | os.PathLike,
+                 detail: str = "") -> str:
+    """The last line of a finished job, on every command alike:
+    ``COUNT UNIT in S s (RATE UNIT/s[, DETAIL]) -> OUT``."""
+    rate = f"{count / max(seconds, 1e-9):.2f} {unit}/s" + (f", {detail}" if detail else "")
+    return f"{count} {unit} in {seconds:.1f} s ({rate}) -> {out}"
+
+
 def _per_split(values: dict) -> str:
     return ", ".join(f"{v if isinstance(v, int) else ' '.join(map(str, v))} {split}"
                      for split, v in values.items())
@@ -110,17 +147,6 @@ def generate_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check_output(out: Path) -> str | None:
-    if out.is_dir():
-        return f"--out {out} is a directory; give a file name"
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        return f"the folder of --out ({parent}) does not exist"
-    if not os.access(parent, os.W_OK):
-        return f"cannot write to {parent}"
-    return None
-
-
 def generate_main(argv=None) -> int:
     """chid-generate: make a CHID split with the paper's defaults."""
     prog = "chid-generate"
@@ -149,7 +175,7 @@ def generate_main(argv=None) -> int:
             random_kinds=args.random_kinds)
     except ValueError as e:
         return usage_error(prog, str(e))
-    problem = _check_output(args.out)
+    problem = check_out("--out", args.out)
     if problem:
         return fail(prog, problem)
 
@@ -247,7 +273,7 @@ def show_main(argv=None) -> int:
     problem = _check_suffix(args.out, ".png")
     if problem:
         return usage_error(prog, problem)
-    problem = _check_output(args.out)
+    problem = check_out("--out", args.out)
     if problem:
         return fail(prog, problem)
 
@@ -308,7 +334,7 @@ def card_main(argv=None) -> int:
     problem = _check_suffix(args.out, ".md")
     if problem:
         return usage_error(prog, problem)
-    problem = _check_output(args.out)
+    problem = check_out("--out", args.out)
     if problem:
         return fail(prog, problem)
 

@@ -538,7 +538,7 @@ def get_args_parser():
 
 
 def cli(argv=None) -> int:
-    from chid.cli import fail, stopped_keeping, usage_error
+    from chid.cli import check_out, closing_line, fail, stopped_keeping, usage_error
     from chid.config import field_default
 
     prog = "policy-eval"
@@ -597,8 +597,9 @@ def cli(argv=None) -> int:
         except CheckpointError as e:
             return fail(prog, f"--checkpoint {e}")
         provenance["checkpoint_sha256"] = file_sha256(args.checkpoint)
-    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
-        return fail(prog, f"--out {args.out} exists and is not an empty directory; choose a new one")
+    problem = check_out("--out", args.out, "folder")
+    if problem:
+        return fail(prog, problem)
     save = args.save_scenes
     if save is not None:
         if save.exists() or save.is_symlink():
@@ -661,8 +662,7 @@ def cli(argv=None) -> int:
     shutil.rmtree(parts)
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")
-    print(f"{len(rows)} episodes in {wall:.1f} s ({len(rows) / wall:.2f} episodes/s, "
-          f"{ran_on}) -> {args.out}"
+    print(closing_line(len(rows), "episodes", wall, args.out, ran_on)
           + (f", scenes -> {save}" if save is not None else ""), file=sys.stderr)
     return 0
 
