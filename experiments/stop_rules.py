@@ -1,14 +1,14 @@
 """Which reading of the learned stop carries to the test kinds, measured on full-budget episodes
 of the ``policy-eval --seed S`` scenes (S = 1 by default: not the test split's seed 0).
 
-A checkpoint whose stop reads SeparationNet (``python -m policy.learning.stop_fit --separation``) records how
-its threshold was fitted (``stop_fit``: the held-out kinds, the seed, the scenes). This script
+A checkpoint whose stop reads SeparationNet (``policy-fit-stop --separation``) records how its
+threshold was fitted (``stop_fit``: the held-out kinds, the seed, the scenes). This script
 records those fit episodes again (the same scenes and pushes, so the one-view SeparationNet row
 reproduces the checkpoint's threshold), and greedy push episodes of the policy on the
 evaluation scenes of ``policy-eval --seed S`` (n = 3..8, test kinds, each for the whole budget
 of 2n pushes, past separation too). Each rule is fitted on the fit episodes alone, as
-``policy.learning.stop_fit`` fits one (the best success less 0.01 per push), and replayed on the evaluation
-episodes (a replay of ``policy-eval``'s learned stop on them):
+``policy.learning.stop_fit`` fits one (the best success less 0.01 per push), and replayed on
+the evaluation episodes (a replay of ``policy-eval``'s learned stop on them):
 
 * Q: Action-PNet's Q of the chosen push below t (the paper's reading);
 * p: SeparationNet's p(s) at least t (the checkpoint's stop, fitted again);
@@ -17,17 +17,18 @@ episodes (a replay of ``policy-eval``'s learned stop on them):
   fitted jointly over a grid of Q thresholds);
 * p's rise: logit p(s) - logit p(s_0) at least t, p against the episode's first state, so that
   a shift of p that a kind's shapes and palette give every state of its scenes cancels;
-* p over the last W states: their mean p at least t (W = 2, 3: ``python -m policy.learning.stop_fit
+* p over the last W states: their mean p at least t (W = 2, 3: ``policy-fit-stop
   --separation-window W``), so that one state misread as separated does not end the phase.
 
 ``--save FILE.npz`` keeps every state's statistics (n, Q, separated, both p) and ``--load
 FILE.npz`` reports from them again without recording (the same table).
 
 Beside each rule: the evaluation episodes replayed at a threshold fitted on them (in-sample, an
-upper bound of what the rule's statistic can give there), and the oracle stop.
+upper bound of what the rule's statistic can give there), and the oracle stop. The study and its
+numbers: docs/experiments/separation-stop.md.
 
-    python bench/stop_rules.py                                  # the shipped policy
-    python bench/stop_rules.py --checkpoint runs/dqn/contact.pt --seed 2
+    python experiments/stop_rules.py                                  # the shipped policy
+    python experiments/stop_rules.py --checkpoint runs/dqn/contact.pt --seed 2
 """
 import argparse
 import time
@@ -38,14 +39,13 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint
-from policy.task.env import EnvConfig, PushGraspEnv
 from policy.evaluation.protocol import policy_rng
-from policy.task.rewards import make_push_reward
+from policy.learning.stop_fit import (STOP_SCENES, StopEpisode, fit_threshold, record_episode,
+                                      stop_outcome, stop_samples)
+from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint, shipped_checkpoint
 from policy.nets.separation_net import separated_probability, windowed_mean
-from policy.release.shipped import shipped_checkpoint
-from policy.learning.stop_fit import (STOP_SCENES, StopEpisode, fit_threshold, record_episode, stop_outcome,
-                         stop_samples)
+from policy.task.env import EnvConfig, PushGraspEnv
+from policy.task.rewards import make_push_reward
 
 NEVER, ALWAYS = -1.0, 2.0       # statistic values outside 1 - p's [0, 1]: stop at once / never
 

@@ -7,10 +7,10 @@ Before each push it records Q(s, a) of the chosen push and the largest masked Q;
 episode, the discounted return G_t = r_t + gamma r_{t+1} + ... (gamma from the checkpoint)
 of the push reward the run trained on (``--reward`` for another). A calibrated Q has a mean
 Q(s, a) - G_t near 0; the report splits it by whether the scene was already separated, where the
-learned stop needs Q low.
+learned stop needs Q low. The study and its numbers: docs/experiments/cpu-presets.md.
 
-    python bench/q_bias.py --checkpoint runs/dqn/last.pt --scenes 30
-    python bench/q_bias.py --scenes 30                   # the shipped policy
+    python experiments/q_bias.py --checkpoint runs/dqn/last.pt --scenes 30
+    python experiments/q_bias.py --scenes 30                   # the shipped policy
 """
 import argparse
 import time
@@ -21,11 +21,10 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.nets.checkpoint import load_nets
+from policy.learning.stop_fit import greedy_push_episode
+from policy.nets.checkpoint import load_nets, shipped_checkpoint
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.task.rewards import make_push_reward
-from policy.release.shipped import shipped_checkpoint
-from policy.learning.stop_fit import greedy_push_episode
 
 SCENES = 3_000_000      # scene indices past training's, the evaluation's and the stop fit's
 

@@ -2,19 +2,20 @@
 never saw, measured without the test split.
 
 The 15 training kinds are split in two: SeparationNet trains on greedy push episodes of scenes
-made of 10 of them (kinds A) and its threshold is fitted on other A scenes, as ``python -m
-policy.learning.stop_fit --separation`` does on all 15; it is then judged on scenes made of the other 5
-(kinds B), which the push net saw in training but SeparationNet did not. The test split's kinds
+made of 10 of them (kinds A) and its threshold is fitted on other A scenes, as
+``policy-fit-stop --separation`` does on all 15; it is then judged on scenes made of the other
+5 (kinds B), which the push net saw in training but SeparationNet did not. The test split's kinds
 are unseen by both nets; B is the nearest check that leaves them unseen. For each variant of
 the net's config the report gives, on the A fit episodes and on the B episodes, the share of
 episodes that the fitted stop ends separated within 2n pushes (beside the oracle stop's) and
 the share of separated and of unseparated states it reads right, and, to tell a threshold that
 does not carry from a judgement that does not, the B success at the threshold fitted on the B
 episodes themselves (in-sample, an upper bound); the Q stop (the checkpoint's ``stop_q``
-fitted again on the A episodes) is the reference row.
+fitted again on the A episodes) is the reference row. The study and its numbers:
+docs/experiments/separation-stop.md.
 
-    python bench/separation_transfer.py                           # the shipped policy's nets
-    python bench/separation_transfer.py --checkpoint runs/dqn/best.pt --variants default depth
+    python experiments/separation_transfer.py                           # the shipped policy's nets
+    python experiments/separation_transfer.py --checkpoint runs/dqn/best.pt --variants default depth
 """
 import argparse
 import dataclasses
@@ -25,13 +26,12 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.nets.checkpoint import load_nets
+from policy.config import SEPARATION_SCENES, SeparationNetConfig
+from policy.learning.stop_fit import (STOP_SCENES, fit_separation_net, fit_threshold,
+                                      held_out_kinds, replayed, separation_episodes, stop_samples)
+from policy.nets.checkpoint import load_nets, shipped_checkpoint
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.task.rewards import make_push_reward
-from policy.config import SEPARATION_SCENES, SeparationNetConfig
-from policy.release.shipped import shipped_checkpoint
-from policy.learning.stop_fit import (STOP_SCENES, fit_separation_net, fit_threshold, held_out_kinds,
-                         replayed, separation_episodes, stop_samples)
 
 TRANSFER_SCENES = 5_000_000     # the B episodes' scene indices (past SeparationNet's and the fit's)
 VARIANTS = {

@@ -4,9 +4,9 @@ For ``--pairs`` pairs spread evenly over a CHID file: the side, in map pixels, o
 box of the pixels above ``prnet.model.OBJECT_HEIGHT_M`` in the before and after maps together
 (percentiles), and for each window side in ``--crop``, the share of those object pixels that the
 window (``prnet.model.frame``) keeps: mean, minimum, and the share of pairs kept whole.
-docs/prnet.md ("The object window") quotes it.
+The study and its numbers: docs/experiments/prnet-configurations.md.
 
-Run:  python bench/object_window.py --file chid-test.h5 [--pairs 400] [--crop 128 160]
+Run:  python experiments/object_window.py --file chid-test.h5 [--pairs 400] [--crop 128 160]
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 import chid
+from prnet.config import PRESETS
 from prnet.model import OBJECT_HEIGHT_M, frame
-from prnet.train import PRESETS
 
 
 def main():

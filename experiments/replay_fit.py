@@ -3,22 +3,24 @@ policy-train run's replay buffer, and rank held-out transitions.
 
 A policy-train ``last.pt`` holds the current phase's replay buffer (2,000 transitions for the cpu
 preset): give one written during the push phase (a run stopped in it, or a copy of ``last.pt``
-taken while it ran; a finished run's holds the grasp phase's). This script trains fresh push nets of several settings on its rewards alone (gamma 0:
-Q(s, a) -> r, Huber loss on the executed pixel, as the DQN update with no bootstrap), and prints
-for each after every quarter of its steps the held-out ROC-AUC of Q at the executed pixel for the
-separating pushes (r > 0) against the rest. A setting that cannot rank the rewards it is given
-cannot learn from them by Q-learning either. docs/policy.md "The cpu preset" quotes the numbers.
+taken while it ran; a finished run's holds the grasp phase's). This script trains fresh push nets
+of several settings on its rewards alone (gamma 0: Q(s, a) -> r, Huber loss on the executed
+pixel, as the DQN update with no bootstrap), and prints for each after every quarter of its
+steps the held-out ROC-AUC of Q at the executed pixel for the separating pushes (r > 0) against
+the rest. A setting that cannot rank the rewards it is given
+cannot learn from them by Q-learning either. The study and its numbers:
+docs/experiments/cpu-presets.md.
 
-    python bench/replay_fit.py --checkpoint runs/dqn/last.pt
-    python bench/replay_fit.py --checkpoint runs/dqn/last.pt --settings sgd-s8 adam-s4
-    python bench/replay_fit.py --checkpoint runs/dqn/last.pt --trained   # the run's own net
+    python experiments/replay_fit.py --checkpoint runs/dqn/last.pt
+    python experiments/replay_fit.py --checkpoint runs/dqn/last.pt --settings sgd-s8 adam-s4
+    python experiments/replay_fit.py --checkpoint runs/dqn/last.pt --trained   # the run's own net
 
 ``--chid FILE`` takes the pushes of a CHID file instead of a replay (their before-state maps
 resized to ``--size`` px, the push's start pixel and direction as the action, +0.5 for a label
 1 and -0.5 for a label 0), e.g. to ask whether a larger input would rank pushes better:
 
-    python bench/replay_fit.py --chid chid-train.h5 --size 64 --settings adam-s4 --steps 1200
-    python bench/replay_fit.py --chid chid-train.h5 --size 112 --settings adam-s4 --steps 1200
+    python experiments/replay_fit.py --chid chid-train.h5 --size 64 --settings adam-s4 --steps 1200
+    python experiments/replay_fit.py --chid chid-train.h5 --size 112 --settings adam-s4 --steps 1200
 """
 from __future__ import annotations
 
@@ -33,11 +35,11 @@ import torch
 import torch.nn.functional as F
 
 from chid.schema import DEPTH_SCALE_M
-from policy.task.actions import PUSH, action_angle
-from policy.nets.checkpoint import read_checkpoint
-from policy.learning.dqn import make_optimizer
 from policy.config import DQNConfig, QNetConfig
+from policy.learning.dqn import make_optimizer
+from policy.nets.checkpoint import read_checkpoint
 from policy.nets.qnet import QNet
+from policy.task.actions import PUSH, action_angle
 
 STRIDE8 = QNetConfig(trunk="compact", input_size=64, compact_channels=(8, 16, 32), head_channels=32)
 STRIDE4 = dataclasses.replace(STRIDE8, compact_channels=(16, 32, 64), compact_strides=(2, 2, 1))
