@@ -93,7 +93,8 @@ def main():
     from chid.generate import generate
     from chid.ray_backend import RayCluster
     from chid.ray_tasks import INSTALL, RayTasks
-    from policy.evaluation.protocol import EvalConfig, evaluate
+    from policy.evaluation.protocol import EvalConfig
+    from policy.evaluation.runner import evaluate
 
     if importlib.util.find_spec("ray") is None:   # no import: Ray reads its environment then
         raise SystemExit(f"this bench needs Ray: {INSTALL}")

@@ -1,7 +1,7 @@
 """Pure functions as Ray tasks: the connection to a cluster and Ray's retries, in one place.
 
 Two commands use it: ``chid-generate --backend ray`` runs shards (:mod:`chid.ray_backend`) and
-``policy-eval --backend ray`` runs episodes (:mod:`policy.evaluation.protocol`). Both units of work are pure
+``policy-eval --backend ray`` runs episodes (:mod:`policy.evaluation.runner`). Both units of work are pure
 functions of their arguments, so a task that runs twice gives the same result, and the caller
 keeps one result per key however often a task ran.
 

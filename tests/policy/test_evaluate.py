@@ -13,8 +13,11 @@ import pytest
 from chid.config import from_dict
 from policy.task.actions import Action
 from policy.agents.registry import LEARNED, SCRIPTED, make_policy
-from policy.evaluation.protocol import (PUSHES_STD_DDOF, EvalConfig, cli, evaluate, grasp_ratio,
-                             policy_arguments, results_table, run_episode, summarize)
+from policy.cli.evaluate import eval_main as cli
+from policy.evaluation.protocol import (PUSHES_STD_DDOF, EvalConfig, grasp_ratio, run_episode,
+                                        summarize)
+from policy.evaluation.report import results_table
+from policy.evaluation.runner import evaluate, policy_arguments
 from tests.kill import kill_9_when
 
 
@@ -105,18 +108,18 @@ RESUME_ARGV = ["--policy", "random", "--objects", "3", "4", "--scenes-per-n", "2
 
 
 def interrupt_at(monkeypatch, call):
-    """policy.evaluation.protocol.play_episode raising KeyboardInterrupt (Ctrl-C) at its ``call``-th call;
-    returns the list of the (n, scene) it was called with."""
-    import policy.evaluation.protocol as evaluate
+    """The runner's play_episode (:mod:`policy.evaluation.runner`) raising KeyboardInterrupt
+    (Ctrl-C) at its ``call``-th call; returns the list of the (n, scene) it was called with."""
+    import policy.evaluation.runner as runner
 
-    played, play = [], evaluate.play_episode
+    played, play = [], runner.play_episode
 
     def wrapped(env, policy, config, n, scene, start=None):
         played.append((n, scene))
         if len(played) == call:
             raise KeyboardInterrupt
         return play(env, policy, config, n, scene, start)
-    monkeypatch.setattr(evaluate, "play_episode", wrapped)
+    monkeypatch.setattr(runner, "play_episode", wrapped)
     return played
 
 
@@ -151,7 +154,7 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_results(tmp_path, capsy
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_results(tmp_path):
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert cli(RESUME_ARGV + ["--out", str(whole)]) == 0
-    cmd = [sys.executable, "-m", "policy.evaluation.protocol", *RESUME_ARGV, "--out", str(killed)]
+    cmd = [sys.executable, "-m", "policy.cli.evaluate", *RESUME_ARGV, "--out", str(killed)]
     target = tmp_path / "killed.parts" / "episode-00001.json"
     kill_9_when(cmd, target, 120)
     assert not killed.exists(), "the run finished before it could be killed"

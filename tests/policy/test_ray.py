@@ -5,7 +5,10 @@ import sys
 
 import pytest
 
-from policy.evaluation.protocol import EvalConfig, cli, evaluate_episodes, write_results
+from policy.cli.evaluate import eval_main as cli
+from policy.evaluation.protocol import EvalConfig
+from policy.evaluation.report import write_results
+from policy.evaluation.runner import evaluate_episodes
 from tests.ray_cluster import needs_ray
 
 # The suite runs on several workers (pyproject's addopts): these tests share one worker, so one
@@ -81,7 +84,7 @@ def test_cli_on_a_running_cluster_gives_the_local_backends_results(ray_cluster, 
 
 
 def _faulty_workers(marks: str, die_before: tuple[int, ...], die_after: tuple[int, ...]):
-    """A Ray ``worker_process_setup_hook``: each worker wraps ``policy.evaluation.protocol.play_episode``
+    """A Ray ``worker_process_setup_hook``: each worker wraps ``policy.evaluation.runner.play_episode``
     so that every call leaves a mark in ``marks``; the first attempt of a scene in
     ``die_before`` kills its worker before playing, of one in ``die_after`` once played."""
     def hook():
@@ -89,7 +92,7 @@ def _faulty_workers(marks: str, die_before: tuple[int, ...], die_after: tuple[in
         import time
         from pathlib import Path
 
-        import policy.evaluation.protocol as ev
+        import policy.evaluation.runner as ev
 
         real = ev.play_episode
 

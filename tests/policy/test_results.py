@@ -9,7 +9,8 @@ from chid.config import to_dict
 from chid.files import write_csv, write_json
 from policy.evaluation import paper_tables
 from policy.config import TrainConfig
-from policy.evaluation.protocol import EvalConfig, write_results
+from policy.evaluation.protocol import EvalConfig
+from policy.evaluation.report import write_results
 from policy.evaluation.results import cli
 from policy.learning.trainer import METRIC_FIELDS
 
@@ -246,7 +247,7 @@ def test_folders_it_cannot_use_are_refused_in_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_tiny_policy_eval_and_policy_train_runs(tmp_path, capsys):
-    from policy.evaluation.protocol import cli as policy_eval
+    from policy.cli.evaluate import eval_main as policy_eval
     from policy.learning.trainer import cli as policy_train
 
     folders = []

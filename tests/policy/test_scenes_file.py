@@ -12,7 +12,7 @@ from chid.catalogue import load_catalogue
 from chid.geometry import quaternion_matrix
 from chid.sim import Simulation
 from policy.task.env import EnvConfig, PushGraspEnv
-from policy.evaluation.protocol import cli
+from policy.cli.evaluate import eval_main as cli
 from policy.task.scenes_file import (FIELD_BY_PATH, FIELDS, FORMAT, SAMPLE, TYPES, VERSION,
                                 BenchmarkScene, SceneObject, ScenesFileError, fields_markdown,
                                 load_scenes, scene_from_sim, write_scenes)
@@ -191,7 +191,8 @@ def test_policy_eval_refuses_bad_scene_files_in_one_line(tmp_path, capsys):
              (["--scenes", str(SAMPLE), "--objects", "3", "3"], 2, "--objects choose seeded scenes"),
              (["--scenes", str(SAMPLE), "--scenes-per-n", "2"], 2, "--scenes-per-n choose seeded"),
              (["--save-scenes", str(existing)], 1, "exists; choose a new file name"),
-             (["--save-scenes", str(tmp_path / "no" / "dir.json")], 1, "folder does not exist")]
+             (["--save-scenes", str(tmp_path / "no" / "dir.json")], 1,
+              "the folder of --save-scenes")]
     for argv, status, message in cases:
         assert cli(["--policy", "random", *argv, "--out", str(tmp_path / "x")]) == status, argv
         err = capsys.readouterr().err
