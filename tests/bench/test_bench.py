@@ -26,6 +26,7 @@ CASES = {
                     "--lz4", "--parts"], "threads=1, threads, units"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
+    "qnet_rate.py": (["--batch", 1, 2, "--repeats", 1], "ms per state"),
     "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
                       "reward latency"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,

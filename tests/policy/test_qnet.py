@@ -1,5 +1,3 @@
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -11,7 +9,6 @@ from policy.config import PRESETS, QNetConfig
 from policy.nets.qnet import (
     QNet,
     load_pretrained,
-    parameter_count,
     q_maps,
     rotate_from_axis,
     rotate_to_axis,
@@ -170,22 +167,3 @@ def test_densenet_trunks_load_a_local_torchvision_state_dict(tmp_path):
     with pytest.raises(ValueError, match="DenseNet-121"):
         load_pretrained(net, tmp_path / "other.pth")
 
-
-@pytest.mark.slow
-@pytest.mark.parametrize("batch", [1, 8])
-def test_cpu_preset_size_and_speed_printed(batch):
-    config = PRESETS["cpu"].qnet
-    torch.manual_seed(0)
-    net = QNet(config)
-    s = config.input_size
-    color = torch.randint(0, 256, (batch, s, s, 3), dtype=torch.uint8)
-    depth = torch.rand(batch, s, s) * 0.1
-    net(color, depth, HEADINGS).sum().backward()                 # warm-up
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        net(color, depth, HEADINGS).sum().backward()
-        times.append(time.perf_counter() - start)
-    print(f"\ncpu preset: {parameter_count(net)} parameters; forward+backward of {batch} x "
-          f"{NUM_DIRECTIONS} rotations at {s} px: {1e3 * min(times):.0f} ms "
-          f"({torch.get_num_threads()} threads)")
