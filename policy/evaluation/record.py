@@ -1,4 +1,5 @@
-"""policy-record: the pushes that scripted policies make, written as a CHID file.
+"""Recording the pushes that scripted policies make as a CHID file (``policy-record``,
+:mod:`policy.cli.record`).
 
 PR-Net is trained and tested on the generator's pushes (``chid-generate``); as a reward it judges
 the policy's. This records the push phase of ``policy-eval``'s episodes (:mod:`policy.evaluation.protocol`)
@@ -32,9 +33,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
-import shlex
-import shutil
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +42,7 @@ import numpy as np
 from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
-from chid.files import atomic_path, part_path, read_parts, resume_parts
+from chid.files import atomic_path, part_path, read_parts
 from chid.generate import scene_id, write_pairs
 from chid.separation import push_label
 from policy.task.actions import PUSH
@@ -310,83 +308,3 @@ def write_record(path, arrays: dict, stats: RecordStats, config: RecordConfig,
         write_pairs(tmp, arrays, gen, load_catalogue(gen.catalogue).names, attrs)
         schema.add_checksums(tmp)
     return gen
-
-
-# --- policy-record -------------------------------------------------------------------------------
-
-def get_args_parser():
-    from chid.cli import OneLineParser
-
-    def default(name):
-        return field_default(RecordConfig, name)
-
-    p = OneLineParser(prog="policy-record", description="Record the pushes of scripted policies "
-                      "in policy-eval's episodes as a CHID file (on-policy pairs for prnet-eval).")
-    p.add_argument("--policy", nargs="+", choices=sorted(SCRIPTED), default=list(default("policies")),
-                   help="one or more policies (default %(default)s)")
-    p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"),
-                   default=list(default("objects")), help="n from MIN to MAX, test kinds "
-                   "(default %(default)s)")
-    p.add_argument("--scenes-per-n", type=int, default=default("scenes_per_n"),
-                   help="seeded scenes per n and policy (default %(default)s)")
-    p.add_argument("--seed", type=int, default=default("seed"),
-                   help="root seed; the i-th policy plays policy-eval --seed SEED+i (default %(default)s)")
-    p.add_argument("--pushes", type=int, default=default("pushes"),
-                   help="pushes per episode at most (default %(default)s)")
-    p.add_argument("--out", required=True, type=Path, help="the CHID file to write (must not exist)")
-    p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue an interrupted run of the same command: record only the "
-                        "episodes missing from OUT.parts")
-    p.add_argument("--no-progress", action="store_true")
-    return p
-
-
-def cli(argv=None) -> int:
-    """policy-record. Exit status 2 for option values that make no sense, 1 for an output that
-    exists or cannot be written, an unfinished run that cannot be resumed, or episodes that
-    record nothing, 130 when interrupted (chid.cli's rule)."""
-    from chid.cli import fail, stopped_keeping, usage_error
-
-    prog = "policy-record"
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = get_args_parser().parse_args(argv)
-    if args.workers < 1:
-        return usage_error(prog, f"--workers must be at least 1, got {args.workers}")
-    try:
-        config = RecordConfig(policies=tuple(args.policy), objects=tuple(args.objects),
-                              scenes_per_n=args.scenes_per_n, seed=args.seed, pushes=args.pushes)
-    except ValueError as e:
-        return usage_error(prog, str(e))
-    if args.out.exists():
-        return fail(prog, f"--out {args.out} exists; choose a new file or remove it")
-    if not args.out.parent.is_dir():
-        return fail(prog, f"--out {args.out}: its folder does not exist")
-    try:
-        parts = resume_parts(args.out, {"config": to_dict(config)}, args.resume)
-        kept = kept_episodes(parts, len(config.episodes()))
-    except (OSError, ValueError) as e:           # PartsError is a ValueError
-        return fail(prog, str(e))
-    if kept:
-        print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
-              file=sys.stderr)
-    try:
-        arrays, stats = record(config, args.workers, progress=not args.no_progress, parts=parts,
-                               kept=kept)
-        write_record(args.out, arrays, stats, config, shlex.join([prog, *argv]))
-    except KeyboardInterrupt:
-        return stopped_keeping(prog, parts, "episode-*.npz")
-    except RuntimeError as e:                    # nothing to record: the same again on a rerun
-        shutil.rmtree(parts, ignore_errors=True)
-        return fail(prog, str(e))
-    except OSError as e:
-        return stopped_keeping(prog, parts, "episode-*.npz", str(e))
-    shutil.rmtree(parts)
-    print(f"{stats.pairs} pairs ({stats.separations} separations) from {stats.episodes} episodes "
-          f"of {', '.join(config.policies)}; {stats.blocked_pushes} blocked pushes not recorded; "
-          f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(cli())

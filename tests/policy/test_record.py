@@ -8,7 +8,8 @@ from chid import schema
 from chid.config import GenerateConfig
 from chid.separation import push_label
 from chid.validate import validate
-from policy.evaluation.record import RECORD_ATTR, RecordConfig, cli
+from policy.cli.record import record_main as cli
+from policy.evaluation.record import RECORD_ATTR, RecordConfig
 
 TINY = ["--policy", "random", "heuristic", "--objects", "3", "3", "--scenes-per-n", "2",
         "--pushes", "3", "--no-progress"]
@@ -69,7 +70,7 @@ def test_bad_options_are_usage_errors(tmp_path, capsys):
     assert cli(["--out", str(out)]) == 1
     assert "exists" in capsys.readouterr().err
     assert cli(["--out", str(tmp_path / "missing" / "x.h5")]) == 1
-    assert "its folder does not exist" in capsys.readouterr().err
+    assert "the folder of --out" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.h5"]
     with pytest.raises(ValueError, match="unknown policies"):
         RecordConfig(policies=("dqn",))
