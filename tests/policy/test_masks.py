@@ -1,0 +1,91 @@
+"""Dynamic action masks M(s_t, type) (eq. 1) and the edge guard, on hand-made heightmaps with
+known answers (policy/task/masks.py)."""
+import numpy as np
+import pytest
+
+from chid.config import PhysicsConfig, PushConfig
+from chid.push import direction_angle
+from chid.workspace import Workspace
+from policy.task.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
+                               push_edge_mask, push_mask, pusher_band_px)
+from tests.policy.heightmaps import WS, S, heightmap
+
+
+def test_object_mask_threshold_and_opening():
+    d = heightmap((100, 120, 100, 120))
+    d[10, 10] = 0.05          # a one-pixel speck is opened away
+    d[50:60, 50:60] = 0.012   # below the 1.3 cm threshold
+    m = object_mask(d)
+    # the 3 x 3 ellipse (a cross) trims the four corner pixels only
+    assert m[100:120, 100:120].sum() == 396 and m.sum() == 396
+
+
+def test_push_mask_starts_where_the_pusher_fits():
+    m = push_mask(heightmap((100, 120, 100, 120)))
+    # the pusher's half-diagonal is 1.6 cm = 4.6 px (+ 0.5): dilate(19) - dilate(11), 6..9 px out
+    assert pusher_band_px() == (11, 19)
+    assert m[110, 100 - 6] and m[110, 100 - 9] and not m[110, 100 - 5] and not m[110, 100 - 10]
+    assert not m[100:120, 100:120].any()
+    assert m.sum() == 38 ** 2 - 30 ** 2
+    # the band keeps chid's push config's width: (5, 11) is 3 px wide, 6..8 px out
+    narrow = push_mask(heightmap((100, 120, 100, 120)), push=PushConfig(band_inner_px=5,
+                                                                        band_outer_px=11))
+    assert narrow.sum() == 36 ** 2 - 30 ** 2
+    # a bigger pusher starts farther out; a finer map counts more pixels
+    assert pusher_band_px(physics=PhysicsConfig(pusher_half_extents=(0.02, 0.02, 0.03))) == (17, 25)
+    assert pusher_band_px(workspace=Workspace(size=448)) == (19, 27)
+    # the dataset's band is chid's and stays the released one
+    assert PushConfig().band_inner_px == 7 and PushConfig().band_outer_px == 15
+
+
+def test_grasp_mask_circles_at_contour_centres():
+    d = heightmap((100, 120, 100, 130), (30, 32, 30, 34))   # the second blob is 8 px < 10: no point
+    centres = contour_centres(d)
+    np.testing.assert_allclose(centres, [[109.5, 114.5]], atol=0.5)
+    m = grasp_mask(d)
+    assert m.sum() == 13 and m[110, 114]     # a filled r = 2 circle
+
+
+def test_principal_angle_is_the_short_axis():
+    long_x = np.zeros((S, S), bool)
+    long_x[100:110, 80:140] = True           # long along +x (cols): the jaw closes along +y
+    assert principal_angle(long_x) == pytest.approx(90.0, abs=1)
+    assert principal_angle(long_x.T) == pytest.approx(0.0, abs=1) or \
+        principal_angle(long_x.T) == pytest.approx(180.0, abs=1)
+    disc = np.hypot(*np.mgrid[-50:50, -50:50]) < 20
+    assert principal_angle(disc) is None
+
+
+def test_vessel_insides_are_part_of_the_object_mask():
+    depth = np.zeros((40, 40), np.float32)
+    rr, cc = np.ogrid[:40, :40]
+    r2 = (rr - 20) ** 2 + (cc - 20) ** 2
+    depth[r2 <= 100] = 0.005                         # a tumbler's floor, 5 mm up ...
+    depth[(r2 <= 100) & (r2 > 81)] = 0.1             # ... inside a 1 px wall, 10 cm tall
+    mask = object_mask(depth)
+    assert mask[20, 20] and mask.sum() == np.count_nonzero(r2 <= 100)
+    assert len(contour_centres(depth)) == 1 and np.allclose(contour_centres(depth)[0], 20, atol=0.5)
+
+
+def test_jaw_axis_crosses_a_square_at_its_faces():
+    square = np.zeros((60, 60), bool)
+    square[20:40, 20:40] = True                      # PCA finds no axis in a square
+    assert principal_angle(square) is None and jaw_axis(square) % 90 == pytest.approx(0)
+    bar = np.zeros((60, 60), bool)
+    bar[25:35, 10:50] = True                         # long along x: the jaw closes along y
+    assert jaw_axis(bar) == pytest.approx(principal_angle(bar)) == pytest.approx(90)
+
+
+def test_push_edge_mask_keeps_pushes_whose_pusher_ends_inside_the_margin():
+    ws = WS
+    mask = np.zeros((ws.size, ws.size), bool)
+    mask[112, 200] = mask[112, 112] = True            # near the +x edge, and the centre
+    guarded = push_edge_mask(mask, 0.15, 0.05, ws)
+    assert guarded.shape == (16, ws.size, ws.size)
+    assert guarded[:, 112, 112].all()                 # 43 px from the centre stays 14 px inside
+    travel, edge = 0.15 / ws.resolution, 0.05 / ws.resolution
+    theta = direction_angle(np.arange(16))
+    end_col = 200 + travel * np.cos(theta)
+    np.testing.assert_array_equal(guarded[:, 112, 200], end_col <= ws.size - 1 - edge)
+    assert not guarded[0, 112, 200] and guarded[8, 112, 200]     # +x out, -x back in
+    assert not (guarded & ~mask[None]).any()          # never adds a start
