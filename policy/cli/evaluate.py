@@ -1,6 +1,6 @@
-"""``policy-eval``: score a policy with the paper's protocol (Tables I-II; :mod:`policy.evaluation.protocol`),
-its episodes played by :mod:`policy.evaluation.runner`, its files written by
-:mod:`policy.evaluation.report`.
+"""``policy-eval``: score a policy with the paper's protocol (Tables I-II,
+:mod:`policy.evaluation.protocol`), its episodes played by :mod:`policy.evaluation.runner`, its
+files written by :mod:`policy.evaluation.report`.
 
     policy-eval --policy NAME [--objects MIN MAX] [--scenes-per-n K | --scenes FILE] --out DIR
 

@@ -1,7 +1,7 @@
 """The paper's simulation results as data: Table I (separation success and pushes, section IV-C)
 and Table II (grasp success, section IV-C), 25 tests per n on tightly stacked test objects.
 
-Each row maps n (3..8) to its value. :mod:`policy.evaluation.results` prints them beside ours.
+Each row maps n (3..8) to its value. :mod:`policy.evaluation.tables` prints them beside ours.
 """
 from __future__ import annotations
 

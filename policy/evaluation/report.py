@@ -3,7 +3,7 @@
 I-II), ``pushes.png``, ``episodes.csv`` (a row per episode,
 :data:`policy.evaluation.protocol.EPISODE_FIELDS`) and ``config.json`` (the command line, the
 :class:`policy.evaluation.protocol.EvalConfig` and the inputs' SHA-256), which
-:mod:`policy.evaluation.results` reads back.
+:mod:`policy.evaluation.run_folders` reads back.
 """
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
-"""Running the evaluation protocol's episodes (:mod:`policy.evaluation.protocol`) for ``policy-eval``:
-in this process, in a pool of worker processes, or each episode a task on a Ray cluster
-(:class:`chid.ray_tasks.RayTasks`); every worker keeps one simulation and policy across its
-episodes. As each episode has seeds of its own (:func:`policy.evaluation.protocol.policy_rng`), the
-rows do not depend on who plays them, apart from their ``wall_s``.
+"""Running the evaluation protocol's episodes (:mod:`policy.evaluation.protocol`) for
+``policy-eval``: in this process, in a pool of worker processes, or each episode a task on a Ray
+cluster (:class:`chid.ray_tasks.RayTasks`); every worker keeps one simulation and policy across
+its episodes. As each episode has seeds of its own (:func:`policy.evaluation.protocol.policy_rng`),
+the rows do not depend on who plays them, apart from their ``wall_s``.
 
 An interrupted run resumes (``policy-eval --resume``): every finished episode is kept in a folder
 beside the output (:func:`keep_episode`, ``OUT.parts``, with the run's settings in ``plan.json``,

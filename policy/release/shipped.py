@@ -83,8 +83,8 @@ def check_values(nets: dict, separation_net=None) -> dict:
 
 def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
     """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, a dict of numbers per n,
-    and its command line (read by :func:`policy.evaluation.results.read_eval_run`)."""
-    from policy.evaluation.results import ResultsError, read_eval_run
+    and its command line (read by :func:`policy.evaluation.run_folders.read_eval_run`)."""
+    from policy.evaluation.run_folders import ResultsError, read_eval_run
 
     run = read_eval_run(Path(folder), "")
     rows = [row for _, row in sorted(run.by_n.items())]
@@ -98,8 +98,8 @@ def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
 def training_summary(run: str | os.PathLike) -> dict:
     """The totals of a policy-train run folder's metrics.csv (steps per phase, episodes, and the
     wall time those steps took, from the episodes' steps/s), and its config.json's command line
-    and PR-Net weights (read as :mod:`policy.evaluation.results` reads a run)."""
-    from policy.evaluation.results import read_csv_columns, read_run_config
+    and PR-Net weights (read as :mod:`policy.evaluation.run_folders` reads a run)."""
+    from policy.evaluation.run_folders import read_csv_columns, read_run_config
 
     folder = Path(run)
     data = read_run_config(folder, "policy-train")

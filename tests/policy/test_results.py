@@ -11,7 +11,7 @@ from policy.evaluation import paper_tables
 from policy.config import TrainConfig
 from policy.evaluation.protocol import EvalConfig
 from policy.evaluation.report import write_results
-from policy.evaluation.results import cli
+from policy.cli.results import results_main as cli
 from policy.learning.trainer import METRIC_FIELDS
 
 OUT_FILES = ["grasp.png", "pushes.png", "results.csv", "separation.png", "sources.json",
@@ -248,7 +248,7 @@ def test_folders_it_cannot_use_are_refused_in_one_line(tmp_path, capsys):
 @pytest.mark.slow
 def test_tiny_policy_eval_and_policy_train_runs(tmp_path, capsys):
     from policy.cli.evaluate import eval_main as policy_eval
-    from policy.learning.trainer import cli as policy_train
+    from policy.cli.train import train_main as policy_train
 
     folders = []
     for policy in ("random", "heuristic", "grasp-only"):
