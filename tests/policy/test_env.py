@@ -1,4 +1,5 @@
-"""The environment and the grasp primitive in PyBullet: small scenes, few steps."""
+"""The environment in PyBullet: small scenes, few steps (the grasp primitive alone:
+test_grasp.py)."""
 import numpy as np
 import pytest
 
@@ -7,9 +8,7 @@ from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
 from policy.task.actions import GRASP, PUSH, Action
 from policy.task.env import EnvConfig, PushGraspEnv
-from policy.task.grasp import GraspConfig, plan_grasp
-from policy.evaluation.grasp_trials import main as grasp_trials_main
-from policy.evaluation.grasp_trials import run_trials
+from policy.cli.grasp_trials import grasp_trials_main
 from policy.task.masks import object_mask
 from policy.task.nms import nms_confidence
 
@@ -69,25 +68,6 @@ def test_grasp_with_a_neighbour_under_a_finger_fails(env):
     step = env.step(Action(GRASP, pixel, 8))
     assert not step.info["success"] and not step.info["reached"] and step.reward <= 0
     assert step.observation.num_objects == 2         # ... and executed, it fails
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("kind", [k.name for k in load_catalogue(None).in_split("test")] + ["sponge"])
-def test_isolated_objects_of_every_test_kind_are_lifted(env, kind):
-    """Two random yaws and sizes per kind, grasped at the mask centre across the short axis."""
-    assert [t.reason for t in run_trials(env, kind, trials=2)] == ["ok", "ok"]
-
-
-def test_grasp_plan_opens_to_the_object_and_reaches_below_its_top():
-    depth = np.zeros((60, 60), np.float32)
-    depth[20:40, 25:35] = 0.1                        # 10 px (3.5 cm) wide along cols, 10 cm tall
-    cfg = GraspConfig()
-    plan = plan_grasp(depth, depth > 0.013, (30, 30), 0.0, 0.0035, cfg)   # jaw along +x (cols)
-    assert plan.top == pytest.approx(0.1) and plan.approach_top == pytest.approx(0.1)
-    assert plan.open_half_width == pytest.approx(5.5 * 0.0035 + cfg.open_margin)
-    assert cfg.finger_reach == pytest.approx(0.09)   # the fingertips go to 1 cm above the table
-    wide = plan_grasp(depth, depth > 0.013, (30, 30), np.pi / 2, 0.0035, cfg)  # along the 7 cm side
-    assert wide.open_half_width == pytest.approx(10.5 * 0.0035 + cfg.open_margin)
 
 
 def test_reset_to_places_objects_at_given_poses(env):
