@@ -11,12 +11,10 @@ a random index for a disc). Each failure gets a reason:
   wider than the open jaw);
 * ``slipped``: both fingers held it, yet it was not lifted clear at the check.
 
-    python -m policy.evaluation.grasp_trials --trials 8 --split all      # per kind table, markdown
+    policy-grasp-trials --trials 8 --split all      # per kind table, markdown (policy.cli.grasp_trials)
 """
 from __future__ import annotations
 
-import sys
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +59,7 @@ def centre_grasp(obs, rng: np.random.Generator) -> Action:
 
 
 def run_trials(env: PushGraspEnv, kind: str, trials: int, seed: int = 0) -> list[Trial]:
+    """``trials`` isolated grasps of ``kind`` in ``env``, each drawn from ``[seed, kind, trial]``."""
     out = []
     for t in range(trials):
         rng = np.random.default_rng([seed, env.catalogue.index(kind), t])
@@ -93,60 +92,12 @@ def markdown(trials: list[Trial]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _override(item: str):
-    """``FIELD=VALUE`` -> (field, value of the field's type); tuples as comma-separated values.
-    ValueError for an unknown field or a value that is not a number."""
-    name, _, value = item.partition("=")
-    default = getattr(GraspConfig, name, None)
-    if default is None:
-        raise ValueError(f"--set {item}: GraspConfig has no field {name!r}")
-    try:
-        if isinstance(default, tuple):
-            return name, tuple(type(d)(float(v)) for d, v in zip(default, value.split(",")))
-        return name, type(default)(float(value))
-    except ValueError:
-        raise ValueError(f"--set {item}: {value!r} is not a value of {name}") from None
-
-
-def main(argv=None) -> int:
-    from chid.cli import OneLineParser, usage_error
-
-    prog = "python -m policy.evaluation.grasp_trials"
-    p = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=8, help="per kind (default %(default)s)")
-    p.add_argument("--split", choices=("train", "test", "all"), default="all")
-    p.add_argument("--kinds", nargs="*", help="only these kinds")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="override GraspConfig fields, e.g. grip_force=40")
-    args = p.parse_args(argv)
-    if args.trials < 1:
-        return usage_error(prog, f"--trials must be at least 1, got {args.trials}")
-    if args.seed < 0:
-        return usage_error(prog, f"--seed must be non-negative, got {args.seed}")
-    try:
-        grasp = GraspConfig(**dict(_override(kv) for kv in args.set))
-    except ValueError as e:
-        return usage_error(prog, str(e))
-    catalogue = load_catalogue(None)
-    names = [k.name for k in catalogue.kinds]
-    unknown = sorted(set(args.kinds or ()) - set(names))
-    if unknown:
-        return usage_error(prog, f"unknown kinds {unknown}; choose from {names}")
-    kinds = args.kinds or [k.name for k in catalogue.kinds if args.split in ("all", k.split)]
+def trials_by_kind(catalogue: Catalogue, kinds: list[str], trials: int, seed: int = 0,
+                   grasp: GraspConfig = GraspConfig()) -> list[Trial]:
+    """:func:`run_trials` for each of ``kinds``, in one simulation with the gripper ``grasp``."""
     sim = Simulation()
-    env = PushGraspEnv(sim, catalogue, EnvConfig(max_actions=1, grasp=grasp))
-    t0, trials = time.perf_counter(), []
-    for kind in kinds:
-        trials += run_trials(env, kind, args.trials, args.seed)
-    sim.close()
-    print(markdown(trials), end="")
-    for t in trials:
-        if t.reason != "ok":
-            print(f"  {t.kind}: {t.reason} (scale {t.scale:.3f}, yaw {t.yaw_deg:.0f} deg)", file=sys.stderr)
-    print(f"{len(trials)} trials in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        env = PushGraspEnv(sim, catalogue, EnvConfig(max_actions=1, grasp=grasp))
+        return [t for kind in kinds for t in run_trials(env, kind, trials, seed)]
+    finally:
+        sim.close()
