@@ -183,25 +183,10 @@ def _software_sentence(summaries: list[dict]) -> str:
             f"{'does' if one else 'do'} not record them.")
 
 
-# what the card's label-noise section reads from bench/label_noise.py's --json summary
-LABEL_NOISE_KEYS = ("command", "file", "shift_m", "turn_deg", "pairs", "repeats", "flips",
-                    "never_flip", "ceiling", "bins")
-
-
-def read_label_noise(path: str | os.PathLike) -> dict:
-    """The summary that ``bench/label_noise.py --json`` wrote to ``path``; OSError when it cannot
-    be read, ValueError when it is not JSON or lacks one of :data:`LABEL_NOISE_KEYS`."""
-    with open(path) as f:
-        noise = json.load(f)
-    missing = [k for k in LABEL_NOISE_KEYS if not isinstance(noise, dict) or k not in noise]
-    if missing:
-        raise ValueError(f"not a bench/label_noise.py --json summary (missing {', '.join(missing)})")
-    return noise
-
-
 def label_noise_section(noise: dict, card_dir: str | os.PathLike) -> list[str]:
-    """The card's label-noise paragraph from ``bench/label_noise.py --json``'s summary ``noise``;
-    its figure is linked relative to ``card_dir``, the folder the card is written to."""
+    """The card's label-noise paragraph from the summary ``noise`` of the label noise floor
+    (:func:`chid.label_noise.read_summary`); its figure is linked relative to ``card_dir``, the
+    folder the card is written to."""
     pct = lambda k, n: f"{noise[k] / max(n, 1):.1%}"   # noqa: E731
     L = ["### Label noise", "",
          f"Repeating {noise['pairs']} pushes of `{noise['file']}` from their settled scenes with the "
@@ -225,8 +210,8 @@ def label_noise_section(noise: dict, card_dir: str | os.PathLike) -> list[str]:
 def dataset_card(paths: list[str], command: str, label_noise: dict | None = None,
                  card_dir: str | os.PathLike = ".") -> str:
     """The Markdown card of the CHID files ``paths`` (e.g. train and test), made by ``command``;
-    ``label_noise``: the summary of ``bench/label_noise.py --json``, for the labelling section
-    (its figure linked relative to ``card_dir``)."""
+    ``label_noise``: the summary of the label noise floor (:func:`chid.label_noise.read_summary`),
+    for the labelling section (its figure linked relative to ``card_dir``)."""
     summaries = [summarize(p) for p in paths]
     configs = [from_dict(GenerateConfig, s["config"]) for s in summaries]
     splits = [s["split"] for s in summaries]

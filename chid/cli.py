@@ -340,14 +340,15 @@ def card_main(argv=None) -> int:
 
     import shlex
 
-    from chid.card import read_label_noise, write_card
+    from chid.card import write_card
+    from chid.label_noise import read_summary
     from chid.schema import SchemaError
 
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
     noise = None
     if args.label_noise is not None:
         try:
-            noise = read_label_noise(args.label_noise)
+            noise = read_summary(args.label_noise)
         except (OSError, ValueError) as e:
             return fail(prog, f"--label-noise {args.label_noise}: {getattr(e, 'strerror', None) or e}")
     try:

@@ -182,7 +182,7 @@ def test_a_bad_label_noise_file_fails_in_one_line(files, tmp_path, monkeypatch, 
     (tmp_path / "other.json").write_text(json.dumps({"pairs": 3}))
     (tmp_path / "list.json").write_text("[1, 2]")
     for name, message in (("none.json", "No such file"), ("bad.json", "Expecting"),
-                          ("other.json", "missing command"), ("list.json", "not a bench")):
+                          ("other.json", "missing command"), ("list.json", "not a label-noise summary")):
         r = run_cli(card_main, files / "train.h5", "--out", "c.md", "--label-noise", name)
         assert r.returncode == FAILURE and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert message in r.stderr
