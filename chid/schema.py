@@ -3,7 +3,7 @@
 One file holds N pairs as stacked arrays with the pair index first. Image fields are chunked
 one pair per chunk and compressed losslessly (Blosc: Zstd with byte shuffle); per-pair scalars
 are chunked in blocks. The table :data:`FIELDS` is the schema; ``docs/schema.md`` is generated from
-it (``python -m chid.schema``). Only this module calls h5py to open files: every reader goes
+it (``python docs/generate.py``). Only this module calls h5py to open files: every reader goes
 through :func:`open_pairs`, which refuses foreign formats and versions.
 """
 from __future__ import annotations
@@ -280,7 +280,7 @@ def add_checksums(path: str | os.PathLike) -> dict[str, str]:
 
 
 def schema_markdown() -> str:
-    """The schema table as Markdown (written to docs/schema.md)."""
+    """The schema table as Markdown (docs/schema.md, written by docs/generate.py)."""
     rows = ["| field | dtype | shape | units | frame | meaning |", "|---|---|---|---|---|---|"]
     for f in FIELDS:
         shape = "(N" + "".join(f", {d}" for d in f.shape) + ")"
@@ -293,8 +293,3 @@ def root_attrs_markdown() -> str:
     rows = ["| attribute | meaning |", "|---|---|"]
     rows += [f"| `{name}` | {doc} |" for name, doc in ROOT_ATTR_DOCS.items()]
     return "\n".join(rows) + "\n"
-
-
-if __name__ == "__main__":
-    print(f"# CHID schema version {SCHEMA_VERSION}\n\n## Datasets\n\n{schema_markdown()}\n"
-          f"## Root attributes\n\n{root_attrs_markdown()}", end="")

@@ -7,12 +7,12 @@ authors' release ships fixed scene files and VPG its hard test cases). Each obje
 catalogue, a per-axis size factor, a colour and a pose (x, y, yaw) on the table; the episode
 places the objects there and lets them settle (:meth:`policy.task.env.PushGraspEnv.reset_to`).
 
-The table :data:`FIELDS` is the format: :func:`load_scenes` validates against it, and the table in
-``docs/policy.md`` ("Benchmark scene files") is :func:`fields_markdown` (``python -m
-policy.task.scenes_file`` prints it). Files are plain JSON, read with :func:`json.loads` and nothing
-else, so loading one never executes code; they carry a format name and a version, and readers
-refuse other versions. Every problem is a :class:`ScenesFileError` of one line that names the file
-and the field (``scenes[2].objects[0].kind``).
+The table :data:`FIELDS` is the format: :func:`load_scenes` validates against it, and the table of
+``docs/scene-files.md`` is :func:`fields_markdown` (``python docs/generate.py`` writes it). Files
+are plain JSON, read with :func:`json.loads` and nothing else, so loading one never executes code;
+they carry a format name and a version, and readers refuse other versions. Every problem is a
+:class:`ScenesFileError` of one line that names the file and the field
+(``scenes[2].objects[0].kind``).
 """
 from __future__ import annotations
 
@@ -388,13 +388,9 @@ def write_scenes(path: str | os.PathLike, scenes, catalogue: str | None = None) 
 
 
 def fields_markdown() -> str:
-    """:data:`FIELDS` as a Markdown table (in docs/policy.md, "Benchmark scene files")."""
+    """:data:`FIELDS` as a Markdown table (docs/scene-files.md)."""
     rows = ["| field | type | required | units | values | meaning |", "|---|---|---|---|---|---|"]
     for f in FIELDS:
         rows.append(f"| `{f.path}` | {f.type} | {'yes' if f.required else 'no'} | {f.units} | "
                     f"{f.range if f.range is not None else '-'} | {f.doc} |")
     return "\n".join(rows) + "\n"
-
-
-if __name__ == "__main__":
-    print(f"# Benchmark scene file, format `{FORMAT}` version {VERSION}\n\n{fields_markdown()}", end="")

@@ -1,9 +1,8 @@
-"""Benchmark scene files: the format table and the docs, exact round trips, the shipped sample,
+"""Benchmark scene files: the format table, exact round trips, the shipped sample,
 every refusal in one line, and policy-eval --save-scenes / --scenes reproducing starting poses."""
 import csv
 import hashlib
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,10 +13,8 @@ from chid.sim import Simulation
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.cli.evaluate import eval_main as cli
 from policy.task.scenes_file import (FIELD_BY_PATH, FIELDS, FORMAT, SAMPLE, TYPES, VERSION,
-                                BenchmarkScene, SceneObject, ScenesFileError, fields_markdown,
+                                BenchmarkScene, SceneObject, ScenesFileError,
                                 load_scenes, scene_from_sim, write_scenes)
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -35,8 +32,8 @@ def yaws(poses: np.ndarray) -> np.ndarray:
     return np.array([np.arctan2(r[1, 0], r[0, 0]) for r in map(quaternion_matrix, poses[:, 3:])])
 
 
-def test_the_docs_table_is_the_fields_table():
-    assert fields_markdown() in (ROOT / "docs" / "policy.md").read_text()
+def test_the_fields_table_declares_every_field_under_a_declared_list():
+    # docs/scene-files.md is made from it (tests/test_docs.py checks that it is current)
     assert {f.path for f in FIELDS} >= {"format", "version", "scenes[].objects[].kind",
                                         "scenes[].objects[].pose"}
     assert all(f.type in TYPES and (f.parent == "" or f.parent[:-2] in FIELD_BY_PATH)
