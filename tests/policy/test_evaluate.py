@@ -1,23 +1,18 @@
-"""policy-eval on a tiny budget: the files, the table, determinism across workers, bad arguments;
-the protocol's statistics on scripted episodes and constructed rows (exact numbers)."""
+"""policy-eval (policy.cli.evaluate) on a tiny budget: the files, the table, bad arguments, the
+resume after Ctrl-C and kill -9, a DQN checkpoint's stops. The protocol's statistics:
+test_protocol.py; the runner: test_runner.py; the files: test_report.py."""
 import csv
 import json
 import shlex
 import subprocess
 import sys
-from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from chid.config import from_dict
-from policy.task.actions import Action
-from policy.agents.registry import LEARNED, SCRIPTED, make_policy
 from policy.cli.evaluate import eval_main as cli
-from policy.evaluation.protocol import (PUSHES_STD_DDOF, EvalConfig, grasp_ratio, run_episode,
-                                        summarize)
-from policy.evaluation.report import results_table
-from policy.evaluation.runner import evaluate, policy_arguments
+from policy.evaluation.protocol import EvalConfig
+from policy.evaluation.runner import policy_arguments
 from tests.kill import kill_9_when
 
 
@@ -40,19 +35,6 @@ def test_policy_eval_smoke(tmp_path, capsys):
     assert summary[0]["scenes"] == "2"
     assert "success of separation" in (out / "table.md").read_text()
     assert "| n = 3 |" in capsys.readouterr().out
-
-
-@pytest.mark.slow
-def test_results_do_not_depend_on_workers():
-    config = EvalConfig(policy="random", objects=(3, 3), scenes_per_n=2, max_pushes=2,
-                        grasps_per_object=1)
-    one = evaluate(config, workers=1, progress=False)
-    two = evaluate(config, workers=2, progress=False)
-    drop = ("wall_s",)
-    assert [{k: v for k, v in r.items() if k not in drop} for r in one] == \
-        [{k: v for k, v in r.items() if k not in drop} for r in two]
-    s = summarize(one)[0]
-    assert s["n"] == 3 and s["scenes"] == 2 and 0 <= s["separation_success_pct"] <= 100
 
 
 def test_an_unknown_policy_is_a_usage_error(tmp_path, capsys):
@@ -198,13 +180,6 @@ def test_an_unfinished_run_resumes_only_with_its_own_settings_and_episodes(tmp_p
         (parts / name).unlink()
 
 
-def test_policy_registry():
-    assert set(SCRIPTED) == {"grasp-only", "random", "heuristic"}       # the scripted ones
-    assert set(LEARNED) == {"dqn"}
-    with pytest.raises(ValueError, match="choose from"):
-        make_policy("nonsense")
-
-
 @pytest.mark.slow
 def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsys):
     import dataclasses
@@ -241,7 +216,6 @@ def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsy
     assert policy_arguments(EvalConfig(policy="heuristic")) == {}
 
 
-
 @pytest.mark.slow
 def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_push_q(tmp_path,
                                                                                     capsys):
@@ -274,139 +248,3 @@ def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_pus
     err = capsys.readouterr().err
     assert "--stop q reads a DQN's push Q" in err and err.count("\n") == 1
     assert not (tmp_path / "h").exists()
-
-# --- the protocol's statistics on scripted episodes and constructed rows -------------------------
-
-class ScriptedEnv:
-    """Stands in for PushGraspEnv: each step plays the next event of a script, ``separated``
-    (S = 1 from then on), ``out`` (an object leaves the table: a push-out) or ``lifted`` (the
-    0-based objects a grasp removes). The episode ends as the real one does: push-out, empty."""
-
-    def __init__(self, n, script):
-        from chid.scenes import SceneSpec
-
-        self.n, self.script = n, list(script)
-        self.catalogue, self.spec = None, SceneSpec("fixed", (0.5, 0.0), ())
-        self.sim = SimpleNamespace(steps=0, poses=lambda: np.zeros((0, 7)),
-                                   out_of_workspace=lambda: np.array(self.outs, bool))
-
-    def reset(self, seed, n, scene):
-        assert n == self.n
-        self.seed, self.done, self.sep, self.left, self.outs = 7, False, False, n, [False] * n
-        self.observation = self._observe()
-        return self.observation
-
-    def _observe(self):
-        return SimpleNamespace(score=1.0 if self.sep else 0.3, out=any(self.outs),
-                               num_objects=self.left)
-
-    def separated(self):
-        return self.sep
-
-    def step(self, action):
-        event = self.script.pop(0)
-        self.sep = event.get("separated", self.sep)
-        if event.get("out"):
-            self.outs[self.outs.index(False)] = True
-        lifted = event.get("lifted", ())
-        for _ in lifted:
-            self.left -= 1
-            self.outs.pop()
-        self.observation = self._observe()
-        reason = "push-out" if self.observation.out else "empty" if self.left == 0 else ""
-        self.done = bool(reason)
-        return SimpleNamespace(reward=0.0, observation=self.observation,
-                               info={"outcome": "done", "reason": reason, "lifted": lifted})
-
-
-class AlwaysActs:
-    name = "scripted"
-
-    def reset(self, rng):
-        pass
-
-    def select(self, obs, kind):
-        return Action(kind, (0, 0), 0)
-
-
-def scripted_row(n, script, **config):
-    env = ScriptedEnv(n, script)
-    row = run_episode(env, AlwaysActs(), EvalConfig(**config), n, 0)
-    assert not env.script, "the episode stopped before the script's end"
-    return row
-
-
-def test_a_push_out_fails_separation_keeps_its_pushes_and_charges_every_object():
-    # the second push separates the rest but pushes one object off the table: the episode ends
-    row = scripted_row(3, [{}, {"separated": True, "out": True}])
-    assert row["end"] == "push-out" and row["pushes"] == 2
-    assert row["separated"] is False and row["success"] is False
-    assert (row["grasp_attempts"], row["grasped"], row["unlifted"], row["objects_out"]) == (0, 0, 3, 1)
-    assert row["grasp_ratio"] == 0.0
-
-
-def test_a_multi_lift_counts_both_objects_and_is_counted_itself():
-    row = scripted_row(3, [{"separated": True}, {"lifted": (0, 1)}, {"lifted": (0,)}])
-    assert row["success"] is True and row["pushes"] == 1 and row["end"] == "empty"
-    assert (row["grasp_attempts"], row["grasped"], row["multi_lifts"], row["unlifted"]) == (2, 3, 1, 0)
-    assert row["grasp_ratio"] == 1.5                  # objects per attempt, as the paper counts
-
-
-def test_objects_left_when_the_grasp_budget_runs_out_count_as_failed_attempts():
-    row = scripted_row(3, [{"separated": True}, {"lifted": (0,)}, {}, {}], grasps_per_object=1)
-    assert (row["grasp_attempts"], row["grasped"], row["unlifted"]) == (3, 1, 2)
-    assert row["grasp_ratio"] == pytest.approx(1 / 5)
-    late = scripted_row(3, [{}] * 7 + [{"separated": True}], max_pushes=8, grasps_per_object=0)
-    assert late["separated"] is True and late["success"] is False    # 8 pushes > 2n = 6
-
-
-def test_grasp_ratio_is_objects_over_attempts_plus_unlifted_objects():
-    assert grasp_ratio(3, 3, 3) == 1.0 and grasp_ratio(4, 8, 4) == 0.5   # the paper's n / attempts
-    assert grasp_ratio(3, 6, 2) == pytest.approx(2 / 7)
-    assert grasp_ratio(3, 0, 0) == 0.0 and grasp_ratio(3, 2, 3) == 1.5
-    for bad in ((3, 2, 4), (3, -1, 0), (0, 0, 0)):
-        with pytest.raises(ValueError):
-            grasp_ratio(*bad)
-
-
-def row(n, pushes=0, attempts=0, grasped=0, success=False, multi=0, end="", out=0):
-    return {"policy": "p", "n": n, "pushes": pushes, "grasp_attempts": attempts,
-            "grasped": grasped, "success": success, "multi_lifts": multi, "end": end,
-            "objects_out": out}
-
-
-def test_summary_is_the_mean_of_the_tests_ratios_with_the_pooled_figure_beside_it():
-    s, = summarize([row(4, attempts=4, grasped=4, success=True), row(4, attempts=8, grasped=4)])
-    assert s["grasp_success_pct"] == pytest.approx(75.0)            # (1 + 0.5) / 2
-    assert s["grasp_success_pooled_pct"] == pytest.approx(100 * 8 / 12)
-    assert s["separation_success_pct"] == 50.0 and s["scenes"] == 2
-
-
-def test_summary_pushes_std_is_the_population_std():
-    s, = summarize([row(3, pushes=p) for p in (1, 2, 3, 6)])
-    assert s["pushes_mean"] == 3.0
-    assert s["pushes_std"] == pytest.approx((14 / 4) ** 0.5)        # ddof 0, not (14 / 3) ** 0.5
-    assert PUSHES_STD_DDOF == 0
-
-
-def test_summary_of_scripted_episodes_counts_push_outs_unlifted_objects_and_multi_lifts():
-    rows = [scripted_row(3, [{}, {"separated": True, "out": True}]),
-            scripted_row(3, [{"separated": True}, {"lifted": (0, 1)}, {"lifted": (0,)}]),
-            scripted_row(3, [{"separated": True}, {"lifted": (0,)}, {}, {}], grasps_per_object=1),
-            scripted_row(5, [{"separated": True}] + [{"lifted": (0,)}] * 5)]
-    three, five = summarize(rows)
-    assert three["separation_success_pct"] == pytest.approx(200 / 3)
-    assert three["pushes_mean"] == pytest.approx(4 / 3)
-    assert three["pushes_std"] == pytest.approx(np.std([2, 1, 1]))
-    assert three["grasp_success_pct"] == pytest.approx(100 * (0 + 1.5 + 0.2) / 3)
-    assert three["grasp_success_pooled_pct"] == pytest.approx(100 * 4 / 5)
-    assert (three["grasp_attempts"], three["grasped"], three["unlifted"], three["multi_lifts"],
-            three["push_outs"], three["objects_out"]) == (5, 4, 5, 1, 1, 1)
-    assert (five["grasp_success_pct"], five["multi_lifts"], five["unlifted"]) == (100.0, 0, 0)
-    table = results_table([three, five])
-    assert "| pushes, mean +- std (population, ddof 0) | 1.33 +- 0.47 | 1.00 +- 0.00 |" in table
-    assert "| grasped / attempts, pooled (%) | 4 / 5 (80.00) | 5 / 5 (100.00) |" in table
-    assert "| multi-lift grasps (two or more objects) | 1 | 0 |" in table
-    assert "| objects not lifted (each a failed attempt) | 5 | 0 |" in table
-    assert "| episodes ended by a push-out | 1 | 0 |" in table
-    assert "unlifted = failed (%) | 56.67 | 100.00 |" in table
