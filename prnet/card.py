@@ -1,7 +1,9 @@
-"""PR-Net model cards: Hugging Face model-card Markdown written next to ``metrics.json``.
+"""PR-Net model cards: Hugging Face model-card Markdown, written by prnet-eval next to
+``metrics.json`` and by prnet-export beside the weights it ships.
 
 :func:`model_card` turns the result of :func:`prnet.evaluate.run` (``metrics.json``) and the
-checkpoint it evaluated into a card: YAML front matter with ``model-index`` metrics, then model
+checkpoint it evaluated into a card: YAML front matter with ``model-index`` metrics, the chain
+of commands that makes the model (each reading what the one before it wrote), then model
 details from the checkpoint's model config, the training data (with a link to its data card),
 the training config, the test results with their breakdowns, and the limits. Every number comes
 from ``metrics.json`` or the checkpoint; there are no timestamps.
@@ -13,13 +15,19 @@ import math
 import os
 
 from chid.card import to_yaml
+from chid.config import from_dict
 from chid.files import markdown_table, write_text
 
 METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
 
 
+def _defined(v) -> bool:
+    """Whether a metric has a value: metrics.json writes an undefined one (NaN) as null."""
+    return v is not None and not (isinstance(v, float) and math.isnan(v))
+
+
 def _num(v) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+    return f"{v:.4f}" if _defined(v) else "n/a"
 
 
 def _cell(v) -> str:
@@ -37,14 +45,41 @@ def _split(path) -> str | None:
         return None
 
 
+def preset_name(train_config: dict | None) -> str | None:
+    """The prnet-train preset whose config ``train_config`` (a checkpoint's, as a dict) is, field
+    by field apart from its files; None for any other config."""
+    from prnet.config import TrainConfig, nearest_preset
+
+    try:
+        name, differences = nearest_preset(from_dict(TrainConfig, train_config))
+    except (TypeError, ValueError):       # no config, or one of another version
+        return None
+    return None if differences else name
+
+
+def _chain(chain: list[str] | None, train_config: dict | None) -> list[str]:
+    """The card's section on how the model is made; none without a ``chain``."""
+    if not chain:
+        return []
+    L = ["## How to make it", "", "Each command reads what the one before it wrote:", "",
+         "```bash", *chain, "```", ""]
+    name = preset_name(train_config)
+    if name:
+        L += [f"The training config is prnet-train's `{name}` preset (`prnet.config.PRESETS`), "
+              "field by field.", ""]
+    return L
+
+
 def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str | None = None,
-               command: str | None = None) -> str:
+               command: str | None = None, chain: list[str] | None = None) -> str:
     """The Markdown model card of an evaluated checkpoint.
 
     ``result``: the dict :func:`prnet.evaluate.run` writes to ``metrics.json``; ``checkpoint``: the
     checkpoint dict (``model_config``, ``train_config``, ``epoch``, ``history`` ...);
     ``parameters``: the model's parameter count; ``data_card``: path or URL of the training data's
-    card; ``command``: the command that made the card.
+    card; ``command``: the command that made the card; ``chain``: the command lines that make
+    the model, from the data on, each reading what the one before it wrote
+    (:func:`prnet.cli.chain`).
     """
     mc = checkpoint["model_config"]
     tc = checkpoint.get("train_config") or {}
@@ -62,7 +97,7 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
                      "name": "push outcome: separation (1) vs aggregation (0)"},
             "dataset": {"type": "chid", "name": f"CHID {data}", "split": split},
             "metrics": [{"type": m, "value": result[m], "name": m.replace("_", "-")}
-                        for m in METRICS if not math.isnan(result[m])],
+                        for m in METRICS if _defined(result[m])],
         }]}],
     }
     cm = result["confusion"]
@@ -73,8 +108,9 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
          "(`prnet.PushReward`).", "",
          f"On `{data}` ({result['n']} pairs): accuracy {_num(result['accuracy'])}, F1 "
          f"{_num(result['f1'])}, ROC-AUC {_num(result['roc_auc'])}, ECE {_num(result['ece'])}, "
-         f"time-reversal agreement {_num(result['reversal_agreement'])}.", "",
-         "## Model details", ""]
+         f"time-reversal agreement {_num(result['reversal_agreement'])}.", ""]
+    L += _chain(chain, checkpoint.get("train_config"))
+    L += ["## Model details", ""]
     L += markdown_table(["setting", "value"],
                         [[k, _cell(v)] for k, v in mc.items()] + [["parameters", parameters]])
     channels = mc.get("input_channels", 3)
@@ -129,15 +165,15 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
           "not a grasp-success predictor.",
           "- Breakdown rows with few pairs have wide uncertainty; n is given per row.", ""]
     L += ["## How this card was made", "",
-          "Written by `prnet-eval` next to `metrics.json`"
-          + (f": `{command}`" if command else "") + ". Every number comes from `metrics.json` "
-          "and the checkpoint.", ""]
+          (f"Written by `{command}`" if command else "Written by `prnet.card.model_card`")
+          + ". Every number comes from `metrics.json` and the checkpoint.", ""]
     return "\n".join(L)
 
 
-def write_model_card(out_dir: str | os.PathLike, result: dict, checkpoint: dict, parameters: int,
-                     data_card: str | None = None, command: str | None = None) -> str:
-    """Write ``MODEL_CARD.md`` into ``out_dir`` atomically; return its path."""
-    path = os.path.join(os.fspath(out_dir), "MODEL_CARD.md")
-    write_text(path, model_card(result, checkpoint, parameters, data_card, command))
+def write_model_card(path: str | os.PathLike, result: dict, checkpoint: dict, parameters: int,
+                     data_card: str | None = None, command: str | None = None,
+                     chain: list[str] | None = None) -> str:
+    """Write the :func:`model_card` to ``path`` atomically; return the path."""
+    path = os.fspath(path)
+    write_text(path, model_card(result, checkpoint, parameters, data_card, command, chain))
     return path

@@ -4,8 +4,8 @@ Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, ece
 time-reversal agreement, and breakdowns by number of objects, difficulty, object kind and change
 of the separation score),
 ``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
-``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the :class:`EvalConfig` and the
-command line).
+``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the
+:class:`prnet.config.EvalConfig` and the command line). The command is :func:`prnet.cli.eval_main`.
 
 Two metrics judge PR-Net as a reward rather than as a classifier:
 
@@ -22,9 +22,6 @@ Two metrics judge PR-Net as a reward rather than as a classifier:
 """
 from __future__ import annotations
 
-import shlex
-import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,29 +29,13 @@ import pandas as pd
 import torch
 from sklearn import metrics as skm
 
-from chid.config import field_default, to_dict
+from chid.config import to_dict
 from chid.files import atomic_path, markdown_table, write_json, write_text
 from prnet.checkpoint import default_device, load_model, read_checkpoint
+from prnet.config import EvalConfig
 from prnet.data import ThreadedBatches
 from prnet.model import DECISION_THRESHOLD
 from prnet.train import forward
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """What prnet-eval evaluates, and how; written to the output folder's config.json."""
-
-    checkpoint: str
-    data: str                      # a CHID file, e.g. the test split
-    out: str                       # folder for the results
-    batch_size: int = 64
-    workers: int = 2               # data loading threads (chid.PairBatches)
-    data_card: str | None = None   # path or URL of the training data's card, for MODEL_CARD.md
-
-    def __post_init__(self):
-        if self.batch_size < 1 or self.workers < 0:
-            raise ValueError(f"need batch size >= 1 and workers >= 0, got {self.batch_size} "
-                             f"and {self.workers}")
 
 
 ECE_BINS = 10    # equal-width bins of P(separation) for the calibration error and its diagram
@@ -213,7 +194,7 @@ REPORTED = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal
 BREAKDOWN_COLUMNS = ("accuracy", "f1", "roc_auc", "ece", "reversal_agreement")
 
 
-def _fmt(value, digits: int = 4) -> str:
+def metric_text(value, digits: int = 4) -> str:
     """A metric as text; an undefined one (NaN or None) as n/a."""
     return "n/a" if value is None or np.isnan(value) else f"{value:.{digits}f}"
 
@@ -221,7 +202,7 @@ def _fmt(value, digits: int = 4) -> str:
 def _markdown(result: dict, checkpoint: str, data: str) -> str:
     lines = ["# PR-Net evaluation", "", f"- checkpoint: `{checkpoint}`", f"- data: `{data}`",
              f"- pairs: {result['n']}", ""]
-    lines += markdown_table(["metric", "value"], [[k, _fmt(result[k])] for k in REPORTED])
+    lines += markdown_table(["metric", "value"], [[k, metric_text(result[k])] for k in REPORTED])
     lines += ["", f"ECE: {ECE_BINS} equal-width bins of P(separation). Reversal agreement: the "
               f"share of the {result['reversal_pairs']} label-1 pairs whose reversed pair (after, "
               f"before) is predicted aggregation."]
@@ -231,14 +212,16 @@ def _markdown(result: dict, checkpoint: str, data: str) -> str:
     for name, table in result["breakdown"].items():
         lines += ["", f"## By {name.replace('_', ' ')}", ""]
         lines += markdown_table([name, "pairs", *BREAKDOWN_COLUMNS],
-                                [[k, v["n"], *(_fmt(v[m], 3) for m in BREAKDOWN_COLUMNS)]
+                                [[k, v["n"], *(metric_text(v[m], 3) for m in BREAKDOWN_COLUMNS)]
                                  for k, v in table.items()])
     return "\n".join(lines) + "\n"
 
 
-def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None = None) -> dict:
+def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None = None,
+        chain: list[str] | None = None) -> dict:
     """Evaluate; write metrics.json, metrics.md, the plots, MODEL_CARD.md and config.json (``cfg``
-    and the ``command`` line) into ``cfg.out``."""
+    and the ``command`` line) into ``cfg.out``. ``chain``: the commands that make the model, for
+    the card (:func:`prnet.card.model_card`)."""
     from prnet.card import write_model_card
 
     device = device or default_device()
@@ -256,51 +239,6 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
     write_json(out / "metrics.json", _strict_json(result))
     write_text(out / "metrics.md", _markdown(result, cfg.checkpoint, cfg.data))
     _plots(frame, result, out)
-    write_model_card(out, result, state, sum(p.numel() for p in model.parameters()), cfg.data_card,
-                     command)
+    write_model_card(out / "MODEL_CARD.md", result, state,
+                     sum(p.numel() for p in model.parameters()), cfg.data_card, command, chain)
     return result
-
-
-def cli(argv=None) -> int:
-    """prnet-eval. Exit status 2 for option values that make no sense, 1 for a checkpoint or data
-    file that cannot be read (chid.cli's rule)."""
-    from chid.cli import OneLineParser, fail, usage_error
-    from chid.schema import open_pairs
-
-    def default(name):
-        return field_default(EvalConfig, name)
-
-    prog = "prnet-eval"
-    p = OneLineParser(prog=prog, description="Evaluate a PR-Net checkpoint on a CHID file.")
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True, help="CHID file, e.g. the test split")
-    p.add_argument("--out", required=True,
-                   help="folder for metrics.json, metrics.md, PNGs, MODEL_CARD.md and config.json")
-    p.add_argument("--batch-size", type=int, default=default("batch_size"),
-                   help="default %(default)s")
-    p.add_argument("--workers", type=int, default=default("workers"),
-                   help="data loading threads (default %(default)s)")
-    p.add_argument("--data-card", default=default("data_card"),
-                   help="the training data's card (e.g. data_cards/chid-default.md), linked from "
-                        "MODEL_CARD.md")
-    args = p.parse_args(argv)
-    try:
-        cfg = EvalConfig(args.checkpoint, args.data, args.out, args.batch_size, args.workers,
-                         args.data_card)
-    except ValueError as e:
-        return usage_error(prog, str(e))
-    command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
-    try:
-        read_checkpoint(cfg.checkpoint)
-        open_pairs(cfg.data).close()
-        result = run(cfg, command=command)
-    except (OSError, ValueError) as e:   # CheckpointError and SchemaError are ValueErrors
-        return fail(prog, str(e))
-    print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f}, "
-          f"ece {result['ece']:.4f}, reversal agreement {_fmt(result['reversal_agreement'])} on "
-          f"{result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(cli())

@@ -49,7 +49,8 @@ class PRNetConfig:
     # (x - mean) / std per channel. Lossless meters in, no 8-bit wrap-around
     # (docs/paper-notes.md).
     # input_channels = 1 (compact trunk only) keeps one channel, standardised with mean[0] and
-    # std[0]: our trunk has no ImageNet weights to match, and the two copies cost 11% of a step.
+    # std[0]: our trunk has no ImageNet weights to match, and the two copies cost time in every
+    # step (docs/experiments/prnet-configurations.md).
     input_channels: int = 3
     height_range_m: float = 0.25
     mean: tuple[float, float, float] = IMAGENET_MEAN

@@ -8,18 +8,14 @@ self-check: the model's P(separation) on a small CHID file that :data:`CHECK_DAT
 exactly (generation is deterministic for a seed and config), so a fresh install can confirm that
 it computes what the shipped model computed when it was exported.
 
-Made by (docs/prnet.md gives the whole sequence)::
-
-    prnet-train --train chid-train.h5 --out runs/cpu-deep --preset cpu --epochs 20
-    prnet-eval --checkpoint runs/cpu-deep/best.pt --data chid-test.h5 --out runs/cpu-deep/eval-test
-    python -m prnet.shipped --checkpoint runs/cpu-deep/best.pt --metrics runs/cpu-deep/eval-test/metrics.json
+Made by the chain of commands at the top of its model card, data_cards/prnet-cpu.md, whose
+training step is ``prnet-train --preset cpu`` (:data:`prnet.config.PRESETS`); the last step,
+``prnet-export`` (:func:`prnet.cli.export_main`), calls :func:`export` and
+:func:`write_card`.
 """
 from __future__ import annotations
 
-import json
 import os
-import sys
-import tempfile
 from importlib import resources
 from pathlib import Path
 
@@ -39,9 +35,15 @@ TEST_METRICS = ("n", "accuracy", "precision", "recall", "f1", "roc_auc", "ece",
                 "reversal_agreement", "reversal_pairs")
 
 
+def package_path() -> Path:
+    """Where this install keeps the shipped weights, whether or not they are there: prnet-export's
+    default ``--out``."""
+    return Path(str(resources.files("prnet") / "weights" / SHIPPED_NAME))
+
+
 def shipped_checkpoint() -> Path:
     """Path of the shipped weights; :class:`CheckpointError` when this install has none."""
-    path = Path(str(resources.files("prnet") / "weights" / SHIPPED_NAME))
+    path = package_path()
     if not path.is_file():
         raise CheckpointError(f"{path}: the shipped PR-Net weights are missing from this install; "
                               f"pass a checkpoint from prnet-train instead")
@@ -90,32 +92,14 @@ def recorded_check(path: str | os.PathLike | None = None) -> tuple[GenerateConfi
             float(check["accuracy"]))
 
 
-def main(argv=None) -> int:
-    from chid.cli import OneLineParser, fail
+def write_card(shipped: str | os.PathLike, card: str | os.PathLike, metrics: dict,
+               data_card: str | None = None, command: str | None = None,
+               chain: list[str] | None = None) -> str:
+    """Write the model card (:func:`prnet.card.model_card`) of the shipped file ``shipped`` to
+    ``card``, from the prnet-eval ``metrics`` (the metrics.json dict, breakdowns and all) that
+    it was exported with; return the card's path."""
+    from prnet.card import write_model_card
 
-    prog = "python -m prnet.shipped"
-    p = OneLineParser(prog=prog, description="Write the package's shipped PR-Net "
-                                "weights from a prnet-train checkpoint and its test metrics.")
-    p.add_argument("--checkpoint", required=True, help="prnet-train checkpoint (best.pt)")
-    p.add_argument("--metrics", required=True, help="prnet-eval metrics.json of that checkpoint")
-    p.add_argument("--out", default=str(Path(__file__).parent / "weights" / SHIPPED_NAME),
-                   help="default: the package's prnet/weights/" + SHIPPED_NAME)
-    args = p.parse_args(argv)
-    if not Path(args.out).parent.is_dir():
-        return fail(prog, f"--out {args.out}: its folder does not exist")
-    try:
-        metrics = json.loads(Path(args.metrics).read_text())
-        read_checkpoint(args.checkpoint)
-        with tempfile.TemporaryDirectory() as tmp:
-            check = export(args.checkpoint, args.out, metrics, make_check_file(tmp))
-    except (OSError, ValueError) as e:        # CheckpointError and JSON errors are ValueErrors
-        return fail(prog, str(e))
-    size = Path(args.out).stat().st_size
-    print(f"wrote {args.out} ({size / 1e6:.1f} MB): test accuracy "
-          f"{metrics.get('accuracy', float('nan')):.4f}; self-check accuracy "
-          f"{check['accuracy']:.4f} on {len(check['probability'])} pairs")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    state = read_checkpoint(shipped)
+    parameters = sum(p.numel() for p in load_model(shipped).parameters())
+    return write_model_card(card, metrics, state, parameters, data_card, command, chain)

@@ -1,187 +1,47 @@
-"""prnet-train: PR-Net as a standalone classifier on CHID pairs.
+"""PR-Net's training as a standalone classifier on CHID pairs (prnet-train, :mod:`prnet.cli`).
 
-Flat functions in order: ``load_data``, ``train_one_epoch``, ``evaluate``, ``main``,
-``get_args_parser``; the datasets, in-memory batches and augmentation they use are
-:mod:`prnet.data`. Defaults are the paper's (VGG-16 trunks, SGD lr 1e-4, momentum 0.95,
-weight decay 2e-5, batch 32, 60 epochs, random horizontal and vertical flips); ``--quick`` is a
-configuration that trains on a laptop CPU in minutes.
+Flat functions in order: :func:`load_data`, :func:`train_one_epoch` (with :func:`batch_loss`
+and :func:`precise_batchnorm`), :func:`evaluate`, :func:`train` and :func:`main`. The config
+and its presets are :mod:`prnet.config`; the datasets, in-memory batches and augmentation are
+:mod:`prnet.data`; the processes of a torchrun job are :mod:`prnet.distributed`.
 
-Under ``torchrun`` (``torchrun --nproc_per_node N -m prnet.train ...``) it trains with
+Under ``torchrun`` (``torchrun --nproc_per_node N --no-python prnet-train ...``) it trains with
 DistributedDataParallel, one process per GPU (NCCL) or CPU process (gloo); the process group is
 made from the environment torchrun sets, and a single process trains exactly as without it.
-``--batch-size`` stays the global batch (the paper's 32), split evenly over the processes; each
+``batch_size`` stays the global batch (the paper's 32), split evenly over the processes; each
 process reads its part of every epoch through a distributed sampler; only rank 0 evaluates and
 writes. See :func:`main` and docs/prnet.md.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import os
 import random
-import shlex
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from chid.config import field_default, from_dict, to_dict
+from chid.config import from_dict, to_dict
 from chid.files import atomic_path, write_csv, write_json
 from chid.sampler import BlockShuffleSampler
-from prnet.backbones import BACKBONES, get_backbone, load_pretrained
+from prnet import distributed
+from prnet.backbones import get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
+from prnet.config import TrainConfig
 from prnet.data import (InMemoryBatches, PairDataset, ThreadedBatches, augment, clearance_cap,
                         frame_with_target, scene_split)
-from prnet.model import DECISION_THRESHOLD, PRNet, PRNetConfig, frame, prepare
-
-OPTIMIZERS = ("sgd", "adam")            # adam: AdamW
-SCHEDULES = ("constant", "cosine")
-LOADERS = ("threads", "processes")     # TrainConfig.loader
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    train: str
-    out: str
-    val: str | None = None
-    val_fraction: float = 0.1          # of the training scenes, when no --val file is given
-    model: PRNetConfig = field(default_factory=PRNetConfig)
-    epochs: int = 60
-    batch_size: int = 32               # the global batch: split over the processes of torchrun
-    optimizer: str = "sgd"
-    lr: float = 1e-4
-    momentum: float = 0.95
-    weight_decay: float = 2e-5
-    schedule: str = "constant"         # the paper's fixed learning rate; or "cosine" decay to 0
-    flips: bool = True
-    reverse_negatives: bool = False    # add (after, before) pairs labelled 0 (released scheme)
-    # Training batches over which BatchNorm statistics are re-estimated before each validation
-    # (precise_batchnorm); 0 = keep the running averages, as the paper's training does.
-    precise_bn_batches: int = 0
-    pretrained: str | None = None      # local torchvision state dict, or "imagenet"
-    max_pairs: int | None = None       # train on the first N pairs only (for smoke runs)
-    seed: int = 0
-    workers: int = 2
-    # Decode all depth pairs into memory once, at the input size, instead of streaming them
-    # from the file every epoch (see InMemoryBatches); for the CPU presets.
-    in_memory: bool = False
-    # Not in the paper: when streaming from the file, shuffle blocks of this many consecutive pairs
-    # (chid.sampler.BlockShuffleSampler); a batch of 32 then holds 32 / read_block runs of
-    # consecutive pushes, often of one scene. 1 = the paper's shuffle of single pairs. Since the
-    # maps are read chunk by chunk (chid.dataset), blocks save little (bench/loading.py).
-    read_block: int = 1
-    # Not in the paper: how batches stream from the file (not with in_memory): "threads", that
-    # many reader threads of the training process (chid.PairBatches: 4,149-4,869 uint16 depth
-    # pairs/s with 2 threads on 2 CPU cores against 1,845-2,224 for 2 DataLoader workers,
-    # bench/loading.py), or "processes", DataLoader workers. A dense head's targets are
-    # computed per item and always come through DataLoader workers.
-    loader: str = "threads"
-    # BatchNorm over the global batch in a distributed run on GPUs (SyncBatchNorm): the paper's
-    # BN layers (eqs. 5-6) normalised over its batch of 32, which 8 GPUs would otherwise cut into
-    # batches of 4. torch has no SyncBatchNorm on CPUs, so gloo runs normalise per process.
-    sync_batchnorm: bool = True
-    # Weight of the dense head's loss (mean squared error against each map's occupancy and
-    # clearance, chid.separation.clearance_map) added to the cross-entropy; 0 = the paper's loss.
-    # Needs model.dense_head.
-    dense_weight: float = 0.0
-
-    def __post_init__(self):
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
-        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
-            raise ValueError("need epochs >= 1, batch size >= 1, lr > 0, workers >= 0")
-        if self.read_block < 1:
-            raise ValueError(f"--read-block must be at least 1, got {self.read_block}")
-        if self.loader not in LOADERS:
-            raise ValueError(f"--loader must be one of {LOADERS}, got {self.loader!r}")
-        if self.val is None and not 0 < self.val_fraction < 1:
-            raise ValueError(f"--val-fraction must lie in (0, 1), got {self.val_fraction}")
-        if self.dense_weight < 0 or (self.dense_weight > 0) != self.model.dense_head:
-            raise ValueError("dense_weight > 0 goes with a model with a dense head, and only then")
-
-
-# Presets. "paper" is the defaults above. The CPU presets deviate from the paper, every value,
-# to train on two CPU cores: a compact trunk of our own that sees both maps stacked (early
-# fusion, so fine changes between them are compared from the first layer on), 128 px inputs
-# and a smaller head, AdamW with cosine decay (SGD at lr 1e-4 needs the paper's 60 epochs from
-# ImageNet weights), BatchNorm statistics re-estimated before each validation (the running
-# averages lag at these learning rates: validation swung between 44% and 83% mid-run without),
-# the depth pairs decoded into memory once, and the dense head (PRNetConfig.dense_head) with one
-# input channel per map: on 12,000 pairs the dense supervision gave +2.5 points of validation
-# accuracy after 5 epochs, and the single channel pays for the head's 10% of a step. Each pair
-# is cut to a window of 160 map pixels around its objects (PRNetConfig.crop), so the 128 px
-# input has 4.4 mm pixels instead of the whole map's 6.1 mm: quick 83.9% on the test split
-# against 82.9% for the whole map, where a window of 128 (3.5 mm, but cutting objects in 39% of
-# the pairs) gave 83.0%; the cpu preset 84.8% against 84.6%, within the noise, but better
-# calibrated (docs/prnet.md). The compact trunk has two convolutions per stage
-# (PRNetConfig.compact_depth = 2; 923,574 parameters against 579,542): the cpu preset, then 20
-# epochs, reaches 86.3% on the test split and a time-reversal agreement of 96.3% against 84.8%
-# and 94.5% with one, for a 1.3x longer step. "quick" is 7 epochs (about 15 minutes on 2 cores);
-# "cpu" the same model trained for 30 (55 minutes alone on 2 cores): at 20 epochs validation was
-# still rising, and two 30-epoch runs gain 0.7 and 0.9 points on the test split (87.0% and 87.2%
-# against 86.3%, docs/prnet.md "More epochs"). (A 192 px whole-map model with a wider head, 10
-# epochs, was no better than 128 px: docs/prnet.md.)
-_CPU = dict(batch_size=32, optimizer="adam", lr=1e-3, weight_decay=1e-4, schedule="cosine",
-            precise_bn_batches=50, in_memory=True, dense_weight=10.0,
-            model=PRNetConfig(backbone="compact", fusion="early", input_size=128, head_channels=128,
-                              fc=(256, 128), input_channels=1, dense_head=True, crop=160,
-                              compact_depth=2))
-PRESETS = {
-    "paper": {},
-    "cpu": dict(epochs=30, **_CPU),
-    "quick": dict(epochs=7, **_CPU),
-}
-
-
-@dataclass(frozen=True)
-class Processes:
-    """Where this process stands in a torchrun job; the defaults are a single process."""
-    rank: int = 0
-    local_rank: int = 0
-    world_size: int = 1
-    backend: str | None = None          # "nccl" on GPUs, "gloo" on CPUs; None: no process group
-
-    @property
-    def main(self) -> bool:
-        """Rank 0: the process that evaluates and writes."""
-        return self.rank == 0
-
-
-SINGLE = Processes()
-
-
-def processes_from_env() -> Processes:
-    """The job torchrun describes in WORLD_SIZE, RANK and LOCAL_RANK (an initialised process
-    group wins); one process without them. A job of one process is a single process."""
-    if dist.is_available() and dist.is_initialized():
-        return Processes(dist.get_rank(), int(os.environ.get("LOCAL_RANK", 0)),
-                         dist.get_world_size(), dist.get_backend())
-    world = int(os.environ.get("WORLD_SIZE", 1))
-    if world < 2:
-        return SINGLE
-    return Processes(int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", 0)), world,
-                     "nccl" if torch.cuda.is_available() else "gloo")
-
-
-def per_process_batch(cfg: "TrainConfig", procs: Processes) -> int:
-    """The batch of one process: the global ``cfg.batch_size`` over the processes."""
-    if cfg.batch_size % procs.world_size:
-        raise ValueError(f"--batch-size {cfg.batch_size} is the global batch and must divide "
-                         f"evenly over the {procs.world_size} processes")
-    return cfg.batch_size // procs.world_size
+from prnet.distributed import SINGLE, Processes, per_process_batch, processes_from_env, unwrap
+from prnet.model import DECISION_THRESHOLD, PRNet, frame, prepare
 
 
 def seed_everything(seed: int) -> torch.Generator:
+    """Seed Python's, numpy's and torch's global generators with ``seed``; return a torch
+    generator of its own for the data order, seeded alike."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -260,43 +120,16 @@ def set_epoch(batches, epoch: int) -> None:
         target.set_epoch(epoch)
 
 
-class TrainForward(nn.Module):
-    """PR-Net's training forward, logits or (logits, dense maps), as one module's forward: DDP
-    reduces the gradients of what runs through the forward of the module it wraps, and
-    ``forward_dense`` is not ``PRNet.forward``."""
-
-    def __init__(self, model: PRNet):
-        super().__init__()
-        self.model = model
-
-    def forward(self, before, after, dense: bool = False):
-        return self.model.forward_dense(before, after) if dense else self.model(before, after)
-
-
-def unwrap(model) -> PRNet:
-    """The PRNet inside a DDP-wrapped :class:`TrainForward` (or the PRNet itself)."""
-    return model.module.model if isinstance(model, DistributedDataParallel) else model
-
-
 def forward(model, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
     """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`); with
     ``dense``, (logits, the dense head's maps). ``model``: a PRNet, or a DDP-wrapped
-    :class:`TrainForward`."""
+    :class:`prnet.distributed.TrainForward`."""
     cfg = unwrap(model).config
     b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
     b, a = prepare(b, cfg), prepare(a, cfg)
-    if isinstance(model, DistributedDataParallel):
+    if distributed.is_wrapped(model):
         return model(b, a, dense)
     return model.forward_dense(b, a) if dense else model(b, a)
-
-
-def all_sum(values: list[float], device) -> list[float]:
-    """``values`` summed over the processes of a distributed run (unchanged in a single one)."""
-    if not (dist.is_available() and dist.is_initialized()):
-        return values
-    t = torch.tensor(values, dtype=torch.float64, device=device)
-    dist.all_reduce(t)
-    return t.tolist()
 
 
 def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
@@ -344,7 +177,8 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
                         pairs_s=f"{total / max(t_end - t_start, 1e-9):.0f}")
     bar.close()
     elapsed = time.perf_counter() - t_start
-    total, loss_sum, correct = all_sum([total, loss_sum, correct], device)   # all processes' pairs
+    # all processes' pairs
+    total, loss_sum, correct = distributed.all_sum([total, loss_sum, correct], device)
     return {"train_loss": loss_sum / max(total, 1), "train_acc": correct / max(total, 1),
             "train_pairs_per_s": total / max(elapsed, 1e-9),
             "data_wait_share": wait / max(elapsed, 1e-9)}
@@ -379,14 +213,7 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
         forward(model, before, after, device)
     for m, momentum in zip(norms, momenta):
         m.momentum = momentum
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        world = dist.get_world_size()
-        for m in norms:
-            moments = torch.stack([m.running_mean, m.running_var + m.running_mean ** 2])
-            dist.all_reduce(moments)
-            mean, square = moments / world
-            m.running_mean.copy_(mean)
-            m.running_var.copy_(square - mean ** 2)
+    distributed.average_batchnorm(norms)
 
 
 @torch.inference_mode()
@@ -441,31 +268,34 @@ def make_scheduler(cfg: TrainConfig, optimizer, steps_per_epoch: int):
     return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.epochs * steps_per_epoch)
 
 
-def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
-         device: torch.device | None = None, command: str | None = None) -> dict:
-    """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png and config.json
-    (``cfg``, the ``command`` line that ran it, and the effective batch and learning rate).
-    Returns the best validation accuracy, the history and the trained ``model``.
-
-    Under torchrun (WORLD_SIZE > 1 in the environment) it first joins the process group torchrun
-    describes (NCCL on GPUs, each process on the GPU of its LOCAL_RANK; gloo on CPUs), unless one
-    is initialised already, and leaves it at the end; :func:`train` does the rest.
-    """
-    procs = processes_from_env()
-    per_process_batch(cfg, procs)                 # refuse an uneven split before anything starts
-    owns_group = procs.world_size > 1 and not dist.is_initialized()
-    if owns_group:
-        if procs.backend == "nccl":
-            torch.cuda.set_device(procs.local_rank)
-        dist.init_process_group(procs.backend)    # env://: MASTER_ADDR, MASTER_PORT, RANK, ...
+def restore(last: Path, cfg: TrainConfig, procs: Processes, model, optimizer, scheduler, scaler,
+            generator: torch.Generator, augment_rng: torch.Generator) -> tuple[list, float, int]:
+    """Load the run of ``last.pt`` into the training state for ``--resume``: (the history, the
+    best validation accuracy, the next epoch). Only ``epochs`` may differ from the saved
+    config, and the number of processes must be the saved one."""
+    state = read_checkpoint(last)
     try:
-        if device is None and procs.backend == "nccl":
-            device = torch.device("cuda", procs.local_rank)
-        return train(cfg, procs, resume, progress and procs.main, device or default_device(),
-                     command)
-    finally:
-        if owns_group:
-            dist.destroy_process_group()
+        saved = from_dict(TrainConfig, state["train_config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{last}: damaged training config ({e})") from None
+    if dataclasses.replace(saved, epochs=cfg.epochs) != cfg:
+        raise CheckpointError(f"{last} was trained with another configuration; resume with "
+                              f"the same arguments (only --epochs may change)")
+    saved_world = int(state.get("world_size", 1))
+    if saved_world != procs.world_size:
+        raise CheckpointError(f"{last} was trained by {saved_world} process(es); resume it "
+                              f"with {saved_world}, not {procs.world_size} (the data order, "
+                              f"the batch per process and the random streams depend on it)")
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    scaler.load_state_dict(state["scaler"])
+    rng_cpu, rng_augment = ((state["rng_cpu"], state["rng_augment"]) if procs.world_size < 2
+                            else state["rng_ranks"][procs.rank])
+    torch.set_rng_state(rng_cpu)
+    generator.set_state(state["rng_loader"])
+    augment_rng.set_state(rng_augment)
+    return state["history"], state["best_acc"], state["epoch"] + 1
 
 
 def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, device: torch.device,
@@ -480,12 +310,10 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
     """
     out = Path(cfg.out)
     last, best = out / "last.pt", out / "best.pt"
-    distributed = procs.world_size > 1
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
                               f"choose another --out")
-    if distributed:
-        dist.barrier()                            # every process has looked before rank 0 writes
+    distributed.barrier(procs)                    # every process has looked before rank 0 writes
     if procs.main:
         out.mkdir(parents=True, exist_ok=True)
     generator = seed_everything(cfg.seed + 2 * procs.rank)
@@ -495,14 +323,7 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
         for trunk in model.trunks():
             load_pretrained(trunk, backbone, cfg.pretrained)
     model.to(device)
-    sync_bn = distributed and cfg.sync_batchnorm and device.type == "cuda"
-    net = model
-    if distributed:
-        if sync_bn:
-            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
-        # DDP starts every process from rank 0's weights and buffers
-        net = DistributedDataParallel(TrainForward(model),
-                                      device_ids=[device.index] if device.type == "cuda" else None)
+    model, net, sync_bn = distributed.wrap(model, procs, device, cfg.sync_batchnorm)
     augment_rng = torch.Generator().manual_seed(cfg.seed + 2 * procs.rank + 1)  # flips, here
     train_loader, val_loader, what = load_data(cfg, generator, progress, procs)
     optimizer = make_optimizer(cfg, model)
@@ -510,42 +331,21 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
     scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda")
     rows, start, best_acc = [], 1, -1.0
     if resume and last.exists():
-        state = read_checkpoint(last)
-        try:
-            saved = from_dict(TrainConfig, state["train_config"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{last}: damaged training config ({e})") from None
-        if dataclasses.replace(saved, epochs=cfg.epochs) != cfg:
-            raise CheckpointError(f"{last} was trained with another configuration; resume with "
-                                  f"the same arguments (only --epochs may change)")
-        saved_world = int(state.get("world_size", 1))
-        if saved_world != procs.world_size:
-            raise CheckpointError(f"{last} was trained by {saved_world} process(es); resume it "
-                                  f"with {saved_world}, not {procs.world_size} (the data order, "
-                                  f"the batch per process and the random streams depend on it)")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
-        rng_cpu, rng_augment = ((state["rng_cpu"], state["rng_augment"]) if not distributed
-                                else state["rng_ranks"][procs.rank])
-        torch.set_rng_state(rng_cpu)
-        generator.set_state(state["rng_loader"])
-        augment_rng.set_state(rng_augment)
-        rows, best_acc, start = state["history"], state["best_acc"], state["epoch"] + 1
-    batch = per_process_batch(cfg, procs)
+        rows, best_acc, start = restore(last, cfg, procs, model, optimizer, scheduler, scaler,
+                                        generator, augment_rng)
+    batch, several = per_process_batch(cfg, procs), procs.world_size > 1
     effective = {"processes": procs.world_size, "backend": procs.backend,
                  "batch_per_process": batch, "global_batch": cfg.batch_size, "lr": cfg.lr,
                  "batchnorm": ("none" if not any(isinstance(m, nn.modules.batchnorm._BatchNorm)
                                                  for m in model.modules())
                                else "SyncBatchNorm" if sync_bn
-                               else "per process" if distributed else "BatchNorm")}
+                               else "per process" if several else "BatchNorm")}
     if procs.main:
         write_json(out / "config.json", {"command": command, "config": to_dict(cfg),
                                           "effective": effective})
     if progress:
         where = f"{device}" + (f" x {procs.world_size} processes ({procs.backend}, BatchNorm: "
-                               f"{effective['batchnorm']})" if distributed else "")
+                               f"{effective['batchnorm']})" if several else "")
         print(f"prnet-train: {what}, {cfg.model.backbone} on {where}, global batch "
               f"{cfg.batch_size} ({batch} per process), lr {cfg.lr:g}, epochs {start}..{cfg.epochs}",
               file=sys.stderr)
@@ -556,10 +356,8 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
                                                  device, epoch, progress, cfg.flips, augment_rng,
                                                  cfg.dense_weight)}
         precise_batchnorm(model, train_loader, device, cfg.precise_bn_batches, cfg.flips, augment_rng)
-        rng_ranks = None
-        if distributed:   # every process's random streams, for an exact resume
-            rng_ranks = [None] * procs.world_size
-            dist.all_gather_object(rng_ranks, [torch.get_rng_state(), augment_rng.get_state()])
+        # every process's random streams, for an exact resume (None in a single process)
+        rng_ranks = distributed.gather(procs, [torch.get_rng_state(), augment_rng.get_state()])
         if procs.main:
             val = evaluate(model, val_loader, device)
             row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
@@ -574,13 +372,11 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
                             rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
                             rng_augment=augment_rng.get_state(), best_acc=best_acc,
                             **({"world_size": procs.world_size, "rng_ranks": rng_ranks}
-                               if distributed else {}), **extra)
+                               if several else {}), **extra)
             write_csv(out / "metrics.csv", rows)
             _plot_curves(rows, out / "curves.png")
-        if distributed:   # rank 0's history (and its files written) before anyone goes on
-            shared = [rows, best_acc]
-            dist.broadcast_object_list(shared, src=0)
-            rows, best_acc = shared
+        # rank 0's history (and its files written) before anyone goes on
+        rows, best_acc = distributed.from_main(procs, [rows, best_acc])
         if progress:
             row = rows[-1]
             print(f"epoch {epoch}: train loss {row['train_loss']:.4f} acc {row['train_acc']:.3f}, "
@@ -590,156 +386,20 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
     return {"best_val_acc": best_acc, "history": rows, "model": model}
 
 
-def _preset_help(text: str, name: str) -> str:
-    """``text`` and the default of an option that the presets may set, from TrainConfig (or
-    PRNetConfig for model fields) and :data:`PRESETS`: the paper's value, then each preset's."""
-    model = name in {f.name for f in dataclasses.fields(PRNetConfig)}
+def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
+         device: torch.device | None = None, command: str | None = None) -> dict:
+    """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png and config.json
+    (``cfg``, the ``command`` line that ran it, and the effective batch and learning rate).
+    Returns the best validation accuracy, the history and the trained ``model``.
 
-    def value(preset: dict):
-        if model:
-            return getattr(preset.get("model", field_default(TrainConfig, "model")), name)
-        return preset.get(name, field_default(TrainConfig, name))
-
-    paper, others = value(PRESETS["paper"]), {}
-    for k, v in PRESETS.items():
-        if value(v) != paper:
-            others.setdefault(value(v), []).append(k)
-    return f"{text} (default {paper}" + "".join(
-        f"; --preset {'/'.join(ks)}: {v}" for v, ks in others.items()) + ")"
-
-
-def get_args_parser() -> argparse.ArgumentParser:
-    """Options; those the presets set default to None (the preset's value), the rest to
-    TrainConfig's."""
-    from chid.cli import OneLineParser
-
-    def default(name):
-        return field_default(TrainConfig, name)
-
-    p = OneLineParser(prog="prnet-train", description="Train PR-Net on CHID push pairs.")
-    p.add_argument("--train", required=True, help="CHID training file")
-    p.add_argument("--val", default=default("val"),
-                   help="CHID validation file (default: cut from --train)")
-    p.add_argument("--val-fraction", type=float, default=default("val_fraction"),
-                   help="share of training scenes held out when there is no --val "
-                        "(default %(default)s)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--backbone", choices=sorted(BACKBONES), default=None,
-                   help=_preset_help("trunk", "backbone"))
-    p.add_argument("--shared-trunk", action="store_true", help="one trunk for before and after")
-    p.add_argument("--color", action=argparse.BooleanOptionalAction, default=None,
-                   help=_preset_help("also the color-state-maps (compact trunk only)", "color"))
-    p.add_argument("--input-size", type=int, default=None,
-                   help=_preset_help("network input side", "input_size"))
-    p.add_argument("--crop", type=int, default=None,
-                   help=_preset_help("side in map pixels of the window around the objects that "
-                                     "each pair is cut to before the resize, 0 = the whole map",
-                                     "crop"))
-    p.add_argument("--compact-depth", type=int, default=None,
-                   help=_preset_help("convolutions per stage of the compact trunk",
-                                     "compact_depth"))
-    p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
-    p.add_argument("--batch-size", type=int, default=None,
-                   help=_preset_help("pairs per step", "batch_size"))
-    p.add_argument("--optimizer", choices=OPTIMIZERS, default=None,
-                   help=_preset_help("sgd, or adam (AdamW)", "optimizer"))
-    p.add_argument("--lr", type=float, default=None, help=_preset_help("learning rate", "lr"))
-    p.add_argument("--momentum", type=float, default=None,
-                   help=_preset_help("SGD momentum", "momentum"))
-    p.add_argument("--weight-decay", type=float, default=None,
-                   help=_preset_help("weight decay", "weight_decay"))
-    p.add_argument("--schedule", choices=SCHEDULES, default=None,
-                   help=_preset_help("learning rate schedule", "schedule"))
-    p.add_argument("--no-flips", action="store_true", help="no random horizontal/vertical flips")
-    p.add_argument("--reverse-negatives", action="store_true",
-                   help="add time-reversed pairs (after, before) labelled 0")
-    p.add_argument("--pretrained", default=default("pretrained"),
-                   help="PATH of a torchvision state dict, or 'imagenet' (needs the internet)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                   help="paper (default: VGG-16, the paper's training), cpu (the CPU "
-                        "configuration) or quick; explicit options override it")
-    p.add_argument("--quick", action="store_true", help="same as --preset quick")
-    p.add_argument("--max-pairs", type=int, default=default("max_pairs"),
-                   help="use only the first N pairs")
-    p.add_argument("--workers", type=int, default=default("workers"),
-                   help="data loading threads or processes (--loader; default %(default)s)")
-    p.add_argument("--loader", choices=LOADERS, default=default("loader"),
-                   help="when streaming: reader threads of this process (default) or "
-                        "DataLoader worker processes")
-    p.add_argument("--in-memory", action=argparse.BooleanOptionalAction, default=None,
-                   help=_preset_help("decode all depth pairs into memory once at the input size",
-                                     "in_memory"))
-    p.add_argument("--read-block", type=int, default=default("read_block"),
-                   help="when streaming, shuffle blocks of this many consecutive pairs and read "
-                        "each with one call (default %(default)s: single pairs)")
-    p.add_argument("--sync-batchnorm", action=argparse.BooleanOptionalAction,
-                   default=default("sync_batchnorm"),
-                   help="under torchrun on GPUs, BatchNorm over the global batch (default "
-                        "%(default)s; CPU processes always normalise their own part)")
-    p.add_argument("--seed", type=int, default=default("seed"), help="default %(default)s")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-    return p
-
-
-def config_from_args(args) -> TrainConfig:
-    base = dict(PRESETS["quick" if args.quick else args.preset])
-    model = base.pop("model", PRNetConfig())
-    model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
-                                    ("color", args.color), ("crop", args.crop),
-                                    ("compact_depth", args.compact_depth)) if v is not None}
-    if args.shared_trunk:
-        model_over["shared_trunk"] = True
-    model = dataclasses.replace(model, **model_over)
-    over = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
-                              ("optimizer", args.optimizer), ("lr", args.lr),
-                              ("momentum", args.momentum), ("weight_decay", args.weight_decay),
-                              ("schedule", args.schedule), ("in_memory", args.in_memory))
-            if v is not None}
-    return TrainConfig(train=args.train, val=args.val, val_fraction=args.val_fraction, out=args.out,
-                       model=model, flips=not args.no_flips, reverse_negatives=args.reverse_negatives,
-                       pretrained=args.pretrained, max_pairs=args.max_pairs, seed=args.seed,
-                       workers=args.workers, read_block=args.read_block, loader=args.loader,
-                       sync_batchnorm=args.sync_batchnorm, **{**base, **over})
-
-
-def cli(argv=None) -> int:
-    """prnet-train. Exit status 2 for option values that make no sense, 1 for files or a run
-    that cannot be read or continued (chid.cli's rule), 130 when interrupted.
-
-    Under torchrun every process runs this; the errors that every process meets alike (options,
-    input files) are printed by rank 0 alone, the others by the process they happened in."""
-    from chid.cli import FAILURE, INTERRUPTED, USAGE_ERROR, fail
-    from chid.schema import open_pairs
-
-    prog = "prnet-train"
-    args = get_args_parser().parse_args(argv)
+    Under torchrun (WORLD_SIZE > 1 in the environment) it first joins the process group torchrun
+    describes (NCCL on GPUs, each process on the GPU of its LOCAL_RANK; gloo on CPUs), unless one
+    is initialised already, and leaves it at the end; :func:`train` does the rest.
+    """
     procs = processes_from_env()
-
-    def refuse(message: str, status: int) -> int:     # the same on every process: rank 0 says it
-        return fail(prog, message, status) if procs.main else status
-
-    try:
-        cfg = config_from_args(args)
-        per_process_batch(cfg, procs)
-    except ValueError as e:
-        return refuse(str(e), USAGE_ERROR)
-    command = shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
-    try:
-        for path in filter(None, (cfg.train, cfg.val)):
-            open_pairs(path).close()
-    except (OSError, ValueError) as e:                 # SchemaError
-        return refuse(str(e), FAILURE)
-    try:
-        main(cfg, resume=args.resume, progress=not args.quiet, command=command)
-    except (OSError, RuntimeError, ValueError) as e:   # SchemaError, CheckpointError: ValueErrors
-        where = f"rank {procs.rank} of {procs.world_size}: " if procs.world_size > 1 else ""
-        return fail(prog, where + str(e))
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; rerun with --resume to continue", file=sys.stderr)
-        return INTERRUPTED
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(cli())
+    per_process_batch(cfg, procs)                 # refuse an uneven split before anything starts
+    with distributed.process_group(procs):
+        if device is None and procs.backend == "nccl":
+            device = torch.device("cuda", procs.local_rank)
+        return train(cfg, procs, resume, progress and procs.main, device or default_device(),
+                     command)

@@ -7,8 +7,9 @@ import pytest
 from chid.schema import open_pairs
 from prnet.card import _num
 from prnet.checkpoint import load_model, read_checkpoint
-from prnet.evaluate import cli
-from prnet.train import TrainConfig, main
+from prnet.cli import eval_main
+from prnet.config import TrainConfig
+from prnet.train import main
 from tests.prnet.test_train import TOY_TRAINING
 
 
@@ -21,7 +22,7 @@ def evaluated(toy_file, toy_test_file, tmp_path_factory):
     out = run_dir / "eval"
     argv = ["--checkpoint", str(run_dir / "last.pt"), "--data", str(toy_test_file), "--out", str(out),
             "--workers", "0", "--data-card", "data_cards/chid-default.md"]
-    assert cli(argv) == 0
+    assert eval_main(argv) == 0
     return run_dir / "last.pt", out, argv
 
 
@@ -108,3 +109,31 @@ def test_the_card_says_when_the_pairs_are_cut_to_a_window(evaluated):
     assert "window" not in model_card(result, ckpt, 1)
     ckpt["model_config"] = {**ckpt["model_config"], "crop": 128}
     assert "cut to a window of 128 x 128 map pixels around its objects" in model_card(result, ckpt, 1)
+
+
+def test_the_shipped_models_card_gives_its_chain_with_the_cpu_preset():
+    from prnet.card import model_card
+    from prnet.cli import chain
+    from prnet.shipped import shipped_checkpoint
+
+    state = read_checkpoint(shipped_checkpoint())
+    result = {**state["test_metrics"], "data": "chid-test.h5", "ece_bins": 10,
+              "confusion": [[1, 0], [0, 1]], "breakdown": {}}
+    run = "runs/cpu-deep"
+    evaluate = (f"prnet-eval --checkpoint {run}/best.pt --data chid-test.h5 --out {run}/eval-test "
+                "--data-card data_cards/chid-default.md")
+    export = (f"prnet-export --checkpoint {run}/best.pt --metrics {run}/eval-test/metrics.json "
+              "--card data_cards/prnet-cpu.md")
+    steps = chain(state["train_config"], "chid-test.h5", evaluate, export)
+    # without the data files here, the generate steps say that they assume the defaults
+    assert [s.split("   # ")[0] for s in steps[:2]] == [
+        "chid-generate --split train --out chid-train.h5",
+        "chid-generate --split test --out chid-test.h5"]
+    assert steps[2:] == [f"prnet-train --train chid-train.h5 --out {run} --preset cpu", evaluate,
+                         export]
+    card = model_card(result, state, 923_574, "data_cards/chid-default.md", export, steps)
+    assert "```bash\n" + "\n".join(steps) + "\n```" in card
+    assert "The training config is prnet-train's `cpu` preset (`prnet.config.PRESETS`)" in card
+    assert card.index("## How to make it") < card.index("## Model details")
+    assert f"Written by `{export}`" in card
+    assert "## How to make it" not in model_card(result, state, 923_574)   # no chain given

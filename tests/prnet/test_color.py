@@ -8,7 +8,8 @@ from prnet.checkpoint import load_model, save_checkpoint
 from prnet.data import InMemoryBatches, PairDataset
 from prnet.model import IMAGENET_MEAN, PRNet, PRNetConfig, input_channels, prepare
 from prnet.reward import PushReward
-from prnet.train import TrainConfig, main
+from prnet.config import TrainConfig
+from prnet.train import main
 
 COLOR = PRNetConfig(backbone="compact", fusion="early", input_size=96, head_channels=32, fc=(64, 32),
                     dropout=0.1, input_channels=1, color=True)

@@ -7,11 +7,12 @@ import pytest
 import torch
 from torch import nn
 
-from prnet.evaluate import (EvalConfig, classification_metrics, cli, expected_calibration_error,
-                            probabilities, reversal_agreement, run)
+from prnet.config import EvalConfig, TrainConfig
+from prnet.evaluate import (classification_metrics, expected_calibration_error, probabilities,
+                            reversal_agreement, run)
 from prnet.model import PRNetConfig
 from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
-from prnet.train import TrainConfig, main
+from prnet.train import main
 from tests.prnet.test_train import TOY_TRAINING
 
 
@@ -68,17 +69,6 @@ def test_push_reward_for_one_pair_and_a_batch(trained, toy_test_file):
     assert np.array_equal(batch.reward == SEPARATION_REWARD, batch.probability >= 0.5)
     with pytest.raises(ValueError, match="expected depth maps"):
         reward(np.zeros((2, 2, 3, 4, 5)), np.zeros((2, 2, 3, 4, 5)))
-
-
-def test_eval_cli_errors(tmp_path, toy_test_file, capsys):
-    argv = ["--data", str(toy_test_file), "--out", str(tmp_path / "o")]
-    assert cli(["--checkpoint", str(tmp_path / "x.pt"), *argv]) == 1
-    err = capsys.readouterr().err
-    assert "no such checkpoint" in err and err.count("\n") == 1
-    assert cli(["--checkpoint", str(tmp_path / "x.pt"), *argv, "--batch-size", "0"]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("prnet-eval: error: ") and "batch size" in err and err.count("\n") == 1
-    assert not (tmp_path / "o").exists()
 
 
 def test_separation_change_bins_cover_the_whole_range():

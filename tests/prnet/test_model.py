@@ -209,7 +209,7 @@ def test_object_windows_centre_on_the_objects_of_both_maps_and_frame_cuts_them()
 def test_a_deeper_compact_trunk_adds_stride_1_layers_and_keeps_the_dense_tap_at_stride_4():
     import dataclasses
 
-    from prnet.train import PRESETS
+    from prnet.config import PRESETS
     shipped = PRESETS["cpu"]["model"]
     assert shipped.compact_depth == 2
     base = dataclasses.replace(shipped, compact_depth=1)

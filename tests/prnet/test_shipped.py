@@ -103,21 +103,3 @@ def test_export_keeps_the_model_and_drops_the_training_state(tmp_path, small_fil
     assert check["accuracy"] == pytest.approx(np.mean((p >= 0.5) == labels))
     for k, v in net.state_dict().items():
         assert torch.equal(state["model"][k], v)
-
-
-def test_export_cli_refuses_bad_files_in_one_line(tmp_path, capsys):
-    save_checkpoint(tmp_path / "best.pt", PRNet(TINY))
-    (tmp_path / "bad.json").write_text("{not json")
-    out = tmp_path / "out.pt"
-    for argv in (["--checkpoint", str(tmp_path / "best.pt"), "--metrics", str(tmp_path / "no.json")],
-                 ["--checkpoint", str(tmp_path / "best.pt"), "--metrics", str(tmp_path / "bad.json")],
-                 ["--checkpoint", str(tmp_path / "none.pt"), "--metrics", str(tmp_path / "bad.json")]):
-        assert prnet.shipped.main([*argv, "--out", str(out)]) == 1
-        err = capsys.readouterr().err
-        assert err.startswith("python -m prnet.shipped: error:") and err.count("\n") == 1
-        assert not out.exists()
-    (tmp_path / "metrics.json").write_text("{}")
-    assert prnet.shipped.main(["--checkpoint", str(tmp_path / "best.pt"), "--metrics",
-                               str(tmp_path / "metrics.json"), "--out",
-                               str(tmp_path / "none" / "out.pt")]) == 1
-    assert "its folder does not exist" in capsys.readouterr().err

@@ -1,15 +1,16 @@
+"""prnet.train: the data, the epoch, PreciseBN, resume and the cropped and dense variants."""
 import csv
 import dataclasses
-import json
 
 import numpy as np
 import pytest
 import torch
 
 from prnet.checkpoint import read_checkpoint
+from prnet.config import TrainConfig
 from prnet.data import augment, clearance_cap, scene_split
 from prnet.model import PRNetConfig
-from prnet.train import PRESETS, TrainConfig, cli, load_data, main, seed_everything
+from prnet.train import load_data, main, seed_everything
 
 TINY = PRNetConfig(backbone="compact", input_size=96, head_channels=32, fc=(64, 32), dropout=0.1)
 # Cosine decay lets BatchNorm's running statistics catch up with the last weights.
@@ -116,43 +117,6 @@ def test_in_memory_training_learns_and_resumes_exactly(toy_file, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert resumed["history"][-1]["val_loss"] == pytest.approx(full["history"][-1]["val_loss"])
     assert full["history"][-1]["train_loss"] < full["history"][0]["train_loss"]
-
-
-def test_quick_configuration_deviates_only_where_it_says():
-    cfg = TrainConfig(train="x", out="y", **PRESETS["quick"])
-    assert cfg.model.backbone == "compact" and cfg.model.input_size == 128
-    assert cfg.model.fusion == "early" and TrainConfig(train="x", out="y").model.fusion == "late"
-    assert PRESETS["cpu"]["model"] == cfg.model and PRESETS["cpu"]["epochs"] > cfg.epochs
-    assert cfg.model.dense_head and cfg.dense_weight > 0 and cfg.model.input_channels == 1
-    assert cfg.model.crop == 160 and PRNetConfig().crop == 0      # the paper sees the whole map
-    assert cfg.model.compact_depth == 2 and PRNetConfig().compact_depth == 1
-    assert TrainConfig(train="x", out="y").model == PRNetConfig()   # paper defaults
-    d = TrainConfig(train="x", out="y")
-    assert (d.epochs, d.batch_size, d.optimizer, d.lr, d.momentum, d.weight_decay, d.flips) == \
-        (60, 32, "sgd", 1e-4, 0.95, 2e-5, True)
-
-
-@pytest.mark.slow
-def test_cli_smoke_and_errors(toy_file, tmp_path, capsys):
-    out = tmp_path / "cli"
-    argv = ["--train", str(toy_file), "--out", str(out), "--quick", "--epochs", "1", "--workers",
-            "0", "--quiet"]
-    assert cli(argv) == 0, capsys.readouterr().err
-    assert (out / "best.pt").exists()
-    saved = json.loads((out / "config.json").read_text())
-    assert saved["command"] == "prnet-train " + " ".join(argv)
-    assert saved["config"]["epochs"] == 1 and saved["config"]["model"]["backbone"] == "compact"
-    capsys.readouterr()
-    assert cli(["--train", str(tmp_path / "no.h5"), "--out", str(tmp_path / "x")]) == 1
-    err = capsys.readouterr().err
-    assert err.strip().count("\n") == 0 and "no such file" in err
-    assert not (tmp_path / "x").exists()
-    # an option value that makes no sense is a usage error (2), like a bad flag
-    assert cli(["--train", str(toy_file), "--out", str(tmp_path / "y"), "--val-fraction", "2"]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("prnet-train: error: ") and "val-fraction" in err
-    assert not (tmp_path / "y").exists()
-    assert cli(argv) == 1 and "--resume" in capsys.readouterr().err   # a run is there already
 
 
 def test_precise_batchnorm_re_estimates_the_statistics_of_the_current_weights():

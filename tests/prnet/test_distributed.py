@@ -21,7 +21,9 @@ import torch.multiprocessing as mp
 
 from prnet.checkpoint import read_checkpoint
 from prnet.model import PRNet, PRNetConfig
-from prnet.train import TrainConfig, cli, main
+from prnet.cli import train_main
+from prnet.config import TrainConfig
+from prnet.train import main
 
 WORLD = 2
 EXACT = PRNetConfig(backbone="compact", input_size=96, head_channels=32, fc=(64, 32), dropout=0.0,
@@ -126,9 +128,9 @@ def test_a_global_batch_that_does_not_divide_over_the_processes_is_refused(
     argv = ["--train", str(toy_file), "--out", str(tmp_path / "x"), "--quick"]
     for rank, lines in (("0", 1), ("2", 0)):          # rank 0 says it, once
         monkeypatch.setenv("RANK", rank)
-        assert cli(argv) == 2
+        assert train_main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == lines and ("global batch" in err) == bool(lines)
     monkeypatch.setenv("RANK", "0")
-    assert cli([*argv, "--batch-size", "31"]) == 2 and "31" in capsys.readouterr().err
+    assert train_main([*argv, "--batch-size", "31"]) == 2 and "31" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
