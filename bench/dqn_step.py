@@ -41,7 +41,7 @@ def main():
         if args.reward == "prnet":
             from prnet.checkpoint import save_checkpoint
             from prnet.model import PRNet
-            from prnet.train import PRESETS as PRNET_PRESETS
+            from prnet.config import PRESETS as PRNET_PRESETS
             prnet = str(Path(tmp) / "prnet.pt")
             save_checkpoint(prnet, PRNet(PRNET_PRESETS["cpu"]["model"]))
         # no evaluation and no checkpoint inside the measured steps

@@ -21,10 +21,11 @@ import torch
 
 import chid
 from prnet.backbones import BACKBONES
+from prnet.config import PRESETS, TrainConfig
 from prnet.data import augment
 from prnet.model import PRNet, PRNetConfig
 from prnet.reward import PushReward
-from prnet.train import PRESETS, TrainConfig, batch_loss, load_data, seed_everything
+from prnet.train import batch_loss, load_data, seed_everything
 
 
 def train_rate(model_cfg: PRNetConfig, batch: list[torch.Tensor], steps: int,
