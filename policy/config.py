@@ -1,9 +1,14 @@
-"""The deep Q-learning configs: Action-PNet / Action-GNet, prioritized replay, the DQN update.
+"""Every config of the learned policy: Action-PNet / Action-GNet, prioritized replay, the DQN
+update, a training run, SeparationNet and the stop fit.
 
 Defaults are the paper's values (sections III-A and IV-A); where the paper is silent the value
 follows the method it cites (DQN [33], prioritized replay [42]) or VPG (Zeng et al. 2018, the
 FCN-over-rotations design the nets follow), and each such line says so. :data:`PRESETS` holds
-the paper's setting and a CPU one. Serialise with :func:`chid.config.to_dict` /
+the nets, replay and update of the paper's setting and of the CPU ones; :data:`TRAIN_PRESETS`
+the whole configuration of a ``policy-train`` run, the shipped policy's (``dqn-cpu``, the
+command's default) included; :class:`StopFitConfig`'s defaults fit the shipped policy's stop.
+A comment says what a field means and why it departs from the paper, and names the entry of
+docs/experiments/ that measured it. Serialise with :func:`chid.config.to_dict` /
 :func:`chid.config.from_dict`.
 """
 from __future__ import annotations
@@ -114,9 +119,8 @@ class ReplayConfig:
 class DQNConfig:
     """The DQN update [33] and exploration (section IV-A)."""
 
-    # Future discount factor (policy-train --gamma). At 0 (the target the reward alone) the
-    # cpu-112 push nets separated 183 test scenes of 300 at seeds 0 and 1, against 182 at 0.5
-    # (docs/results.md, "The rows at 112 px").
+    # Future discount factor (policy-train --gamma). 0 makes the target the reward alone, which
+    # separates no more test scenes than 0.5 (docs/experiments/cpu-presets.md, "Reward values").
     gamma: float = 0.5
     target_update: int = 200               # gradient steps between target-network syncs
     # Not in the paper: DQN [33] clips the TD error to [-1, 1], i.e. a Huber loss with delta 1;
@@ -124,16 +128,15 @@ class DQNConfig:
     huber_delta: float = 1.0
     # The next state's value in the TD target: the target net's max over the mask (DQN [33], the
     # paper), or with double = True, Double DQN's (van Hasselt et al. 2016): the target net's Q
-    # at the online net's argmax. Not in the paper, and not in the presets: in the cpu preset it
-    # halved the overestimation of the greedy pushes' Q (+0.39 against +0.67) but separated
-    # fewer test scenes than the max (docs/policy.md, "The cpu preset").
+    # at the online net's argmax. Not in the paper, and not in the presets: it lowers the
+    # overestimation of the greedy pushes' Q but separates fewer test scenes than the max
+    # (docs/experiments/double-dqn.md).
     double: bool = False
     # Not in the paper: > 0 keeps an exponential moving average of each net's online weights
     # (and BatchNorm statistics), updated after every gradient step with this decay
     # (torch.optim.swa_utils.AveragedModel), and policy-train writes it as ema.pt beside last.pt;
-    # acting, targets and best.pt use the online net as before. 0: none. At 0.999 the cpu
-    # preset's push nets separated 268 test scenes of 600 over four seeds against 254 for
-    # last.pt, +12/-10/-4/+16 per seed: no measurable gain (docs/policy.md, "Averaged weights").
+    # acting, targets and best.pt use the online net as before. 0: none, as in the presets:
+    # the average separates no more test scenes than last.pt (docs/experiments/averaged-weights.md).
     ema_decay: float = 0.0
     optimizer: str = "sgd"                 # "sgd" (the paper) or "adam"
     lr: float = 1e-4                       # fixed learning rate
@@ -152,7 +155,7 @@ class DQNConfig:
     # The learned switch from pushing to grasping (section III-A: "the pushing state-action value
     # decreases to a low level when the objects are already separated"; the paper gives no
     # level): the policy stops pushing when the Q of the push it chooses falls below stop_q
-    # (policy.learning.stop_fit fits it to trained nets; this default is for unfitted ones). With
+    # (policy-fit-stop fits it to trained nets; this default is for unfitted ones). With
     # gamma 0.5, a separated scene's pushes earn -0.1 (no change) or -0.5 (a change cannot
     # separate further), so its Q tends to -0.2 .. -1; a push that separates earns +0.5: 0 lies
     # between them.
@@ -195,13 +198,12 @@ PRESETS: dict[str, DQNPreset] = {
     #   (dilated), so a Q cell is 4 px = 4.9 cm instead of 9.8 cm at stride 8. Its 16-rotation
     #   forward costs what the 8-16-32 stride-8 net's did (rotations and resampling dominate).
     # - Adam at lr 1e-3 and 2 replayed transitions per step (the executed rotation only through
-    #   the online net, VPG-style). The paper's SGD at 1e-4, one transition per step, did not
-    #   learn in 18,000 push steps of this randomly initialised net (docs/policy.md, "Learning");
-    #   fitting the reward of a stored replay, Adam 1e-3 with 2-4 per step ranks separating
-    #   pushes at AUC 0.74 where SGD 1e-4 reaches 0.66.
-    # - 10,000 push and 3,000 grasp steps (about an hour on 2 cores), the replay's beta annealed
-    #   over the push phase; the replay holds 2,000 transitions (90 MiB at 64 px, saved in
-    #   last.pt for --resume).
+    #   the online net, VPG-style): the paper's SGD at 1e-4, one transition per step, does not
+    #   learn on this budget from a randomly initialised net, and ranks separating pushes worse
+    #   when fitted to a stored replay's rewards (docs/experiments/cpu-presets.md, "The first
+    #   cpu preset").
+    # - 10,000 push and 3,000 grasp steps, the replay's beta annealed over the push phase; the
+    #   replay holds 2,000 transitions (90 MiB at 64 px, saved in last.pt for --resume).
     "cpu": DQNPreset(qnet=QNetConfig(trunk="compact", input_size=64, compact_channels=(16, 32, 64),
                                      compact_strides=(2, 2, 1), head_channels=32),
                      replay=ReplayConfig(capacity=2_000, size=64, beta_steps=10_000),
@@ -209,20 +211,15 @@ PRESETS: dict[str, DQNPreset] = {
                                    push_steps=10_000, grasp_steps=3_000, epsilon_steps=10_000)),
 }
 # The cpu preset with a trunk and head twice as wide (32-64-128 channels, a 64-channel head;
-# 104,513 parameters against 27,169). Its 16-rotation forward costs 2.6x (105 against 40 ms on
-# one thread), so a push step takes about twice as long: 10,000 push steps in 27 min on one
-# thread. At seeds 0, 1, 2 its push net separated 59, 94 and 54 test scenes of 150 with the
-# oracle stop, the cpu preset's 39, 70 and 86: no gain beyond the spread between seeds
-# (docs/policy.md, "A wider trunk"). Its seed 1 was the shipped policy until 2026-12-23.
+# 104,513 parameters against 27,169): a push step costs about twice as much, for no gain beyond
+# the spread between seeds (docs/experiments/cpu-presets.md, "A wider trunk").
 PRESETS["cpu-wide"] = dataclasses.replace(PRESETS["cpu"], qnet=dataclasses.replace(
     PRESETS["cpu"].qnet, compact_channels=(32, 64, 128), head_channels=64))
 # The cpu preset on 112 px maps instead of 64 (0.0070 m/px against 0.0123: a 4 cm object is 6 px,
 # a Q cell 4 px = 2.8 cm against 4.9 cm), the rest as it is; the replay stores 112 px maps
-# (2,000 transitions, 250 MiB). Its 16-rotation forward of two states takes 92 ms against 50 ms
-# on one thread; 10,000 push steps took 50 min, two runs at a time. At seeds 0, 1, 2 its push
-# net separated 77, 105 and 103 test scenes of 150 with the oracle stop, the cpu preset's 38, 71
-# and 88 (docs/policy.md, "A finer input"). The shipped policy is its seed 1, trained with
-# policy-train --no-change-reward -0.5 --push-out-reward -0.5 (data_cards/dqn-cpu.md).
+# (2,000 transitions, 250 MiB). A push step costs about twice the cpu preset's, and its push
+# nets separate more test scenes at every seed (docs/experiments/cpu-presets.md, "A finer
+# input: cpu-112"). The shipped policy's nets (TRAIN_PRESETS["dqn-cpu"]).
 PRESETS["cpu-112"] = dataclasses.replace(
     PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
     replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
@@ -245,7 +242,7 @@ class TrainConfig:
     """``policy-train``: the two phases, the scenes and the bookkeeping of one run."""
 
     preset: DQNPreset = field(default_factory=lambda: PRESETS["cpu"])
-    preset_name: str = "cpu"
+    preset_name: str = "cpu"               # the key of ``preset`` in PRESETS (cards name it)
     # How Action-PNet learns: "dqn" (the paper's method), or "supervised", the paper's Non-RL
     # pushing baseline (section IV-C, Table I): the same net trained by binary cross-entropy on
     # the executed pixel, its target 1 when the push reward judged the push separating (+0.5),
@@ -271,11 +268,10 @@ class TrainConfig:
     # The push reward for a push that changes nothing and for one that pushes an object out of
     # the workspace (section III-C: -0.1 and -5, policy.task.rewards.RewardConfig's). Both at most 0,
     # so that a positive reward still means a separating push (the supervised method's target).
-    # Set both to -0.5, the aggregation reward, and every push that does not separate earns the
-    # same: the cpu-112 push nets then separated 352 test scenes of 450 at seeds 0-2 (oracle
-    # stop), against 285 at the paper's values and Non-RL pushing's 336 (docs/results.md, "The
-    # rows at 112 px"). The shipped policy is trained with -0.5 for both (data_cards/dqn-cpu.md);
-    # the defaults stay the paper's, as the rows of docs/results.md do.
+    # Both at -0.5, the aggregation reward, every push that does not separate earns the same,
+    # and the push nets separate more test scenes than at the paper's values
+    # (docs/experiments/cpu-presets.md, "Reward values"): the shipped policy's
+    # (TRAIN_PRESETS["dqn-cpu"]). The defaults stay the paper's, as the rows of docs/results.md do.
     no_change_reward: float = field_default(RewardConfig, "no_change")
     push_out_reward: float = field_default(RewardConfig, "push_out")
     # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
@@ -327,12 +323,39 @@ class TrainConfig:
             raise ValueError(f"seed must be non-negative, got {self.seed}")
 
 
+# policy-train --preset NAME: the whole configuration of a run. Each DQN preset of PRESETS, with
+# TrainConfig's defaults for the rest (the paper's reward values, seed 0), and each shipped
+# model: the run that made its weights, field for field (tests/policy/test_train.py reads the
+# config stored in the weights and compares).
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    name: TrainConfig(preset=preset, preset_name=name) for name, preset in PRESETS.items()}
+# policy/nets/weights/dqn-cpu.pt (data_cards/dqn-cpu.md): the cpu-112 nets on the reward values
+# of -0.5 for a push that changes nothing and for a push-out (TrainConfig.no_change_reward), the
+# run of seed 1 (docs/experiments/shipped-policy-choice.md). policy-train's default.
+TRAIN_PRESETS["dqn-cpu"] = dataclasses.replace(
+    TRAIN_PRESETS["cpu-112"], no_change_reward=-0.5, push_out_reward=-0.5, seed=1)
+DEFAULT_TRAIN_PRESET = "dqn-cpu"
+
+
+def train_preset(name: str) -> TrainConfig:
+    """The :class:`TrainConfig` of ``policy-train --preset NAME`` (:data:`TRAIN_PRESETS`);
+    ValueError for an unknown name."""
+    try:
+        return TRAIN_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(TRAIN_PRESETS)}") from None
+
+
+# The first scene index of the stop fit's greedy push episodes (policy.learning.stop_fit):
+# neither policy-train's episodes (0 on) nor its held-out evaluation (1_000_000 on,
+# policy.learning.trainer.HELD_OUT).
+STOP_SCENES = 2_000_000
 # SeparationNet (policy.nets.separation_net), the learned stop's judgement of a scene. Not in the
 # paper (its stop reads Action-PNet's Q alone; docs/differences.md): the values are ours.
-SEPARATION_SCENES = 4_000_000   # its training episodes' scene indices (policy.learning.stop_fit's fit: 2_000_000)
+SEPARATION_SCENES = 4_000_000   # the first scene index of its training episodes
 # The stop reads the mean p(s) over the last STOP_WINDOW states of the push phase, so that one
-# state misread as separated does not end it (docs/policy.md, A window over the last states:
-# on 300 fresh episodes of the test kinds, 3 states separated 185 where one separated 164).
+# state misread as separated does not end it; 3 separates more test scenes than 1
+# (docs/experiments/separation-stop.md, "A window over the last states").
 # A checkpoint's separation_net entry records its own ("window"; absent: 1, the stops before).
 STOP_WINDOW = 3
 
@@ -357,7 +380,8 @@ class SeparationNetConfig:
     # 2 cm of room next to another (the dense target chid.separation.contact_map paints from the
     # simulator's segmentation for training only), the scene separated when no cell is:
     # logit(separated) = -max over cells. It ranks the states of kinds it never saw better
-    # than the pooled head (docs/policy.md, A threshold for unseen kinds): the shipped stop's.
+    # than the pooled head (docs/experiments/separation-stop.md, "A threshold for unseen
+    # kinds"): the shipped stop's (StopFitConfig's default).
     head: str = "pool"
     contact_weight: float = 1.0            # the dense loss's weight beside the scene's BCE
     # training
@@ -389,3 +413,88 @@ class SeparationNetConfig:
                              f"{self.head!r}, {self.contact_weight}")
         if self.color_augment and not self.color:
             raise ValueError("color_augment needs the colour input (color=True)")
+
+
+STOP_STATISTICS = ("separation", "q")
+
+
+@dataclass(frozen=True)
+class StopFitConfig:
+    """``policy-fit-stop``: how the learned stop is fitted to a trained checkpoint
+    (:mod:`policy.learning.stop_fit`). The paper gives no stop level (section III-A); the
+    defaults make the shipped policy's stop (data_cards/dqn-cpu.md).
+
+    Five ways to fit, one function each in :mod:`policy.learning.stop_fit` (:attr:`mode`): the
+    paper's stop on Q ("q"); SeparationNet's threshold fitted again for a net a checkpoint
+    already holds ("refit"); and a new SeparationNet trained on every training kind
+    ("all-kinds"), without every K-th kind and its threshold fitted on those ("held-kinds",
+    the default), or so in turn for each of the K groups ("folds"). The fields a mode does not
+    read are ignored there: the net's training fields in "q" and "refit", ``window`` in "q".
+    """
+
+    # What the stop reads: "separation", SeparationNet's p(separated) of the state maps
+    # (policy.nets.separation_net; not in the paper, docs/differences.md), or "q", the Q of the
+    # push that eq. (2) chooses (the paper's switch). SeparationNet stops the policy in a
+    # separated state more often (docs/experiments/separation-stop.md, "SeparationNet, a stop
+    # that reads the scene").
+    stop: str = "separation"
+    scenes: int = 120                      # greedy push episodes the threshold is fitted to
+    seed: int | None = None                # None: the checkpoint's run seed
+    # Keep the checkpoint's SeparationNet and fit its threshold again, on the held-out kinds its
+    # fit recorded (say, for another window); no net is trained.
+    refit: bool = False
+    # The stop reads the mean p over the push phase's last `window` states (STOP_WINDOW).
+    window: int = STOP_WINDOW
+    # SeparationNet's training: the states of the policy's greedy push episodes on this many
+    # held-out training scenes (from SEPARATION_SCENES on), labelled by the simulator.
+    separation_scenes: int = 400
+    # The net: the contact head ranks the states of kinds it never saw better than the pooled
+    # one (docs/experiments/separation-stop.md, "A threshold for unseen kinds").
+    net: SeparationNetConfig = field(default_factory=lambda: SeparationNetConfig(head="contact"))
+    # K > 0: every K-th training kind (5 of 15 at 3) is kept from the net's training scenes and
+    # the threshold fitted on scenes of those kinds alone: the threshold for kinds the net never
+    # saw, as the test split's are (the same entry). 0: net and threshold on every kind.
+    held_kinds: int = 3
+    # With held_kinds K >= 2: each of the K groups of kinds is held out in turn, the threshold
+    # fitted on all their episodes, and the net written trained on every kind.
+    folds: bool = False
+    # R randomised primitive kinds (chid.catalogue.random_catalogue, seeded by the fit's seed)
+    # join the net's training scenes, so that it learns the gap between objects on more shapes
+    # and colours (docs/experiments/separation-stop.md, "Randomised kinds"); the threshold is
+    # fitted on the training kinds alone.
+    random_kinds: int = 30
+
+    def __post_init__(self):
+        if self.stop not in STOP_STATISTICS:
+            raise ValueError(f"unknown stop {self.stop!r}; choose from {STOP_STATISTICS}")
+        if self.scenes < 1:
+            raise ValueError(f"scenes must be at least 1, got {self.scenes}")
+        if self.separation_scenes < 2:
+            raise ValueError(f"separation_scenes must be at least 2, got {self.separation_scenes}")
+        if self.window < 1:
+            raise ValueError(f"the stop's window must be at least 1 state, got {self.window}")
+        if self.held_kinds < 0 or self.random_kinds < 0:
+            raise ValueError(f"held_kinds and random_kinds must be non-negative, got "
+                             f"{self.held_kinds} and {self.random_kinds}")
+        if self.folds and self.held_kinds < 2:
+            raise ValueError(f"folds over the kinds need held_kinds >= 2, got {self.held_kinds}")
+        if self.refit and self.stop != "separation":
+            raise ValueError("a refit fits SeparationNet's threshold again: it needs stop "
+                             "'separation'")
+
+    @property
+    def mode(self) -> str:
+        """How the fit runs: "q", "refit", "all-kinds", "held-kinds" or "folds" (class docstring)."""
+        if self.stop == "q":
+            return "q"
+        if self.refit:
+            return "refit"
+        if not self.held_kinds:
+            return "all-kinds"
+        return "folds" if self.folds else "held-kinds"
+
+    @property
+    def nets_trained(self) -> int:
+        """SeparationNets the fit trains: one per group of kinds held out, and in folds one more
+        on every kind; none in "q" and "refit"."""
+        return {"q": 0, "refit": 0, "folds": self.held_kinds + 1}.get(self.mode, 1)

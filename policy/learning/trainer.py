@@ -1,9 +1,10 @@
-"""``policy-train``: Action-PNet, then Action-GNet, by deep Q-learning (paper sections III-A,
-III-C, IV-A), on chid's training scenes.
+"""The trainer of ``policy-train`` (:mod:`policy.cli.train`): Action-PNet, then Action-GNet, by
+deep Q-learning (paper sections III-A, III-C, IV-A), on chid's training scenes.
 
-Two phases, as the paper: Action-PNet learns on push episodes from the push reward (-0.1 without
-change, -5 for a push-out, otherwise +-0.5 from PR-Net, the simulator's label, the final-only
-reward of Model 1, or the local reward of [16] from Action-PNet's own Q); then Action-GNet learns
+Two phases, as the paper: Action-PNet learns on push episodes from the push reward (fixed values
+for a push that changes nothing and for a push-out, the paper's -0.1 and -5 or the shipped
+preset's -0.5, otherwise +-0.5 from PR-Net, the simulator's label, the final-only reward of
+Model 1, or the local reward of [16] from Action-PNet's own Q); then Action-GNet learns
 on grasp episodes from eq. (9). ``--method supervised`` trains Action-PNet as the paper's Non-RL
 pushing baseline instead (:func:`policy.learning.dqn.supervised_update`: binary cross-entropy towards the
 push reward's separation judgement; the same acting, replay and learned stop). Every step is one
@@ -13,17 +14,17 @@ probability epsilon, annealed over each phase), the TD target's max runs over th
 action mask. Scenes: n in [3, 6] training objects, easy scenes first, then difficult ones
 (:class:`policy.config.TrainConfig`).
 
-Files in ``--out``: ``config.json`` (the command line and the config), ``metrics.csv`` (a row per
-episode and per held-out evaluation), ``curves.png``, ``last.pt`` (written atomically every
-``checkpoint_every`` steps, at the end of an episode, and at the end) and ``best.pt`` (the nets
-of each phase's best held-out evaluation: Action-PNet by separation success, Action-GNet by
-grasp success), and with ``--ema DECAY`` ``ema.pt`` (each net's exponential moving average of
-its weights, written with ``last.pt``). Checkpoints load with ``torch.load(weights_only=True)``
-(:mod:`policy.nets.checkpoint`). ``last.pt`` holds everything ``--resume`` needs to continue exactly:
-both nets, their target nets and optimizers, the replay buffer of the current phase (saved, not
-refilled), the counters, the metrics rows and the numpy and torch RNG states. A run killed
-between two checkpoints repeats the episodes after the last one: episodes start from seeded
-scenes, so the resumed run is the uninterrupted one.
+Files in ``--out``: ``config.json`` (the command line and the config, written by the command),
+``metrics.csv`` (a row per episode and per held-out evaluation), ``curves.png``, ``last.pt``
+(written atomically every ``checkpoint_every`` steps, at the end of an episode, and at the end)
+and ``best.pt`` (the nets of each phase's best held-out evaluation: Action-PNet by separation
+success, Action-GNet by grasp success), and with ``--ema DECAY`` ``ema.pt`` (each net's
+exponential moving average of its weights, written with ``last.pt``). Checkpoints load with
+``torch.load(weights_only=True)`` (:mod:`policy.nets.checkpoint`). ``last.pt`` holds everything
+``--resume`` needs to continue exactly: both nets, their target nets and optimizers, the replay
+buffer of the current phase (saved, not refilled), the counters, the metrics rows and the numpy
+and torch RNG states. A run killed between two checkpoints repeats the episodes after the last
+one: episodes start from seeded scenes, so the resumed run is the uninterrupted one.
 """
 from __future__ import annotations
 
@@ -31,8 +32,6 @@ import copy
 import dataclasses
 import math
 import os
-import shlex
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,21 +40,24 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from chid.config import from_dict, to_dict
-from chid.files import atomic_path, write_csv, write_json
+from chid.files import atomic_path, write_csv
 from policy.task.actions import GRASP, PUSH, Action, action_angle
 from policy.agents.learned import DQNPolicy
 from policy.agents.scripted import SeparationHeuristic
-from policy.nets.checkpoint import KINDS, CheckpointError, read_checkpoint, save_checkpoint
+from policy.nets.checkpoint import KINDS, read_checkpoint, save_checkpoint
 from policy.evaluation.curves import CURVE_LABELS, curve_points, running_mean
 from policy.learning.dqn import (epsilon, make_optimizer, make_target, seed_everything, supervised_update,
                         sync_target, to_tensors, update)
-from policy.config import PRESETS, TrainConfig, get_preset
+from policy.config import TrainConfig
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.nets.qnet import QNet
 from policy.learning.replay import PrioritizedReplay
 
 HELD_OUT = 1_000_000        # scene indices from here on are the held-out evaluation scenes
+# The torch threads of a run (policy-train --threads): two on a 2-core machine, where two
+# threads make a push step faster than one (docs/experiments/cpu-presets.md, "Training speed").
+# The sums' order depends on the count, so a run repeats exactly on the same count alone.
+DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 TIMED = ("env", "reward", "act", "update", "replay")    # where a step's time goes
 METRIC_FIELDS = ("row", "step", "phase", "episode", "n", "difficulty", "actions", "return",
                  "separated", "grasped", "end", "epsilon", "loss", "td_error", "steps_per_s",
@@ -454,180 +456,3 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         trainer.close()
     return trainer
 
-
-# --- policy-train -------------------------------------------------------------------------------
-
-def get_args_parser():
-    from chid.cli import OneLineParser
-    from chid.config import field_default
-    from policy.config import EXPLORATION, METHODS, REWARD_SOURCES
-
-    p = OneLineParser(prog="policy-train", description="Train Action-PNet, then Action-GNet, "
-                      "by deep Q-learning on chid's training scenes (paper section IV-A).")
-    p.add_argument("--out", required=True, type=Path, help="directory of the run")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=field_default(TrainConfig, "preset_name"),
-                   help="nets, replay and update constants (default %(default)s)")
-    p.add_argument("--push-steps", type=int, help="Action-PNet steps (default: the preset's)")
-    p.add_argument("--grasp-steps", type=int, help="Action-GNet steps (default: the preset's)")
-    p.add_argument("--target", choices=TD_TARGETS, help="the next state's value in the TD target: "
-                   "max (the target net's max, DQN as in the paper) or double (the target net "
-                   "at the online net's argmax, Double DQN); default: the preset's (max)")
-    p.add_argument("--gamma", type=float, help="the discount of the TD target, in [0, 1) (default: "
-                   "the preset's, the paper's 0.5; 0 regresses each action's own reward); both "
-                   "nets learn with it")
-    p.add_argument("--ema", type=float, metavar="DECAY",
-                   help="also keep an exponential moving average of each net's weights with "
-                        "this decay per update, written as ema.pt (default: the preset's, none)")
-    p.add_argument("--method", choices=METHODS, default=field_default(TrainConfig, "method"),
-                   help="how Action-PNet learns: dqn, or supervised (the paper's Non-RL pushing "
-                        "baseline: binary cross-entropy towards the push reward's separation "
-                        "judgement); default %(default)s")
-    p.add_argument("--reward", choices=REWARD_SOURCES, default=field_default(TrainConfig, "reward"),
-                   help="push reward: prnet, ground_truth (the simulator's label), final (only "
-                        "the separating push, Model 1), local ([16]: the rise of the largest Q "
-                        "near the push point); default %(default)s")
-    lo, hi = field_default(TrainConfig, "objects")
-    p.add_argument("--explore", choices=EXPLORATION, default=field_default(TrainConfig, "explore"),
-                   help="epsilon-greedy's exploring actions: random (the paper) or heuristic (the "
-                        "scripted heuristic's push or grasp, which reads the simulator's "
-                        "segmentation; training only); default %(default)s")
-    p.add_argument("--objects", nargs=2, type=int, metavar=("MIN", "MAX"), default=(lo, hi),
-                   help=f"training scenes of MIN to MAX objects (default {lo} {hi}; the "
-                        f"ablations of Figs. 9-10: 6 6)")
-    after = field_default(TrainConfig, "after_separation")
-    p.add_argument("--after-separation", type=int, default=after, metavar="K",
-                   help=f"pushes a push episode makes in a separated scene before it ends (the "
-                        f"samples that teach the learned stop; default {after})")
-    n_eval = field_default(TrainConfig, "eval_objects")
-    p.add_argument("--eval-objects", type=int, default=n_eval, metavar="N",
-                   help=f"objects in the held-out evaluation scenes that choose best.pt "
-                        f"(default {n_eval})")
-    for name, what in (("no_change_reward", "a push that changes nothing"),
-                       ("push_out_reward", "a push that pushes an object out of the workspace")):
-        value = field_default(TrainConfig, name)
-        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=value, metavar="R",
-                       help=f"the push reward of {what}, at most 0 (default {value:g}, the "
-                            f"paper's)")
-    p.add_argument("--prnet", metavar="CHECKPOINT", help="PR-Net checkpoint for --reward prnet")
-    p.add_argument("--pretrained", metavar="PTH", help="local torchvision DenseNet-121 ImageNet "
-                   "weights for the paper preset's trunks (e.g. densenet121-a639ec97.pth)")
-    p.add_argument("--no-nms", action="store_true", help="greedy actions without PolicyNMS")
-    p.add_argument("--no-angle-reward", action="store_true", help="eq. (9) without -lambda dTheta")
-    p.add_argument("--seed", type=int, default=field_default(TrainConfig, "seed"),
-                   help="root seed (default %(default)s)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
-                   help=f"torch threads (default {DEFAULT_THREADS}, at most the machine's cores)")
-    p.add_argument("--no-progress", action="store_true")
-    return p
-
-
-# The cpu preset's step on the 2-core machine: 5.4-5.6 push steps/s with 2 torch threads against
-# 4.5-5.1 with 1, alternating runs of bench/dqn_step.py (docs/policy.md, "The cpu preset").
-DEFAULT_THREADS = min(2, os.cpu_count() or 1)
-TD_TARGETS = ("max", "double")          # --target: DQNConfig.double False / True
-
-
-def config_from_args(args) -> TrainConfig:
-    """The run's config; ValueError for invalid values."""
-    preset = get_preset(args.preset)
-    dqn = preset.dqn
-    for name, value in (("push_steps", args.push_steps), ("grasp_steps", args.grasp_steps)):
-        if value is not None:
-            if value < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be non-negative, got {value}")
-            dqn = dataclasses.replace(dqn, **{name: value})
-    if args.target is not None:
-        dqn = dataclasses.replace(dqn, double=args.target == "double")
-    if args.gamma is not None:
-        if not 0 <= args.gamma < 1:
-            raise ValueError(f"--gamma must lie in [0, 1), got {args.gamma}")
-        dqn = dataclasses.replace(dqn, gamma=args.gamma)
-    if args.ema is not None:
-        if not 0 < args.ema < 1:
-            raise ValueError(f"--ema must lie in (0, 1), got {args.ema}")
-        dqn = dataclasses.replace(dqn, ema_decay=args.ema)
-    preset = dataclasses.replace(preset, dqn=dqn)
-    if args.eval_objects < 1:
-        raise ValueError(f"--eval-objects must be at least 1, got {args.eval_objects}")
-    if args.after_separation < 0:
-        raise ValueError(f"--after-separation must be non-negative, got {args.after_separation}")
-    return TrainConfig(preset=preset, preset_name=args.preset, method=args.method,
-                       reward=args.reward, explore=args.explore, prnet=args.prnet,
-                       pretrained=args.pretrained, nms=not args.no_nms,
-                       angle_reward=not args.no_angle_reward,
-                       no_change_reward=args.no_change_reward,
-                       push_out_reward=args.push_out_reward, objects=tuple(args.objects),
-                       after_separation=args.after_separation, eval_objects=args.eval_objects,
-                       seed=args.seed)
-
-
-def cli(argv=None) -> int:
-    from chid.card import file_sha256
-    from chid.cli import fail, usage_error
-
-    prog = "policy-train"
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = get_args_parser().parse_args(argv)
-    if args.threads < 1:
-        return usage_error(prog, f"--threads must be at least 1, got {args.threads}")
-    try:
-        config = config_from_args(args)
-    except ValueError as e:
-        return usage_error(prog, str(e))
-    if config.reward != "prnet" and config.prnet is not None:
-        return usage_error(prog, f"--prnet is for --reward prnet, not {config.reward}")
-    if config.pretrained is not None:
-        from policy.nets.qnet import QNet, load_pretrained
-        try:        # checked on a throwaway net before anything is written
-            load_pretrained(QNet(config.preset.qnet), config.pretrained)
-        except FileNotFoundError as e:
-            return fail(prog, f"--pretrained {e}")
-        except ValueError as e:
-            return usage_error(prog, f"--pretrained: {e}")
-    reward_weights = None
-    if config.reward == "prnet":
-        from prnet.checkpoint import CheckpointError as PRNetCheckpointError
-        from prnet.checkpoint import read_checkpoint as read_prnet
-        from prnet.shipped import shipped_checkpoint
-        try:
-            path = config.prnet if config.prnet is not None else shipped_checkpoint()
-            read_prnet(path)
-        except PRNetCheckpointError as e:
-            return fail(prog, f"--prnet {e}")
-        reward_weights = {"path": str(path), "sha256": file_sha256(path)}
-    out, last = args.out, args.out / "last.pt"
-    if args.resume:
-        if not last.is_file():
-            return fail(prog, f"--resume: {last} does not exist; start the run without --resume")
-        try:
-            saved = from_dict(TrainConfig, read_checkpoint(last)["config"])
-        except (CheckpointError, ValueError, TypeError) as e:
-            return fail(prog, f"--resume: {e}")
-        if saved != config:
-            differ = [k for k, v in to_dict(config).items() if to_dict(saved)[k] != v]
-            return fail(prog, f"--resume: the run in {out} was started with other settings "
-                              f"({', '.join(differ)}); repeat its command line with --resume")
-    else:
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            return fail(prog, f"--out {out} exists and is not an empty directory; choose a new "
-                              f"one or continue it with --resume")
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            write_json(out / "config.json", {"command": shlex.join([prog, *argv]),
-                                             "config": to_dict(config),
-                                             "prnet_weights": reward_weights})
-        except OSError as e:
-            return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
-    if not os.access(out, os.W_OK):
-        return fail(prog, f"cannot write to --out {out}: permission denied")
-    torch.set_num_threads(args.threads)
-    t0 = time.perf_counter()
-    state = train(config, out, resume=args.resume, progress=not args.no_progress).state
-    print(f"{state.step} steps in {time.perf_counter() - t0:.1f} s; best held-out scores "
-          + ", ".join(f"{k} {v:.3f}" for k, v in state.best.items()) + f" -> {out}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(cli())

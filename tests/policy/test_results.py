@@ -257,8 +257,9 @@ def test_tiny_policy_eval_and_policy_train_runs(tmp_path, capsys):
                             "--max-pushes", "2", "--no-progress", "--out", str(folder)]) == 0
         folders.append(folder)
     train = tmp_path / "train"
-    assert policy_train(["--out", str(train), "--reward", "final", "--push-steps", "4",
-                         "--grasp-steps", "2", "--objects", "3", "3", "--no-progress"]) == 0
+    assert policy_train(["--out", str(train), "--preset", "cpu", "--reward", "final",
+                         "--push-steps", "4", "--grasp-steps", "2", "--objects", "3", "3",
+                         "--no-progress"]) == 0
     capsys.readouterr()
     out = tmp_path / "results"
     status, stdout, _ = run([*folders, "--curves", f"{train}=final reward", "--out", out], capsys)

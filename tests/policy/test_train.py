@@ -1,5 +1,6 @@
 """policy-train on tiny budgets: it runs end to end and learns, resumes exactly, refuses bad
-arguments in one line; DQNPolicy loads its checkpoints and acts inside the masks."""
+arguments in one line, and its default preset is the shipped weights' configuration;
+DQNPolicy loads its checkpoints and acts inside the masks."""
 import copy
 import dataclasses
 import json
@@ -8,16 +9,17 @@ import numpy as np
 import pytest
 import torch
 
-from chid.config import from_dict
+from chid.config import from_dict, to_dict
 from policy.task.actions import GRASP, PUSH
 from policy.agents.learned import DQNPolicy
 from policy.nets.checkpoint import CheckpointError, load_nets, read_checkpoint, save_checkpoint
 from policy.learning.dqn import batch_target, executed_q, to_tensors
-from policy.config import PRESETS, DQNConfig, TrainConfig
+from policy.config import DEFAULT_TRAIN_PRESET, PRESETS, TRAIN_PRESETS, DQNConfig, TrainConfig
 from policy.task.env import Observation
 from policy.task.masks import grasp_mask, push_mask
 from policy.nets.qnet import QNet
-from policy.learning.trainer import Trainer, cli, train
+from policy.cli.train import config_from_args, get_args_parser, train_main
+from policy.learning.trainer import Trainer, train
 
 S = 224
 
@@ -177,8 +179,10 @@ def test_dqn_policy_loads_a_checkpoint_and_acts_inside_the_masks(tmp_path):
     assert not no_nms.use_nms and push_mask(obs.depth)[no_nms.select(obs, PUSH).pixel]
 
 
-def test_cli_error_lines(tmp_path, capsys, monkeypatch):
-    import prnet.shipped
+@pytest.fixture
+def cli_files(tmp_path):
+    """The files the refused command lines name: a PR-Net checkpoint, a foreign checkpoint, a
+    plain file and a folder that is not empty."""
     from prnet.checkpoint import save_checkpoint as save_prnet
     from prnet.model import PRNet, PRNetConfig
 
@@ -188,54 +192,97 @@ def test_cli_error_lines(tmp_path, capsys, monkeypatch):
     (tmp_path / "file").write_text("x")
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
-    out = str(tmp_path / "run")
-    cases = [
-        (["--out", out, "--prnet", str(tmp_path / "missing.pt")], 1, "no such checkpoint"),
-        (["--out", out, "--prnet", str(tmp_path / "foreign.pt")], 1, "not a PR-Net checkpoint"),
-        (["--out", out, "--reward", "ground_truth", "--prnet", str(tmp_path / "prnet.pt")], 2,
-         "--prnet is for --reward prnet"),
-        (["--out", out, "--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
-        (["--out", out, "--reward", "final", "--seed", "-3"], 2, "seed"),
-        (["--out", out, "--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
-        (["--out", out, "--reward", "final", "--eval-objects", "0"], 2, "--eval-objects"),
-        (["--out", out, "--reward", "final", "--gamma", "1"], 2, "--gamma must lie in [0, 1)"),
-        (["--out", out, "--reward", "final", "--gamma", "-0.1"], 2, "--gamma must lie in [0, 1)"),
-        (["--out", out, "--reward", "final", "--after-separation", "-1"], 2, "--after-separation"),
-        (["--out", out, "--reward", "final", "--no-change-reward", "0.1"], 2,
-         "--no-change-reward must be a number at most 0"),
-        (["--out", out, "--reward", "final", "--push-out-reward", "nan"], 2,
-         "--push-out-reward must be a number at most 0"),
-        (["--out", out, "--reward", "local", "--method", "supervised"], 2, "supervised method"),
-        (["--out", out, "--reward", "final", "--objects", "0", "3"], 2, "objects"),
-        (["--out", out, "--reward", "final", "--resume"], 1, "does not exist"),
-        (["--out", out, "--preset", "paper", "--reward", "final", "--pretrained",
-          str(tmp_path / "none.pth")], 1, "do not exist"),
-        (["--out", out, "--reward", "final", "--pretrained", str(tmp_path / "prnet.pt")], 2,
-         "no ImageNet weights"),          # the cpu preset's compact trunk
-        (["--out", str(tmp_path / "full"), "--reward", "final"], 1, "choose a new one"),
-        (["--out", str(tmp_path / "file" / "run"), "--reward", "final"], 1, "cannot write"),
-    ]
-    for argv, status, message in cases:
-        assert cli(argv) == status, argv
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1 and err.startswith("policy-train: error:"), err
-        assert not (tmp_path / "run").exists()
+    return tmp_path
+
+
+# (argv after --out TMP/run, with {tmp} for the fixture's folder; exit status; the message)
+REFUSED = [
+    (["--prnet", "{tmp}/missing.pt"], 1, "no such checkpoint"),
+    (["--prnet", "{tmp}/foreign.pt"], 1, "not a PR-Net checkpoint"),
+    (["--reward", "ground_truth", "--prnet", "{tmp}/prnet.pt"], 2, "--prnet is for --reward prnet"),
+    (["--reward", "final", "--push-steps", "-1"], 2, "--push-steps"),
+    (["--reward", "final", "--seed", "-3"], 2, "seed"),
+    (["--reward", "final", "--threads", "0"], 2, "--threads must be at least 1"),
+    (["--reward", "final", "--eval-objects", "0"], 2, "--eval-objects"),
+    (["--reward", "final", "--gamma", "1"], 2, "--gamma must lie in [0, 1)"),
+    (["--reward", "final", "--gamma", "-0.1"], 2, "--gamma must lie in [0, 1)"),
+    (["--reward", "final", "--after-separation", "-1"], 2, "--after-separation"),
+    (["--reward", "final", "--no-change-reward", "0.1"], 2,
+     "--no-change-reward must be a number at most 0"),
+    (["--reward", "final", "--push-out-reward", "nan"], 2,
+     "--push-out-reward must be a number at most 0"),
+    (["--reward", "local", "--method", "supervised"], 2, "supervised method"),
+    (["--reward", "final", "--objects", "0", "3"], 2, "objects"),
+    (["--reward", "final", "--resume"], 1, "does not exist"),
+    (["--preset", "paper", "--reward", "final", "--pretrained", "{tmp}/none.pth"], 1,
+     "do not exist"),
+    (["--reward", "final", "--pretrained", "{tmp}/prnet.pt"], 2,
+     "no ImageNet weights"),          # the shipped preset's compact trunk
+    (["--reward", "final", "--out", "{tmp}/full"], 1, "choose a new one"),
+    (["--reward", "final", "--out", "{tmp}/file/run"], 1, "cannot write"),
+]
+
+
+@pytest.mark.parametrize("argv,status,message", REFUSED, ids=[m for _, _, m in REFUSED])
+def test_cli_refuses_in_one_line_and_writes_nothing(cli_files, capsys, argv, status, message):
+    tmp = cli_files
+    argv = ["--out", str(tmp / "run"), *(a.format(tmp=tmp) for a in argv)]   # a later --out wins
+    assert train_main(argv) == status
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("policy-train: error:"), err
+    assert not (tmp / "run").exists() and not (tmp / "file" / "run").exists()
+    assert (tmp / "full" / "keep.txt").read_text() == "mine"
+    assert sorted(p.name for p in (tmp / "full").iterdir()) == ["keep.txt"]
+
+
+def test_cli_says_when_the_shipped_prnet_is_missing(tmp_path, capsys, monkeypatch):
+    import prnet.shipped
+
     # the default push reward is the shipped PR-Net: an install without it says so
     monkeypatch.setattr(prnet.shipped, "SHIPPED_NAME", "absent.pt")
-    assert cli(["--out", out]) == 1
+    assert train_main(["--out", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err
     assert "shipped PR-Net weights are missing" in err and err.count("\n") == 1
     assert not (tmp_path / "run").exists()
-    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
     with pytest.raises(SystemExit) as e:
-        cli(["--out", out, "--preset", "gpu"])
+        train_main(["--out", str(tmp_path / "run"), "--preset", "gpu"])
     assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
 
 
 def config_of(*argv) -> TrainConfig:
     """The TrainConfig that policy-train builds from ``argv`` (after ``--out run``)."""
-    from policy.learning.trainer import config_from_args, get_args_parser
     return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
+
+
+def differing_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the fields in which two configs (as dicts) differ."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += differing_fields(x, y, f"{prefix}{key}.")
+        elif x != y:
+            out.append(f"{prefix}{key}: {x!r} != {y!r}")
+    return out
+
+
+def test_the_default_preset_is_the_shipped_weights_configuration():
+    from policy.nets.checkpoint import shipped_checkpoint
+
+    # the config stored in policy/nets/weights/dqn-cpu.pt, field by field, the seed included
+    stored = read_checkpoint(shipped_checkpoint())["config"]
+    assert differing_fields(stored, to_dict(TRAIN_PRESETS["dqn-cpu"])) == []
+    assert from_dict(TrainConfig, stored) == TRAIN_PRESETS["dqn-cpu"]
+    assert DEFAULT_TRAIN_PRESET == "dqn-cpu" and config_of() == TRAIN_PRESETS["dqn-cpu"]
+    # each option changes its field of the preset and nothing else
+    assert config_of("--seed", "4") == dataclasses.replace(TRAIN_PRESETS["dqn-cpu"], seed=4)
+    assert config_of("--preset", "cpu") == TrainConfig()      # the nets' presets: the defaults
+
+
+def test_every_dqn_preset_is_a_train_preset_of_the_papers_reward_values():
+    for name, preset in PRESETS.items():
+        assert TRAIN_PRESETS[name] == TrainConfig(preset=preset, preset_name=name)
+        assert config_of("--preset", name) == TRAIN_PRESETS[name]
 
 
 def dqn_of(*argv) -> DQNConfig:
@@ -251,17 +298,19 @@ def test_the_td_target_follows_the_preset_unless_given():
 
 
 def test_gamma_follows_the_preset_unless_given():
-    assert dqn_of().gamma == PRESETS["cpu"].dqn.gamma == 0.5
+    assert dqn_of().gamma == PRESETS["cpu-112"].dqn.gamma == 0.5
     assert dqn_of("--preset", "paper").gamma == 0.5
     assert dqn_of("--gamma", "0").gamma == 0.0
     assert dqn_of("--preset", "cpu-112", "--gamma", "0.9").gamma == 0.9
 
 
-def test_the_push_reward_values_follow_the_paper_unless_given(tmp_path):
-    plain = config_of()
+def test_the_push_reward_values_follow_the_preset_unless_given(tmp_path):
+    shipped = config_of()                               # the shipped policy's values
+    assert (shipped.no_change_reward, shipped.push_out_reward) == (-0.5, -0.5)
+    plain = config_of("--preset", "cpu-112")
     assert (plain.no_change_reward, plain.push_out_reward) == (-0.1, -5.0)    # section III-C
-    given = config_of("--no-change-reward", "-0.5", "--push-out-reward", "-0.5")
-    assert (given.no_change_reward, given.push_out_reward) == (-0.5, -0.5)
+    given = config_of("--preset", "cpu", "--no-change-reward", "-0.5", "--push-out-reward", "-0.25")
+    assert (given.no_change_reward, given.push_out_reward) == (-0.5, -0.25)
     trainer = Trainer(tiny(1, 0, no_change_reward=-0.5, push_out_reward=-0.25), tmp_path)
     try:                         # what the environments pay (policy.task.rewards.push_reward reads it)
         assert {(e.config.rewards.no_change, e.config.rewards.push_out)
@@ -273,10 +322,11 @@ def test_the_push_reward_values_follow_the_paper_unless_given(tmp_path):
 @pytest.mark.slow
 def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["--out", str(out), "--reward", "final", "--push-steps", "4", "--grasp-steps", "2",
-            "--no-nms", "--no-angle-reward", "--eval-objects", "3", "--after-separation", "2",
-            "--no-progress"]
-    assert cli(argv) == 0
+    argv = ["--out", str(out), "--preset", "cpu", "--reward", "final", "--push-steps", "4",
+            "--grasp-steps", "2", "--no-nms", "--no-angle-reward", "--eval-objects", "3",
+            "--after-separation", "2", "--no-progress"]
+    assert train_main(argv) == 0
+    assert capsys.readouterr().err.startswith("6 steps in ")          # chid.cli.closing_line
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "config.json", "curves.png",
                                                      "last.pt", "metrics.csv"]
     written = json.loads((out / "config.json").read_text())
@@ -284,10 +334,10 @@ def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, caps
     assert config.reward == "final" and not config.nms and not config.angle_reward
     assert config.eval_objects == 3 and config.after_separation == 2
     assert config.preset.dqn.push_steps == 4 and written["command"].startswith("policy-train --out")
-    capsys.readouterr()
-    assert cli(argv[:-1] + ["--seed", "5", "--resume"]) == 1
+    assert train_main(argv[:-1] + ["--seed", "5", "--resume"]) == 1
     assert "other settings (seed)" in capsys.readouterr().err
-    assert cli(argv + ["--resume"]) == 0          # finished: nothing left to do
+    assert train_main(argv + ["--resume"]) == 0          # finished: nothing left to do
+    assert capsys.readouterr().err.startswith("0 steps in ")
 
 
 @pytest.mark.slow
@@ -295,13 +345,12 @@ def test_resume_after_kill_9_gives_the_uninterrupted_run(tmp_path):
     import subprocess
     import sys
 
-    from policy.learning.trainer import config_from_args, get_args_parser
     from tests.kill import kill_9_when
 
     out = tmp_path / "killed"
-    argv = ["--out", str(out), "--reward", "ground_truth", "--push-steps", "10",
+    argv = ["--out", str(out), "--preset", "cpu", "--reward", "ground_truth", "--push-steps", "10",
             "--grasp-steps", "2", "--no-progress", "--threads", "1"]
-    cmd = [sys.executable, "-m", "policy.learning.trainer", *argv]
+    cmd = [sys.executable, "-m", "policy.cli.train", *argv]
     kill_9_when(cmd, out / "last.pt", 300)
     killed_at = read_checkpoint(out / "last.pt")["run"]["step"]
     assert killed_at < 12, "the run finished before it could be killed"
