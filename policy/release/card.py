@@ -1,15 +1,25 @@
 """The model card of the shipped DQN policy (data_cards/dqn-cpu.md), written from the shipped
-file alone (:mod:`policy.release.shipped`): YAML front matter with ``model-index`` metrics, the nets, how
-they were trained (command, reward weights, steps, wall time), the fitted stop, the evaluation on
-the paper's protocol beside the paper's Tables I-II, and the limits. No timestamps: the same file
+file alone (:mod:`policy.release.shipped`): YAML front matter with ``model-index`` metrics, the
+commands that made it (the file records each: policy-train, policy-fit-stop, policy-eval and
+policy-export, one chain when each reads the one before's output), the nets, how they were
+trained (preset, reward weights, steps, wall time), the fitted stop, the evaluation on the
+paper's protocol beside the paper's Tables I-II, and the limits. No timestamps: the same file
 gives the same card.
 """
 from __future__ import annotations
 
+import dataclasses
+import shlex
+from pathlib import PurePath
+
 from chid.card import to_yaml
+from chid.config import from_dict
 from chid.files import markdown_table
+from policy.config import TRAIN_PRESETS, TrainConfig
 from policy.task.actions import GRASP, PUSH
 from policy.task.rewards import RewardConfig
+
+INPUTS = ("--checkpoint", "--push-net", "--run", "--eval")    # the options a step reads
 
 
 def _pct(v: float) -> str:
@@ -32,6 +42,36 @@ def _fixed_rewards(config: dict) -> str:
     if values == (paper.no_change, paper.push_out):
         return text + " (the paper's)"
     return text + f" (the paper's: {paper.no_change:g}, {paper.push_out:g})"
+
+
+def is_chain(commands: list[str]) -> bool:
+    """Whether every command after the first reads only what the ones before it wrote: each of
+    its :data:`INPUTS` an earlier command's ``--out``, or inside it."""
+    outs = []
+    for i, command in enumerate(commands):
+        words = shlex.split(command)
+        values = {w: words[k + 1] for k, w in enumerate(words[:-1]) if w.startswith("--")}
+        inputs = [PurePath(v) for f, v in values.items() if f in INPUTS]
+        if i and not (inputs and all(any(p == o or o in p.parents for o in outs)
+                                     for p in inputs)):
+            return False
+        if "--out" in values:
+            outs.append(PurePath(values["--out"]))
+    return len(commands) > 1
+
+
+def train_preset_name(config: dict) -> str | None:
+    """The :data:`policy.config.TRAIN_PRESETS` name whose run ``config`` (a checkpoint's, as a
+    dict) is, its fitted stop threshold aside; None for none."""
+    try:
+        run = from_dict(TrainConfig, config)
+    except (ValueError, TypeError):
+        return None
+    for name, preset in TRAIN_PRESETS.items():
+        dqn = dataclasses.replace(preset.preset.dqn, stop_q=run.preset.dqn.stop_q)
+        if run == dataclasses.replace(preset, preset=dataclasses.replace(preset.preset, dqn=dqn)):
+            return name
+    return None
 
 
 def model_card(state: dict, parameters: dict, command: str, paper: dict | None = None,
@@ -67,7 +107,8 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                         (fit or {}).get("command"),
                         state.get("evaluation_command"), command) if c]
     lines = ["---", to_yaml(front).rstrip(), "---", "", f"# {name}", "",
-             "Made by, in order:", "", "```bash", *made, "```", "",
+             "Made by one chain, each step reading the previous step's output:" if is_chain(made)
+             else "Made by, in order:", "", "```bash", *made, "```", "",
              "Action-PNet and Action-GNet of the paper (section III-A): pixel-wise Q over 16 "
              "headings, computed by rotating the color- and depth-state-maps to each heading, "
              "running a fully convolutional net and rotating the Q map back. The policy acts by "
@@ -88,8 +129,12 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                  ["headings", f"{qnet['rotations']} per net"]]), ""]
     push, grasp = training.get(PUSH, {}), training.get(GRASP, {})
     weights = training.get("prnet_weights") or {}
+    preset = train_preset_name(config)
     lines += ["## Training", "",
-              f"`{training.get('command', 'policy-train')}` on chid's training kinds: n in "
+              (f"`policy-train --preset {preset}`" if preset else
+               f"`policy-train` with the {config['preset_name']} preset's nets, replay and update"
+               + (" and the options of its command above" if training.get("command") else ""))
+              + f" on chid's training kinds: n in "
               f"[{config['objects'][0]}, {config['objects'][1]}], easy scenes for the first "
               f"{config['easy_share']:.0%} of each phase, then difficult ones (section IV-A).", "",
               *markdown_table(["", "value"], [
@@ -143,7 +188,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                   + f". It reads the {net['input_size']} px "
                   f"{inputs} (conv stages {tuple(net['channels'])}, strides "
                   f"{tuple(net['strides'])}, {head}) and was trained "
-                  f"by `python -m policy.learning.stop_fit --separation` on the {separation['states']:,} states "
+                  f"by `policy-fit-stop` on the {separation['states']:,} states "
                   f"({separation['separated_states']:,} separated) of this policy's greedy push "
                   f"episodes on {separation['scenes']} held-out {kinds}, labelled by the "
                   f"simulator; epoch {best['epoch']} of {len(separation['history'])} kept, "
@@ -168,7 +213,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
     elif fit:
         lines += [f"Pushing stops when the Q of the push the policy chooses (eq. 2, PolicyNMS "
                   f"included) is below {fit['threshold']:.4f}, "
-                  f"fitted by `python -m policy.learning.stop_fit` to {fit['episodes']} greedy push episodes "
+                  f"fitted by `policy-fit-stop --stop q` to {fit['episodes']} greedy push episodes "
                   f"of the whole 2n-push budget on held-out training scenes: replayed with that "
                   f"stop, {fit['success']:.0%} of them end separated within 2n pushes, after "
                   f"{fit['pushes_mean']:.2f} pushes on average; the simulator's stop would have "
@@ -201,7 +246,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
                      ["paper: pushes, mean"] + [f"{paper[n][1]:.2f}" for n in ns],
                      ["paper: grasp success (%)"] + [_pct(paper[n][2]) for n in ns]]
         scenes = sorted({r["scenes"] for r in evaluation})
-        lines += [f"`{state.get('evaluation_command', 'policy-eval')}`: the paper's protocol "
+        lines += ["`policy-eval --policy dqn`: the paper's protocol "
                   f"(section IV-B) on seeded difficult scenes of test kinds, "
                   f"{'/'.join(map(str, scenes))} per n, the learned stop "
                   "([docs/policy.md](../docs/policy.md#the-statistics) counts each statistic).", "",

@@ -2,45 +2,34 @@
 self-check.
 
 ``DQNPolicy()`` with no checkpoint, and ``policy-eval --policy dqn`` without ``--checkpoint``,
-load :func:`shipped_checkpoint` (data_cards/dqn-cpu.md is its model card). The file is a DQN
-checkpoint (:mod:`policy.nets.checkpoint`, read with weights-only loading) cut down to what acting
-needs: the run's config (its Q stop threshold included, :mod:`policy.learning.stop_fit`), both nets and,
-where the stop reads it, SeparationNet with its threshold (:mod:`policy.nets.separation_net`),
-plus the training summary, the evaluation it scored, and a self-check: the nets' largest Q per
-heading on a constructed observation (:func:`check_observation`, numpy only), and SeparationNet's
-p there, so a fresh install can confirm that it computes what the exported nets computed.
+load :func:`policy.nets.checkpoint.shipped_checkpoint` (data_cards/dqn-cpu.md is its model
+card). The file is a DQN checkpoint (:mod:`policy.nets.checkpoint`, read with weights-only
+loading) cut down to what acting needs: the run's config (its Q stop threshold included,
+:mod:`policy.learning.stop_fit`), both nets and, where the stop reads it, SeparationNet with its
+threshold (:mod:`policy.nets.separation_net`), plus the training summary, the evaluation it
+scored, and a self-check: the nets' largest Q per heading on a constructed observation
+(:func:`check_observation`, numpy only), and SeparationNet's p there, so a fresh install can
+confirm that it computes what the exported nets computed.
 
-Made by (data_cards/dqn-cpu.md gives the whole sequence)::
+Made by one chain, each step reading the previous step's output (``policy-export``,
+:mod:`policy.cli.export`, is the last; data_cards/dqn-cpu.md gives it)::
 
-    policy-train --out runs/dqn
-    python -m policy.learning.stop_fit --checkpoint runs/dqn/best.pt --out runs/dqn/stopped.pt --separation
-    policy-eval --policy dqn --checkpoint runs/dqn/stopped.pt --out runs/dqn/eval
-    python -m policy.release.shipped --checkpoint runs/dqn/stopped.pt --run runs/dqn --eval runs/dqn/eval
+    policy-train --out runs/dqn-cpu
+    policy-fit-stop --checkpoint runs/dqn-cpu/last.pt --out runs/dqn-cpu/stop.pt
+    policy-eval --policy dqn --checkpoint runs/dqn-cpu/stop.pt --out runs/dqn-cpu/eval
+    policy-export --checkpoint runs/dqn-cpu/stop.pt --run runs/dqn-cpu --eval runs/dqn-cpu/eval --card data_cards/dqn-cpu.md
 """
 from __future__ import annotations
 
 import os
-import shlex
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from chid.config import to_dict
 from chid.workspace import Workspace
 from policy.task.actions import GRASP, PUSH, action_angle
-from policy.nets.checkpoint import (
-    KINDS,
-    SHIPPED,
-    SHIPPED_NAME,
-    CheckpointError,
-    load_nets,
-    load_separation,
-    read_checkpoint,
-    save_checkpoint,
-    shipped_checkpoint,
-)
+from policy.nets.checkpoint import KINDS, load_nets, load_separation, read_checkpoint, save_checkpoint
 
 # The results.csv columns of the evaluation that the shipped file records (policy-eval).
 EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_std",
@@ -140,7 +129,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
 
 
 def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
-               command: str = "python -m policy.release.shipped") -> None:
+               command: str = "policy-export") -> None:
     """The model card of the shipped file (:func:`policy.release.card.model_card`) at ``card``; with the
     ``run`` folder, its curves.png is copied beside the card and linked; without, the curves
     already beside the card are linked."""
@@ -168,41 +157,3 @@ def paper_rows() -> dict:
     row = "The proposed method"
     return {n: (TABLE_I_SEPARATION[row][n], TABLE_I_PUSHES[row][n][0], TABLE_II_GRASP[row][n])
             for n in OBJECTS}
-
-
-def main(argv=None) -> int:
-    from chid.cli import OneLineParser, fail
-
-    prog = "python -m policy.release.shipped"
-    p = OneLineParser(prog=prog, description="Write the package's shipped DQN weights from a "
-                                             "policy-train checkpoint.")
-    p.add_argument("--checkpoint", required=True, help="DQN checkpoint (best.pt, or policy.learning.stop_fit's)")
-    p.add_argument("--run", help="its policy-train folder (for the training summary)")
-    p.add_argument("--eval", help="its policy-eval folder (for the recorded results)")
-    p.add_argument("--out", default=str(SHIPPED),
-                   help="default: the package's policy/nets/weights/" + SHIPPED_NAME)
-    p.add_argument("--card", help="also write the model card here (e.g. data_cards/dqn-cpu.md), "
-                                  "with the run's curves.png beside it as <card>-curves.png")
-    args = p.parse_args(argv)
-    if args.out == p.get_default("out"):
-        Path(args.out).parent.mkdir(exist_ok=True)         # the package's weights/ folder
-    for flag, path in (("--out", args.out), ("--card", args.card)):
-        if path and not Path(path).resolve().parent.is_dir():
-            return fail(prog, f"{flag} {path}: its folder does not exist")
-    try:
-        export(args.checkpoint, args.out, args.run, args.eval)
-        if args.card:
-            write_card(args.out, args.card, args.run, f"{prog} {shlex.join(sys.argv[1:] if argv is None else argv)}")
-    except (OSError, ValueError) as e:        # CheckpointError is a ValueError
-        return fail(prog, str(e))
-    config, separation = load_nets(args.out)[0], load_separation(args.out)
-    stop = (f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None
-            else f"SeparationNet stop_p {separation[1]:.4f}")
-    print(f"wrote {args.out} ({Path(args.out).stat().st_size / 1e6:.2f} MB): preset "
-          f"{config.preset_name}, reward {config.reward}, {stop}; "
-          f"config {to_dict(config)['preset']['qnet']['trunk']} trunk")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

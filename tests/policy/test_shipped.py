@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from policy.nets.checkpoint import (KINDS, CheckpointError, load_nets, load_separation,
-                               read_checkpoint, save_checkpoint)
+from policy.cli.export import export_main as main
 from policy.config import PRESETS, TrainConfig
+from policy.nets.checkpoint import (KINDS, CheckpointError, load_nets, load_separation,
+                                    read_checkpoint, save_checkpoint, shipped_checkpoint)
 from policy.nets.qnet import QNet
-from policy.release.shipped import (EVAL_COLUMNS, check_observation, check_values, export, main,
-                            read_eval, shipped_checkpoint)
+from policy.release.card import is_chain, train_preset_name
+from policy.release.shipped import EVAL_COLUMNS, check_observation, check_values, export, read_eval
 
 
 def test_the_shipped_file_is_small_plain_and_complete():
@@ -22,7 +23,7 @@ def test_the_shipped_file_is_small_plain_and_complete():
     assert not {"targets", "optimizers", "replay", "rng", "torch_rng"} & set(state)
     config, _ = load_nets(path)
     assert config.preset_name == "cpu-112" and config.reward == "prnet"    # data_cards/dqn-cpu.md
-    fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy.learning.stop_fit --separation)
+    fit = state["stop_fit"]         # the shipped stop reads SeparationNet (policy-fit-stop's default)
     assert fit["statistic"] == "1 - p(separated)" and 0 < fit["success"] <= fit["oracle_success"]
     net, stop_p, _ = load_separation(path)
     assert stop_p == pytest.approx(1 - fit["threshold"]) and 0 < stop_p < 1
@@ -102,7 +103,8 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     card.parent.mkdir()
     assert main(["--checkpoint", str(ckpt), "--eval", str(evaluation), "--out", str(out),
                  "--card", str(card)]) == 0
-    assert "wrote" in capsys.readouterr().out
+    err = capsys.readouterr().err                       # chid.cli.closing_line
+    assert err.startswith("1 checkpoint in ") and err.rstrip().endswith(f"card -> {card}) -> {out}")
     state = read_checkpoint(out)
     assert not {"replay", "rng"} & set(state)
     assert (state["evaluation"], state["evaluation_command"]) == read_eval(evaluation)
@@ -111,7 +113,8 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
         assert state["check"][kind] == check_values(load_nets(ckpt)[1])[kind]
     text = card.read_text()
     assert text.startswith("---\n") and "separation success" in text and "| 96 |" in text
-    assert "python -m policy.release.shipped --checkpoint" in text
+    assert f"policy-export --checkpoint {ckpt}" in text and "Made by, in order:" in text
+    assert "`policy-train --preset cpu` on chid's training kinds" in text   # TRAIN_PRESETS
     assert "TD target max of the target net" in text   # the cpu preset's target
     assert "-0.1 for a push that changes nothing, -5 for a push-out (the paper's)" in text
 
@@ -121,8 +124,9 @@ def test_the_card_says_where_the_push_reward_values_are_not_the_papers(tmp_path)
     card = tmp_path / "dqn.md"
     assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
                  "--out", str(tmp_path / "shipped.pt"), "--card", str(card)]) == 0
-    assert ("-0.5 for a push that changes nothing, -0.5 for a push-out (the paper's: -0.1, -5)"
-            in card.read_text())
+    text = card.read_text()
+    assert "-0.5 for a push that changes nothing, -0.5 for a push-out (the paper's: -0.1, -5)" in text
+    assert "`policy-train` with the cpu preset's nets, replay and update on chid's" in text
 
 
 @pytest.mark.parametrize("contact,folds", [(False, False), (True, False), (True, True)],
@@ -153,7 +157,7 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     out, card = tmp_path / "shipped.pt", tmp_path / "dqn.md"
     assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
                  "--out", str(out), "--card", str(card)]) == 0
-    assert "SeparationNet stop_p 0.6000" in capsys.readouterr().out
+    assert "SeparationNet stop_p 0.6000" in capsys.readouterr().err
     shipped_net, stop_p, window = load_separation(out)
     assert stop_p == 0.6 and window == (3 if contact and not folds else 1)
     check = read_checkpoint(out)["check"]
@@ -196,17 +200,35 @@ def test_bad_inputs_give_one_line(tmp_path, capsys):
     bad = eval_folder(tmp_path / "bad", rows=0)
     (tmp_path / "no-dir").mkdir()
     assert main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "none" / "out.pt")]) == 1
-    assert "folder does not exist" in capsys.readouterr().err
+    assert f"the folder of --out ({tmp_path / 'none'}) does not exist" in capsys.readouterr().err
     for argv, message in (
             (["--checkpoint", str(tmp_path / "missing.pt")], "no such checkpoint"),
             (["--checkpoint", str(ckpt), "--eval", str(tmp_path / "not-eval")], "no results.csv"),
             (["--checkpoint", str(ckpt), "--eval", str(bad)], "no rows"),
             (["--checkpoint", str(ckpt), "--run", str(tmp_path / "not-run")], "no metrics.csv"),
             (["--checkpoint", str(ckpt), "--card", str(tmp_path / "no" / "card.md")],
-             "folder does not exist")):
+             "the folder of --card")):
         assert main(argv + ["--out", str(tmp_path / "out.pt")]) == 1
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
         assert not (tmp_path / "out.pt").exists()
     with pytest.raises(CheckpointError):
         export(tmp_path / "missing.pt", tmp_path / "out.pt")
+
+
+def test_the_card_calls_commands_a_chain_when_each_reads_the_ones_before(tmp_path):
+    chain = ["policy-train --out runs/a", "policy-fit-stop --checkpoint runs/a/last.pt --out "
+             "runs/a/stop.pt", "policy-eval --policy dqn --checkpoint runs/a/stop.pt --out "
+             "runs/a/eval", "policy-export --checkpoint runs/a/stop.pt --run runs/a --eval "
+             "runs/a/eval --card data_cards/dqn-cpu.md"]
+    assert is_chain(chain)
+    # the shipped file's commands: its refit read the package's weights, not a step's output
+    recorded = read_checkpoint(shipped_checkpoint())
+    old = [recorded["training"]["command"], recorded["stop_fit"]["refit_of"]["command"],
+           recorded["stop_fit"]["command"], recorded["evaluation_command"]]
+    assert not is_chain(old) and is_chain(old[:2]) and not is_chain(chain[:1])
+    assert not is_chain([chain[0], "policy-eval --policy dqn --checkpoint runs/b/stop.pt --out e"])
+    assert train_preset_name(recorded["config"]) == "dqn-cpu"
+    assert train_preset_name(read_checkpoint(tiny_checkpoint(tmp_path / "t.pt", seed=3))[
+        "config"]) is None
+    assert train_preset_name(read_checkpoint(tiny_checkpoint(tmp_path / "c.pt"))["config"]) == "cpu"
