@@ -49,7 +49,7 @@ def usage_error(prog: str, message: str) -> int:
 
 def stopped_keeping(prog: str, parts: Path, pattern: str | tuple[str, ...],
                     message: str | None = None) -> int:
-    """A resumable job (``policy-eval``, ``policy-record``, ``python -m policy.learning.stop_fit``) that
+    """A resumable job (``policy-eval``, ``policy-record``, ``policy-fit-stop``) that
     stopped with its finished work (files ``pattern``, or any of several) in ``parts``
     (:func:`chid.files.resume_parts`): interrupted (``message`` None, status
     :data:`INTERRUPTED`) or failing with ``message``. Says that they

@@ -21,7 +21,7 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.learning.stop_fit import greedy_push_episode
+from policy.learning.stop_episodes import greedy_push_episode
 from policy.nets.checkpoint import load_nets, shipped_checkpoint
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.task.rewards import make_push_reward

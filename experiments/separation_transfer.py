@@ -26,9 +26,10 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.config import SEPARATION_SCENES, SeparationNetConfig
-from policy.learning.stop_fit import (STOP_SCENES, fit_separation_net, fit_threshold,
-                                      held_out_kinds, replayed, separation_episodes, stop_samples)
+from policy.config import SEPARATION_SCENES, STOP_SCENES, SeparationNetConfig
+from policy.learning.separation_fit import fit_separation_net, held_out_kinds, separation_episodes
+from policy.learning.stop_episodes import stop_samples
+from policy.learning.stop_fit import fit_threshold, replayed
 from policy.nets.checkpoint import load_nets, shipped_checkpoint
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.task.rewards import make_push_reward

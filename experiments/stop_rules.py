@@ -40,8 +40,9 @@ from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
 from policy.evaluation.protocol import policy_rng
-from policy.learning.stop_fit import (STOP_SCENES, StopEpisode, fit_threshold, record_episode,
-                                      stop_outcome, stop_samples)
+from policy.config import STOP_SCENES
+from policy.learning.stop_episodes import StopEpisode, record_episode, stop_samples
+from policy.learning.stop_fit import fit_threshold, stop_outcome
 from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint, shipped_checkpoint
 from policy.nets.separation_net import separated_probability, windowed_mean
 from policy.task.env import EnvConfig, PushGraspEnv

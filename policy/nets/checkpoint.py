@@ -69,8 +69,9 @@ def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
 
 def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu"):
     """The :class:`policy.nets.separation_net.SeparationStop` (SeparationNet in eval mode on
-    ``device``, stop_p, window) of a checkpoint whose stop reads it (``python -m policy.learning.stop_fit
-    --separation``), else None; a checkpoint from before the window reads one state."""
+    ``device``, stop_p, window) of a checkpoint whose stop reads it (``policy-fit-stop``,
+    :mod:`policy.learning.stop_fit`), else None; a checkpoint from before the window reads one
+    state."""
     from policy.nets.separation_net import SeparationStop, separation_net_from_state
 
     entry = read_checkpoint(path).get("separation_net")

@@ -11,7 +11,7 @@ p(s) reaches a threshold that :mod:`policy.learning.stop_fit` fits by replaying 
 Its training states are those the stop will judge: the policy's own greedy push episodes on
 held-out difficult training scenes (training kinds, n in the run's range, scene indices from
 :data:`policy.config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
-fit's), each pushed for the whole budget of 2n pushes (:func:`policy.learning.stop_fit.stop_samples`),
+fit's), each pushed for the whole budget of 2n pushes (:func:`policy.learning.stop_episodes.stop_samples`),
 labelled by the simulator's separation check. An episode's states go to training or validation
 together; the epoch with the lowest validation loss is kept.
 
@@ -23,8 +23,9 @@ a logit per cell of whether an object there is short of its 2 cm of room, traine
 scene's label on :func:`chid.separation.contact_map` of the simulator's segmentation (a
 target, never an input), and the scene's logit is minus the largest cell's.
 
-``python -m policy.learning.stop_fit --checkpoint best.pt --out stopped.pt --separation`` records those
-episodes, trains the net, fits its threshold and embeds both in the checkpoint it writes.
+``policy-fit-stop --checkpoint RUN/last.pt --out RUN/stop.pt`` records those episodes, trains
+the net (:mod:`policy.learning.separation_fit`), fits its threshold and embeds both in the
+checkpoint it writes.
 """
 from __future__ import annotations
 

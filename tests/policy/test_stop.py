@@ -1,10 +1,14 @@
+"""The learned stop's fit (policy-fit-stop): the threshold by whole episodes, SeparationNet
+trained on the greedy episodes, each mode of the fit, its resume, and its command line."""
 import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from policy.learning.stop_fit import StopEpisode, fit_threshold, stop_outcome
+from policy.config import StopFitConfig
+from policy.learning.stop_episodes import StopEpisode
+from policy.learning.stop_fit import fit_threshold, stop_outcome
 
 
 def episode(n, q, separated):
@@ -69,6 +73,47 @@ def test_no_episodes_are_refused():
         fit_threshold([])
 
 
+def small_fit(**fields) -> StopFitConfig:
+    """A fit of a few scenes with a tiny SeparationNet, on every kind unless ``fields`` say
+    otherwise."""
+    from policy.config import SeparationNetConfig
+
+    net = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
+                              head=fields.pop("head", "pool"))
+    return StopFitConfig(**{**dict(scenes=3, separation_scenes=4, net=net, held_kinds=0,
+                                   random_kinds=0), **fields})
+
+
+def test_the_fits_defaults_are_the_shipped_stops():
+    from policy.config import STOP_WINDOW
+    from policy.nets.checkpoint import read_checkpoint, shipped_checkpoint
+
+    config, state = StopFitConfig(), read_checkpoint(shipped_checkpoint())
+    fit, net = state["stop_fit"], state["separation_net"]
+    assert config.mode == "held-kinds" and config.nets_trained == 1
+    assert config.net.head == net["config"]["head"] == "contact"
+    assert (config.window, fit["window"], net["window"]) == (STOP_WINDOW, 3, 3)
+    assert (config.held_kinds, len(fit["held_kinds"])) == (3, 5)       # every third of 15
+    assert config.random_kinds == fit["random_kinds"] == 30
+    assert (config.scenes, config.separation_scenes) == (fit["scenes"], net["scenes"]) == (120, 400)
+    assert config.net.epochs == len(net["history"]) and config.seed is None    # the run's: 1
+    assert fit["seed"] == read_checkpoint(shipped_checkpoint())["config"]["seed"]
+
+
+def test_the_fits_config_refuses_what_makes_no_sense():
+    assert StopFitConfig(stop="q").mode == "q" and StopFitConfig(stop="q").nets_trained == 0
+    assert StopFitConfig(refit=True).mode == "refit"
+    assert StopFitConfig(held_kinds=0).mode == "all-kinds"
+    assert StopFitConfig(folds=True).nets_trained == 4
+    for fields, message in ((dict(stop="p"), "unknown stop"), (dict(scenes=0), "scenes"),
+                            (dict(separation_scenes=1), "separation_scenes"),
+                            (dict(window=0), "window"), (dict(held_kinds=-1), "non-negative"),
+                            (dict(folds=True, held_kinds=1), "held_kinds >= 2"),
+                            (dict(stop="q", refit=True), "a refit")):
+        with pytest.raises(ValueError, match=message):
+            StopFitConfig(**fields)
+
+
 def tiny_checkpoint(path, objects=(1, 2)):
     import torch
 
@@ -87,12 +132,16 @@ def tiny_checkpoint(path, objects=(1, 2)):
 def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path, capsys):
     from policy.agents.learned import DQNPolicy
     from policy.nets.checkpoint import load_nets, read_checkpoint
-    from policy.learning.stop_fit import main
+    from policy.cli.fit_stop import fit_stop_main
 
     config = tiny_checkpoint(tmp_path / "net.pt")     # n = 1 is separated from the start
     out = tmp_path / "stopped.pt"
-    assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out), "--scenes", "3"]) == 0
-    assert "greedy episodes separated within 2n pushes" in capsys.readouterr().out
+    assert fit_stop_main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out),
+                          "--stop", "q", "--scenes", "3"]) == 0
+    printed = capsys.readouterr()
+    assert "greedy episodes separated within 2n pushes" in printed.out
+    closing = printed.err.splitlines()[-1]                  # after the progress bar
+    assert closing.startswith("3 episodes in ") and closing.endswith(f"q fit) -> {out}")
     fit = read_checkpoint(out)["stop_fit"]
     loaded, nets = load_nets(out)
     assert loaded.preset.dqn.stop_q == fit["threshold"] and math.isfinite(fit["threshold"])
@@ -102,7 +151,7 @@ def test_calibrate_writes_a_checkpoint_whose_policy_stops_below_the_fit(tmp_path
     assert DQNPolicy(nets=nets, config=loaded).stop_q == fit["threshold"]
     assert (tmp_path / "stopped.png").stat().st_size > 0
     # an existing --out is refused and kept
-    assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out)]) == 1
+    assert fit_stop_main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(out)]) == 1
     assert "exists" in capsys.readouterr().err
 
 
@@ -110,14 +159,14 @@ def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
     from policy.nets.checkpoint import save_checkpoint
     from policy.config import PRESETS, TrainConfig
     from policy.nets.qnet import QNet
-    from policy.learning.stop_fit import main
+    from policy.cli.fit_stop import fit_stop_main
 
     p = PRESETS["cpu"]
     nets = {k: QNet(p.qnet) for k in ("push", "grasp")}
     save_checkpoint(tmp_path / "a.pt", TrainConfig(preset=p, seed=0), nets)
     save_checkpoint(tmp_path / "b.pt", TrainConfig(preset=p, seed=1), nets)
-    assert main(["--checkpoint", str(tmp_path / "a.pt"), "--push-net", str(tmp_path / "b.pt"),
-                 "--out", str(tmp_path / "out.pt")]) == 1
+    assert fit_stop_main(["--checkpoint", str(tmp_path / "a.pt"), "--push-net",
+                          str(tmp_path / "b.pt"), "--out", str(tmp_path / "out.pt")]) == 1
     err = capsys.readouterr().err
     assert "not a checkpoint of the run" in err and err.count("\n") == 1
     assert not (tmp_path / "out.pt").exists()
@@ -128,7 +177,7 @@ def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
 
     from policy.config import SeparationNetConfig
     from policy.nets.separation_net import SeparationNet, separated_probability
-    from policy.learning.stop_fit import separation_episodes
+    from policy.learning.separation_fit import separation_episodes
 
     torch.manual_seed(0)
     net = SeparationNet(SeparationNetConfig(input_size=32, channels=(4,), strides=(2,))).eval()
@@ -162,13 +211,12 @@ def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp
     from policy.agents.learned import DQNPolicy
     from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint
     from policy.task.env import EnvConfig, PushGraspEnv
-    from policy.config import STOP_WINDOW, SeparationNetConfig
+    from policy.config import STOP_WINDOW
     from policy.learning.stop_fit import calibrate
 
     config = tiny_checkpoint(tmp_path / "net.pt")
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
-    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=3, png=tmp_path / "sep.png",
-                    separation_scenes=4, separation_config=small)
+    small = small_fit().net
+    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", small_fit(), png=tmp_path / "sep.png")
     assert fit["statistic"] == "1 - p(separated)" and fit["episodes"] == 3
     state = read_checkpoint(tmp_path / "sep.pt")
     assert state["stop_fit"] == fit and state["separation_net"]["scenes"] == 4
@@ -257,18 +305,17 @@ def test_the_policy_stops_on_the_mean_p_of_its_last_states_and_forgets_them_at_r
 def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp_path, capsys):
     import torch
 
+    from policy.cli.fit_stop import fit_stop_main
     from policy.nets.checkpoint import load_separation, read_checkpoint
-    from policy.config import SeparationNetConfig
-    from policy.learning.stop_fit import calibrate, main
+    from policy.learning.stop_fit import calibrate
 
     tiny_checkpoint(tmp_path / "net.pt")
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
-                                head="contact")
-    first = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=3, separation_scenes=4,
-                      separation_config=small, held_kinds=3, window=1)
+    first = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt",
+                      small_fit(head="contact", held_kinds=3, window=1))
     assert first["window"] == 1 and not first["refit"]
-    assert main(["--checkpoint", str(tmp_path / "sep.pt"), "--out", str(tmp_path / "re.pt"),
-                 "--scenes", "3", "--separation-refit", "--separation-window", "2"]) == 0
+    assert fit_stop_main(["--checkpoint", str(tmp_path / "sep.pt"), "--out",
+                          str(tmp_path / "re.pt"), "--scenes", "3", "--separation-refit",
+                          "--separation-window", "2"]) == 0
     assert "(mean of the last 2 states)" in capsys.readouterr().out
     fit = read_checkpoint(tmp_path / "re.pt")["stop_fit"]
     assert fit["refit"] and fit["window"] == 2 and fit["held_kinds"] == first["held_kinds"]
@@ -281,20 +328,48 @@ def test_a_refit_keeps_the_net_and_its_held_out_kinds_and_records_the_window(tmp
     assert entry["scenes"] == 4 and entry["history"] == read_checkpoint(tmp_path / "sep.pt")[
         "separation_net"]["history"]
     # the card gives the refit beside the net's fit
-    from policy.release.shipped import main as ship
+    from policy.cli.export import export_main
 
     state = read_checkpoint(tmp_path / "re.pt")
-    assert ship(["--checkpoint", str(tmp_path / "re.pt"), "--out", str(tmp_path / "ship.pt"),
-                 "--card", str(tmp_path / "card.md")]) == 0
+    assert export_main(["--checkpoint", str(tmp_path / "re.pt"), "--out", str(tmp_path / "ship.pt"),
+                        "--card", str(tmp_path / "card.md")]) == 0
     card = (tmp_path / "card.md").read_text()
     assert state["stop_fit"]["command"] in card and "--separation-window 2" in card
     assert (f"fitted its threshold again (that fit's: p >= {1 - first['threshold']:.4f} over 1 "
             f"state)") in card
     assert "a mean p over the push phase's last 2 states of at least" in card
     # a checkpoint whose stop reads Q has no net to re-fit
-    assert main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "x.pt"),
-                 "--scenes", "3", "--separation-refit"]) == 1
+    assert fit_stop_main(["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "x.pt"),
+                          "--scenes", "3", "--separation-refit"]) == 1
     assert "nothing to re-fit" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.slow
+def test_a_fit_with_the_window_from_the_start_equals_a_fit_then_a_refit(tmp_path):
+    """The shipped stop was fitted over 1 state, exported, then re-fitted over 3; the default
+    fit goes over 3 from the start and gives the same net, threshold and record, the refit's
+    own entries (its command, ``refit``, ``refit_of``) aside."""
+    import torch
+
+    from policy.nets.checkpoint import read_checkpoint
+    from policy.learning.stop_fit import calibrate
+    from policy.release.shipped import export
+
+    tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
+    fields = dict(scenes=2, separation_scenes=3, head="contact", held_kinds=3, random_kinds=2)
+    calibrate(tmp_path / "net.pt", tmp_path / "w1.pt", small_fit(**fields, window=1))
+    export(tmp_path / "w1.pt", tmp_path / "shipped.pt")
+    refit = calibrate(tmp_path / "shipped.pt", tmp_path / "refit.pt",
+                      StopFitConfig(scenes=2, refit=True, window=3))
+    direct = calibrate(tmp_path / "net.pt", tmp_path / "w3.pt", small_fit(**fields, window=3))
+    own = ("command", "refit", "refit_of")
+    assert refit["refit"] and not direct["refit"] and refit["window"] == direct["window"] == 3
+    assert {k: v for k, v in refit.items() if k not in own} == \
+        {k: v for k, v in direct.items() if k not in own}
+    a, b = (read_checkpoint(tmp_path / p)["separation_net"] for p in ("refit.pt", "w3.pt"))
+    assert {k: v for k, v in a.items() if k != "weights"} == \
+        {k: v for k, v in b.items() if k != "weights"}
+    assert all(torch.equal(a["weights"][k], b["weights"][k]) for k in a["weights"])
 
 
 def test_a_damaged_separation_entry_is_refused(tmp_path):
@@ -311,27 +386,58 @@ def test_a_damaged_separation_entry_is_refused(tmp_path):
         load_separation(tmp_path / "bad2.pt")
 
 
-def test_too_few_separation_scenes_are_a_usage_error(tmp_path, capsys):
-    from policy.learning.stop_fit import main
+# (the options after --checkpoint and --out; the one-line message)
+USAGE_ERRORS = [
+    (["--scenes", "0"], "--scenes must be at least 1"),
+    (["--separation-scenes", "1"], "--separation-scenes must be at least 2"),
+    (["--separation-epochs", "0"], "--separation-epochs must be at least 1"),
+    (["--separation-window", "0"], "--separation-window must be at least 1"),
+    (["--separation-held-kinds", "-1"], "--separation-held-kinds must be at least 0"),
+    (["--stop", "q", "--separation-held-kinds", "3"],
+     "--separation-held-kinds is for SeparationNet's stop, not --stop q"),
+    (["--stop", "q", "--separation-random-kinds", "4", "--separation-window", "2"],
+     "--separation-random-kinds, --separation-window are for SeparationNet's stop"),
+    (["--stop", "q", "--separation"], "--separation is for SeparationNet's stop"),
+    (["--separation-folds", "--separation-held-kinds", "1"],
+     "--separation-folds needs --separation-held-kinds K >= 2, got 1"),
+    (["--separation-refit", "--separation-held-kinds", "3"],
+     "--separation-refit keeps the checkpoint's net"),
+]
 
-    for args, message in (
-            (["--separation", "--separation-scenes", "1"], "--separation-scenes must be at least 2"),
-            (["--separation", "--separation-epochs", "0"], "--separation-epochs must be at least 1"),
-            (["--separation-held-kinds", "3"], "--separation-held-kinds needs --separation"),
-            (["--separation", "--separation-folds"],
-             "--separation-folds needs --separation-held-kinds K >= 2"),
-            (["--separation-random-kinds", "4"], "--separation-random-kinds needs --separation"),
-            (["--separation", "--separation-window", "0"], "--separation-window must be at least 1"),
-            (["--separation-refit", "--separation-held-kinds", "3"],
-             "--separation-refit keeps the checkpoint's net")):
-        assert main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), *args]) == 2, args
-        assert message in capsys.readouterr().err
-    assert not (tmp_path / "o.pt").exists()
+
+@pytest.mark.parametrize("args,message", USAGE_ERRORS, ids=[m for _, m in USAGE_ERRORS])
+def test_options_that_make_no_sense_are_a_usage_error(tmp_path, capsys, args, message):
+    from policy.cli.fit_stop import fit_stop_main
+
+    assert fit_stop_main(["--checkpoint", "x.pt", "--out", str(tmp_path / "o.pt"), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_options_build_the_fits_config():
+    from policy.cli.fit_stop import config_from_args, get_args_parser
+
+    def config(*argv):
+        return config_from_args(get_args_parser().parse_args(["--checkpoint", "c.pt", "--out",
+                                                              "o.pt", *argv]))
+
+    assert config() == config("--separation") == StopFitConfig()     # the shipped stop
+    assert config("--stop", "q") == StopFitConfig(stop="q")
+    assert config("--separation-refit", "--separation-window", "2") == StopFitConfig(refit=True,
+                                                                                   window=2)
+    given = config("--scenes", "7", "--separation-scenes", "9", "--separation-epochs", "2",
+                   "--separation-color-augment", "--separation-head", "pool",
+                   "--separation-held-kinds", "0", "--separation-random-kinds", "0")
+    assert given == dataclasses.replace(
+        StopFitConfig(), scenes=7, separation_scenes=9, held_kinds=0, random_kinds=0,
+        net=dataclasses.replace(StopFitConfig().net, epochs=2, color_augment=True, head="pool"))
+    assert config("--separation-folds").mode == "folds"
 
 
 def test_every_third_training_kind_is_held_out():
     from chid.catalogue import builtin_catalogue
-    from policy.learning.stop_fit import held_out_kinds
+    from policy.learning.separation_fit import held_out_kinds
 
     cat = builtin_catalogue()
     train = sorted(k.name for k in cat.in_split("train"))
@@ -351,8 +457,8 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
     from policy.agents.learned import DQNPolicy
     from policy.nets.checkpoint import load_nets
     from policy.task.env import EnvConfig, PushGraspEnv
-    from policy.config import SeparationNetConfig
-    from policy.learning.stop_fit import calibrate, stop_samples
+    from policy.learning.stop_episodes import stop_samples
+    from policy.learning.stop_fit import calibrate
 
     config = tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     _, nets = load_nets(tmp_path / "net.pt")
@@ -375,18 +481,15 @@ def test_recorded_contact_maps_are_empty_exactly_in_the_separated_states(tmp_pat
         assert e.contact[:-1][~e.separated[:-1]].any((1, 2)).all()
 
     # the contact head trains through calibrate; the threshold fitted on held-out kinds
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
-                                head="contact")
-    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2, separation_scenes=3,
-                    separation_config=small, held_kinds=3)
     from chid.catalogue import builtin_catalogue
+    from policy.learning.separation_fit import held_out_kinds
     from policy.nets.checkpoint import load_separation
-    from policy.learning.stop_fit import held_out_kinds
+
+    fit = calibrate(tmp_path / "net.pt", tmp_path / "sep.pt",
+                    small_fit(scenes=2, separation_scenes=3, head="contact", held_kinds=3))
     net = load_separation(tmp_path / "sep.pt").net
     assert net.config.head == "contact"
     assert fit["held_kinds"] == held_out_kinds(builtin_catalogue(), 3)
-    with pytest.raises(ValueError, match="need separation scenes"):
-        calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, held_kinds=3)
 
 
 @pytest.mark.slow
@@ -394,7 +497,7 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
     import policy.learning.stop_fit as stop
     from chid.catalogue import builtin_catalogue
     from policy.nets.checkpoint import load_separation, read_checkpoint
-    from policy.config import SEPARATION_SCENES, SeparationNetConfig
+    from policy.config import SEPARATION_SCENES
 
     tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     played, trained_on = [], []            # (kinds, first scene) of each call
@@ -410,9 +513,8 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
 
     monkeypatch.setattr(stop, "stop_samples", spy_samples)
     monkeypatch.setattr(stop, "train_on_episodes", spy_train)
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
-    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2,
-                         separation_scenes=3, separation_config=small, held_kinds=3, folds=True)
+    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt",
+                         small_fit(scenes=2, separation_scenes=3, held_kinds=3, folds=True))
     cat = builtin_catalogue()
     every = {k.name for k in cat.in_split("train")}
     groups = [stop.held_out_kinds(cat, 3, f) for f in range(3)]
@@ -432,7 +534,6 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
 def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, monkeypatch):
     import policy.learning.stop_fit as stop
     from chid.catalogue import builtin_catalogue, random_catalogue
-    from policy.config import SeparationNetConfig
 
     tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     played, trained_on, drawn = [], [], []
@@ -450,10 +551,8 @@ def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, mo
 
     monkeypatch.setattr(stop, "stop_samples", spy_samples)
     monkeypatch.setattr(stop, "train_on_episodes", spy_train)
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
-    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt", scenes=2,
-                         separation_scenes=6, separation_config=small, held_kinds=3,
-                         random_kinds=20)
+    fit = stop.calibrate(tmp_path / "net.pt", tmp_path / "sep.pt",
+                         small_fit(scenes=2, separation_scenes=6, held_kinds=3, random_kinds=20))
     cat = builtin_catalogue()
     randomised = set(random_catalogue(20, fit["seed"]).names)
     held = set(stop.held_out_kinds(cat, 3))
@@ -462,15 +561,14 @@ def test_randomised_kinds_join_separation_nets_training_scenes_only(tmp_path, mo
     assert played[-1] == held                               # the threshold: held-out kinds alone
     assert set(drawn) & randomised                          # its scenes hold randomised objects
     assert fit["random_kinds"] == 20 and fit["held_kinds"] == sorted(held)
-    with pytest.raises(ValueError, match="randomised kinds train SeparationNet"):
-        stop.calibrate(tmp_path / "net.pt", tmp_path / "q.pt", scenes=2, random_kinds=3)
 
 
 def interrupting(monkeypatch, at: int | None):
-    """Count policy.learning.stop_fit.record_episode's calls, raising KeyboardInterrupt at call ``at``."""
-    import policy.learning.stop_fit as stop
+    """Count policy.learning.stop_episodes.record_episode's calls, raising KeyboardInterrupt at
+    call ``at``."""
+    import policy.learning.stop_episodes as episodes
 
-    calls, record = [], stop.record_episode
+    calls, record = [], episodes.record_episode
 
     def counted(*args, **kw):
         calls.append(1)
@@ -478,17 +576,17 @@ def interrupting(monkeypatch, at: int | None):
             raise KeyboardInterrupt
         return record(*args, **kw)
 
-    monkeypatch.setattr(stop, "record_episode", counted)
+    monkeypatch.setattr(episodes, "record_episode", counted)
     return calls
 
 
 def test_an_interrupted_fit_resumes_playing_only_the_missing_episodes(tmp_path, monkeypatch, capsys):
     from chid.files import parts_dir
+    from policy.cli.fit_stop import fit_stop_main as main
     from policy.nets.checkpoint import read_checkpoint
-    from policy.learning.stop_fit import main
 
     tiny_checkpoint(tmp_path / "net.pt")
-    args = ["--checkpoint", str(tmp_path / "net.pt"), "--scenes", "4"]
+    args = ["--checkpoint", str(tmp_path / "net.pt"), "--stop", "q", "--scenes", "4"]
     assert main([*args, "--out", str(tmp_path / "whole.pt")]) == 0
     whole = read_checkpoint(tmp_path / "whole.pt")["stop_fit"]
     out, parts = tmp_path / "part.pt", parts_dir(tmp_path / "part.pt")
@@ -523,12 +621,10 @@ def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypat
     import policy.nets.separation_net as separation_net
     from chid.files import parts_dir, resume_parts
     from policy.nets.checkpoint import read_checkpoint
-    from policy.config import SeparationNetConfig
     from policy.learning.stop_fit import calibrate
 
     tiny_checkpoint(tmp_path / "net.pt")
-    small = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1)
-    options = dict(scenes=3, separation_scenes=4, separation_config=small)
+    options = dict(config=small_fit())
     whole = calibrate(tmp_path / "net.pt", tmp_path / "whole.pt", **options)
 
     out = tmp_path / "part.pt"
@@ -571,7 +667,7 @@ def test_an_interrupted_separation_fit_keeps_its_trained_net(tmp_path, monkeypat
 
 
 def test_a_missing_checkpoint_or_out_folder_is_one_line_and_leaves_nothing(tmp_path, capsys):
-    from policy.learning.stop_fit import main
+    from policy.cli.fit_stop import fit_stop_main as main
 
     tiny_checkpoint(tmp_path / "net.pt")
     for argv, message in (
@@ -580,7 +676,7 @@ def test_a_missing_checkpoint_or_out_folder_is_one_line_and_leaves_nothing(tmp_p
             (["--checkpoint", str(tmp_path / "net.pt"), "--push-net", str(tmp_path / "none.pt"),
               "--out", str(tmp_path / "o.pt")], "--push-net " + str(tmp_path / "none.pt")),
             (["--checkpoint", str(tmp_path / "net.pt"), "--out", str(tmp_path / "no" / "o.pt")],
-             "its folder does not exist")):
+             f"the folder of --out ({tmp_path / 'no'}) does not exist")):
         assert main(argv) == 1
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
