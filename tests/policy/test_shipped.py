@@ -144,7 +144,7 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
                 "val_accuracy": 0.875}]
     fit = {"threshold": 0.4, "success": 0.5, "pushes_mean": 5.0, "oracle_success": 0.6,
            "separated_recall": 0.9, "unseparated_recall": 0.95, "states": 100,
-           "separated_states": 30, "episodes": 10, "command": "python -m policy.learning.stop_fit --separation",
+           "separated_states": 30, "episodes": 10, "command": "policy-fit-stop",
            "statistic": "1 - p(separated)",
            "held_kinds": ["apple", "mug"] if contact and not folds else [],
            "folds": [["apple", "mug"], ["bowl"]] if folds else None}
