@@ -343,7 +343,8 @@ def train_preset(name: str) -> TrainConfig:
     try:
         return TRAIN_PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(TRAIN_PRESETS)}") from None
+        raise ValueError(f"unknown preset {name!r}; choose from "
+                         f"{', '.join(TRAIN_PRESETS)}") from None
 
 
 # The first scene index of the stop fit's greedy push episodes (policy.learning.stop_fit):
@@ -484,7 +485,8 @@ class StopFitConfig:
 
     @property
     def mode(self) -> str:
-        """How the fit runs: "q", "refit", "all-kinds", "held-kinds" or "folds" (class docstring)."""
+        """How the fit runs: "q", "refit", "all-kinds", "held-kinds" or "folds" (the class
+        docstring)."""
         if self.stop == "q":
             return "q"
         if self.refit:

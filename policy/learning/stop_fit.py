@@ -54,7 +54,8 @@ from policy.learning.separation_fit import (held_out_kinds, separation_episodes,
 from policy.learning.stop_episodes import StopEpisode, stop_samples
 from policy.task.actions import PUSH
 
-PUSH_COST = 0.01              # success given up for one push fewer (policy.learning.trainer's best score)
+# success given up for one push fewer (the weight policy.learning.trainer's best score gives it)
+PUSH_COST = 0.01
 
 
 def stop_outcome(episode: StopEpisode, t: float, pushes_per_object: int = 2) -> tuple[bool, int]:
@@ -275,8 +276,8 @@ def calibrate(checkpoint, out, config: StopFitConfig = StopFitConfig(), png=None
     if push_net is not None:
         other, other_nets = load_nets(push_net)
         if other != run:
-            raise ValueError(f"--push-net {push_net} is not a checkpoint of the run of {checkpoint} "
-                             f"(its config differs)")
+            raise ValueError(f"--push-net {push_net} is not a checkpoint of the run of "
+                             f"{checkpoint} (its config differs)")
         nets = {**nets, PUSH: other_nets[PUSH]}
         source = {"checkpoint": Path(push_net).name,
                   "step": read_checkpoint(push_net).get("run", {}).get("step")}
@@ -292,7 +293,8 @@ def calibrate(checkpoint, out, config: StopFitConfig = StopFitConfig(), png=None
     if mode == "refit":
         kept = load_separation(checkpoint)
         if kept is None:
-            raise ValueError(f"{checkpoint}: its stop does not read SeparationNet; nothing to re-fit")
+            raise ValueError(f"{checkpoint}: its stop does not read SeparationNet; nothing to "
+                             f"re-fit")
         if old.get("folds"):
             raise ValueError(f"{checkpoint}: its threshold was fitted in folds, by several nets; "
                              f"it cannot be re-fitted with one")

@@ -29,7 +29,8 @@ import numpy as np
 
 from chid.workspace import Workspace
 from policy.task.actions import GRASP, PUSH, action_angle
-from policy.nets.checkpoint import KINDS, load_nets, load_separation, read_checkpoint, save_checkpoint
+from policy.nets.checkpoint import (KINDS, load_nets, load_separation, read_checkpoint,
+                                    save_checkpoint)
 
 # The results.csv columns of the evaluation that the shipped file records (policy-eval).
 EVAL_COLUMNS = ("n", "scenes", "separation_success_pct", "pushes_mean", "pushes_std",

@@ -44,8 +44,8 @@ def test_the_dqn_cards_chain_runs_end_to_end_at_tiny_size(tmp_path, capsys):
         # window), on a few scenes and one epoch
         run("policy-fit-stop", "--checkpoint", run_dir / "last.pt", "--out", run_dir / "stop.pt",
             "--scenes", 2, "--separation-scenes", 2, "--separation-epochs", 1),
-        run("policy-eval", "--policy", "dqn", "--checkpoint", run_dir / "stop.pt", "--objects", 3, 3,
-            "--scenes-per-n", 1, "--no-progress", "--out", run_dir / "eval"),
+        run("policy-eval", "--policy", "dqn", "--checkpoint", run_dir / "stop.pt",
+            "--objects", 3, 3, "--scenes-per-n", 1, "--no-progress", "--out", run_dir / "eval"),
         run("policy-export", "--checkpoint", run_dir / "stop.pt", "--run", run_dir,
             "--eval", run_dir / "eval", "--out", shipped, "--card", card),
     ]
