@@ -249,6 +249,26 @@ def test_cli_says_when_the_shipped_prnet_is_missing(tmp_path, capsys, monkeypatc
     assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
 
 
+def test_an_interrupted_run_exits_130_and_keeps_its_last_checkpoint(tmp_path, capsys,
+                                                                     monkeypatch):
+    import policy.cli.train as command
+
+    def interrupted(config, out, checkpointed, **kw):
+        if checkpointed:                  # as after the run's first checkpoint
+            (out / "last.pt").write_bytes(b"kept")
+        raise KeyboardInterrupt
+
+    for name, checkpointed in (("kept", True), ("early", False)):
+        monkeypatch.setattr(command, "train",
+                            lambda config, out, c=checkpointed, **kw: interrupted(config, out, c))
+        assert train_main(["--out", str(tmp_path / name), "--reward", "final"]) == 130
+        err = capsys.readouterr().err
+        if checkpointed:                  # chid.cli.stopped_keeping's rule
+            assert "rerun with --resume" in err and (tmp_path / name / "last.pt").is_file()
+        else:
+            assert "nothing finished, nothing kept" in err and not (tmp_path / name).exists()
+
+
 def config_of(*argv) -> TrainConfig:
     """The TrainConfig that policy-train builds from ``argv`` (after ``--out run``)."""
     return config_from_args(get_args_parser().parse_args(["--out", "run", *argv]))
