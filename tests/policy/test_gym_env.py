@@ -74,6 +74,7 @@ from chid.catalogue import load_catalogue  # noqa: E402
 from chid.scenes import ObjectSpec, SceneSpec  # noqa: E402
 from chid.sim import Simulation  # noqa: E402
 from policy.task.env import PushGraspEnv  # noqa: E402
+from policy.task.gym_config import GymEnvConfig  # noqa: E402
 from policy.task.masks import grasp_mask, push_mask  # noqa: E402
 from policy.task.rewards import make_push_reward  # noqa: E402
 from policy.task.scenes_file import SAMPLE, load_scenes  # noqa: E402
@@ -86,8 +87,8 @@ SMALL = {"map_size": 64, "action_grid": 16}
 def plain():
     """A PushGraspEnv to compare with (the simulator's push reward; no PR-Net)."""
     sim = Simulation()
-    yield PushGraspEnv(sim, load_catalogue(None), gym_env.GymEnvConfig(
-        reward="ground_truth").env_config(), make_push_reward("ground_truth"))
+    yield PushGraspEnv(sim, load_catalogue(None), GymEnvConfig(reward="ground_truth").env_config(),
+                       make_push_reward("ground_truth"))
     sim.close()
 
 
