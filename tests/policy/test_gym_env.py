@@ -85,6 +85,19 @@ def test_keywords_are_json_and_rebuild_the_environment():
 
 
 @pytest.mark.slow
+def test_a_prnet_checkpoint_of_ones_own_is_the_push_reward(one_thread):
+    from prnet.shipped import shipped_checkpoint
+
+    path = str(shipped_checkpoint())      # any prnet-train checkpoint; the shipped one is at hand
+    env = gym.make("chid/Push-v0", prnet_checkpoint=path, **SMALL).unwrapped
+    assert env.task.push_reward_fn.net.checkpoint == path
+    assert json.loads(json.dumps(env.spec.kwargs))["prnet_checkpoint"] == path
+    env.close()
+    with pytest.raises(ValueError, match="prnet_checkpoint is read by reward 'prnet' only"):
+        gym.make("chid/Push-v0", reward="final", prnet_checkpoint=path)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", IDS)
 def test_check_env_passes_with_the_shipped_prnet(env_id, one_thread):
     from gymnasium.utils.env_checker import check_env
