@@ -48,20 +48,20 @@ def usage_error(prog: str, message: str) -> int:
 
 
 def stopped_keeping(prog: str, parts: Path, pattern: str | tuple[str, ...],
-                    message: str | None = None) -> int:
+                    message: str | None = None, what: str = "episodes") -> int:
     """A resumable job (``policy-eval``, ``policy-record``, ``python -m policy.learning.stop_fit``) that
     stopped with its finished work (files ``pattern``, or any of several) in ``parts``
     (:func:`chid.files.resume_parts`): interrupted (``message`` None, status
-    :data:`INTERRUPTED`) or failing with ``message``. Says that they
-    are kept for ``--resume``; with none, removes the folder and says nothing is kept."""
+    :data:`INTERRUPTED`) or failing with ``message``. Says that the finished ``what`` are kept
+    for ``--resume``; with none, removes the folder and says nothing is kept."""
     from chid.files import remove_if_empty
 
     empty = remove_if_empty(parts, pattern)
     if message is not None:
         return fail(prog, message if empty else
-                    f"{message} (the finished episodes are kept in {parts} for --resume)")
+                    f"{message} (the finished {what} are kept in {parts} for --resume)")
     print(f"{prog}: interrupted; " + ("nothing finished, nothing kept" if empty else
-                                      f"the finished episodes are kept in {parts}, rerun with "
+                                      f"the finished {what} are kept in {parts}, rerun with "
                                       f"--resume"), file=sys.stderr)
     return INTERRUPTED
 
@@ -201,12 +201,18 @@ def generate_main(argv=None) -> int:
             raise ManifestError(f"the catalogue has no objects of split {config.split!r}")
     except ManifestError as e:
         return fail(prog, str(e))
+    from chid.files import LockedError, os_error_line, parts_dir, run_lock
+
     t0 = time.perf_counter()
     try:
-        stats = generate(config, args.out, resume=args.resume, progress=not args.quiet,
-                         backend=backend)
-    except GenerateError as e:
+        with run_lock(args.out, prog):
+            stats = generate(config, args.out, resume=args.resume, progress=not args.quiet,
+                             backend=backend)
+    except (GenerateError, LockedError) as e:
         return fail(prog, str(e))
+    except OSError as e:                    # a full disk: the finished shards stay for --resume
+        return stopped_keeping(prog, parts_dir(args.out), "shard-*.h5", os_error_line(e),
+                               what="shards")
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; finished shards are kept, rerun with --resume", file=sys.stderr)
         return INTERRUPTED

@@ -129,6 +129,11 @@ class PhysicsConfig:
     settle_max_s: float = 2.0           # a scene still moving after this is invalid
     settle_check_every: int = 4         # steps between rest checks
     max_penetration: float = 0.002      # m: deeper overlap of two objects is invalid
+    # The one validity rule of a scene (chid.workspace.Workspace.holds): every object's footprint
+    # lies on the mapped table at least this far inside its edges, one 224 px map pixel, so the
+    # state maps see all of every object with table around it. A scene that breaks it after
+    # settling is resampled; a push that makes one break it is a push-out.
+    footprint_margin: float = 0.0035
     # The pusher is a closed two-finger gripper tip (Robotiq-85 sized): 2 cm along the push,
     # 2.5 cm across, 6 cm tall, its bottom 5 mm above the table.
     pusher_half_extents: tuple[float, float, float] = (0.01, 0.0125, 0.03)

@@ -3,12 +3,16 @@
 Every tool of the toolkit writes through :func:`atomic_path`: the content goes to a temporary
 file beside the target (``NAME.PID.tmp``), which is renamed onto the target only once it is
 complete, and removed if writing fails. An interrupted job therefore leaves either the old file
-or the new one, never a truncated one. Standard library only.
+or the new one, never a truncated one; a write that fails (a full disk) raises an OSError that
+names the file. :func:`run_lock` keeps a second writer out of a run's output. Standard library
+only.
 """
 from __future__ import annotations
 
 import contextlib
 import csv
+import errno
+import fcntl
 import json
 import os
 import shutil
@@ -32,9 +36,72 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename is None:        # e.g. a write() that met a full disk: name the file
+            raise OSError(e.errno, e.strerror, os.fspath(path)) from e
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def os_error_line(e: OSError) -> str:
+    """An OSError in one line for a command's error message: ``cannot write FILE: no space left
+    on device`` for a full disk, ``FILE: REASON`` otherwise."""
+    name = e.filename if e.filename is not None else "a file"
+    reason = (e.strerror or str(e)).splitlines()[0]
+    if e.errno == errno.ENOSPC:
+        return f"cannot write {name}: no space left on device"
+    return f"{name}: {reason[:1].lower() + reason[1:]}"
+
+
+class LockedError(RuntimeError):
+    """Another live process is writing the same run (one line, naming it)."""
+
+
+@contextlib.contextmanager
+def run_lock(out: str | os.PathLike, prog: str) -> Iterator[Path]:
+    """Hold the advisory lock (``fcntl.flock``) of the run that writes ``out``: the file
+    ``OUT.lock`` beside it, holding the writer's pid. A second writer of the same ``out`` gets a
+    :class:`LockedError` ("another PROG is writing OUT, pid N") before it touches anything. The
+    kernel drops the lock of a process that dies, so a lock left behind never blocks; the lock
+    file is removed when the block ends."""
+    out = Path(out)
+    lock = out.with_name(out.name + ".lock")
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise LockedError(f"another {prog} is writing {out}, pid {holder}") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield lock
+        finally:
+            lock.unlink(missing_ok=True)
+    finally:
+        os.close(fd)
+
+
+def first_difference(started, now, at: str = "") -> str | None:
+    """Where two JSON documents differ, as ``SETTING: STARTED (started) != NOW (now)``, for a
+    refusal that names the setting; None when they are equal."""
+    if isinstance(started, dict) and isinstance(now, dict):
+        for key in sorted(set(started) | set(now), key=str):
+            where = f"{at}.{key}" if at else str(key)
+            if key not in started or key not in now:
+                return (f"{where}: {'absent' if key not in started else json.dumps(started[key])} "
+                        f"(started) != {'absent' if key not in now else json.dumps(now[key])} (now)")
+            found = first_difference(started[key], now[key], where)
+            if found:
+                return found
+        return None
+    if started != now:
+        return f"{at or 'settings'}: {json.dumps(started)} (started) != {json.dumps(now)} (now)"
+    return None
 
 
 def parts_dir(out: str | os.PathLike) -> Path:
@@ -68,8 +135,9 @@ def resume_parts(out: str | os.PathLike, plan: dict, resume: bool) -> Path:
     except (OSError, ValueError):
         started = None
     if started != plan:
-        raise PartsError(f"{parts} was started with other settings; rerun with the same "
-                         f"arguments or remove it")
+        differs = first_difference(started, plan) or "its plan.json cannot be read"
+        raise PartsError(f"{parts} was started with other settings ({differs}); rerun with the "
+                         f"same arguments or remove it")
     for stale in parts.glob("*.tmp"):
         stale.unlink()
     return parts

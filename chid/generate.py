@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import functools
 import glob
+import io
 import json
 import multiprocessing
 import os
@@ -28,7 +29,7 @@ import numpy as np
 from chid import schema
 from chid.catalogue import Catalogue, load_catalogue, with_random_kinds
 from chid.config import DIFFICULTIES, GenerateConfig
-from chid.files import atomic_path, parts_dir, write_text
+from chid.files import atomic_path, first_difference, parts_dir, write_text
 from chid.observation import SceneObserver
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
@@ -153,15 +154,27 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
     return arrays, stats
 
 
+def write_image(path: Path, buffer: io.BytesIO) -> None:
+    """Write the HDF5 file that ``buffer`` holds to ``path`` atomically, with plain file I/O.
+
+    Every file of a run is built in memory first: a full disk is then an ordinary OSError of this
+    write, and HDF5 never holds a file whose writes failed (it crashes at exit on one whose
+    close failed)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(buffer.getbuffer())
+
+
 def write_pairs(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
     n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
-    with atomic_path(path) as tmp, schema.create_file(
-            tmp, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
+    buffer = io.BytesIO()
+    with schema.create_file(
+            buffer, n=n, size=config.workspace.size, max_objects=config.scene.objects_max,
             split=config.split, config_json=config.to_json(),
             workspace_json=config.workspace.to_json(), kinds=catalogue_names,
             extra_attrs=attrs) as f:
         for name, a in arrays.items():
             f[name][...] = a
+    write_image(path, buffer)
 
 
 def shard_path(directory: Path, index: int) -> Path:
@@ -243,18 +256,20 @@ def _shard_stats(path: Path) -> ShardStats:
 
 
 def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: ShardStats) -> None:
-    """Concatenate the shards into ``out`` (atomic); image chunks are copied still compressed.
+    """Concatenate the shards into ``out`` (atomic; built in memory, :func:`write_image`); image
+    chunks are copied still compressed.
 
     The root attribute ``checksums`` (:func:`chid.schema.add_checksums`) is written last."""
     names = file_catalogue(config).names
-    with atomic_path(out) as tmp:
-        _merge_into(tmp, config, directory, names, stats)
-        # Checksums as a separate step on the closed file, so that adding them to a file merged
-        # before they existed gives exactly this file.
-        schema.add_checksums(tmp)
+    buffer = io.BytesIO()
+    _merge_into(buffer, config, directory, names, stats)
+    # Checksums as a separate step on the closed file, so that adding them to a file merged
+    # before they existed gives exactly this file.
+    schema.add_checksums(buffer)
+    write_image(out, buffer)
 
 
-def _merge_into(tmp: Path, config: GenerateConfig, directory: Path, names, stats: ShardStats) -> None:
+def _merge_into(tmp, config: GenerateConfig, directory: Path, names, stats: ShardStats) -> None:
     size, m = config.workspace.size, config.scene.objects_max
     software = []
     with schema.create_file(tmp, n=config.pairs, size=size, max_objects=m, split=config.split,
@@ -303,7 +318,8 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
                                 f"or remove it")
         with schema.open_pairs(out) as f:
             if f.attrs["config"] != config.to_json():
-                raise GenerateError(f"{out} was made with a different configuration")
+                differs = first_difference(json.loads(f.attrs["config"]), json.loads(config.to_json()))
+                raise GenerateError(f"{out} was made with a different configuration ({differs})")
             stats = ShardStats(**json.loads(f.attrs["stats"]))
         shutil.rmtree(parts, ignore_errors=True)
         return stats
@@ -312,8 +328,12 @@ def generate(config: GenerateConfig, out: str | os.PathLike, workers: int = 1, r
             raise GenerateError(f"{parts} holds an unfinished run; pass --resume to continue it, "
                                 f"or remove it")
         if not plan.exists() or plan.read_text() != config.to_json():
-            raise GenerateError(f"{parts} was started with a different configuration; rerun with "
-                                f"the same arguments or remove it")
+            try:
+                differs = first_difference(json.loads(plan.read_text()), json.loads(config.to_json()))
+            except (OSError, ValueError):
+                differs = "its plan.json cannot be read"
+            raise GenerateError(f"{parts} was started with a different configuration ({differs}); "
+                                f"rerun with the same arguments or remove it")
     with backend.connect() as run:
         if not parts.exists():
             parts.mkdir(parents=True)

@@ -143,7 +143,8 @@ def validate_arrays(arrays: dict, size: int, max_objects: int, n: int | None = N
 
 def create_file(path, *, n: int, size: int, max_objects: int, split: str, config_json: str,
                 workspace_json: str, kinds: list[str], extra_attrs: dict | None = None) -> h5py.File:
-    """Create an empty schema-conforming file for N pairs (datasets allocated, not filled)."""
+    """Create an empty schema-conforming file for N pairs (datasets allocated, not filled);
+    ``path`` is a file name or a binary file object (:func:`chid.generate.write_image`)."""
     f = h5py.File(path, "w", track_order=True)
     for fld in FIELDS:
         shape = (n, *fld.concrete_shape(size, max_objects))
@@ -266,13 +267,15 @@ def file_checksums(f: h5py.File) -> dict[str, str]:
     return {fld.name: dataset_checksum(f[fld.name]) for fld in FIELDS}
 
 
-def add_checksums(path: str | os.PathLike) -> dict[str, str]:
-    """Store :func:`file_checksums` as the root attribute ``checksums`` of a complete CHID file.
+def add_checksums(path) -> dict[str, str]:
+    """Store :func:`file_checksums` as the root attribute ``checksums`` of a complete CHID file
+    (a path, or a file object holding one, as :func:`chid.generate.merge_shards` builds it).
 
     This is the last step of every merge (:func:`chid.generate.merge_shards`); applied to a file
     merged before checksums existed it gives the attribute a fresh merge would have given.
     """
-    open_pairs(path).close()
+    if isinstance(path, (str, os.PathLike)):
+        open_pairs(path).close()
     with h5py.File(path, "r+") as f:
         sums = file_checksums(f)
         f.attrs[CHECKSUMS_ATTR] = json.dumps(sums, sort_keys=True)

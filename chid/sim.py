@@ -38,6 +38,7 @@ class Simulation:
         self.workspace, self.physics, self.visuals = workspace, physics, visuals
         self.client = pb.connect(pb.DIRECT)
         self.bodies: list[int] = []
+        self.hulls: list[np.ndarray] = []   # each body's collision vertices, (V, 3) m, body frame
         self.steps = 0  # physics steps taken by this client, for benchmarks
         self.reset()
 
@@ -65,7 +66,7 @@ class Simulation:
         pb.changeDynamics(self.pusher, -1, lateralFriction=0.5, physicsClientId=c)
         self._pusher_joint = pb.createConstraint(self.pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                  [0, 0, 0], PARKED, physicsClientId=c)
-        self.bodies = []
+        self.bodies, self.hulls = [], []
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -97,6 +98,7 @@ class Simulation:
         pb.changeDynamics(body, -1, lateralFriction=kind.friction, rollingFriction=1e-4,
                           spinningFriction=1e-3, physicsClientId=c)
         self.bodies.append(body)
+        self.hulls.append(np.concatenate(kind.parts) * np.asarray(scale))
         return body
 
     def _move(self, body: int, xy, yaw: float) -> None:
@@ -154,6 +156,7 @@ class Simulation:
         """Take object ``index`` (0-based, order of :attr:`bodies`) out of the world, e.g. after
         a grasp lifted it; later objects shift down by one index."""
         pb.removeBody(self.bodies.pop(index), physicsClientId=self.client)
+        self.hulls.pop(index)
 
     # --- state ---------------------------------------------------------------------------------
     def position(self, body: int) -> np.ndarray:
@@ -191,10 +194,24 @@ class Simulation:
                 return False
         return True
 
+    def footprints(self) -> list[np.ndarray]:
+        """Each object's footprint: its collision vertices at its current pose, projected on the
+        table, (V, 2) robot-frame x, y in m."""
+        out = []
+        for body, hull in zip(self.bodies, self.hulls):
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            rot = np.asarray(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            out.append((hull @ rot.T)[:, :2] + np.asarray(pos[:2]))
+        return out
+
     def out_of_workspace(self) -> np.ndarray:
-        """(n,) bool: the object's origin has left the mapped table square."""
-        poses = self.poses()
-        return ~self.workspace.contains(poses[:, :2]) | (poses[:, 2] < self.workspace.z_min - 0.05)
+        """(n,) bool: the object's footprint is not on the mapped table, ``footprint_margin``
+        inside its edges (:meth:`chid.workspace.Workspace.holds`, the one validity rule of a
+        scene), or the object fell below the table."""
+        margin = self.physics.footprint_margin
+        z = self.poses()[:, 2] if self.bodies else np.zeros(0)
+        return np.array([not self.workspace.holds(f, margin) for f in self.footprints()],
+                        dtype=bool) | (z < self.workspace.z_min - 0.05)
 
     def overlapping(self, distances: np.ndarray | None = None) -> bool:
         """Two objects overlap deeper than ``max_penetration``; ``distances`` as :meth:`distances`

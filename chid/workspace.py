@@ -118,6 +118,14 @@ class Workspace:
         return ((xy[..., 0] >= self.x_min) & (xy[..., 0] < self.x_max)
                 & (xy[..., 1] >= self.y_min) & (xy[..., 1] < self.y_max))
 
+    def holds(self, xy, margin: float = 0.0) -> bool:
+        """The one validity rule of an object's footprint: every robot-frame (k, 2) point of it
+        (m; its collision vertices projected on the table) lies on the mapped table at least
+        ``margin`` (m) inside its edges, so that the state maps see all of the object."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        return bool(((xy[:, 0] >= self.x_min + margin) & (xy[:, 0] < self.x_max - margin)
+                     & (xy[:, 1] >= self.y_min + margin) & (xy[:, 1] < self.y_max - margin)).all())
+
     def to_json(self) -> str:
         """JSON of the fields; read back with ``chid.config.from_dict(Workspace, json.loads(text))``."""
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
