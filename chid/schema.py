@@ -20,7 +20,10 @@ import hdf5plugin
 import numpy as np
 
 FORMAT = "chid-push-pairs"
-SCHEMA_VERSION = 1
+# 2: every object's footprint lies on the mapped table (chid.config.PhysicsConfig.footprint_margin);
+# 1: an object's origin did, and some pairs hold objects partly off the map. Both read alike.
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 DEPTH_SCALE_M = 1e-4      # depth maps are uint16 in units of 0.1 mm
 # Blosc (Zstd, byte shuffle) is lossless, a little smaller than gzip-4 here and decodes ~4x faster
 # (bench/storage.py). Readers need the filter: ``import hdf5plugin`` in Python, or
@@ -100,7 +103,8 @@ SOFTWARE_ATTR = "software"
 SOFTWARE = ("chid-toolkit", "numpy", "pybullet", "trimesh", "h5py", "hdf5plugin")
 ROOT_ATTR_DOCS = {
     "format": f"always {FORMAT!r}",
-    "schema_version": f"{SCHEMA_VERSION}; readers refuse other versions",
+    "schema_version": f"{SCHEMA_VERSION} (1: objects may reach off the map; both are read); "
+                      f"readers refuse other versions",
     "split": "train or test: which object kinds the scenes draw from",
     "config": "JSON of the generator config (chid.generate.GenerateConfig), enough to regenerate the file",
     "workspace": "JSON of the workspace (bounds in m, map size, camera)",
@@ -203,9 +207,10 @@ def open_pairs(path: str | os.PathLike) -> h5py.File:
             raise SchemaError(f"{path}: not a CHID push-pair file (format attribute "
                               f"{f.attrs.get('format')!r}, expected {FORMAT!r})")
         version = int(f.attrs.get("schema_version", -1))
-        if version != SCHEMA_VERSION:
-            raise SchemaError(f"{path}: schema version {version}, this chid reads version "
-                              f"{SCHEMA_VERSION}; regenerate it or use a matching chid release")
+        if version not in READABLE_VERSIONS:
+            raise SchemaError(f"{path}: schema version {version}, this chid reads versions "
+                              f"{', '.join(map(str, READABLE_VERSIONS))}; regenerate it or use a "
+                              f"matching chid release")
         missing = [a for a in ROOT_ATTRS if a not in f.attrs]
         if missing:
             raise SchemaError(f"{path}: missing root attributes {missing}")

@@ -114,12 +114,13 @@ class PushGraspEnv:
             if poses.shape != (len(spec.objects), 3) or not np.isfinite(poses).all():
                 raise ValueError(f"poses must be {len(spec.objects)} finite (x, y, yaw) rows, one per "
                                  f"object of the scene; got shape {poses.shape}")
-            if not self.sim.workspace.contains(poses[:, :2]).all():
-                raise ValueError("every pose's (x, y) must lie on the mapped table "
-                                 "(chid.workspace.Workspace bounds)")
             self.sim.reset()
             for o, (x, y, yaw) in zip(spec.objects, poses):
                 self.sim.spawn(self.catalogue.kinds[o.kind], o.scale, o.color, (x, y), yaw)
+            if self.sim.out_of_workspace().any():          # the one rule, before settling too
+                raise ValueError(f"every object's footprint must lie on the mapped table, "
+                                 f"{self.sim.physics.footprint_margin} m inside its edges "
+                                 f"(chid.workspace.Workspace.holds)")
             if self.sim.overlapping():
                 raise ValueError("objects overlap at the given poses")
             valid = self.sim.settle() and self.sim.is_valid()

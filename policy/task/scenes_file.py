@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from chid.config import PhysicsConfig
 from chid.files import write_text
 from chid.geometry import quaternion_matrix
 from chid.scenes import ObjectSpec, SceneSpec
@@ -247,14 +248,13 @@ def read_document(path: str | os.PathLike) -> tuple[dict, str]:
 
 # --- reading -------------------------------------------------------------------------------------
 
-def _footprint_on_table(kind, obj: SceneObject, workspace: Workspace) -> bool:
-    """Every collision vertex of the upright object, at its pose, lies on the mapped table."""
+def _footprint_on_table(kind, obj: SceneObject, workspace: Workspace, margin: float) -> bool:
+    """The one validity rule of a scene (:meth:`chid.workspace.Workspace.holds`) for the upright
+    object at its pose: every collision vertex on the mapped table, ``margin`` m inside."""
     pts = np.concatenate(kind.parts)[:, :2] * np.asarray(obj.scale[:2])
     x, y, yaw = obj.pose
     c, s = np.cos(yaw), np.sin(yaw)
-    xy = pts @ np.array([[c, s], [-s, c]]) + (x, y)
-    return bool(((xy[:, 0] >= workspace.x_min) & (xy[:, 0] <= workspace.x_max)
-                 & (xy[:, 1] >= workspace.y_min) & (xy[:, 1] <= workspace.y_max)).all())
+    return workspace.holds(pts @ np.array([[c, s], [-s, c]]) + (x, y), margin)
 
 
 def deepest_overlap(sim, catalogue, scene: BenchmarkScene) -> tuple[int, int, float] | None:
@@ -273,10 +273,13 @@ def deepest_overlap(sim, catalogue, scene: BenchmarkScene) -> tuple[int, int, fl
 
 
 def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
-                check_overlap: bool = True) -> ScenesFile:
+                check_overlap: bool = True,
+                margin: float = PhysicsConfig().footprint_margin) -> ScenesFile:
     """Read and check a scene file: :data:`FIELDS`, the catalogue and its kinds, unique names,
-    every footprint on ``workspace``'s table, and (``check_overlap``, a PyBullet client for the
-    time of the check) no overlapping objects. :class:`ScenesFileError` on the first problem."""
+    every footprint on ``workspace``'s table ``margin`` m inside its edges (the simulator's rule,
+    :attr:`chid.config.PhysicsConfig.footprint_margin`), and (``check_overlap``, a PyBullet client
+    for the time of the check) no overlapping objects. :class:`ScenesFileError` on the first
+    problem."""
     from chid.catalogue import ManifestError, load_catalogue
 
     path = Path(path)
@@ -299,10 +302,12 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
             if obj.kind not in catalogue.names:
                 raise ScenesFileError(f"{at}.kind: unknown kind {obj.kind!r}; known: "
                                       f"{', '.join(catalogue.names)}")
-            if not _footprint_on_table(catalogue.kinds[catalogue.index(obj.kind)], obj, workspace):
+            if not _footprint_on_table(catalogue.kinds[catalogue.index(obj.kind)], obj, workspace,
+                                       margin):
                 raise ScenesFileError(
-                    f"{at}.pose: the object reaches off the mapped table (x in [{workspace.x_min}, "
-                    f"{workspace.x_max}] m, y in [{workspace.y_min}, {workspace.y_max}] m)")
+                    f"{at}.pose: the object's footprint is not on the mapped table {margin} m "
+                    f"inside its edges (x in [{workspace.x_min}, {workspace.x_max}] m, y in "
+                    f"[{workspace.y_min}, {workspace.y_max}] m)")
         scenes.append(scene)
     if check_overlap:
         from chid.sim import COLLISION_MARGIN, Simulation

@@ -19,7 +19,7 @@ def test_json_summary_matches_the_file(small_file, small_config, run_cli):
         label, n_obj = f["label"][...], f["scene/num_objects"][...]
         kinds, names = f["objects/kind"][...], json.loads(f.attrs["kinds"])
         stats = json.loads(f.attrs["stats"])
-    assert s["pairs"] == 24 == len(meta) and s["split"] == "train" and s["schema_version"] == 1
+    assert s["pairs"] == 24 == len(meta) and s["split"] == "train" and s["schema_version"] == 2
     assert s["labels"] == {"separation": int(label.sum()), "aggregation": int(24 - label.sum())}
     assert s["scenes"] == len(np.unique(meta["scene_id"]))
     assert s["num_objects"] == {str(k): int((n_obj == k).sum()) for k in np.unique(n_obj)}

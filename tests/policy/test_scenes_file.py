@@ -88,8 +88,8 @@ _OBJ = ("scenes", 0, "objects", 0)
     ((("scenes", 0, "objects"), []), "scenes[0].objects: must be a non-empty list"),
     ((("scenes",), []), "scenes: must be a non-empty list"),
     ((("scenes", 1, "name"), "n3-scene0"), "scenes[1].name: 'n3-scene0' names two scenes"),
-    ((_OBJ + ("pose",), [0.12, 0.0, 0.0]), "scenes[0].objects[0].pose: the object reaches off the "
-                                           "mapped table"),
+    ((_OBJ + ("pose",), [0.12, 0.0, 0.0]), "scenes[0].objects[0].pose: the object's footprint is "
+                                           "not on the mapped table"),
     ((("catalogue",), "absent-manifest.json"), "catalogue: manifest "),
 ])
 def test_a_bad_scene_file_is_one_clear_error(tmp_path, edit, message):
