@@ -37,35 +37,74 @@ def _tuples(value):
     return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
-def _coerce(hint, value):
-    if value is None:
-        return None
-    origin = typing.get_origin(hint)
+def _coerce(hint, value, where: str):
+    """``value`` checked against the type ``hint`` of the field ``where`` (a JSON value: lists
+    become tuples, dicts nested dataclasses); ValueError naming the field for a value of
+    another type. Numbers are not converted, so a config's JSON reads back unchanged."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(hint) if a is not type(None)]
-        for option in options:
-            if dataclasses.is_dataclass(option) and isinstance(value, dict):
-                return from_dict(option, value)
-        return _coerce(options[0], value) if len(options) == 1 else value
-    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-        return from_dict(hint, value)
-    if (origin is tuple or hint is tuple) and isinstance(value, list):
-        return _tuples(value)
+        if value is None and type(None) in args:
+            return None
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(option, value, where)
+            except ValueError:
+                continue
+        raise ValueError(f"{where}: {_shown(value)} is not a "
+                         f"{' or '.join(_type_name(a) for a in args)}")
+    if hint is typing.Any:
+        return value
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: needs a mapping of {hint.__name__} fields")
+        return from_dict(hint, value, where)
+    if origin is tuple or hint is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: {_shown(value)} is not a list")
+        if args and args[-1] is not Ellipsis and len(args) != len(value):
+            raise ValueError(f"{where}: needs a list of {len(args)}, got {len(value)}")
+        kinds = [args[0]] * len(value) if args and args[-1] is Ellipsis else list(args)
+        if not kinds:
+            return _tuples(value)
+        return tuple(_coerce(k, v, f"{where}[{i}]") for i, (k, v) in enumerate(zip(kinds, value)))
+    if hint in _CHECKS and not _CHECKS[hint](value):
+        raise ValueError(f"{where}: {_shown(value)} is not a {_type_name(hint)}")
     return value
 
 
-def from_dict(cls, data: dict):
+_CHECKS = {bool: lambda v: isinstance(v, bool),
+           int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+           float: lambda v: (isinstance(v, (int, float)) and not isinstance(v, bool)
+                             and not math.isnan(v)),
+           str: lambda v: isinstance(v, str)}
+
+
+def _shown(value) -> str:
+    return json.dumps(value, default=str)[:60]
+
+
+def _type_name(hint) -> str:
+    return {type(None): "null", float: "number", int: "integer", bool: "true or false",
+            str: "string"}.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def from_dict(cls, data: dict, where: str | None = None):
     """Build dataclass ``cls`` from :func:`to_dict`'s output (or JSON of it); nested dataclass
-    fields from their dicts, lists to tuples. Unknown keys raise ``ValueError``; the dataclass's
-    own ``__post_init__`` checks the values."""
+    fields from their dicts, lists to tuples. An unknown key, or a value of the wrong type, is a
+    ``ValueError`` naming the field; the dataclass's own ``__post_init__`` checks the values."""
+    where = where or cls.__name__
     if not isinstance(data, dict):
-        raise ValueError(f"{cls.__name__} needs a mapping, got {type(data).__name__}")
+        raise ValueError(f"{where} needs a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(map(str, set(data) - names))
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields {unknown}; known: {sorted(names)}")
-    return cls(**{k: _coerce(hints[k], v) for k, v in data.items()})
+        raise ValueError(f"unknown {where} fields {unknown}; known: {sorted(names)}")
+    values = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    try:
+        return cls(**values)
+    except TypeError as e:           # a __post_init__ that met a value it cannot compare
+        raise ValueError(f"{where}: {str(e).splitlines()[0]}") from None
 
 
 def field_default(cls, name: str):

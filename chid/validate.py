@@ -70,7 +70,10 @@ def validate(path: str | os.PathLike, quick: bool = False) -> Report:
         depth_digests = _check_checksums(f, report)
         _check_stored_maps(a, depth_digests, report)
         if not quick:
-            _check_map_ranges(f, a["scene/num_objects"], config, report)
+            out = a["separation/out_of_workspace"].astype(bool)
+            footprints = int(f.attrs["schema_version"]) >= 2   # version 1: the origin rule
+            _check_map_ranges(f, a["scene/num_objects"], out if footprints else None, config,
+                              report)
     return report
 
 
@@ -212,15 +215,28 @@ def _check_stored_maps(a: dict, depth: dict[str, list[bytes]], report: Report) -
                       "as an earlier pair)")
 
 
-def _check_map_ranges(f, n_obj: np.ndarray, config: GenerateConfig, report: Report) -> None:
+def _check_map_ranges(f, n_obj: np.ndarray, out: np.ndarray | None, config: GenerateConfig,
+                      report: Report) -> None:
+    """Heights, segment indices and, where ``out`` (per pair: the push pushed an object off) is
+    given, the footprint rule: with PhysicsConfig.footprint_margin of a pixel or more, no object of
+    a state the simulator accepted shows in the map's outermost ring of pixels."""
     n = report.pairs
     top = int(round((config.workspace.z_max - config.workspace.z_min) / schema.DEPTH_SCALE_M))
+    ring = config.physics.footprint_margin >= config.workspace.resolution
     for when in ("before", "after"):
         depth_max = np.zeros(n, np.int64)
         seg_max = np.zeros(n, np.int64)
+        edge = np.zeros(n, bool)
         for i in range(0, n, MAP_BLOCK):
             depth_max[i:i + MAP_BLOCK] = f[f"{when}/depth"][i:i + MAP_BLOCK].max(axis=(1, 2))
-            seg_max[i:i + MAP_BLOCK] = f[f"{when}/seg"][i:i + MAP_BLOCK].max(axis=(1, 2))
+            seg = f[f"{when}/seg"][i:i + MAP_BLOCK]
+            seg_max[i:i + MAP_BLOCK] = seg.max(axis=(1, 2))
+            edge[i:i + MAP_BLOCK] = ((seg[:, 0] > 0).any(1) | (seg[:, -1] > 0).any(1)
+                                     | (seg[:, :, 0] > 0).any(1) | (seg[:, :, -1] > 0).any(1))
+        if out is not None and ring:
+            report.check(edge & ~(out if when == "after" else np.zeros(n, bool)),
+                         f"{when}/seg shows an object on the map's edge (its footprint is not on "
+                         f"the mapped table, chid.workspace.Workspace.holds)")
         report.check(depth_max > top, f"{when}/depth has heights above the workspace's "
                                       f"{config.workspace.z_max} m")
         report.check(seg_max > n_obj, f"{when}/seg has object indices above the scene's objects")
