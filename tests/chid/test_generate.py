@@ -29,8 +29,11 @@ def _same_arrays(a, b):
 # versions, not the data) and so are the ``checksums``, which hash the compressed bytes.
 # Recorded again when GenerateConfig gained ``random_kinds``: the file made at commit 871ca67
 # (digest 502c8579...) and the one made after differ only in the ``config`` attribute's new
-# entry "random_kinds": 0; every dataset and every other attribute is equal.
-SMALL_FILE_DIGEST = "d5423b07cdf0c4a63a4174454c77e92b29e7276566ef62a2014ca8c8ea80587b"
+# entry "random_kinds": 0; every dataset and every other attribute is equal. Recorded again for
+# schema version 2 (the footprint rule, PhysicsConfig.footprint_margin): the file before it
+# (digest d5423b07...) and after differ only in ``schema_version`` and the ``config`` attribute's
+# new entry "footprint_margin": 0.0035; every dataset is equal (none of its scenes broke the rule).
+SMALL_FILE_DIGEST = "e6ed7a62275dda0a189406e727b8c72fad1ef44bf85d5fd7a52dfb13f60af649"
 
 
 def content_digest(path) -> str:
