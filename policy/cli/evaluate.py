@@ -59,7 +59,8 @@ def get_args_parser() -> OneLineParser:
                    "shipped weights)")
     p.add_argument("--stop", choices=STOPS, help="who ends the push phase: the simulator's "
                    "separation check (oracle), the policy (learned: for dqn its checkpoint's "
-                   "stop), or for dqn its push Q threshold even where the checkpoint has a "
+                   "stop), for dqn the gaps it reads in the state maps (gaps, "
+                   "policy.task.gaps) or its push Q threshold even where the checkpoint has a "
                    "SeparationNet (q); default: learned for learned policies (dqn), oracle for "
                    "the scripted ones")
     p.add_argument("--workers", type=int, help="processes of the local backend (default 1)")
@@ -103,9 +104,9 @@ def eval_main(argv=None) -> int:
     elif not learned and args.checkpoint is not None:
         return usage_error(prog, f"--checkpoint is for learned policies; --policy {args.policy} "
                                  f"takes none")
-    if not learned and args.stop == "q":
-        return usage_error(prog, f"--stop q reads a DQN's push Q; --policy {args.policy} has "
-                                 f"none (use oracle or learned)")
+    if not learned and args.stop in ("q", "gaps"):
+        return usage_error(prog, f"--stop {args.stop} is a DQN's stop; --policy {args.policy} "
+                                 f"has its own (use oracle or learned)")
     seeded_flags = [f for f, v in (("--objects", args.objects), ("--scenes-per-n", args.scenes_per_n))
                     if v is not None]
     if args.scenes is not None and seeded_flags:

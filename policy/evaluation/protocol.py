@@ -53,7 +53,7 @@ def policy_rng(seed: int, n: int, scene: int) -> np.random.Generator:
     """The generator a policy is reset with for episode (n, scene) under root ``seed``."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n, scene, POLICY_STREAM)))
 
-STOPS = ("oracle", "learned", "q")
+STOPS = ("oracle", "learned", "gaps", "q")
 # The paper reports "the mean and standard variance of pushing times in 25 tests" (section IV)
 # without an estimator; we describe the tests themselves: the population standard deviation
 # (numpy's default, ddof = 0; the sample estimate, ddof = 1, is sqrt(T / (T - 1)) times larger,

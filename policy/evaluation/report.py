@@ -19,7 +19,9 @@ from policy.evaluation.protocol import EPISODE_FIELDS, EvalConfig, summarize
 def results_title(config: EvalConfig) -> str:
     """The table's title: the policy, what ended its push phase, and the scene file if any."""
     where = f", scenes of `{config.scenes}`" if config.scenes else ""
-    stop = "q stop (Action-PNet's push Q)" if config.stop == "q" else f"{config.stop} stop"
+    stop = {"q": "q stop (Action-PNet's push Q)",
+            "gaps": "gap stop (the gaps read from the state maps)"}.get(config.stop,
+                                                                        f"{config.stop} stop")
     return f"Policy `{config.policy}`, push phase ended by the {stop}{where}"
 
 

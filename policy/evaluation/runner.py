@@ -51,8 +51,10 @@ def policy_arguments(config: EvalConfig) -> dict:
     # an unknown name: make_policy says so
     if config.policy in NAMES and agent_class(config.policy).learned_stop:
         arguments["stop"] = config.stop != "oracle"
-        if config.stop == "q":
+        if config.stop in ("q", "gaps"):
             arguments["separation"] = False
+        if config.stop == "gaps":
+            arguments["gaps"] = True
     return arguments
 
 

@@ -17,6 +17,7 @@ SCRIPTS = scripts("bench")
 CASES = {
     "dqn_step.py": (["--push-steps", 6, "--grasp-steps", 3], "training steps/s"),
     "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
+    "gym_step.py": (["--episodes", 1, "--ids", "chid/Push-v0"], "all ids: ratio"),
     "label_balance.py": (["--pairs", 16, "--workers", 1], "label 1 overall"),
     "label_ceiling.py": (["--file", "{file}", "--pairs", 12], "right"),
     "label_noise.py": (["--file", "{file}", "--pairs", 3, "--repeats", 2, "--png", "{tmp}/noise.png",
@@ -26,9 +27,9 @@ CASES = {
                     "--lz4", "--parts"], "threads=1, threads, units"),
     "physics_fidelity.py": (["--scenes", 2], "agree"),
     "policy_step.py": (["--episodes", 1, "--objects", 3], "episodes/s"),
-    "qnet_rate.py": (["--batch", 1, 2, "--repeats", 1], "ms per state"),
     "prnet_rate.py": (["--file", "{file}", "--size", 96, "--batch", 2, "--steps", 1, "--wait-steps", 3],
                       "reward latency"),
+    "qnet_rate.py": (["--batch", 1, 2, "--repeats", 1], "ms per state"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
                          "--repeats", 1], "ray / local"),
     "storage.py": (["--file", "{file}"], "identical"),
@@ -44,6 +45,8 @@ def test_every_script_has_a_case():
 def test_bench_script_runs(name, small_file, tmp_path):
     if name == "ray_overhead.py" and importlib.util.find_spec("ray") is None:
         pytest.skip('Ray is not installed: pip install -e ".[ray]"')
+    if name == "gym_step.py" and importlib.util.find_spec("gymnasium") is None:
+        pytest.skip('Gymnasium is not installed: pip install -e ".[rl]"')
     args, phrase = CASES[name]
     out = run_script("bench", name, *(str(a).format(file=small_file, tmp=tmp_path) for a in args))
     assert phrase in out.lower(), f"{name} printed no {phrase!r}:\n{out}"

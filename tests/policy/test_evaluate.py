@@ -243,8 +243,10 @@ def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_pus
     assert "ended by the q stop (Action-PNet's push Q)" in (out / "table.md").read_text()
     assert policy_arguments(EvalConfig(policy="dqn", stop="q")) == {"stop": True,
                                                                      "separation": False}
+    assert policy_arguments(EvalConfig(policy="dqn", stop="gaps")) == {
+        "stop": True, "separation": False, "gaps": True}
     capsys.readouterr()
     assert cli(["--policy", "heuristic", "--stop", "q", "--out", str(tmp_path / "h")]) == 2
     err = capsys.readouterr().err
-    assert "--stop q reads a DQN's push Q" in err and err.count("\n") == 1
+    assert "--stop q is a DQN's stop" in err and err.count("\n") == 1
     assert not (tmp_path / "h").exists()

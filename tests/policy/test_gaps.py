@@ -176,3 +176,33 @@ def test_packed_seeded_scenes_read_not_separated(env, n):
     assert obs.score < 1
     reading = read_gaps(obs.color, obs.depth)
     assert not reading.separated and reading.min_gap < 0.005
+
+
+def test_the_dqn_policys_gap_stop_declines_a_push_once_the_gaps_read_separated():
+    import dataclasses
+
+    from policy.agents.learned import DQNPolicy
+    from policy.config import PRESETS, TrainConfig
+    from policy.nets.qnet import QNet
+    from policy.task.actions import PUSH
+    from policy.task.env import Observation
+
+    p = PRESETS["cpu"]      # Q never stops (stop_q below every Q): only the gaps can
+    config = TrainConfig(preset=dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, stop_q=-1e9)))
+    nets = {k: QNet(p.qnet).eval() for k in ("push", "grasp")}
+    policy = DQNPolicy(nets=nets, config=config, gaps=True)
+    assert policy.gaps == GapConfig() and policy.separation is None
+    policy.reset(np.random.default_rng(0))
+
+    def observation(*boxes):
+        color, depth = maps(*boxes)
+        return Observation(color, depth, np.zeros((S, S), np.uint8), np.zeros(2), 0.0, False, 2)
+
+    apart = observation((100, 130, 60, 90, 0.05, RED), (100, 130, 99, 129, 0.05, BLUE))
+    touching = observation((100, 130, 60, 90, 0.05, RED), (100, 130, 90, 120, 0.05, BLUE))
+    assert policy.select(apart, PUSH) is None
+    assert policy.last_gap == pytest.approx(GapConfig().cap)
+    action = policy.select(touching, PUSH)
+    assert action is not None and action.kind == PUSH and policy.last_gap == 0.0
+    # without the gap stop the same net pushes the separated scene too
+    assert DQNPolicy(nets=nets, config=config).select(apart, PUSH) is not None
