@@ -16,6 +16,7 @@ SCRIPTS = scripts("bench")
 # ``{tmp}`` a fresh directory for what a script writes.
 CASES = {
     "dqn_step.py": (["--push-steps", 6, "--grasp-steps", 3], "training steps/s"),
+    "footprint_check.py": (["--protocol-seeds", 0, "--chid-scenes", 2], "footprint off the map"),
     "generate_rate.py": (["--pairs", 16, "--shard-size", 8, "--scenes", 1, "--steps", 40], "pairs/s"),
     "gym_step.py": (["--episodes", 1, "--ids", "chid/Push-v0"], "all ids: ratio"),
     "label_balance.py": (["--pairs", 16, "--workers", 1], "label 1 overall"),
@@ -32,6 +33,8 @@ CASES = {
     "qnet_rate.py": (["--batch", 1, 2, "--repeats", 1], "ms per state"),
     "ray_overhead.py": (["--episodes", 2, "--max-pushes", 1, "--pairs", 8, "--shard-size", 4,
                          "--repeats", 1], "ray / local"),
+    "scene_roundtrip.py": (["--seeds", 1, "--scenes-per-n", 1, "--objects", 3, 3],
+                           "replayed episodes have the seeded episode's outcomes"),
     "storage.py": (["--file", "{file}"], "identical"),
 }
 
