@@ -7,7 +7,7 @@ Before each push it records Q(s, a) of the chosen push and the largest masked Q;
 episode, the discounted return G_t = r_t + gamma r_{t+1} + ... (gamma from the checkpoint)
 of the push reward the run trained on (``--reward`` for another). A calibrated Q has a mean
 Q(s, a) - G_t near 0; the report splits it by whether the scene was already separated, where the
-learned stop needs Q low. The study and its numbers: docs/experiments/cpu-presets.md.
+learned stop needs Q low. The study and its numbers: docs/experiments/double-dqn.md.
 
     python experiments/q_bias.py --checkpoint runs/dqn/last.pt --scenes 30
     python experiments/q_bias.py --scenes 30                   # the shipped policy

@@ -4,6 +4,8 @@ runs to the end on a tiny input and prints what its docstring promises.
 As the bench/ scripts (tests/bench/test_bench.py), each runs as a script and its numbers are not
 asserted, only that it finishes and reports its measurement.
 """
+import re
+
 import pytest
 
 from tests.scripts import ROOT, run_script, scripts
@@ -56,7 +58,9 @@ def test_every_script_has_a_case():
 def test_every_script_cites_its_log_entry():
     for name in SCRIPTS:
         doc = (ROOT / "experiments" / name).read_text().split('"""')[1]
-        assert "docs/experiments/" in doc and ".md" in doc, f"{name}'s docstring cites no log entry"
+        cited = re.findall(r"docs/experiments/[\w-]+\.md", doc)
+        assert cited, f"{name}'s docstring cites no log entry"
+        assert all((ROOT / entry).is_file() for entry in cited), (name, cited)
 
 
 @pytest.mark.slow
