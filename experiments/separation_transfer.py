@@ -26,7 +26,7 @@ import torch
 from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
-from policy.config import SEPARATION_SCENES, STOP_SCENES, SeparationNetConfig
+from policy.stop_config import SEPARATION_SCENES, STOP_SCENES, SeparationNetConfig
 from policy.learning.separation_fit import fit_separation_net, held_out_kinds, separation_episodes
 from policy.learning.stop_episodes import stop_samples
 from policy.learning.stop_fit import fit_threshold, replayed

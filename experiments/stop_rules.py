@@ -40,7 +40,7 @@ from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
 from policy.evaluation.protocol import policy_rng
-from policy.config import STOP_SCENES
+from policy.stop_config import STOP_SCENES
 from policy.learning.stop_episodes import StopEpisode, record_episode, stop_samples
 from policy.learning.stop_fit import fit_threshold, stop_outcome
 from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint, shipped_checkpoint

@@ -3,7 +3,7 @@ it (:func:`policy.learning.stop_fit.calibrate`).
 
     policy-fit-stop --checkpoint RUN/last.pt --out RUN/stop.pt [--stop q] [--separation-* ...]
 
-Its defaults fit the shipped policy's stop (:class:`policy.config.StopFitConfig`): SeparationNet's
+Its defaults fit the shipped policy's stop (:class:`policy.stop_config.StopFitConfig`): SeparationNet's
 contact head, trained on the policy's greedy push episodes without every third training kind and
 with 30 randomised kinds, its threshold fitted on scenes of the held-out kinds over the push
 phase's last 3 states. ``--stop q`` fits the paper's stop on Action-PNet's Q instead. Exit status
@@ -23,7 +23,7 @@ from pathlib import Path
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import to_dict
 from chid.files import resume_parts
-from policy.config import STOP_STATISTICS, StopFitConfig
+from policy.stop_config import STOP_STATISTICS, StopFitConfig
 
 KEPT = ("episode-*.npz", "net-*.pt")     # what an interrupted fit keeps in OUT.parts
 # the options of SeparationNet's training, which neither --stop q nor a refit reads

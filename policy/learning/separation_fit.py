@@ -25,13 +25,13 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
                       tag: str = "net"):
     """SeparationNet trained (:func:`policy.nets.separation_net.train_separation_net`, ``config``)
     on every state of ``policy``'s greedy push episodes (:func:`stop_samples`, maps kept) on
-    ``scenes`` scenes from :data:`policy.config.SEPARATION_SCENES`, and the entries
+    ``scenes`` scenes from :data:`policy.stop_config.SEPARATION_SCENES`, and the entries
     the checkpoint records of it (history, scenes, state counts); the maps are let go here.
     ``parts``: the episodes are kept there as :func:`stop_samples` says, and the trained net as
     ``net-TAG.pt`` (then its episodes are removed); a net already there is read instead."""
     import torch
 
-    from policy.config import SEPARATION_SCENES
+    from policy.stop_config import SEPARATION_SCENES
     from policy.nets.separation_net import separation_net_from_state, separation_net_state
     from prnet.checkpoint import read_plain_checkpoint
 

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from chid.files import atomic_path, part_path, read_parts
-from policy.config import STOP_SCENES
+from policy.stop_config import STOP_SCENES
 from policy.task.actions import PUSH
 
 

@@ -7,7 +7,7 @@ level does not carry from one trained net to another (the largest of some 10^5 m
 sits well above their mean), so the level is fitted to the trained net, on training scenes only:
 
 1. play greedy push episodes with no stop on held-out difficult training scenes, n in [3, 6]
-   (:data:`policy.config.STOP_SCENES` on: neither policy-train's episodes nor its held-out
+   (:data:`policy.stop_config.STOP_SCENES` on: neither policy-train's episodes nor its held-out
    evaluation), for the whole budget of 2n pushes (past separation too), recording in every
    state s before a push and after the last one q(s), the Q of the push that eq. (2) chooses
    there (the masked argmax of Q x pi_NMS), and whether s is separated with nothing pushed out
@@ -24,7 +24,7 @@ more often (docs/experiments/separation-stop.md, "Fitting the Q threshold by epi
 
 :func:`calibrate` writes a copy of the checkpoint with the fitted stop, whose ``stop_fit``
 entry records the fit, and a PNG of the statistic by class and of the success against t.
-:class:`policy.config.StopFitConfig` says how, its defaults the shipped policy's stop: the
+:class:`policy.stop_config.StopFitConfig` says how, its defaults the shipped policy's stop: the
 statistic is 1 - p(s), p(s) SeparationNet's probability that s is separated
 (:mod:`policy.learning.separation_fit`, not in the paper), averaged over the push phase's last
 3 states; the net is trained first on the policy's greedy push episodes of other held-out
@@ -32,7 +32,7 @@ scenes without every third training kind (and with 30 randomised kinds), and the
 fitted on scenes of those held-out kinds alone, as the test split's kinds are unseen. The copy
 carries net and threshold in its ``separation_net`` entry (``stop_p`` = 1 - t); ``stop_q``
 stays as it was. With ``stop="q"`` the statistic is q(s) and the copy carries t as
-``DQNConfig.stop_q``. Each way to fit (:attr:`~policy.config.StopFitConfig.mode`) is one
+``DQNConfig.stop_q``. Each way to fit (:attr:`~policy.stop_config.StopFitConfig.mode`) is one
 function below.
 
 An interrupted fit resumes: every finished greedy episode is kept in the parts folder, and so
@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from chid.files import atomic_path
-from policy.config import STOP_SCENES, StopFitConfig
+from policy.stop_config import STOP_SCENES, StopFitConfig
 from policy.learning.separation_fit import (held_out_kinds, separation_episodes,
                                             train_on_episodes)
 from policy.learning.stop_episodes import StopEpisode, stop_samples

@@ -10,7 +10,7 @@ p(s) reaches a threshold that :mod:`policy.learning.stop_fit` fits by replaying 
 
 Its training states are those the stop will judge: the policy's own greedy push episodes on
 held-out difficult training scenes (training kinds, n in the run's range, scene indices from
-:data:`policy.config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
+:data:`policy.stop_config.SEPARATION_SCENES`: neither policy-train's scenes nor the stop
 fit's), each pushed for the whole budget of 2n pushes (:func:`policy.learning.stop_episodes.stop_samples`),
 labelled by the simulator's separation check. An episode's states go to training or validation
 together; the epoch with the lowest validation loss is kept.
@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from chid.config import from_dict, to_dict
-from policy.config import SEPARATION_SCENES, SeparationNetConfig
+from policy.stop_config import SEPARATION_SCENES, SeparationNetConfig
 
 
 class SeparationNet(nn.Module):

@@ -32,7 +32,8 @@ def run(command: str, *args) -> str:
 def test_the_dqn_cards_chain_runs_end_to_end_at_tiny_size(tmp_path, capsys):
     from policy.agents.learned import DQNPolicy
     from policy.agents.registry import make_policy
-    from policy.config import TRAIN_PRESETS, StopFitConfig
+    from policy.config import TRAIN_PRESETS
+    from policy.stop_config import StopFitConfig
     from policy.nets.checkpoint import load_nets, read_checkpoint
 
     run_dir, shipped, card = tmp_path / "run", tmp_path / "dqn-cpu.pt", tmp_path / "dqn-cpu.md"

@@ -224,7 +224,7 @@ def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_pus
     from policy.nets.checkpoint import save_checkpoint
     from policy.config import PRESETS, TrainConfig
     from policy.nets.qnet import QNet
-    from policy.config import SeparationNetConfig
+    from policy.stop_config import SeparationNetConfig
     from policy.nets.separation_net import SeparationNet, separation_net_state
 
     # Q never stops (stop_q below every Q), SeparationNet always does (stop_p = 0)

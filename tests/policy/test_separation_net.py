@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from policy.config import SeparationNetConfig
+from policy.stop_config import SeparationNetConfig
 from policy.nets.separation_net import (
     SeparationNet,
     _dihedral,

@@ -133,7 +133,7 @@ def test_the_card_says_where_the_push_reward_values_are_not_the_papers(tmp_path)
                          ids=["pool", "contact+held-kinds", "contact+folds"])
 def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, capsys, contact,
                                                                  folds):
-    from policy.config import SeparationNetConfig
+    from policy.stop_config import SeparationNetConfig
     from policy.nets.separation_net import SeparationNet, separation_net_state
 
     p = PRESETS["cpu"]

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from policy.config import StopFitConfig
+from policy.stop_config import StopFitConfig
 from policy.learning.stop_episodes import StopEpisode
 from policy.learning.stop_fit import fit_threshold, stop_outcome
 
@@ -76,7 +76,7 @@ def test_no_episodes_are_refused():
 def small_fit(**fields) -> StopFitConfig:
     """A fit of a few scenes with a tiny SeparationNet, on every kind unless ``fields`` say
     otherwise."""
-    from policy.config import SeparationNetConfig
+    from policy.stop_config import SeparationNetConfig
 
     net = SeparationNetConfig(input_size=32, channels=(4, 8), strides=(2, 2), epochs=1,
                               head=fields.pop("head", "pool"))
@@ -85,7 +85,7 @@ def small_fit(**fields) -> StopFitConfig:
 
 
 def test_the_fits_defaults_are_the_shipped_stops():
-    from policy.config import STOP_WINDOW
+    from policy.stop_config import STOP_WINDOW
     from policy.nets.checkpoint import read_checkpoint, shipped_checkpoint
 
     config, state = StopFitConfig(), read_checkpoint(shipped_checkpoint())
@@ -175,7 +175,7 @@ def test_a_push_net_from_another_run_is_refused(tmp_path, capsys):
 def test_separation_episodes_read_one_minus_p_and_keep_an_empty_mask():
     import torch
 
-    from policy.config import SeparationNetConfig
+    from policy.stop_config import SeparationNetConfig
     from policy.nets.separation_net import SeparationNet, separated_probability
     from policy.learning.separation_fit import separation_episodes
 
@@ -211,7 +211,7 @@ def test_calibrate_with_separation_embeds_the_net_and_its_policy_stops_on_it(tmp
     from policy.agents.learned import DQNPolicy
     from policy.nets.checkpoint import load_nets, load_separation, read_checkpoint
     from policy.task.env import EnvConfig, PushGraspEnv
-    from policy.config import STOP_WINDOW
+    from policy.stop_config import STOP_WINDOW
     from policy.learning.stop_fit import calibrate
 
     config = tiny_checkpoint(tmp_path / "net.pt")
@@ -262,7 +262,7 @@ def test_the_policy_stops_on_the_mean_p_of_its_last_states_and_forgets_them_at_r
     from policy.agents.learned import DQNPolicy
     from policy.nets.checkpoint import load_nets
     from policy.task.env import EnvConfig, PushGraspEnv
-    from policy.config import SeparationNetConfig
+    from policy.stop_config import SeparationNetConfig
     from policy.nets.separation_net import SeparationNet
 
     class Scripted(SeparationNet):         # p(s) from a list, one per call
@@ -497,7 +497,7 @@ def test_folds_judge_each_kind_by_a_net_that_never_saw_it(tmp_path, monkeypatch)
     import policy.learning.stop_fit as stop
     from chid.catalogue import builtin_catalogue
     from policy.nets.checkpoint import load_separation, read_checkpoint
-    from policy.config import SEPARATION_SCENES
+    from policy.stop_config import SEPARATION_SCENES
 
     tiny_checkpoint(tmp_path / "net.pt", objects=(2, 3))
     played, trained_on = [], []            # (kinds, first scene) of each call
