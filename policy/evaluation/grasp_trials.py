@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chid.catalogue import Catalogue, load_catalogue
+from chid.catalogue import Catalogue
 from chid.push import NUM_DIRECTIONS
 from chid.scenes import ObjectSpec, SceneSpec
 from chid.sim import Simulation
