@@ -1,7 +1,10 @@
 """Checkpoints that rebuild their model alone and never execute code when loaded.
 
 A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.save`` and read
-with ``torch.load(weights_only=True)``: a pickle that asks to run code is refused.
+with ``torch.load(weights_only=True)``: a pickle that asks to run code is refused. It is written
+atomically, through a Python file object (:func:`save_plain_checkpoint`), so that a full disk is
+an OSError naming the file (``torch.save`` to a path reports it as a RuntimeError of its zip
+writer) and no half-written file is left.
 """
 from __future__ import annotations
 
@@ -29,8 +32,20 @@ def save_checkpoint(path: str | os.PathLike, model: PRNet, **extra) -> None:
     """
     state = {"format": FORMAT, "version": VERSION, "model_config": to_dict(model.config),
              "model": model.state_dict(), **extra}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    save_plain_checkpoint(path, state)
+
+
+def save_plain_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """Write the checkpoint dict ``state`` to ``path`` atomically (:func:`chid.files.atomic_path`);
+    a write that fails (a full disk) raises an OSError naming ``path`` and leaves no file. Shared
+    by every checkpoint format of the toolkit.
+
+    ``torch.save`` goes to an open file, not to a path: given a path, torch's zip writer reports a
+    failed write as a RuntimeError ("unexpected pos"), given a file the OSError comes through. The
+    file's bytes are the same either way but for the archive's folder name inside the zip, which
+    a path names after the file (here the temporary one) and a file object "archive"."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)
 
 
 def read_plain_checkpoint(path: str | os.PathLike, fmt: str, version: int, what: str,

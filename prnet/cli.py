@@ -4,7 +4,10 @@
 Each parses and checks its options, calls one function of the library (:func:`prnet.train.main`,
 :func:`prnet.evaluate.run`, :func:`prnet.shipped.export`) and prints. Exit statuses follow
 chid.cli: 2 for option values that make no sense, 1 for files or a run that cannot be read,
-written or continued, 130 when interrupted.
+written or continued, 130 when interrupted; every error is one line, a full disk's naming the
+file (:func:`chid.files.os_error_line`). prnet-train and prnet-eval hold the lock of their
+``--out`` (:func:`chid.files.run_lock`: ``OUT.lock`` beside it) while they write it, so that a
+second writer of the same folder is refused.
 
 The model cards that prnet-eval and prnet-export write open with the chain of commands that
 makes their model (:func:`chain`): prnet-train's step is rebuilt from the checkpoint's config
@@ -24,7 +27,7 @@ import tempfile
 from pathlib import Path
 
 from chid.cli import (FAILURE, INTERRUPTED, USAGE_ERROR, OneLineParser, check_out, fail,
-                      usage_error)
+                      stopped_keeping, usage_error)
 from chid.config import GenerateConfig, field_default, from_dict
 from prnet.backbones import BACKBONES
 from prnet.config import (LOADERS, OPTIMIZERS, PRESETS, SCHEDULES, EvalConfig, TrainConfig,
@@ -35,6 +38,30 @@ from prnet.model import PRNetConfig
 def _command(prog: str, argv) -> str:
     """The command line as typed: ``prog`` and its arguments."""
     return shlex.join([prog, *(sys.argv[1:] if argv is None else argv)])
+
+
+def _error_line(e: OSError) -> str:
+    """An OSError in one line: :func:`chid.files.os_error_line` for a failed system call (a full
+    disk: "cannot write FILE: no space left on device"), the message of one raised with a
+    message alone (a run folder that is not empty)."""
+    from chid.files import os_error_line
+
+    return os_error_line(e) if e.errno is not None else str(e)
+
+
+@contextlib.contextmanager
+def _writing(out: Path, prog: str, main: bool = True):
+    """Hold the lock of the folder ``out`` (:func:`chid.files.run_lock`), made with its parents
+    first (as runs/ in a new checkout). In a torchrun job only rank 0 (``main``) writes, and so
+    only it locks."""
+    from chid.files import run_lock
+
+    if not main:
+        yield
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with run_lock(out, prog):
+        yield
 
 
 # prnet-train
@@ -203,15 +230,32 @@ def train_main(argv=None) -> int:
             open_pairs(path).close()
     except (OSError, ValueError) as e:                 # SchemaError
         return refuse(str(e), FAILURE)
+    out = Path(cfg.out)
+    made = procs.main and (not out.is_dir() or not any(out.iterdir()))    # by this run: ours
+    where = f"rank {procs.rank} of {procs.world_size}: " if procs.world_size > 1 else ""
     try:
-        main(cfg, resume=args.resume, progress=not args.quiet, command=command)
-    except (OSError, RuntimeError, ValueError) as e:   # SchemaError, CheckpointError: ValueErrors
-        where = f"rank {procs.rank} of {procs.world_size}: " if procs.world_size > 1 else ""
-        return fail(prog, where + str(e))
+        with _writing(out, prog, procs.main):
+            main(cfg, resume=args.resume, progress=not args.quiet, command=command)
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted; rerun with --resume to continue", file=sys.stderr)
-        return INTERRUPTED
+        return _stopped(prog, out, made)
+    except OSError as e:                               # a full disk: finished epochs are kept
+        return _stopped(prog, out, made, where + _error_line(e))
+    except (RuntimeError, ValueError) as e:   # LockedError; SchemaError, CheckpointError
+        return fail(prog, where + str(e))
     return 0
+
+
+def _stopped(prog: str, out: Path, made: bool, message: str | None = None) -> int:
+    """prnet-train stopped, interrupted (``message`` None) or failing with ``message``: the
+    epochs finished are kept in ``out``'s last.pt for --resume (:func:`chid.cli.stopped_keeping`);
+    a folder that this run ``made`` and in which no epoch finished is removed."""
+    if made or (out / "last.pt").exists():
+        return stopped_keeping(prog, out, "last.pt", message, what="epochs")
+    if message is not None:
+        return fail(prog, message)
+    print(f"{prog}: interrupted; no epoch finished, rerun with --resume to start again",
+          file=sys.stderr)
+    return INTERRUPTED
 
 
 # The chain of commands in a model card
@@ -318,13 +362,22 @@ def eval_main(argv=None) -> int:
     except ValueError as e:
         return usage_error(prog, str(e))
     command = _command(prog, argv)
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        return fail(prog, f"--out {out} is a file; give a folder")
     try:
         state = read_checkpoint(cfg.checkpoint)
         open_pairs(cfg.data).close()
-        result = run(cfg, command=command,
-                     chain=chain(state.get("train_config"), cfg.data, command))
-    except (OSError, ValueError) as e:   # CheckpointError and SchemaError are ValueErrors
+        with _writing(out, prog):
+            result = run(cfg, command=command,
+                         chain=chain(state.get("train_config"), cfg.data, command))
+    except OSError as e:                 # a full disk: --out is as it was (evaluate.staged)
+        return fail(prog, _error_line(e))
+    except (RuntimeError, ValueError) as e:   # LockedError; CheckpointError, SchemaError
         return fail(prog, str(e))
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; {out} is as it was", file=sys.stderr)
+        return INTERRUPTED
     print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f}, "
           f"ece {result['ece']:.4f}, reversal agreement {metric_text(result['reversal_agreement'])} "
           f"on {result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
@@ -382,8 +435,13 @@ def export_main(argv=None) -> int:
             steps = chain(state.get("train_config"), str(metrics.get("data")), eval_command,
                           command)
             write_card(args.out, args.card, metrics, data_card, command, steps)
-    except (OSError, ValueError) as e:        # CheckpointError and JSON errors are ValueErrors
+    except OSError as e:                      # a full disk: the file it names is as it was
+        return fail(prog, _error_line(e))
+    except ValueError as e:                   # CheckpointError and JSON errors
         return fail(prog, str(e))
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return INTERRUPTED
     size = Path(args.out).stat().st_size
     print(f"wrote {args.out} ({size / 1e6:.1f} MB): test accuracy "
           f"{metrics.get('accuracy', float('nan')):.4f}; self-check accuracy "

@@ -6,6 +6,9 @@ of the separation score),
 ``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
 ``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the
 :class:`prnet.config.EvalConfig` and the command line). The command is :func:`prnet.cli.eval_main`.
+The files are written into a folder beside the output and moved into it together once all are
+written (:func:`staged`): an evaluation that fails (a full disk) or is interrupted leaves the
+output folder as it was.
 
 Two metrics judge PR-Net as a reward rather than as a classifier:
 
@@ -22,7 +25,12 @@ Two metrics judge PR-Net as a reward rather than as a classifier:
 """
 from __future__ import annotations
 
+import contextlib
+import glob
+import os
+import shutil
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pandas as pd
@@ -217,11 +225,32 @@ def _markdown(result: dict, checkpoint: str, data: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+@contextlib.contextmanager
+def staged(out: Path) -> Iterator[Path]:
+    """Yield a new folder beside ``out`` (``.NAME.PID.tmp``) to write the results into; when the
+    block succeeds, move its files into ``out`` (made if need be), over those of an earlier
+    evaluation; when it raises, remove it, leaving ``out`` as it was. The folders that a killed
+    evaluation of ``out`` left are removed first: the caller holds the lock of ``out``
+    (prnet-eval takes :func:`chid.files.run_lock`)."""
+    for stale in glob.glob(glob.escape(str(out.with_name(f".{out.name}."))) + "*.tmp"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        out.mkdir(exist_ok=True)
+        for path in sorted(tmp.iterdir()):
+            os.replace(path, out / path.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None = None,
         chain: list[str] | None = None) -> dict:
     """Evaluate; write metrics.json, metrics.md, the plots, MODEL_CARD.md and config.json (``cfg``
     and the ``command`` line) into ``cfg.out``. ``chain``: the commands that make the model, for
-    the card (:func:`prnet.card.model_card`)."""
+    the card (:func:`prnet.card.model_card`). The files appear in ``cfg.out`` all together, or,
+    when it fails, none of them (:func:`staged`)."""
     from prnet.card import write_model_card
 
     device = device or default_device()
@@ -233,12 +262,11 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
     result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
     state = read_checkpoint(cfg.checkpoint)
     result["train_config"] = state.get("train_config")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", {"command": command, "config": to_dict(cfg)})
-    write_json(out / "metrics.json", _strict_json(result))
-    write_text(out / "metrics.md", _markdown(result, cfg.checkpoint, cfg.data))
-    _plots(frame, result, out)
-    write_model_card(out / "MODEL_CARD.md", result, state,
-                     sum(p.numel() for p in model.parameters()), cfg.data_card, command, chain)
+    with staged(Path(cfg.out)) as out:
+        write_json(out / "config.json", {"command": command, "config": to_dict(cfg)})
+        write_json(out / "metrics.json", _strict_json(result))
+        write_text(out / "metrics.md", _markdown(result, cfg.checkpoint, cfg.data))
+        _plots(frame, result, out)
+        write_model_card(out / "MODEL_CARD.md", result, state,
+                         sum(p.numel() for p in model.parameters()), cfg.data_card, command, chain)
     return result

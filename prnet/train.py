@@ -14,7 +14,6 @@ writes. See :func:`main` and docs/prnet.md.
 """
 from __future__ import annotations
 
-import dataclasses
 import random
 import sys
 import time
@@ -27,7 +26,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from chid.config import from_dict, to_dict
-from chid.files import atomic_path, write_csv, write_json
+from chid.files import atomic_path, first_difference, write_csv, write_json
 from chid.sampler import BlockShuffleSampler
 from prnet import distributed
 from prnet.backbones import get_backbone, load_pretrained
@@ -268,24 +267,56 @@ def make_scheduler(cfg: TrainConfig, optimizer, steps_per_epoch: int):
     return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.epochs * steps_per_epoch)
 
 
-def restore(last: Path, cfg: TrainConfig, procs: Processes, model, optimizer, scheduler, scaler,
-            generator: torch.Generator, augment_rng: torch.Generator) -> tuple[list, float, int]:
-    """Load the run of ``last.pt`` into the training state for ``--resume``: (the history, the
-    best validation accuracy, the next epoch). Only ``epochs`` may differ from the saved
-    config, and the number of processes must be the saved one."""
+# What a run folder holds. last.pt is written last in each epoch: a run stopped anywhere (Ctrl-C,
+# kill -9, a full disk) resumes from the last epoch whose every file was written, and redoes the
+# one after it, rewriting that epoch's best.pt, metrics.csv and curves.png.
+RUN_FILES = ("config.json", "best.pt", "metrics.csv", "curves.png", "last.pt")
+# The settings that --resume may change, because the run computes the same with them: the data
+# loading threads or processes, the folder's place (a run moved), and the number of epochs, whose
+# first N of a longer run are the run of N epochs under a constant learning rate (a cosine
+# schedule decays over the run's epochs: check_resume refuses to change them then). Every other
+# setting defines the model, the data or the optimisation, and must stay.
+RESUMABLE = ("epochs", "workers", "out")
+
+
+def check_resume(last: Path, cfg: TrainConfig, procs: Processes) -> dict:
+    """The checkpoint ``last.pt`` that ``--resume`` continues with ``cfg`` in ``procs``, after
+    checking that it may: a :class:`CheckpointError` naming the first setting that differs
+    (:func:`chid.files.first_difference`: the setting, and its value started and now) where one
+    other than :data:`RESUMABLE` does, where ``epochs`` changes under a cosine schedule or ends
+    before the epochs already finished, or where the number of processes is not the saved one."""
     state = read_checkpoint(last)
     try:
         saved = from_dict(TrainConfig, state["train_config"])
+        done = int(state["epoch"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{last}: damaged training config ({e})") from None
-    if dataclasses.replace(saved, epochs=cfg.epochs) != cfg:
-        raise CheckpointError(f"{last} was trained with another configuration; resume with "
-                              f"the same arguments (only --epochs may change)")
+    started, now = to_dict(saved), to_dict(cfg)
+    differs = first_difference({k: v for k, v in started.items() if k not in RESUMABLE},
+                               {k: v for k, v in now.items() if k not in RESUMABLE})
+    if differs:
+        raise CheckpointError(f"{last} was trained with other settings ({differs}); resume with "
+                              f"the same ones (only --epochs and --workers may change)")
+    if cfg.epochs != saved.epochs and cfg.schedule == "cosine":
+        raise CheckpointError(f"{last} was trained with other settings "
+                              f"({first_difference(saved.epochs, cfg.epochs, 'epochs')}); its "
+                              f"cosine schedule decays over its {saved.epochs} epochs, so only a "
+                              f"run with --schedule constant can change them")
+    if cfg.epochs < done:
+        raise CheckpointError(f"{last} has finished {done} epochs; --epochs {cfg.epochs} would "
+                              f"end before them (give at least {done})")
     saved_world = int(state.get("world_size", 1))
     if saved_world != procs.world_size:
         raise CheckpointError(f"{last} was trained by {saved_world} process(es); resume it "
                               f"with {saved_world}, not {procs.world_size} (the data order, "
                               f"the batch per process and the random streams depend on it)")
+    return state
+
+
+def restore(state: dict, procs: Processes, model, optimizer, scheduler, scaler,
+            generator: torch.Generator, augment_rng: torch.Generator) -> tuple[list, float, int]:
+    """Load the run of a ``last.pt`` (``state``, from :func:`check_resume`) into the training
+    state for ``--resume``: (the history, the best validation accuracy, the next epoch)."""
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
@@ -296,6 +327,34 @@ def restore(last: Path, cfg: TrainConfig, procs: Processes, model, optimizer, sc
     generator.set_state(state["rng_loader"])
     augment_rng.set_state(rng_augment)
     return state["history"], state["best_acc"], state["epoch"] + 1
+
+
+def check_run_folder(out: Path, resume: bool) -> None:
+    """Refuse a run folder that this run may not write: one that holds anything without
+    ``resume`` (a FileExistsError), or, with ``resume`` but no ``last.pt`` to continue, one that
+    holds files other than a run's (a ValueError: it is not a prnet-train run's folder)."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not resume:
+        raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
+                              f"choose another --out")
+    if (out / "last.pt").exists():
+        return
+    foreign = sorted(p.name for p in out.iterdir()
+                     if not any(p.name == f or (p.name.startswith(f + ".") and p.suffix == ".tmp")
+                                for f in RUN_FILES))
+    if foreign:
+        raise ValueError(f"{out} has no last.pt to resume and holds files of no prnet-train run "
+                         f"({foreign[0]}); choose another --out")
+
+
+def remove_stale(out: Path) -> None:
+    """Remove what a killed run left half-written in ``out``: its files' temporary copies
+    (``NAME.PID.tmp``, :func:`chid.files.atomic_path`). Only the writer that holds the run's lock
+    may call it."""
+    for name in RUN_FILES:
+        for stale in out.glob(f"{name}.*.tmp"):
+            stale.unlink(missing_ok=True)
 
 
 def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, device: torch.device,
@@ -310,12 +369,13 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
     """
     out = Path(cfg.out)
     last, best = out / "last.pt", out / "best.pt"
-    if out.exists() and any(out.iterdir()) and not resume:
-        raise FileExistsError(f"{out} is not empty; pass --resume to continue that run, or "
-                              f"choose another --out")
+    check_run_folder(out, resume)
+    # checked before the data loads, so that a refused resume costs nothing
+    saved = check_resume(last, cfg, procs) if resume and last.exists() else None
     distributed.barrier(procs)                    # every process has looked before rank 0 writes
     if procs.main:
         out.mkdir(parents=True, exist_ok=True)
+        remove_stale(out)
     generator = seed_everything(cfg.seed + 2 * procs.rank)
     model = PRNet(cfg.model)
     if cfg.pretrained:
@@ -330,9 +390,10 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
     scheduler = make_scheduler(cfg, optimizer, len(train_loader))
     scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda")
     rows, start, best_acc = [], 1, -1.0
-    if resume and last.exists():
-        rows, best_acc, start = restore(last, cfg, procs, model, optimizer, scheduler, scaler,
+    if saved is not None:
+        rows, best_acc, start = restore(saved, procs, model, optimizer, scheduler, scaler,
                                         generator, augment_rng)
+        del saved                                 # its tensors are in the model and optimizer now
     batch, several = per_process_batch(cfg, procs), procs.world_size > 1
     effective = {"processes": procs.world_size, "backend": procs.backend,
                  "batch_per_process": batch, "global_batch": cfg.batch_size, "lr": cfg.lr,
@@ -367,14 +428,15 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
             if val["acc"] > best_acc:
                 best_acc = val["acc"]
                 save_checkpoint(best, model, **extra)
+            write_csv(out / "metrics.csv", rows)
+            _plot_curves(rows, out / "curves.png")
+            # last: the epoch is finished once last.pt holds it (RUN_FILES)
             save_checkpoint(last, model, optimizer=optimizer.state_dict(),
                             scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
                             rng_cpu=torch.get_rng_state(), rng_loader=generator.get_state(),
                             rng_augment=augment_rng.get_state(), best_acc=best_acc,
                             **({"world_size": procs.world_size, "rng_ranks": rng_ranks}
                                if several else {}), **extra)
-            write_csv(out / "metrics.csv", rows)
-            _plot_curves(rows, out / "curves.png")
         # rank 0's history (and its files written) before anyone goes on
         rows, best_acc = distributed.from_main(procs, [rows, best_acc])
         if progress:
@@ -391,6 +453,12 @@ def main(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     """Train, writing into ``cfg.out``: last.pt, best.pt, metrics.csv, curves.png and config.json
     (``cfg``, the ``command`` line that ran it, and the effective batch and learning rate).
     Returns the best validation accuracy, the history and the trained ``model``.
+
+    With ``resume`` it continues the run that ``last.pt`` holds (:func:`check_resume` says which
+    settings may change), or starts one in a folder that has none; each file is written
+    atomically and last.pt last of each epoch (:data:`RUN_FILES`), so that a run stopped at any
+    moment resumes to the result it would have had. It takes no lock: prnet-train
+    (:func:`prnet.cli.train_main`) holds the run's :func:`chid.files.run_lock` around it.
 
     Under torchrun (WORLD_SIZE > 1 in the environment) it first joins the process group torchrun
     describes (NCCL on GPUs, each process on the GPU of its LOCAL_RANK; gloo on CPUs), unless one

@@ -50,7 +50,7 @@ def test_resume_continues_exactly(toy_file, tmp_path):
     assert resumed["history"][-1]["val_loss"] == pytest.approx(full["history"][-1]["val_loss"])
     with pytest.raises(FileExistsError, match="--resume"):
         main(_cfg(toy_file, tmp_path / "cut", epochs=3, **kw), progress=False)
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match=r"other settings \(lr: 0.003 \(started\) != 0.5 \(now\)\)"):
         main(_cfg(toy_file, tmp_path / "cut", epochs=4, lr=0.5, **kw), resume=True, progress=False)
 
 
