@@ -12,13 +12,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from chid.config import PhysicsConfig
 from chid.push import NUM_DIRECTIONS
 from chid.workspace import Workspace
 from policy.task.actions import GRASP, PUSH, Action, grasp_angle
 from policy.task.env import EnvConfig, Observation
 from policy.task.grasp import opening_px
 from policy.task.masks import (MaskConfig, contour_centres, grasp_mask, jaw_axis, object_mask,
-                               push_edge_mask, push_mask, within)
+                               push_corridor_mask, push_edge_mask, push_mask, within)
 from policy.task.nms import NMSConfig, nms_confidence, policy_nms
 from policy.task.rewards import angle_difference, scene_changed
 
@@ -87,15 +88,25 @@ class QMapPolicy(Policy):
         return (push_mask(obs.depth, self.masks, self.env.push, workspace=self.workspace)
                 if kind == PUSH else grasp_mask(obs.depth, self.masks))
 
-    def direction_mask(self, mask: np.ndarray, kind: str) -> np.ndarray:
+    def direction_mask(self, mask: np.ndarray, kind: str, depth: np.ndarray | None = None
+                       ) -> np.ndarray:
         """The actions eq. (2) chooses from: for pushes (16, S, S), ``mask`` per direction less
-        the pushes whose pusher would end within ``MaskConfig.push_edge_margin`` of the map's
-        edge (:func:`policy.task.masks.push_edge_mask`), or ``mask`` itself when that leaves none;
+        the pushes the edge guard drops (``MaskConfig.edge_guard``: "corridor", those whose
+        swept strip would carry a blob of ``depth``'s object mask within
+        ``MaskConfig.corridor_margin`` of the map's edge, :func:`policy.task.masks.push_corridor_mask`;
+        "pusher", those whose pusher would end within ``MaskConfig.push_edge_margin`` of it,
+        :func:`policy.task.masks.push_edge_mask`), or ``mask`` itself when that leaves none;
         for grasps ``mask`` itself."""
-        if kind != PUSH or self.masks.push_edge_margin <= 0:
+        guard = self.masks.edge_guard
+        if kind != PUSH or guard == "off" or (guard == "pusher" and self.masks.push_edge_margin <= 0):
             return mask
-        allowed = push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
-                                 self.workspace)
+        if guard == "corridor" and depth is not None:
+            reach = float(np.hypot(*PhysicsConfig().pusher_half_extents[:2]))   # as push_mask's band
+            allowed = push_corridor_mask(mask, object_mask(depth, self.masks), self.env.push.length,
+                                         self.masks.corridor_margin, reach, self.workspace)
+        else:
+            allowed = push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
+                                     self.workspace)
         return allowed if allowed.any() else mask
 
     def untried(self, obs: Observation, kind: str, allowed: np.ndarray) -> np.ndarray:
@@ -124,7 +135,7 @@ class QMapPolicy(Policy):
                allowed: np.ndarray | None = None) -> Action:
         """Eq. (2) on Q maps ``q`` (16, S, S) over a non-empty ``mask`` ((S, S)), less the
         :meth:`direction_mask` exclusions (``allowed``: that mask, if already computed)."""
-        allowed = self.direction_mask(mask, kind) if allowed is None else allowed
+        allowed = self.direction_mask(mask, kind, obs.depth) if allowed is None else allowed
         if not self.use_nms:
             full = np.broadcast_to(allowed, q.shape)
             d, r, c = np.unravel_index(int(np.where(full, q, -np.inf).argmax()), q.shape)
@@ -137,7 +148,7 @@ class QMapPolicy(Policy):
         mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
-        allowed = self.untried(obs, kind, self.direction_mask(mask, kind))
+        allowed = self.untried(obs, kind, self.direction_mask(mask, kind, obs.depth))
         return self.taken(self.choose(obs, kind, self.q_maps(obs, kind), mask, allowed))
 
 

@@ -80,7 +80,7 @@ class DQNPolicy(QMapPolicy):
         mask = self.action_mask(obs, kind)
         if not mask.any():
             return None
-        allowed = self.direction_mask(mask, kind)
+        allowed = self.direction_mask(mask, kind, obs.depth)
         untried = self.untried(obs, kind, allowed)
         if kind == PUSH and self.gaps is not None:
             reading = read_gaps(obs.color, obs.depth, self.gaps, self.workspace)

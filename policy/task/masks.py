@@ -36,12 +36,27 @@ class MaskConfig:
     # keeps it. 0: off. Learned Q cannot see the edge well at 64 px and learns it from rare
     # push-outs only.
     push_edge_margin: float = 0.05
+    # Not in the paper: which edge guard the Q-map policies use. "corridor" (the default):
+    # a push is kept only when every blob of the object mask that the pusher's swept strip
+    # meets, moved on by the rest of the push, stays ``corridor_margin`` inside the map
+    # (:func:`push_corridor_mask`): pushed objects ride ahead of the pusher and push others,
+    # and a footprint partly off the map is a push-out (chid's footprint rule). "pusher": the
+    # pusher's end alone, ``push_edge_margin`` inside (:func:`push_edge_mask`). "off": none.
+    # docs/experiments/corridor-guard.md chose the margin on scenes of fresh seeds.
+    edge_guard: str = "corridor"
+    corridor_margin: float = 0.01
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
             raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
-        if self.push_edge_margin < 0:
-            raise ValueError(f"push_edge_margin must be >= 0 m, got {self.push_edge_margin}")
+        if self.push_edge_margin < 0 or self.corridor_margin < 0:
+            raise ValueError(f"push_edge_margin and corridor_margin must be >= 0 m, got "
+                             f"{self.push_edge_margin} and {self.corridor_margin}")
+        if self.edge_guard not in EDGE_GUARDS:
+            raise ValueError(f"edge_guard must be one of {EDGE_GUARDS}, got {self.edge_guard!r}")
+
+
+EDGE_GUARDS = ("corridor", "pusher", "off")
 
 def to_pixels(meters: float, workspace: Workspace) -> int:
     """The nearest whole number of pixels of a distance in meters at ``workspace``'s resolution."""
@@ -90,6 +105,64 @@ def push_edge_mask(mask: np.ndarray, length_m: float, margin_m: float,
     ok_r = (end_r >= edge) & (end_r <= size - 1 - edge)
     ok_c = (end_c >= edge) & (end_c <= mask.shape[1] - 1 - edge)
     return mask[None] & ok_r[:, :, None] & ok_c[:, None, :]
+
+
+def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, margin_m: float,
+                       reach_m: float, workspace: Workspace = Workspace()) -> np.ndarray:
+    """(16, S, S) bool: ``mask`` ((S, S) push starts) for each push direction d, keeping the
+    pushes whose corridor stays on the table: the pusher's centre travels ``length_m`` from p
+    along (cos, sin)(theta_d); where it first comes within ``reach_m`` (the pusher's half
+    diagonal) of a pixel of ``objects`` (the object mask), that pixel's blob (8-connected; a
+    packed cluster is one) is carried the rest of the push, and its bounding box so moved must
+    lie ``margin_m`` inside the map on every side. A push that meets nothing is kept. Pixels
+    (row, col) of ``workspace``'s maps; lengths in m.
+
+    Objects that slide on after the pusher stops, or that a carried blob pushes in turn across
+    a gap, are left to the margin."""
+    from chid.push import NUM_DIRECTIONS, direction_angle
+
+    mask, objects = np.asarray(mask, bool), np.asarray(objects, bool)
+    rows_n, cols_n = mask.shape
+    travel = length_m / workspace.resolution
+    edge = margin_m / workspace.resolution
+    out = np.zeros((NUM_DIRECTIONS, rows_n, cols_n), bool)
+    starts = np.argwhere(mask)
+    if not starts.size:
+        return out
+    if not objects.any():
+        out[:, mask] = True
+        return out
+    count, blobs, stats, _ = cv2.connectedComponentsWithStats(objects.astype(np.uint8), connectivity=8)
+    lo_c, lo_r = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    hi_c, hi_r = lo_c + stats[:, cv2.CC_STAT_WIDTH] - 1, lo_r + stats[:, cv2.CC_STAT_HEIGHT] - 1
+    # each pixel's distance (px) to the nearest object pixel, and that pixel's blob
+    dist, nearest = cv2.distanceTransformWithLabels((~objects).astype(np.uint8), cv2.DIST_L2,
+                                                    cv2.DIST_MASK_PRECISE,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+    object_px = np.argwhere(objects)       # DIST_LABEL_PIXEL labels the object pixels 1..K in
+    order = np.argsort(np.ravel_multi_index(object_px.T, objects.shape))   # row-major order
+    blob_of_label = np.concatenate([[0], blobs[tuple(object_px[order].T)]])
+    reach = reach_m / workspace.resolution
+    # the centre's positions along the push, at most a pixel apart where the reach is small and
+    # two where it is not (a 2-px step cannot pass a blob grown by a reach of 1 px or more)
+    spacing = 2.0 if reach >= 1.0 else 1.0
+    steps = np.append(np.arange(0.0, travel, spacing), travel)
+    for d, theta in enumerate(direction_angle(np.arange(NUM_DIRECTIONS))):
+        u = np.array([np.sin(theta), np.cos(theta)])                    # (row, col) per px
+        path = starts[:, None, :] + steps[None, :, None] * u            # (N, K, 2)
+        r = np.clip(np.rint(path[..., 0]).astype(int), 0, rows_n - 1)
+        c = np.clip(np.rint(path[..., 1]).astype(int), 0, cols_n - 1)
+        hit = dist[r, c] <= reach                                       # (N, K)
+        met = hit.any(axis=1)
+        first = hit.argmax(axis=1)
+        k = np.arange(len(starts))
+        blob = blob_of_label[nearest[r[k, first], c[k, first]]]
+        shift = (travel - steps[first])[:, None] * u                     # the blob's ride
+        ok = ((lo_r[blob] + shift[:, 0] >= edge) & (hi_r[blob] + shift[:, 0] <= rows_n - 1 - edge)
+              & (lo_c[blob] + shift[:, 1] >= edge) & (hi_c[blob] + shift[:, 1] <= cols_n - 1 - edge))
+        keep = ~met | ok
+        out[d, starts[keep, 0], starts[keep, 1]] = True
+    return out
 
 
 def pusher_band_px(push: PushConfig = PushConfig(), physics: PhysicsConfig = PhysicsConfig(),

@@ -7,7 +7,7 @@ from chid.config import PhysicsConfig, PushConfig
 from chid.push import direction_angle
 from chid.workspace import Workspace
 from policy.task.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
-                               push_edge_mask, push_mask, pusher_band_px)
+                               push_corridor_mask, push_edge_mask, push_mask, pusher_band_px)
 from tests.policy.heightmaps import WS, S, heightmap
 
 
@@ -89,3 +89,29 @@ def test_push_edge_mask_keeps_pushes_whose_pusher_ends_inside_the_margin():
     np.testing.assert_array_equal(guarded[:, 112, 200], end_col <= ws.size - 1 - edge)
     assert not guarded[0, 112, 200] and guarded[8, 112, 200]     # +x out, -x back in
     assert not (guarded & ~mask[None]).any()          # never adds a start
+
+
+def test_push_corridor_mask_drops_the_pushes_that_carry_a_blob_off_the_map():
+    ws = WS
+    objects = np.zeros((ws.size, ws.size), bool)
+    objects[100:120, 190:210] = True                  # a 7 cm box 14 px from the +x edge
+    mask = np.zeros((ws.size, ws.size), bool)
+    mask[110, 175] = mask[110, 40] = mask[30, 30] = True
+    reach = 0.016                                     # the pusher's half-diagonal, 4.6 px
+    guarded = push_corridor_mask(mask, objects, 0.15, 0.01, reach, ws)
+    assert guarded.shape == (16, ws.size, ws.size) and not (guarded & ~mask[None]).any()
+    # +x from (110, 175): met at once, the box rides on 43 px less the few to reach it and ends
+    # past the edge; -x pushes away from it and meets nothing
+    assert not guarded[0, 110, 175] and guarded[8, 110, 175]
+    # pushes that meet nothing are kept whatever their direction (the box is far from (110, 40))
+    assert guarded[:, 110, 40].all() and guarded[:, 30, 30].all()
+    # the same box 40 px from the edge rides 43 - 10 px and stays 1 cm inside
+    moved = np.zeros_like(objects)
+    moved[100:120, 150:170] = True
+    start = np.zeros_like(mask)
+    start[110, 140] = True
+    carried = push_corridor_mask(start, moved, 0.15, 0.01, reach, ws)[0, 110, 140]
+    travel, first_hit = 0.15 / ws.resolution, 150 - 140 - reach / ws.resolution
+    assert carried == (169 + travel - np.floor(first_hit / 2) * 2 <= ws.size - 1 - 0.01 / ws.resolution)
+    # an empty table keeps every start
+    assert push_corridor_mask(mask, np.zeros_like(objects), 0.15, 0.01, reach, ws)[:, mask].all()
