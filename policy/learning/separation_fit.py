@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from chid.files import PartsError, atomic_path
+from chid.files import PartsError
 from policy.learning.stop_episodes import StopEpisode, stop_samples
 
 KEPT_NET = "policy-stop-kept-separation-net"     # the format of a net an interrupted fit keeps
@@ -29,9 +29,8 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
     the checkpoint records of it (history, scenes, state counts); the maps are let go here.
     ``parts``: the episodes are kept there as :func:`stop_samples` says, and the trained net as
     ``net-TAG.pt`` (then its episodes are removed); a net already there is read instead."""
-    import torch
-
     from policy.stop_config import SEPARATION_SCENES
+    from policy.nets.checkpoint import save_state
     from policy.nets.separation_net import separation_net_from_state, separation_net_state
     from prnet.checkpoint import read_plain_checkpoint
 
@@ -48,9 +47,8 @@ def train_on_episodes(env, policy, seed: int, scenes: int, objects: tuple[int, i
                             progress="SeparationNet's episodes", parts=parts, tag=tag)
     net, trained = fit_separation_net(episodes, config, seed)
     if kept is not None:
-        with atomic_path(kept) as tmp:
-            torch.save({"format": KEPT_NET, "version": 1, "net": separation_net_state(net),
-                        "trained": trained}, tmp)
+        save_state(kept, {"format": KEPT_NET, "version": 1, "net": separation_net_state(net),
+                          "trained": trained})
         for done in parts.glob(f"episode-*.{tag}.npz"):
             done.unlink()
     return net, trained

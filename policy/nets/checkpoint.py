@@ -42,8 +42,21 @@ def save_checkpoint(path: str | os.PathLike, config: TrainConfig, nets: dict, **
     state = {"format": FORMAT, "version": VERSION, "config": to_dict(config),
              "nets": {k: nets[k].state_dict() if isinstance(nets[k], torch.nn.Module) else nets[k]
                       for k in KINDS}, **extra}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    save_state(path, state)
+
+
+def save_state(path: str | os.PathLike, state: dict) -> None:
+    """``torch.save`` of the dict ``state`` to ``path``, atomically: a write that fails (a full
+    disk) raises an OSError naming ``path`` and leaves no file. torch's zip writer reports a failed
+    write as a RuntimeError ("unexpected pos") whose context is the file's OSError; that OSError
+    is raised instead."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        try:
+            torch.save(state, f)
+        except RuntimeError as e:
+            if isinstance(e.__context__, OSError):
+                raise e.__context__ from None
+            raise
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
