@@ -6,12 +6,21 @@
 ``--preset`` names a whole configuration (:data:`policy.config.TRAIN_PRESETS`): by default
 ``dqn-cpu``, the run of the shipped weights; each option given changes one field of it. Exit
 status 2 for option values that make no sense, 1 for inputs that cannot be read, an ``--out``
-that is not a new or empty folder, or a ``--resume`` with other settings, 130 when interrupted
-(chid.cli's rule); the run keeps its ``last.pt`` for ``--resume``.
+that is not a new or empty folder, another policy-train writing it, a full disk (the file named),
+or a ``--resume`` with other settings (the setting named, with both values), 130 when
+interrupted (chid.cli's rule); the run keeps its ``last.pt`` for ``--resume``.
+
+``--resume`` continues the run from ``last.pt`` with the run's own settings, but for larger
+budgets: ``--push-steps`` and ``--grasp-steps`` may change while their phase is not over (a
+finished run's last phase included), to at least the steps the phase has made
+(:func:`policy.learning.trainer.resume_refusal`); ``--threads`` and ``--no-progress`` may
+change too. The run's ``config.json`` then holds the new config, and each such resume under
+``extended``.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shlex
 import sys
@@ -22,13 +31,14 @@ import torch
 
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import from_dict, to_dict
-from chid.files import write_json
+from chid.files import LockedError, os_error_line, run_lock, write_json
 from policy.config import (DEFAULT_TRAIN_PRESET, EXPLORATION, METHODS, REWARD_SOURCES,
                            TRAIN_PRESETS, TrainConfig, train_preset)
-from policy.learning.trainer import DEFAULT_THREADS, train
+from policy.learning.trainer import DEFAULT_THREADS, resume_refusal, train
 from policy.nets.checkpoint import CheckpointError, read_checkpoint
 
 TD_TARGETS = ("max", "double")          # --target: DQNConfig.double False / True
+KEPT = "steps up to its last.pt"         # what a stopped run keeps (chid.cli.stopped_keeping)
 
 
 def get_args_parser() -> OneLineParser:
@@ -87,7 +97,12 @@ def get_args_parser() -> OneLineParser:
     p.add_argument("--no-nms", action="store_true", help="greedy actions without PolicyNMS")
     p.add_argument("--no-angle-reward", action="store_true", help="eq. (9) without -lambda dTheta")
     p.add_argument("--seed", type=int, help=f"root seed (default: the preset's, {base.seed})")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from last.pt, with its own settings but for "
+                        "--push-steps and --grasp-steps: a phase not yet over (a finished "
+                        "run's last phase too) may get a larger budget, never below the steps "
+                        "it has made; epsilon's annealing and the easy scenes then follow the "
+                        "new budget")
     p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
                    help=f"torch threads (default {DEFAULT_THREADS}, at most the machine's cores)")
     p.add_argument("--no-progress", action="store_true")
@@ -175,21 +190,11 @@ def train_main(argv=None) -> int:
     reward_weights, status = prnet_weights(prog, config)
     if status is not None:
         return status
-    out, last = args.out, args.out / "last.pt"
-    start = 0                             # the step this call starts from
+    out = args.out
     if args.resume:
-        if not last.is_file():
-            return fail(prog, f"--resume: {last} does not exist; start the run without --resume")
-        try:
-            state = read_checkpoint(last)
-            saved = from_dict(TrainConfig, state["config"])
-        except (CheckpointError, ValueError, TypeError) as e:
-            return fail(prog, f"--resume: {e}")
-        if saved != config:
-            differ = [k for k, v in to_dict(config).items() if to_dict(saved)[k] != v]
-            return fail(prog, f"--resume: the run in {out} was started with other settings "
-                              f"({', '.join(differ)}); repeat its command line with --resume")
-        start = state["run"]["step"]
+        if not (out / "last.pt").is_file():
+            return fail(prog, f"--resume: {out / 'last.pt'} does not exist; start the run "
+                              f"without --resume")
     else:
         try:                              # the run folder's parents, as runs/ in a new checkout
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -198,13 +203,40 @@ def train_main(argv=None) -> int:
         problem = check_out("--out", out, "folder")
         if problem:
             return fail(prog, problem + (" or continue it with --resume" if out.is_dir() else ""))
-        try:
+    try:
+        with run_lock(out, prog):
+            return train_run(prog, argv, args, config, reward_weights)
+    except LockedError as e:
+        return fail(prog, str(e))
+    except OSError as e:                  # the lock file beside --out cannot be made
+        return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
+
+
+def train_run(prog: str, argv: list[str], args, config: TrainConfig, reward_weights) -> int:
+    """policy-train once --out is checked and locked: start or continue the run, train, and say
+    how it ended (the module docstring's exit status)."""
+    out, last = args.out, args.out / "last.pt"
+    start = 0                             # the step this call starts from
+    try:
+        if args.resume:
+            try:
+                state = read_checkpoint(last)
+                saved = from_dict(TrainConfig, state["config"])
+            except (CheckpointError, ValueError, TypeError) as e:
+                return fail(prog, f"--resume: {e}")
+            refusal = resume_refusal(saved, state["run"], config)
+            if refusal:
+                return fail(prog, f"--resume: the run in {out} {refusal}")
+            start = state["run"]["step"]
+            if saved != config:           # a larger budget: config.json says so
+                extend_record(out, config, shlex.join([prog, *argv]), start)
+        else:
             out.mkdir(exist_ok=True)
             write_json(out / "config.json", {"command": shlex.join([prog, *argv]),
                                              "config": to_dict(config),
                                              "prnet_weights": reward_weights})
-        except OSError as e:
-            return fail(prog, f"cannot write to --out {out}: {e.strerror or e}")
+    except OSError as e:                  # a full disk: a new run's folder is removed
+        return stopped_keeping(prog, out, "last.pt", os_error_line(e), what=KEPT)
     if not os.access(out, os.W_OK):
         return fail(prog, f"cannot write to --out {out}: permission denied")
     torch.set_num_threads(args.threads)
@@ -212,14 +244,28 @@ def train_main(argv=None) -> int:
     try:
         state = train(config, out, resume=args.resume, progress=not args.no_progress).state
     except KeyboardInterrupt:
-        return stopped_keeping(prog, out, "last.pt")
-    except OSError as e:
-        return stopped_keeping(prog, out, "last.pt", f"cannot write to --out {out}: "
-                                                     f"{e.strerror or e}")
+        return stopped_keeping(prog, out, "last.pt", what=KEPT)
+    except OSError as e:                  # a full disk: the last finished last.pt stays
+        return stopped_keeping(prog, out, "last.pt", os_error_line(e), what=KEPT)
     best = ", ".join(f"{k} {v:.3f}" for k, v in state.best.items())
     print(closing_line(state.step - start, "steps", time.perf_counter() - t0, out,
                        f"best held-out scores {best}"), file=sys.stderr)
     return 0
+
+
+def extend_record(out: Path, config: TrainConfig, command: str, step: int) -> None:
+    """The run's config.json with the larger budgets of ``config``, and this resume's command
+    line and first step appended to its ``extended`` list."""
+    path = out / "config.json"
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):        # a run started by policy.learning.trainer.train
+        record = {"command": None}
+    if not isinstance(record, dict):
+        record = {"command": None}
+    record["config"] = to_dict(config)
+    record["extended"] = [*record.get("extended", []), {"command": command, "step": step}]
+    write_json(path, record)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,15 @@ exponential moving average of its weights, written with ``last.pt``). Checkpoint
 buffer of the current phase (saved, not refilled), the counters, the metrics rows and the numpy
 and torch RNG states. A run killed between two checkpoints repeats the episodes after the last
 one: episodes start from seeded scenes, so the resumed run is the uninterrupted one.
+
+A resumed run may take larger budgets (``push_steps``, ``grasp_steps``; :func:`resume_refusal`
+says when it may not): the phase it stopped in goes on to the new budget, and a later phase
+trains to its own. A finished run's ``last.pt`` keeps its last phase's replay for this. A phase
+that is over cannot grow (its replay was let go when the next one began), nor can a budget fall
+below the steps its phase has made. What depends on a phase's budget (epsilon annealed over it,
+the easy scenes of its first ``easy_share``) follows the new budget from the step the run
+continues at, and the episode the old budget cut short stays short: an extended run equals one
+with the larger budget from the start where neither applies.
 """
 from __future__ import annotations
 
@@ -40,7 +49,8 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from chid.files import atomic_path, write_csv
+from chid.config import from_dict, to_dict
+from chid.files import atomic_path, first_difference, write_csv
 from policy.task.actions import GRASP, PUSH, Action, action_angle
 from policy.agents.learned import DQNPolicy
 from policy.agents.scripted import SeparationHeuristic
@@ -69,7 +79,10 @@ class RunState:
     """Everything of a run that changes while it trains (what last.pt restores)."""
 
     step: int = 0                  # environment steps (= training steps) over both phases
-    phase: int = 0                 # index into KINDS: 0 Action-PNet, 1 Action-GNet
+    # index into KINDS: 0 Action-PNet, 1 Action-GNet; a finished run stays at its last phase
+    # with steps, its replay kept, for a resume with a larger budget (2: finished by a version
+    # that let the replay go)
+    phase: int = 0
     phase_step: int = 0
     episode: int = 0               # episodes started, both phases: the training scene index
     updates: dict = field(default_factory=lambda: {k: 0 for k in KINDS})
@@ -83,6 +96,38 @@ class RunState:
 
 def phase_steps(config: TrainConfig, kind: str) -> int:
     return config.preset.dqn.push_steps if kind == PUSH else config.preset.dqn.grasp_steps
+
+
+BUDGETS = {PUSH: "push_steps", GRASP: "grasp_steps"}    # the settings a resume may change
+
+
+def resume_refusal(saved: TrainConfig, run: dict, config: TrainConfig) -> str | None:
+    """Why the run whose ``last.pt`` holds ``saved`` and the counters ``run`` cannot go on as
+    ``config``, as words that follow "the run in OUT"; None when it can (the module docstring):
+    the settings are the run's, but for the budget of a phase not yet over, at least the steps
+    that phase has made."""
+    def budgets_apart(c: TrainConfig) -> dict:
+        d = to_dict(c)
+        d["preset"]["dqn"] = {k: v for k, v in d["preset"]["dqn"].items()
+                              if k not in BUDGETS.values()}
+        return d
+
+    differs = first_difference(budgets_apart(saved), budgets_apart(config))
+    if differs:
+        return (f"was started with other settings ({differs}); repeat its command line with "
+                f"--resume (only --push-steps and --grasp-steps may change)")
+    for k, kind in enumerate(KINDS):
+        before, now = phase_steps(saved, kind), phase_steps(config, kind)
+        flag = f"--{BUDGETS[kind].replace('_', '-')}"
+        if now == before:
+            continue
+        if k < run["phase"]:
+            return (f"cannot take {flag} {now}: its {kind} phase is over ({before} steps) and "
+                    f"cannot grow, as its replay was let go when the next phase began")
+        made = run["phase_step"] if k == run["phase"] else 0
+        if now < made:
+            return f"cannot take {flag} {now}: its {kind} phase has made {made} steps"
+    return None
 
 
 class Trainer:
@@ -325,7 +370,12 @@ class Trainer:
                         {k: self.best_nets.get(k, self.nets[k]) for k in KINDS})
 
     def restore(self, state: dict) -> None:
-        """Continue from a full checkpoint dict (:meth:`save`)."""
+        """Continue from a full checkpoint dict (:meth:`save`), under this trainer's config
+        (the run's own, or larger budgets: :func:`resume_refusal`; ValueError otherwise)."""
+        refusal = resume_refusal(from_dict(TrainConfig, state["config"]), state["run"],
+                                 self.config)
+        if refusal:
+            raise ValueError(f"the run in {self.out} {refusal}")
         for k in KINDS:
             self.nets[k].load_state_dict(state["nets"][k])
             self.targets[k].load_state_dict(state["targets"][k])
@@ -365,6 +415,8 @@ class Trainer:
             while s.phase < len(KINDS):
                 kind = KINDS[s.phase]
                 if s.phase_step >= phase_steps(cfg, kind):
+                    if not any(phase_steps(cfg, k) for k in KINDS[s.phase + 1:]):
+                        break           # done: the last phase keeps its replay and count
                     s.phase, s.phase_step = s.phase + 1, 0
                     self.replay = PrioritizedReplay(cfg.preset.replay)   # one buffer per net
                     continue

@@ -82,7 +82,7 @@ def test_a_short_training_run_ends_to_end_and_its_td_error_falls(tmp_path, one_t
     out = tmp_path / "run"
     config = tiny(8, 4)
     state = train(config, out, progress=False).state
-    assert state.step == 12 and state.phase == 2
+    assert state.step == 12 and state.phase == 1 and state.phase_step == 4   # kept: the grasp phase
     assert state.updates == {PUSH: 8 - first, GRASP: 4 - first}     # a replay per phase
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "curves.png", "last.pt", "metrics.csv"]
     rows = state.rows
@@ -355,7 +355,7 @@ def test_cli_runs_writes_its_files_and_resume_checks_the_settings(tmp_path, caps
     assert config.eval_objects == 3 and config.after_separation == 2
     assert config.preset.dqn.push_steps == 4 and written["command"].startswith("policy-train --out")
     assert train_main(argv[:-1] + ["--seed", "5", "--resume"]) == 1
-    assert "other settings (seed)" in capsys.readouterr().err
+    assert "other settings (seed: 0 (started) != 5 (now))" in capsys.readouterr().err
     assert train_main(argv + ["--resume"]) == 0          # finished: nothing left to do
     assert capsys.readouterr().err.startswith("0 steps in ")
 
