@@ -235,6 +235,8 @@ def read_document(path: str | os.PathLike) -> tuple[dict, str]:
         doc = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_unique_keys)
     except ValueError as e:                 # JSONDecodeError, NaN / Infinity, a repeated key
         raise ScenesFileError(f"{path}: not valid JSON: {e}") from None
+    except RecursionError:                  # nested deeper than the parser goes
+        raise ScenesFileError(f"{path}: not a scene file: JSON nested too deeply") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise ScenesFileError(f"{path}: not a benchmark scene file (format {found!r}, expected "
@@ -285,12 +287,16 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
     path = Path(path)
     doc, sha256 = read_document(path)
     manifest = doc.get("catalogue")
-    if manifest is not None:
-        manifest = str((path.parent / manifest).resolve())
     try:
+        if manifest is not None:
+            manifest = str((path.parent / manifest).resolve())
         catalogue = load_catalogue(manifest)
     except ManifestError as e:
         raise ScenesFileError(f"{path}: catalogue: {e}") from None
+    except (OSError, ValueError, RecursionError) as e:  # a folder, a NUL byte: no manifest read
+        reason = (getattr(e, "strerror", None) or str(e) or type(e).__name__).splitlines()[0]
+        raise ScenesFileError(f"{path}: catalogue: {doc['catalogue']!r} is not a manifest file "
+                              f"({reason[:1].lower() + reason[1:]})") from None
     scenes, names = [], set()
     for i, s in enumerate(doc["scenes"]):
         if s["name"] in names:
