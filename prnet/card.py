@@ -19,6 +19,8 @@ from chid.config import from_dict
 from chid.files import markdown_table, write_text
 
 METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
+# The entries of prnet-eval's metrics.json that a model card reads.
+CARD_FIELDS = ("data", "n", *METRICS, "reversal_pairs", "ece_bins", "confusion", "breakdown")
 
 
 def _defined(v) -> bool:

@@ -1,13 +1,14 @@
 """Checkpoints that rebuild their model alone and never execute code when loaded.
 
 A checkpoint is a plain dict of tensors and JSON-like values saved with ``torch.save`` and read
-with ``torch.load(weights_only=True)``: a pickle that asks to run code is refused. It is written
-atomically, through a Python file object (:func:`save_plain_checkpoint`), so that a full disk is
-an OSError naming the file (``torch.save`` to a path reports it as a RuntimeError of its zip
-writer) and no half-written file is left.
+with ``torch.load(weights_only=True)``: a pickle that asks to run code is refused. It is built in
+memory and written atomically with plain I/O (:func:`save_plain_checkpoint`), so that a full disk
+is an OSError naming the file (torch's zip writer reports it as a RuntimeError, "unexpected
+pos") and no half-written file is left.
 """
 from __future__ import annotations
 
+import io
 import os
 import pickle
 
@@ -40,12 +41,14 @@ def save_plain_checkpoint(path: str | os.PathLike, state: dict) -> None:
     a write that fails (a full disk) raises an OSError naming ``path`` and leaves no file. Shared
     by every checkpoint format of the toolkit.
 
-    ``torch.save`` goes to an open file, not to a path: given a path, torch's zip writer reports a
-    failed write as a RuntimeError ("unexpected pos"), given a file the OSError comes through. The
-    file's bytes are the same either way but for the archive's folder name inside the zip, which
-    a path names after the file (here the temporary one) and a file object "archive"."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        torch.save(state, f)
+    ``torch.save`` writes into memory and one plain write puts the bytes on disk: torch's zip
+    writer, given a path or a file, turns a short write into a RuntimeError ("unexpected pos")
+    that hides the full disk. The bytes are those ``torch.save`` writes to a path but for the
+    name of the archive's folder inside the zip: "archive" here, the file's name there."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def read_plain_checkpoint(path: str | os.PathLike, fmt: str, version: int, what: str,

@@ -238,8 +238,10 @@ def train_main(argv=None) -> int:
             main(cfg, resume=args.resume, progress=not args.quiet, command=command)
     except KeyboardInterrupt:
         return _stopped(prog, out, made)
-    except OSError as e:                               # a full disk: finished epochs are kept
-        return _stopped(prog, out, made, where + _error_line(e))
+    except OSError as e:
+        if e.errno is None:                            # a refusal: a folder that is not empty
+            return fail(prog, where + str(e))
+        return _stopped(prog, out, made, where + _error_line(e))   # a full disk: epochs kept
     except (RuntimeError, ValueError) as e:   # LockedError; SchemaError, CheckpointError
         return fail(prog, where + str(e))
     return 0
@@ -413,6 +415,17 @@ def _eval_run(metrics_path: Path, metrics: dict) -> tuple[str, str | None]:
                            str(metrics_path.parent)]), None
 
 
+def _not_eval_metrics(metrics, card: bool) -> str | None:
+    """What a metrics.json lacks for prnet-export (a JSON object; with a ``card``, every entry the
+    model card reads, :data:`prnet.card.CARD_FIELDS`); None when it lacks nothing."""
+    from prnet.card import CARD_FIELDS
+
+    if not isinstance(metrics, dict):
+        return f"it holds a JSON {type(metrics).__name__}, not an object"
+    missing = [k for k in CARD_FIELDS if k not in metrics] if card else []
+    return f"it has no {missing[0]!r}, which the model card reads" if missing else None
+
+
 def export_main(argv=None) -> int:
     """prnet-export: the shipped file (and, with --card, its model card)."""
     from prnet.checkpoint import read_checkpoint
@@ -426,6 +439,9 @@ def export_main(argv=None) -> int:
             return fail(prog, problem)
     try:
         metrics = json.loads(Path(args.metrics).read_text())
+        missing = _not_eval_metrics(metrics, card=bool(args.card))
+        if missing:
+            return fail(prog, f"{args.metrics} is not a prnet-eval metrics.json: {missing}")
         state = read_checkpoint(args.checkpoint)
         with tempfile.TemporaryDirectory() as tmp:
             check = export(args.checkpoint, args.out, metrics, make_check_file(tmp))

@@ -241,6 +241,10 @@ def staged(out: Path) -> Iterator[Path]:
         out.mkdir(exist_ok=True)
         for path in sorted(tmp.iterdir()):
             os.replace(path, out / path.name)
+    except OSError as e:       # a full disk: named by the file in out, not by its staged copy
+        if e.filename is not None and Path(e.filename).parent == tmp:
+            raise OSError(e.errno, e.strerror, os.fspath(out / Path(e.filename).name)) from e
+        raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -299,9 +299,9 @@ def check_resume(last: Path, cfg: TrainConfig, procs: Processes) -> dict:
                               f"the same ones (only --epochs and --workers may change)")
     if cfg.epochs != saved.epochs and cfg.schedule == "cosine":
         raise CheckpointError(f"{last} was trained with other settings "
-                              f"({first_difference(saved.epochs, cfg.epochs, 'epochs')}); its "
-                              f"cosine schedule decays over its {saved.epochs} epochs, so only a "
-                              f"run with --schedule constant can change them")
+                              f"({first_difference(saved.epochs, cfg.epochs, 'epochs')}); a "
+                              f"cosine schedule decays over the epochs a run started with, so "
+                              f"only a run with --schedule constant can change them")
     if cfg.epochs < done:
         raise CheckpointError(f"{last} has finished {done} epochs; --epochs {cfg.epochs} would "
                               f"end before them (give at least {done})")
