@@ -165,6 +165,11 @@ def write_image(path: Path, buffer: io.BytesIO) -> None:
 
 
 def write_pairs(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
+    write_image(path, pairs_image(arrays, config, catalogue_names, attrs))
+
+
+def pairs_image(arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> io.BytesIO:
+    """The HDF5 file of the pairs ``arrays``, built in memory (:func:`write_image` writes it)."""
     n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
     buffer = io.BytesIO()
     with schema.create_file(
@@ -174,7 +179,7 @@ def write_pairs(path: Path, arrays: dict, config: GenerateConfig, catalogue_name
             extra_attrs=attrs) as f:
         for name, a in arrays.items():
             f[name][...] = a
-    write_image(path, buffer)
+    return buffer
 
 
 def shard_path(directory: Path, index: int) -> Path:

@@ -43,7 +43,7 @@ from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
 from chid.files import atomic_path, part_path, read_parts
-from chid.generate import scene_id, write_pairs
+from chid.generate import pairs_image, scene_id, write_image
 from chid.separation import push_label
 from policy.task.actions import PUSH
 from policy.agents.registry import SCRIPTED, make_policy
@@ -294,7 +294,8 @@ def record(config: RecordConfig, workers: int = 1, progress: bool = True,
 
 def write_record(path, arrays: dict, stats: RecordStats, config: RecordConfig,
                  command: str | None = None) -> GenerateConfig:
-    """Write the pairs as a CHID file at ``path`` (atomic, with checksums); return its config."""
+    """Write the pairs as a CHID file at ``path`` (atomic, with checksums); return its config.
+    A failed write (a full disk) raises an OSError naming ``path`` and leaves no file."""
     from chid.catalogue import load_catalogue
     from chid.config import PhysicsConfig
     from chid.workspace import Workspace
@@ -304,7 +305,9 @@ def write_record(path, arrays: dict, stats: RecordStats, config: RecordConfig,
     attrs = {"stats": json.dumps(dataclasses.asdict(stats)),
              schema.SOFTWARE_ATTR: json.dumps(schema.software_versions()),
              RECORD_ATTR: json.dumps({"command": command, "config": to_dict(config)}, sort_keys=True)}
-    with atomic_path(Path(path)) as tmp:
-        write_pairs(tmp, arrays, gen, load_catalogue(gen.catalogue).names, attrs)
-        schema.add_checksums(tmp)
+    # built in memory with its checksums, then written with plain I/O: a full disk is an
+    # OSError naming the file (chid.generate.write_image), never an HDF5 write that fails
+    image = pairs_image(arrays, gen, load_catalogue(gen.catalogue).names, attrs)
+    schema.add_checksums(image)
+    write_image(Path(path), image)
     return gen
