@@ -4,9 +4,10 @@ files written by :mod:`policy.evaluation.report`.
 
     policy-eval --policy NAME [--objects MIN MAX] [--scenes-per-n K | --scenes FILE] --out DIR
 
-Exit status 2 for option values that make no sense, 1 for inputs that cannot be read or an
-output that exists or cannot be written, 130 when interrupted (chid.cli's rule); an interrupted
-or failing run keeps its finished episodes in ``DIR.parts`` for ``--resume``.
+Exit status 2 for option values that make no sense, 1 for inputs that cannot be read, an
+output that exists or cannot be written (a full disk: the file named), or another policy-eval
+writing the same ``--out``, 130 when interrupted (chid.cli's rule); an interrupted or failing
+run keeps its finished episodes in ``DIR.parts`` for ``--resume``.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from pathlib import Path
 
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import field_default, to_dict
-from chid.files import PartsError, resume_parts
+from chid.files import LockedError, PartsError, os_error_line, resume_parts, run_lock
+from policy.cli import folder_error_line
 from policy.evaluation.protocol import STOPS, EvalConfig, config_for_scenes
 from policy.evaluation.report import results_table, results_title, write_results
 from policy.agents.registry import NAMES, agent_class
@@ -61,7 +63,7 @@ def get_args_parser() -> OneLineParser:
                    "separation check (oracle), the policy (learned: for dqn its checkpoint's "
                    "stop), for dqn the gaps it reads in the state maps (gaps, "
                    "policy.task.gaps) or its push Q threshold even where the checkpoint has a "
-                   "SeparationNet (q); default: learned for learned policies (dqn), oracle for "
+                   "SeparationNet (q); default: gaps for learned policies (dqn), oracle for "
                    "the scripted ones")
     p.add_argument("--workers", type=int, help="processes of the local backend (default 1)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -120,7 +122,7 @@ def eval_main(argv=None) -> int:
                             seed=args.seed,
                             max_pushes=args.max_pushes, grasps_per_object=args.grasps_per_object,
                             reward=args.reward, prnet=args.prnet, checkpoint=args.checkpoint,
-                            stop=args.stop or ("learned" if learned else "oracle"))
+                            stop=args.stop or ("gaps" if learned else "oracle"))
     except ValueError as e:
         return usage_error(prog, str(e))
     for flag, path in (("--prnet", args.prnet), ("--checkpoint", args.checkpoint)):
@@ -161,9 +163,27 @@ def eval_main(argv=None) -> int:
             return fail(prog, str(e))
         backend, ran_on = RayTasks(address=args.address), "on the Ray cluster"
     try:
-        parts = resume_parts(args.out, {"config": to_dict(config), **provenance}, args.resume)
-    except (PartsError, OSError) as e:
+        with run_lock(args.out, prog):
+            return evaluate_run(prog, argv, args, config, scenes, provenance, backend, ran_on)
+    except LockedError as e:
         return fail(prog, str(e))
+    except OSError as e:                         # the lock file beside --out cannot be made
+        return fail(prog, os_error_line(e))
+
+
+def evaluate_run(prog: str, argv: list[str], args, config: EvalConfig, scenes, provenance: dict,
+                 backend, ran_on: str) -> int:
+    """policy-eval once its arguments are checked and --out is locked: play the episodes not
+    kept in OUT.parts, write the results, and say how it ended (the module docstring)."""
+    from chid.ray_tasks import ClusterError
+
+    save = args.save_scenes
+    try:
+        parts = resume_parts(args.out, {"config": to_dict(config), **provenance}, args.resume)
+    except PartsError as e:
+        return fail(prog, str(e))
+    except OSError as e:
+        return fail(prog, os_error_line(e))
     try:
         kept = kept_episodes(parts, episode_plan(config, scenes))
     except ValueError as e:
@@ -180,21 +200,23 @@ def eval_main(argv=None) -> int:
     except ScenesFileError as e:                 # a scene the simulator finds invalid once settled
         shutil.rmtree(parts, ignore_errors=True)   # it fails again: nothing to resume
         return fail(prog, f"--scenes {e}")
-    except (ClusterError, OSError) as e:         # no cluster at --address, a task Ray gave up
-        return stopped_keeping(prog, parts, "episode-*.json", str(e))   # on, a disk error
+    except ClusterError as e:                    # no cluster at --address, a task Ray gave up on
+        return stopped_keeping(prog, parts, "episode-*.json", str(e))
+    except OSError as e:                         # a full disk
+        return stopped_keeping(prog, parts, "episode-*.json", os_error_line(e))
     rows = [row for row, _ in results]
     if save is not None:
         try:
             write_scenes(save, [scene for _, scene in results], config.env.catalogue)
         except OSError as e:
-            return fail(prog, f"cannot write --save-scenes {save}: {e}")
+            return stopped_keeping(prog, parts, "episode-*.json",
+                                   f"--save-scenes: {os_error_line(e)}")
     try:
         summary = write_results(rows, args.out, config, shlex.join([prog, *argv]), provenance)
     except OSError as e:
         if save is not None:
             save.unlink(missing_ok=True)         # no half of the run's output stays behind
-        return stopped_keeping(prog, parts, "episode-*.json",
-                               f"cannot write the results to {args.out}: {e}")
+        return stopped_keeping(prog, parts, "episode-*.json", folder_error_line(e, args.out))
     shutil.rmtree(parts)
     wall = time.perf_counter() - t0
     print(results_title(config) + "\n\n" + results_table(summary), end="")

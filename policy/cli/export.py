@@ -6,7 +6,8 @@ their model card (:mod:`policy.release.shipped`, :mod:`policy.release.card`).
 The last step of the chain that makes the shipped policy (data_cards/dqn-cpu.md). Without
 ``--out`` it writes the package's own ``policy/nets/weights/dqn-cpu.pt``. Exit status 1 for a
 checkpoint, run or evaluation folder that cannot be read, or an output that cannot be written
-(chid.cli's rule).
+(a full disk: the file named) (chid.cli's rule). Each file is written whole or not at all: a
+failed write leaves the one before it.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from chid.cli import OneLineParser, check_out, closing_line, fail
 from chid.config import to_dict
+from chid.files import os_error_line
 from policy.nets.checkpoint import SHIPPED, SHIPPED_NAME, load_nets, load_separation
 from policy.release.shipped import export, write_card
 
@@ -52,7 +54,9 @@ def export_main(argv=None) -> int:
         export(args.checkpoint, args.out, args.run, args.eval)
         if args.card:
             write_card(args.out, args.card, args.run, shlex.join([prog, *argv]))
-    except (OSError, ValueError) as e:        # CheckpointError is a ValueError
+    except OSError as e:                      # a full disk
+        return fail(prog, os_error_line(e))
+    except ValueError as e:                   # CheckpointError is a ValueError
         return fail(prog, str(e))
     config, separation = load_nets(args.out)[0], load_separation(args.out)
     stop = (f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None

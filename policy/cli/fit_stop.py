@@ -7,9 +7,10 @@ Its defaults fit the shipped policy's stop (:class:`policy.stop_config.StopFitCo
 contact head, trained on the policy's greedy push episodes without every third training kind and
 with 30 randomised kinds, its threshold fitted on scenes of the held-out kinds over the push
 phase's last 3 states. ``--stop q`` fits the paper's stop on Action-PNet's Q instead. Exit status
-2 for option values that make no sense, 1 for a checkpoint that cannot be read or an ``--out``
-that exists or cannot be written, 130 when interrupted (chid.cli's rule); an interrupted or
-failing fit keeps its finished episodes and trained nets in ``OUT.parts`` for ``--resume``.
+2 for option values that make no sense, 1 for a checkpoint that cannot be read, an ``--out``
+that exists or cannot be written (a full disk: the file named), or another policy-fit-stop
+writing the same ``--out``, 130 when interrupted (chid.cli's rule); an interrupted or failing
+fit keeps its finished episodes and trained nets in ``OUT.parts`` for ``--resume``.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from pathlib import Path
 
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import to_dict
-from chid.files import resume_parts
+from chid.files import LockedError, os_error_line, resume_parts, run_lock
 from policy.stop_config import STOP_STATISTICS, StopFitConfig
 
 KEPT = ("episode-*.npz", "net-*.pt")     # what an interrupted fit keeps in OUT.parts
@@ -121,9 +122,6 @@ def config_from_args(args) -> StopFitConfig:
 
 def fit_stop_main(argv=None) -> int:
     """policy-fit-stop; the exit status (the module docstring)."""
-    from chid.card import file_sha256
-    from policy.learning.stop_fit import calibrate
-
     prog = "policy-fit-stop"
     argv = sys.argv[1:] if argv is None else list(argv)
     args = get_args_parser().parse_args(argv)
@@ -142,6 +140,23 @@ def fit_stop_main(argv=None) -> int:
     for flag, path in (("--checkpoint", args.checkpoint), ("--push-net", args.push_net)):
         if path is not None and not Path(path).is_file():
             return fail(prog, f"{flag} {path}: no such checkpoint")
+    try:
+        with run_lock(out, prog):
+            return fit_run(prog, argv, args, config, png)
+    except LockedError as e:
+        return fail(prog, str(e))
+    except OSError as e:                      # the lock file beside --out cannot be made
+        return fail(prog, os_error_line(e))
+
+
+def fit_run(prog: str, argv: list[str], args, config: StopFitConfig, png: Path) -> int:
+    """policy-fit-stop once its arguments are checked and --out is locked: play and train what
+    OUT.parts does not keep, write the checkpoint, and say how it ended (the module
+    docstring)."""
+    from chid.card import file_sha256
+    from policy.learning.stop_fit import calibrate
+
+    out = args.out
     # the job OUT.parts belongs to: its config, its inputs and their bytes
     plan = {"config": to_dict(config), "checkpoint": args.checkpoint, "push_net": args.push_net}
     try:
@@ -149,7 +164,9 @@ def fit_stop_main(argv=None) -> int:
         if args.push_net is not None:
             plan["push_net_sha256"] = file_sha256(args.push_net)
         parts = resume_parts(out, plan, args.resume)
-    except (OSError, ValueError) as e:        # PartsError is a ValueError
+    except OSError as e:
+        return fail(prog, os_error_line(e))
+    except ValueError as e:                   # PartsError is a ValueError
         return fail(prog, str(e))
     if args.resume:
         print(f"{prog}: resuming {out}: {sum(1 for g in KEPT for _ in parts.glob(g))} finished "
@@ -157,12 +174,18 @@ def fit_stop_main(argv=None) -> int:
     command = shlex.join([prog, *(a for a in argv if a != "--resume")])
     t0 = time.perf_counter()
     try:
-        fit = calibrate(args.checkpoint, out, config, png, command=command,
-                        push_net=args.push_net, parts=parts)
+        try:
+            fit = calibrate(args.checkpoint, out, config, png, command=command,
+                            push_net=args.push_net, parts=parts)
+        except BaseException:
+            out.unlink(missing_ok=True)       # written before its plot: no half of the output
+            raise
     except KeyboardInterrupt:
-        return stopped_keeping(prog, parts, KEPT)
-    except (OSError, ValueError) as e:        # CheckpointError is a ValueError
-        return stopped_keeping(prog, parts, KEPT, str(e))
+        return stopped_keeping(prog, parts, KEPT, what="episodes and nets")
+    except OSError as e:                      # a full disk
+        return stopped_keeping(prog, parts, KEPT, os_error_line(e), what="episodes and nets")
+    except ValueError as e:                   # CheckpointError is a ValueError
+        return stopped_keeping(prog, parts, KEPT, str(e), what="episodes and nets")
     shutil.rmtree(parts)
     rule = (f"q < {fit['threshold']:.4f}" if fit["statistic"] == "q"
             else f"p(separated) >= {1 - fit['threshold']:.4f}"

@@ -4,9 +4,10 @@ CHID file (:mod:`policy.evaluation.record`) for ``prnet-eval --data FILE``'s on-
     policy-record --out FILE [--policy NAME ...] [--objects MIN MAX] [--scenes-per-n K]
 
 Exit status 2 for option values that make no sense, 1 for an output that exists or cannot be
-written, an unfinished run that cannot be resumed, or episodes that record nothing, 130 when
-interrupted (chid.cli's rule); an interrupted or failing run keeps its finished episodes in
-``FILE.parts`` for ``--resume``.
+written (a full disk: the file named), another policy-record writing the same ``--out``, an
+unfinished run that cannot be resumed, or episodes that record nothing, 130 when interrupted
+(chid.cli's rule); an interrupted or failing run keeps its finished episodes in ``FILE.parts``
+for ``--resume``.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import field_default, to_dict
-from chid.files import resume_parts
+from chid.files import LockedError, os_error_line, resume_parts, run_lock
 from policy.agents.registry import SCRIPTED
 from policy.evaluation.record import RecordConfig, kept_episodes, record, write_record
 
@@ -66,9 +67,23 @@ def record_main(argv=None) -> int:
     if problem:
         return fail(prog, problem)
     try:
+        with run_lock(args.out, prog):
+            return record_run(prog, argv, args, config)
+    except LockedError as e:
+        return fail(prog, str(e))
+    except OSError as e:                         # the lock file beside --out cannot be made
+        return fail(prog, os_error_line(e))
+
+
+def record_run(prog: str, argv: list[str], args, config: RecordConfig) -> int:
+    """policy-record once its arguments are checked and --out is locked: record the episodes not
+    kept in OUT.parts, write the file, and say how it ended (the module docstring)."""
+    try:
         parts = resume_parts(args.out, {"config": to_dict(config)}, args.resume)
         kept = kept_episodes(parts, len(config.episodes()))
-    except (OSError, ValueError) as e:           # PartsError is a ValueError
+    except OSError as e:
+        return fail(prog, os_error_line(e))
+    except ValueError as e:                      # PartsError is a ValueError
         return fail(prog, str(e))
     if kept:
         print(f"{prog}: resuming {args.out}: {len(kept)} finished episodes kept in {parts}",
@@ -83,8 +98,8 @@ def record_main(argv=None) -> int:
     except RuntimeError as e:                    # nothing to record: the same again on a rerun
         shutil.rmtree(parts, ignore_errors=True)
         return fail(prog, str(e))
-    except OSError as e:
-        return stopped_keeping(prog, parts, "episode-*.npz", str(e))
+    except OSError as e:                         # a full disk
+        return stopped_keeping(prog, parts, "episode-*.npz", os_error_line(e))
     shutil.rmtree(parts)
     print(closing_line(stats.pairs, "pairs", time.perf_counter() - t0, args.out,
                        f"{stats.separations} separations from {stats.episodes} episodes of "

@@ -4,7 +4,8 @@ curves (Figs. 9-10) from ``policy-train`` runs (the files: :mod:`policy.evaluati
     policy-results EVAL_DIR[=LABEL] ... [--curves TRAIN_DIR[=LABEL] ...] --out DIR
 
 Exit status 2 for arguments that make no sense, 1 for a folder that is not such a run or an
-output that exists or cannot be written (chid.cli's rule); a failure leaves nothing behind.
+output that exists or cannot be written (a full disk: the file named) (chid.cli's rule); a
+failure leaves nothing behind.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 from chid.cli import OneLineParser, check_out, closing_line, fail, usage_error
+from policy.cli import folder_error_line
 from policy.evaluation.curves import CURVE_WINDOW, curves_markdown
 from policy.evaluation.results import read_sources, write_outputs
 from policy.evaluation.run_folders import ResultsError, split_label
@@ -59,8 +61,8 @@ def results_main(argv=None) -> int:
         return fail(prog, str(e))
     try:
         write_outputs(args.out, evals, trains, args.window)
-    except OSError as e:
-        return fail(prog, f"cannot write the results to {args.out}: {e.strerror or e}")
+    except OSError as e:                     # a full disk
+        return fail(prog, folder_error_line(e, args.out))
     if evals:
         print(tables_markdown(evals), end="")
     if trains:
