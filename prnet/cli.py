@@ -231,7 +231,9 @@ def train_main(argv=None) -> int:
     except (OSError, ValueError) as e:                 # SchemaError
         return refuse(str(e), FAILURE)
     out = Path(cfg.out)
-    made = procs.main and (not out.is_dir() or not any(out.iterdir()))    # by this run: ours
+    if out.exists() and not out.is_dir():
+        return refuse(f"--out {out} is a file; give a folder", FAILURE)
+    made = procs.main and (not out.exists() or not any(out.iterdir()))    # by this run: ours
     where = f"rank {procs.rank} of {procs.world_size}: " if procs.world_size > 1 else ""
     try:
         with _writing(out, prog, procs.main):

@@ -68,9 +68,11 @@ def assert_same_run(a: Path, b: Path) -> None:
         assert all(torch.equal(x["model"][k], y["model"][k]) for k in x["model"]), name
         assert _history(x["history"]) == _history(y["history"]), name
     x, y = read_checkpoint(a / "last.pt")["optimizer"], read_checkpoint(b / "last.pt")["optimizer"]
-    assert all(torch.equal(s, y["state"][i][k]) for i, st in x["state"].items()
-               for k, s in st.items())
-    rows = [_history(list(csv.DictReader(open(f / "metrics.csv")))) for f in (a, b)]
+    assert x["state"].keys() == y["state"].keys()
+    assert all(torch.equal(v, y["state"][i][k]) for i, st in x["state"].items()
+               for k, v in st.items())
+    rows = [_history(list(csv.DictReader((f / "metrics.csv").read_text().splitlines())))
+            for f in (a, b)]
     assert rows[0] == rows[1]
 
 
@@ -226,7 +228,8 @@ def test_an_evaluation_that_fails_leaves_the_earlier_one_as_it_was(
     with failing_write(at) as written:
         assert eval_main(argv) == FAILURE
     line = one_line(capsys.readouterr().err, "prnet-eval")
-    assert line == f"prnet-eval: error: cannot write {out / written[-1].name}: no space left on device"
+    assert line == \
+        f"prnet-eval: error: cannot write {out / written[-1].name}: no space left on device"
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
 
@@ -250,6 +253,21 @@ def test_export_on_a_full_disk_leaves_no_file(whole, small_file, toy_test_file, 
         assert line == f"prnet-export: error: cannot write {missing}: no space left on device"
         assert not missing.exists() and stray_files(tmp_path) == []
     assert export_main(argv) == 0 and out.exists() and (tmp_path / "card.md").exists()
+
+
+def test_exporting_to_a_full_disk_leaves_no_file(whole, small_file, small_disk, monkeypatch,
+                                                 capsys):
+    import prnet.shipped
+
+    monkeypatch.setattr(prnet.shipped, "make_check_file", lambda folder: small_file)
+    disk = small_disk(1024)                           # less than the checkpoint
+    (disk.parent / "metrics.json").write_text("{}")
+    out = disk / "prnet.pt"
+    assert export_main(["--checkpoint", str(whole / "best.pt"), "--metrics",
+                        str(disk.parent / "metrics.json"), "--out", str(out)]) == FAILURE
+    assert one_line(capsys.readouterr().err, "prnet-export") == \
+        f"prnet-export: error: cannot write {out}: no space left on device"
+    assert sorted(disk.iterdir()) == []
 
 
 def test_export_refuses_metrics_that_no_evaluation_wrote(whole, tmp_path, capsys):
@@ -333,6 +351,30 @@ def test_a_lock_left_by_a_dead_writer_never_blocks(toy_file, tmp_path, capsys):
     (tmp_path / "run.lock").write_text("999999\n")     # a killed writer's file, unlocked
     assert train_main(train_argv(toy_file, out, epochs=1)) == 0, capsys.readouterr().err
     assert (out / "last.pt").exists() and not (tmp_path / "run.lock").exists()
+
+
+def test_eval_clears_what_a_killed_evaluation_left(whole, toy_test_file, tmp_path, capsys):
+    out = tmp_path / "eval"
+    (tmp_path / ".eval.999999.tmp").mkdir()              # its staging folder, half written
+    (tmp_path / ".eval.999999.tmp" / "metrics.json").write_text("{")
+    (tmp_path / "eval.lock").write_text("999999\n")     # its lock file, unlocked
+    assert eval_main(["--checkpoint", str(whole / "best.pt"), "--data", str(toy_test_file),
+                      "--out", str(out), "--workers", "0"]) == 0, capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
+    assert json.loads((out / "metrics.json").read_text())["n"] == 64
+
+
+def test_an_out_that_is_a_file_is_refused(toy_file, toy_test_file, whole, tmp_path, capsys):
+    out = tmp_path / "file"
+    out.write_text("mine")
+    assert train_main(train_argv(toy_file, out)) == FAILURE
+    assert one_line(capsys.readouterr().err) == \
+        f"prnet-train: error: --out {out} is a file; give a folder"
+    assert eval_main(["--checkpoint", str(whole / "best.pt"), "--data", str(toy_test_file),
+                      "--out", str(out)]) == FAILURE
+    assert one_line(capsys.readouterr().err, "prnet-eval") == \
+        f"prnet-eval: error: --out {out} is a file; give a folder"
+    assert out.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
 # --resume: refusals name the setting, a run is extended
