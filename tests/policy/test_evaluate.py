@@ -196,11 +196,19 @@ def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsy
     out = tmp_path / "eval"
     assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / "dqn.pt"), "--objects", "3", "3",
                 "--scenes-per-n", "1", "--max-pushes", "2", "--grasps-per-object", "1",
-                "--no-progress", "--out", str(out)]) == 0
+                "--stop", "learned", "--no-progress", "--out", str(out)]) == 0
     assert "learned stop" in (out / "table.md").read_text()
     assert "learned stop" in capsys.readouterr().out
     row = next(csv.DictReader(open(out / "episodes.csv")))
     assert row["policy"] == "dqn" and int(row["pushes"]) == 2
+    # by default a DQN's push phase ends by the gap stop: the packed scene reads unseparated
+    out = tmp_path / "eval-default"
+    assert cli(["--policy", "dqn", "--checkpoint", str(tmp_path / "dqn.pt"), "--objects", "3", "3",
+                "--scenes-per-n", "1", "--max-pushes", "2", "--grasps-per-object", "1",
+                "--no-progress", "--out", str(out)]) == 0
+    assert "gap stop" in (out / "table.md").read_text()
+    row = next(csv.DictReader(open(out / "episodes.csv")))
+    assert float(row["score_start"]) < 1 and int(row["pushes"]) >= 1
     # a threshold above every Q: the learned stop declines the first push; with the oracle stop
     # only the simulator ends the push phase, so the same nets push
     never = TrainConfig(preset=dataclasses.replace(p, dqn=dataclasses.replace(p.dqn, stop_q=1e9)))
