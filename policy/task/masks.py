@@ -44,7 +44,7 @@ class MaskConfig:
     # pusher's end alone, ``push_edge_margin`` inside (:func:`push_edge_mask`). "off": none.
     # docs/experiments/corridor-guard.md chose the margin on scenes of fresh seeds.
     edge_guard: str = "corridor"
-    corridor_margin: float = 0.01
+    corridor_margin: float = 0.02
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
