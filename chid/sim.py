@@ -152,6 +152,18 @@ class Simulation:
             placed.append(body)
         return self.settle() and self.is_valid()
 
+    def respawn(self, spec: SceneSpec, catalogue, poses) -> None:
+        """Empty the world (:meth:`reset`) and place ``spec``'s objects, in its order, at exactly
+        ``poses`` ((n, 7): x, y, z in m and quaternion xyzw, robot frame, as :meth:`poses`
+        gives them), at rest and without settling. Two respawns of the same spec and poses give
+        the same simulator state, whatever came before: the canonical start of an episode."""
+        poses = np.asarray(poses, float)
+        self.reset()
+        for o, pose in zip(spec.objects, poses):
+            body = self.spawn(catalogue.kinds[o.kind], o.scale, o.color, pose[:2], 0.0)
+            pb.resetBasePositionAndOrientation(body, pose[:3].tolist(), pose[3:].tolist(),
+                                               physicsClientId=self.client)
+
     def remove(self, index: int) -> None:
         """Take object ``index`` (0-based, order of :attr:`bodies`) out of the world, e.g. after
         a grasp lifted it; later objects shift down by one index."""

@@ -147,7 +147,7 @@ def play_episode(env: PushGraspEnv, policy, config: EvalConfig, n: int, scene: i
         if start.n != n:
             raise ValueError(f"scene {start.name!r} has {start.n} objects, not {n}")
         try:
-            obs = env.reset_to(start.spec(env.catalogue), start.poses())
+            obs = env.reset_to(start.spec(env.catalogue), start.start_poses())
         except ValueError as e:
             raise ScenesFileError(f"{config.scenes}: scene {start.name!r}: {e}") from None
         name, source = start.name, start.source

@@ -98,36 +98,60 @@ class PushGraspEnv:
         else:
             raise RuntimeError(f"{cfg.scene_attempts} scenes in a row were invalid (seed {root_seed}, "
                                f"n {num_objects}, scene {scene}); check the catalogue")
+        self._canonical_start(spec)
         return self._start(spec)
 
     def reset_to(self, spec: SceneSpec, poses=None) -> Observation:
         """Start an episode on a given scene ``spec``: packed as chid packs it
         (:meth:`chid.sim.Simulation.load_scene`), or with ``poses``, an (n, 3) array-like of
-        (x (m), y (m), yaw (rad)) in the robot frame, object i of ``spec`` placed at row i on the
-        table; then settled. ValueError for poses of the wrong shape, not finite, off the table
-        or with objects overlapping, and for a scene the simulator finds invalid after settling
-        (moving, overlapping or off the table)."""
+        (x (m), y (m), yaw (rad)) in the robot frame, object i of ``spec`` placed at row i
+        upright on the table, then settled; or (n, 7) settled poses (x, y, z (m), quaternion
+        xyzw, as :meth:`chid.sim.Simulation.poses` gives them), placed exactly, without settling.
+        Every episode, seeded ones too (:meth:`reset`), starts from its objects respawned at
+        their settled poses (:meth:`chid.sim.Simulation.respawn`), so a scene saved with its
+        settled poses plays as the episode it came from. ValueError for poses of the wrong
+        shape, not finite, off the table or with objects overlapping, and for a scene the
+        simulator finds invalid (moving, overlapping or off the table)."""
         if poses is None:
             valid = self.sim.load_scene(spec, self.catalogue)
         else:
             poses = np.asarray(poses, float)
-            if poses.shape != (len(spec.objects), 3) or not np.isfinite(poses).all():
-                raise ValueError(f"poses must be {len(spec.objects)} finite (x, y, yaw) rows, one per "
-                                 f"object of the scene; got shape {poses.shape}")
-            self.sim.reset()
-            for o, (x, y, yaw) in zip(spec.objects, poses):
-                self.sim.spawn(self.catalogue.kinds[o.kind], o.scale, o.color, (x, y), yaw)
+            n = len(spec.objects)
+            if poses.shape not in ((n, 3), (n, 7)) or not np.isfinite(poses).all():
+                raise ValueError(f"poses must be {n} finite (x, y, yaw) rows, or {n} settled "
+                                 f"(x, y, z, qx, qy, qz, qw) rows, one per object of the scene; "
+                                 f"got shape {poses.shape}")
+            if poses.shape[1] == 7:
+                norms = np.linalg.norm(poses[:, 3:], axis=1)
+                if not np.all(np.abs(norms - 1) < 1e-6):
+                    raise ValueError("each settled pose's quaternion must have length 1")
+                self.sim.respawn(spec, self.catalogue, poses)
+            else:
+                self.sim.reset()
+                for o, (x, y, yaw) in zip(spec.objects, poses):
+                    self.sim.spawn(self.catalogue.kinds[o.kind], o.scale, o.color, (x, y), yaw)
             if self.sim.out_of_workspace().any():          # the one rule, before settling too
                 raise ValueError(f"every object's footprint must lie on the mapped table, "
                                  f"{self.sim.physics.footprint_margin} m inside its edges "
                                  f"(chid.workspace.Workspace.holds)")
             if self.sim.overlapping():
                 raise ValueError("objects overlap at the given poses")
-            valid = self.sim.settle() and self.sim.is_valid()
+            valid = (poses.shape[1] == 7 or self.sim.settle()) and self.sim.is_valid()
         if not valid:
             raise ValueError("the scene is invalid (moving, overlapping or off the table)")
+        self._canonical_start(spec)
         self.seed = None
         return self._start(spec)
+
+    def _canonical_start(self, spec: SceneSpec) -> None:
+        """Respawn the scene at its own poses (:meth:`chid.sim.Simulation.respawn`) until they
+        read back unchanged (PyBullet normalises what it is given: at most a few times), so that
+        the poses an episode starts from, and a scene file saves, give this state exactly."""
+        for _ in range(4):
+            poses = self.sim.poses()
+            self.sim.respawn(spec, self.catalogue, poses)
+            if np.array_equal(self.sim.poses(), poses):
+                return
 
     def _start(self, spec: SceneSpec) -> Observation:
         cfg, ws = self.config, self.sim.workspace

@@ -32,7 +32,8 @@ from chid.scenes import ObjectSpec, SceneSpec
 from chid.workspace import Workspace
 
 FORMAT = "chid-benchmark-scenes"
-VERSION = 1
+VERSION = 2                     # 2: an object's optional `rest`, its settled pose
+READABLE_VERSIONS = (1, 2)
 # The shipped sample: one scene of each n = 3, 4, 5 (see docs/policy.md, "Benchmark scene files").
 SAMPLE = Path(__file__).with_name("scenes") / "sample.json"
 
@@ -74,11 +75,12 @@ class Field:
         return self.path.rpartition(".")[2]
 
 
-TYPES = ("string", "string or null", "integer", "list of objects", "3 numbers")
+TYPES = ("string", "string or null", "integer", "list of objects", "3 numbers", "7 numbers")
 
 FIELDS: tuple[Field, ...] = (
     Field("format", "string", True, "-", f"always `{FORMAT}`"),
-    Field("version", "integer", True, "-", f"{VERSION}; readers refuse other versions"),
+    Field("version", "integer", True, "-", f"{VERSION} (1: without `rest`; both are read); "
+          f"readers refuse other versions"),
     Field("catalogue", "string or null", False, "path",
           "the catalogue the kinds come from: a JSON manifest of user meshes "
           "(`chid.catalogue.load_manifest`; this is how a mesh of your own enters a scene), "
@@ -102,6 +104,12 @@ FIELDS: tuple[Field, ...] = (
           "objects may overlap by more than `PhysicsConfig.max_penetration` (2 mm) as PyBullet "
           "measures it, 1 mm collision margins included: hulls may touch but not "
           "interpenetrate; the episode lets the scene settle first"),
+    Field("scenes[].objects[].rest", "7 numbers", False, "m, m, m, quaternion xyzw",
+          "the object's settled pose, robot frame, as `--save-scenes` writes it at full "
+          "precision: when every object of a scene has one, the episode starts from exactly "
+          "these poses, without settling, as the seeded episode it was saved from did (its "
+          "(x, y) must agree with `pose`'s within 1 mm); remove it to place the objects by "
+          "`pose`"),
 )
 FIELD_BY_PATH = {f.path: f for f in FIELDS}
 
@@ -112,6 +120,7 @@ class SceneObject:
     scale: tuple[float, float, float]       # per-axis factor on the kind's nominal size
     color: tuple[float, float, float]       # RGB in [0, 1]
     pose: tuple[float, float, float]        # x (m), y (m), yaw (rad), robot frame
+    rest: tuple[float, ...] | None = None   # the settled pose: x, y, z (m), quaternion xyzw
 
 
 @dataclass(frozen=True)
@@ -127,6 +136,13 @@ class BenchmarkScene:
     def poses(self) -> np.ndarray:
         """(n, 3) float64 (x (m), y (m), yaw (rad)), robot frame: the rows of ``reset_to``."""
         return np.array([o.pose for o in self.objects], float)
+
+    def start_poses(self) -> np.ndarray:
+        """The rows ``reset_to`` starts from: every object's settled ``rest`` (n, 7) where all
+        have one (the episode then starts exactly there), else :meth:`poses` (n, 3)."""
+        if all(o.rest is not None for o in self.objects):
+            return np.array([o.rest for o in self.objects], float)
+        return self.poses()
 
     def spec(self, catalogue) -> SceneSpec:
         """The scene as chid's :class:`SceneSpec` for :meth:`policy.task.env.PushGraspEnv.reset_to`
@@ -173,9 +189,10 @@ def _check_value(f: Field, v, at: str, path: Path) -> None:
         bad(f"must be an integer, got {json.dumps(v)}")
     if f.type == "list of objects" and not (isinstance(v, list) and v):
         bad("must be a non-empty list")
-    if f.type == "3 numbers":
-        if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
-            bad(f"must be a list of 3 numbers ({f.units}), got {json.dumps(v)}")
+    if f.type.endswith(" numbers"):
+        k = int(f.type.split()[0])
+        if not (isinstance(v, list) and len(v) == k and all(_is_number(x) for x in v)):
+            bad(f"must be a list of {k} numbers ({f.units}), got {json.dumps(v)}")
         if not all(math.isfinite(x) for x in map(_as_float, v)):
             bad(f"must be finite, got {json.dumps(v)}")
         if f.range is not None and not all(f.range.contains(x) for x in v):
@@ -241,9 +258,9 @@ def read_document(path: str | os.PathLike) -> tuple[dict, str]:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise ScenesFileError(f"{path}: not a benchmark scene file (format {found!r}, expected "
                               f"{FORMAT!r})")
-    if doc.get("version") != VERSION:
+    if doc.get("version") not in READABLE_VERSIONS or isinstance(doc.get("version"), bool):
         raise ScenesFileError(f"{path}: scene file version {doc.get('version')!r}; this toolkit "
-                              f"reads version {VERSION}")
+                              f"reads versions {', '.join(map(str, READABLE_VERSIONS))}")
     _check_object(doc, "", "", path)
     return doc, hashlib.sha256(data).hexdigest()
 
@@ -308,6 +325,9 @@ def load_scenes(path: str | os.PathLike, workspace: Workspace = Workspace(),
             if obj.kind not in catalogue.names:
                 raise ScenesFileError(f"{at}.kind: unknown kind {obj.kind!r}; known: "
                                       f"{', '.join(catalogue.names)}")
+            if obj.rest is not None and math.dist(obj.rest[:2], obj.pose[:2]) > 1e-3:
+                raise ScenesFileError(f"{at}.rest: its (x, y) is {math.dist(obj.rest[:2], obj.pose[:2]):.3f} "
+                                      f"m from pose's; remove rest to place the object by pose")
             if not _footprint_on_table(catalogue.kinds[catalogue.index(obj.kind)], obj, workspace,
                                        margin):
                 raise ScenesFileError(
@@ -337,14 +357,16 @@ def scene_from_sim(sim, spec: SceneSpec, catalogue, name: str, source: str | Non
                    ) -> BenchmarkScene:
     """The scene now in ``sim`` (objects in ``spec``'s order, e.g. just after a reset and its
     settle) as a :class:`BenchmarkScene`: each object's kind, scale and colour from ``spec``, its
-    (x, y) and heading (the yaw of its x axis) from the simulator."""
+    (x, y) and heading (the yaw of its x axis) and its whole settled pose (``rest``) from the
+    simulator."""
     objects = []
     for o, pose in zip(spec.objects, sim.poses()):
         r = quaternion_matrix(pose[3:])
         yaw = float(np.arctan2(r[1, 0], r[0, 0]))
         objects.append(SceneObject(catalogue.kinds[o.kind].name, tuple(float(v) for v in o.scale),
                                    tuple(float(v) for v in o.color),
-                                   (float(pose[0]), float(pose[1]), yaw)))
+                                   (float(pose[0]), float(pose[1]), yaw),
+                                   tuple(float(v) for v in pose)))
     return BenchmarkScene(name, tuple(objects), source)
 
 
@@ -353,12 +375,14 @@ def scenes_document(scenes, catalogue: str | None = None, relative_to: Path | No
     folder ``relative_to`` where given."""
     if catalogue is not None and relative_to is not None:
         catalogue = os.path.relpath(Path(catalogue).resolve(), Path(relative_to).resolve())
-    doc = {"format": FORMAT, "version": VERSION, "scenes": []}
+    rests = any(o.rest is not None for sc in scenes for o in sc.objects)
+    doc = {"format": FORMAT, "version": VERSION if rests else 1, "scenes": []}   # 1: no rest
     if catalogue is not None:
         doc["catalogue"] = str(catalogue)
     for s in scenes:
         entry = {"name": s.name, "objects": [{"kind": o.kind, "scale": list(o.scale),
-                                              "color": list(o.color), "pose": list(o.pose)}
+                                              "color": list(o.color), "pose": list(o.pose),
+                                              **({"rest": list(o.rest)} if o.rest else {})}
                                              for o in s.objects]}
         if s.source is not None:
             entry["source"] = s.source
@@ -370,7 +394,8 @@ def scene_from_entry(entry: dict) -> BenchmarkScene:
     """One entry of a document's ``scenes`` (as :func:`scenes_document` writes it) as a
     :class:`BenchmarkScene`; the fields are not checked here (:func:`load_scenes` checks them)."""
     objects = tuple(SceneObject(o["kind"], *(tuple(float(v) for v in o[k])
-                                             for k in ("scale", "color", "pose")))
+                                             for k in ("scale", "color", "pose")),
+                                tuple(float(v) for v in o["rest"]) if "rest" in o else None)
                     for o in entry["objects"])
     return BenchmarkScene(entry["name"], objects, entry.get("source"))
 

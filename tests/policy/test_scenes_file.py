@@ -1,6 +1,7 @@
 """Benchmark scene files: the format table, exact round trips, the shipped sample,
 every refusal in one line, and policy-eval --save-scenes / --scenes reproducing starting poses."""
 import csv
+import dataclasses
 import hashlib
 import json
 
@@ -72,7 +73,7 @@ _OBJ = ("scenes", 0, "objects", 0)
 
 @pytest.mark.parametrize("edit, message", [
     ((("format",), "chid-push-pairs"), "not a benchmark scene file (format 'chid-push-pairs'"),
-    ((("version",), 2), "scene file version 2; this toolkit reads version 1"),
+    ((("version",), 3), "scene file version 3; this toolkit reads versions 1, 2"),
     ((("version",), _DELETE), "scene file version None"),
     ((_OBJ + ("kind",), "spaceship"), "scenes[0].objects[0].kind: unknown kind 'spaceship'; known: "),
     ((_OBJ + ("mass",), 0.2), "scenes[0].objects[0]: unknown field 'mass'; known: kind, scale"),
@@ -183,7 +184,7 @@ def test_policy_eval_refuses_bad_scene_files_in_one_line(tmp_path, capsys):
     bad.write_text(json.dumps({"format": FORMAT, "version": VERSION + 1, "scenes": []}))
     existing = tmp_path / "existing.json"
     existing.write_text("{}")
-    cases = [(["--scenes", str(bad)], 1, "version 2"),
+    cases = [(["--scenes", str(bad)], 1, f"version {VERSION + 1}"),
              (["--scenes", str(tmp_path / "absent.json")], 1, "no such file"),
              (["--scenes", str(SAMPLE), "--objects", "3", "3"], 2, "--objects choose seeded scenes"),
              (["--scenes", str(SAMPLE), "--scenes-per-n", "2"], 2, "--scenes-per-n choose seeded"),
@@ -246,3 +247,30 @@ def test_a_mesh_of_ones_own_enters_through_the_files_catalogue(tmp_path):
     # 10 mm of hull, and the two 1 mm collision margins PyBullet measures with
     with pytest.raises(ScenesFileError, match="objects 0 and 1 overlap by 12.0 mm as the simulator"):
         load_scenes(tmp_path / "scenes.json")
+
+
+def test_a_saved_scene_starts_from_its_settled_poses_as_the_seeded_episode_did(tmp_path):
+    """The canonical start: a seeded episode and the replay of its saved scene begin from the
+    same poses, so their observations are equal map for map."""
+    from chid.catalogue import load_catalogue
+    from chid.sim import Simulation
+    from policy.task.env import EnvConfig, PushGraspEnv
+    from policy.task.scenes_file import load_scenes, scene_from_sim, write_scenes
+
+    env = PushGraspEnv(Simulation(), load_catalogue(None), EnvConfig(split="test"))
+    seeded = env.reset(0, 5, 1)
+    scene = scene_from_sim(env.sim, env.spec, env.catalogue, "n5-scene1")
+    assert all(o.rest is not None and len(o.rest) == 7 for o in scene.objects)
+    write_scenes(tmp_path / "s.json", [scene])
+    loaded = load_scenes(tmp_path / "s.json").scenes[0]
+    assert loaded.start_poses().shape == (5, 7)
+    np.testing.assert_array_equal(loaded.start_poses(), env.sim.poses())   # exact through JSON
+    replayed = env.reset_to(loaded.spec(env.catalogue), loaded.start_poses())
+    np.testing.assert_array_equal(env.sim.poses(), loaded.start_poses())
+    np.testing.assert_array_equal(replayed.depth, seeded.depth)
+    np.testing.assert_array_equal(replayed.color, seeded.color)
+    assert replayed.score == pytest.approx(seeded.score, abs=1e-12)
+    # without the rests the objects are placed upright by pose and settle again
+    upright = [dataclasses.replace(o, rest=None) for o in loaded.objects]
+    again = env.reset_to(loaded.spec(env.catalogue), np.array([o.pose for o in upright]))
+    assert again.score == pytest.approx(seeded.score, abs=0.02)
