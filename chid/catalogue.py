@@ -266,6 +266,11 @@ def load_manifest(path: str | os.PathLike) -> Catalogue:
         raise ManifestError(f"manifest {path} does not exist") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ManifestError(f"manifest {path} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise ManifestError(f"manifest {path} is not valid JSON: nested too deeply") from None
+    except (OSError, ValueError) as e:        # a folder, a NUL byte in the name, no permission
+        reason = (getattr(e, "strerror", None) or str(e)).splitlines()[0]
+        raise ManifestError(f"manifest {path} cannot be read ({reason})") from None
     entries = doc.get("objects") if isinstance(doc, dict) else None
     if not isinstance(entries, list) or not entries:
         raise ManifestError(f"manifest {path}: expected {{\"objects\": [ ... ]}} with at least one entry")

@@ -96,3 +96,12 @@ def test_a_chid_file_cut_anywhere_is_refused_with_a_schema_error(small_file, tmp
         path.write_bytes(data[:cut])
         with pytest.raises(SchemaError):
             open_pairs(path).close()
+
+
+def test_a_manifest_that_is_a_folder_or_nested_too_deeply_is_a_manifest_error(tmp_path):
+    with pytest.raises(ManifestError, match="cannot be read"):
+        load_manifest(tmp_path)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ManifestError, match="nested too deeply|not valid JSON"):
+        load_manifest(deep)
