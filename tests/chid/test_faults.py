@@ -5,7 +5,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 
 from chid import cli
 from chid.files import PartsError, first_difference, resume_parts, run_lock
+from tests.tmpfs import tmpfs
 
 pytestmark = pytest.mark.slow
 
@@ -39,20 +39,9 @@ def small_disk(tmp_path):
     """A 300 KB tmpfs at tmp_path/disk (root only), made larger by calling the fixture's value."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("needs root to mount a small tmpfs")
-    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(disk)],
-                          capture_output=True, text=True)
-    if made.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.strip()}")
-
-    def grow():
-        subprocess.run(["mount", "-o", "remount,size=20m", str(disk)], check=True)
-
-    try:
-        yield disk, grow
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+    with tmpfs(disk) as mount:
+        mount(300)
+        yield disk, lambda: mount(20 * 1024)
 
 
 def test_a_full_disk_is_one_line_keeps_the_shards_and_resume_finishes(small_disk, tmp_path):

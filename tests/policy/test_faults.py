@@ -12,7 +12,6 @@ import dataclasses
 import errno
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ from policy.cli.results import results_main
 from policy.cli.train import train_main
 from policy.nets.checkpoint import KINDS, read_checkpoint, save_state
 from tests.kill import kill_9_when
+from tests.tmpfs import tmpfs
 
 pytestmark = pytest.mark.slow
 
@@ -78,19 +78,12 @@ class Disk:
 def disk(request, tmp_path, monkeypatch):
     root = tmp_path / "disk"
     root.mkdir()
-    mounted = request.param == "tmpfs"
-    if mounted:
-        if os.geteuid() != 0 or shutil.which("mount") is None:
-            pytest.skip("needs root to mount a small tmpfs")
-        made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(root)],
-                              capture_output=True, text=True)
-        if made.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here: {made.stderr.strip()}")
-    try:
+    if request.param != "tmpfs":
         yield Disk(root, request.param, monkeypatch)
-    finally:
-        if mounted:
-            subprocess.run(["umount", "-l", str(root)], capture_output=True)
+        return
+    with tmpfs(root) as mount:
+        mount(64 * 1024)
+        yield Disk(root, request.param, monkeypatch)
 
 
 def after_calls(monkeypatch, owner, name: str, n: int, then) -> None:

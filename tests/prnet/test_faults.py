@@ -28,6 +28,7 @@ from chid.cli import FAILURE, INTERRUPTED
 from chid.files import run_lock
 from prnet.checkpoint import read_checkpoint
 from prnet.cli import eval_main, export_main, train_main
+from tests.tmpfs import tmpfs
 
 pytestmark = pytest.mark.slow
 
@@ -161,24 +162,8 @@ def small_disk(tmp_path):
     again (root only; skipped otherwise)."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("needs root to mount a small tmpfs")
-    mounted = []
-
-    def mount(kilobytes: int) -> Path:
-        options = ["-o", f"remount,size={kilobytes}k"] if mounted else \
-            ["-t", "tmpfs", "-o", f"size={kilobytes}k", "tmpfs"]
-        made = subprocess.run(["mount", *options, str(disk)], capture_output=True, text=True)
-        if made.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here: {made.stderr.strip()}")
-        mounted.append(kilobytes)
-        return disk
-
-    try:
+    with tmpfs(disk) as mount:
         yield mount
-    finally:
-        if mounted:
-            subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 def test_training_on_a_disk_that_fills_in_epoch_2_keeps_epoch_1(toy_file, whole, small_disk,
