@@ -194,6 +194,15 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def write_bytes(path: str | os.PathLike, data) -> None:
+    """Write ``data`` (bytes or a buffer, e.g. ``io.BytesIO.getbuffer()``) to ``path`` atomically
+    with one plain write. A file built in memory first (an HDF5 file, a torch checkpoint) and
+    written so meets a full disk as an ordinary OSError naming ``path``: HDF5 crashes at exit on
+    a file whose close failed, and torch's zip writer reports a short write as a RuntimeError."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     with atomic_path(path) as tmp:

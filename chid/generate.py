@@ -29,7 +29,7 @@ import numpy as np
 from chid import schema
 from chid.catalogue import Catalogue, load_catalogue, with_random_kinds
 from chid.config import DIFFICULTIES, GenerateConfig
-from chid.files import atomic_path, first_difference, parts_dir, write_text
+from chid.files import first_difference, parts_dir, write_bytes, write_text
 from chid.observation import SceneObserver
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
@@ -154,22 +154,13 @@ def simulate_shard(config: GenerateConfig, index: int, sim: Simulation) -> tuple
     return arrays, stats
 
 
-def write_image(path: Path, buffer: io.BytesIO) -> None:
-    """Write the HDF5 file that ``buffer`` holds to ``path`` atomically, with plain file I/O.
-
-    Every file of a run is built in memory first: a full disk is then an ordinary OSError of this
-    write, and HDF5 never holds a file whose writes failed (it crashes at exit on one whose
-    close failed)."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(buffer.getbuffer())
-
-
 def write_pairs(path: Path, arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> None:
-    write_image(path, pairs_image(arrays, config, catalogue_names, attrs))
+    write_bytes(path, pairs_image(arrays, config, catalogue_names, attrs).getbuffer())
 
 
 def pairs_image(arrays: dict, config: GenerateConfig, catalogue_names, attrs: dict) -> io.BytesIO:
-    """The HDF5 file of the pairs ``arrays``, built in memory (:func:`write_image` writes it)."""
+    """The HDF5 file of the pairs ``arrays``, built in memory (:func:`chid.files.write_bytes`
+    writes it: a full disk is then an OSError, never an HDF5 write that fails)."""
     n = schema.validate_arrays(arrays, config.workspace.size, config.scene.objects_max)
     buffer = io.BytesIO()
     with schema.create_file(
@@ -261,7 +252,7 @@ def _shard_stats(path: Path) -> ShardStats:
 
 
 def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: ShardStats) -> None:
-    """Concatenate the shards into ``out`` (atomic; built in memory, :func:`write_image`); image
+    """Concatenate the shards into ``out`` (atomic; built in memory and written by :func:`chid.files.write_bytes`); image
     chunks are copied still compressed.
 
     The root attribute ``checksums`` (:func:`chid.schema.add_checksums`) is written last."""
@@ -271,7 +262,7 @@ def merge_shards(config: GenerateConfig, directory: Path, out: Path, stats: Shar
     # Checksums as a separate step on the closed file, so that adding them to a file merged
     # before they existed gives exactly this file.
     schema.add_checksums(buffer)
-    write_image(out, buffer)
+    write_bytes(out, buffer.getbuffer())
 
 
 def _merge_into(tmp, config: GenerateConfig, directory: Path, names, stats: ShardStats) -> None:

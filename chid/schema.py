@@ -148,7 +148,7 @@ def validate_arrays(arrays: dict, size: int, max_objects: int, n: int | None = N
 def create_file(path, *, n: int, size: int, max_objects: int, split: str, config_json: str,
                 workspace_json: str, kinds: list[str], extra_attrs: dict | None = None) -> h5py.File:
     """Create an empty schema-conforming file for N pairs (datasets allocated, not filled);
-    ``path`` is a file name or a binary file object (:func:`chid.generate.write_image`)."""
+    ``path`` is a file name or a binary file object (:func:`chid.generate.pairs_image`)."""
     f = h5py.File(path, "w", track_order=True)
     for fld in FIELDS:
         shape = (n, *fld.concrete_shape(size, max_objects))

@@ -15,7 +15,7 @@ import pickle
 import torch
 
 from chid.config import from_dict, to_dict
-from chid.files import atomic_path
+from chid.files import write_bytes
 from prnet.model import PRNet, PRNetConfig
 
 FORMAT = "prnet-checkpoint"
@@ -37,7 +37,7 @@ def save_checkpoint(path: str | os.PathLike, model: PRNet, **extra) -> None:
 
 
 def save_plain_checkpoint(path: str | os.PathLike, state: dict) -> None:
-    """Write the checkpoint dict ``state`` to ``path`` atomically (:func:`chid.files.atomic_path`);
+    """Write the checkpoint dict ``state`` to ``path`` atomically (:func:`chid.files.write_bytes`);
     a write that fails (a full disk) raises an OSError naming ``path`` and leaves no file. Shared
     by every checkpoint format of the toolkit.
 
@@ -47,8 +47,7 @@ def save_plain_checkpoint(path: str | os.PathLike, state: dict) -> None:
     name of the archive's folder inside the zip: "archive" here, the file's name there."""
     buffer = io.BytesIO()
     torch.save(state, buffer)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buffer.getbuffer())
+    write_bytes(path, buffer.getbuffer())
 
 
 def read_plain_checkpoint(path: str | os.PathLike, fmt: str, version: int, what: str,

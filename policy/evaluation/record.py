@@ -42,8 +42,8 @@ import numpy as np
 from chid import schema
 from chid.config import (DIFFICULTIES, PAPER_OBJECTS, GenerateConfig, SceneConfig, field_default,
                          to_dict)
-from chid.files import atomic_path, part_path, read_parts
-from chid.generate import pairs_image, scene_id, write_image
+from chid.files import atomic_path, part_path, read_parts, write_bytes
+from chid.generate import pairs_image, scene_id
 from chid.separation import push_label
 from policy.task.actions import PUSH
 from policy.agents.registry import SCRIPTED, make_policy
@@ -306,8 +306,8 @@ def write_record(path, arrays: dict, stats: RecordStats, config: RecordConfig,
              schema.SOFTWARE_ATTR: json.dumps(schema.software_versions()),
              RECORD_ATTR: json.dumps({"command": command, "config": to_dict(config)}, sort_keys=True)}
     # built in memory with its checksums, then written with plain I/O: a full disk is an
-    # OSError naming the file (chid.generate.write_image), never an HDF5 write that fails
+    # OSError naming the file (chid.files.write_bytes), never an HDF5 write that fails
     image = pairs_image(arrays, gen, load_catalogue(gen.catalogue).names, attrs)
     schema.add_checksums(image)
-    write_image(Path(path), image)
+    write_bytes(path, image.getbuffer())
     return gen

@@ -65,17 +65,17 @@ def test_a_full_disk_injected_anywhere_is_one_line(tmp_path, monkeypatch, capsys
     """Where no small filesystem can be made: ENOSPC from the n-th write of a file."""
     import chid.generate as generate_module
 
-    real = generate_module.write_image
+    real = generate_module.write_bytes
     for fail_at in (0, 2):
         calls = []
 
-        def full(path, buffer, fail_at=fail_at, calls=calls):
+        def full(path, data, fail_at=fail_at, calls=calls):
             calls.append(path)
             if len(calls) > fail_at:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-            return real(path, buffer)
+            return real(path, data)
 
-        monkeypatch.setattr(generate_module, "write_image", full)
+        monkeypatch.setattr(generate_module, "write_bytes", full)
         out = tmp_path / f"pairs-{fail_at}.h5"
         assert cli.generate_main([*CMD, "--out", str(out)]) == cli.FAILURE
         err = capsys.readouterr().err.strip().splitlines()

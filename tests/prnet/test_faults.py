@@ -121,7 +121,7 @@ def failing_write(at: int, error: BaseException | None = None):
                                                               os.strerror(errno.ENOSPC))
 
     with pytest.MonkeyPatch.context() as patch:
-        for module in (chid.files, prnet.checkpoint, prnet.train, prnet.evaluate):
+        for module in (chid.files, prnet.train, prnet.evaluate):   # checkpoints: chid.files.write_bytes
             patch.setattr(module, "atomic_path", atomic_path)
         yield written
 
