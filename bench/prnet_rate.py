@@ -5,16 +5,24 @@
 2. For the quick preset: the share of a training step spent waiting for data, with the pairs
    decoded into memory once (the preset's default) and streamed from the file by the training's
    streaming loader (``TrainConfig.loader``: 2 reader threads), on 4,000 pairs of the file.
-3. Reward latency: ``prnet.PushReward()``, the shipped model (or ``--checkpoint PATH``'s),
-   scoring 16 candidate pairs in one batch, in ms (median of 20 calls).
+3. Reward latency: ``prnet.PushReward()``, the shipped model (or ``--checkpoint PATH``'s; several
+   paths: their probabilities averaged), scoring 16 candidate pairs in one batch, in ms (median
+   of 20 calls): on PushReward's own choice of threads (one for a small batch,
+   ``prnet.reward.SMALL_BATCH``) and on torch's default, with flip test-time augmentation too,
+   first with nothing started beside it, then with busy-loop processes keeping every core busy
+   (``--busy``: how many; the real case is a simulator or a second worker beside the reward).
+   The load average before each row says what else ran on the machine.
 
 Run:  python bench/prnet_rate.py --file chid-train.h5 [--size 224] [--batch 32] [--steps 5] [--wait-steps 60]
-      [--latency-only] [--checkpoint PATH]
+      [--latency-only] [--checkpoint PATH [PATH ...]] [--busy 0 2]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
 import time
 
 import torch
@@ -89,8 +97,12 @@ def main():
     p.add_argument("--wait-steps", type=int, default=60,
                    help="timed steps of the data-wait measurement (default 60)")
     p.add_argument("--latency-only", action="store_true", help="measure the reward latency alone")
-    p.add_argument("--checkpoint", default=None,
-                   help="the PR-Net checkpoint of the latency (default: the shipped model)")
+    p.add_argument("--checkpoint", nargs="+", default=None,
+                   help="the PR-Net checkpoint(s) of the latency (default: the shipped model); "
+                        "several: their probabilities averaged")
+    p.add_argument("--busy", nargs="+", type=int, default=[0, os.cpu_count() or 1],
+                   help="busy-loop processes started beside the latency's calls, one row each "
+                        "(default: 0, then one per core)")
     args = p.parse_args()
     torch.manual_seed(0)
     pairs = chid.PushPairs(args.file)
@@ -104,7 +116,7 @@ def main():
               f"training pairs/s")
     if not args.latency_only:
         training_and_loading(args, batch)
-    latency(items[:16], args.checkpoint)
+    latency(items[:16], args.checkpoint, args.busy)
 
 
 def training_and_loading(args, batch) -> None:
@@ -127,22 +139,52 @@ def training_and_loading(args, batch) -> None:
               f"({ms:.0f} ms per batch of {quick.batch_size}, {quick.batch_size / ms * 1e3:.0f} pairs/s)")
 
 
-def latency(sixteen: list[dict], checkpoint: str | None = None) -> None:
+def busy_loops(n: int) -> list[subprocess.Popen]:
+    """Start ``n`` processes that each keep one core busy until they are terminated."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def median_ms(reward: PushReward, before: torch.Tensor, after: torch.Tensor, calls: int = 20) -> float:
+    """Median wall time of ``calls`` calls of ``reward`` on the batch, in ms, after 2 warm-ups."""
+    for _ in range(2):
+        reward(before, after)
+    times = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        reward(before, after)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1e3
+
+
+def latency(sixteen: list[dict], checkpoint: list[str] | None = None, busy: list[int] = (0,)) -> None:
     """Part 3 of the module docstring."""
     b = torch.stack([it["before"] for it in sixteen])
     a = torch.stack([it["after"] for it in sixteen])
-    reward = PushReward(checkpoint, device="cpu")      # None: the shipped model (prnet.shipped)
-    reward(b, a)
-    times = []
-    for _ in range(20):
-        t = time.perf_counter()
-        reward(b, a)
-        times.append(time.perf_counter() - t)
-    cfg = reward.model.config
+    default = torch.get_num_threads()
+    # None: the shipped model (prnet.shipped); several paths: their probabilities averaged
+    rewards = {"PushReward's choice": PushReward(checkpoint, device="cpu"),
+               f"torch's default ({default} threads)": PushReward(checkpoint, device="cpu",
+                                                                  threads=default),
+               "flip TTA, PushReward's choice": PushReward(checkpoint, device="cpu", flips=True)}
+    first = rewards["PushReward's choice"]
+    cfg = first.model.config
     window = f", window {cfg.crop} px" if cfg.crop else ""
-    print(f"reward latency, {'the shipped model' if checkpoint is None else checkpoint} "
-          f"({cfg.backbone}, {cfg.input_size} px{window}), 16 pairs in one batch: "
-          f"{statistics.median(times) * 1e3:.1f} ms (median of 20)")
+    what = ("the shipped model" if checkpoint is None else " + ".join(checkpoint))
+    print(f"reward latency, {what} ({cfg.backbone}, {cfg.input_size} px{window}), 16 pairs in one "
+          f"batch, ms (median of 20); PushReward's choice: {first.threads_for(len(b))} thread(s)")
+    for n in busy:
+        load = os.getloadavg()[0]
+        spinners = busy_loops(n)
+        try:
+            time.sleep(0.5 if n else 0.0)     # the loops running before the first call
+            row = {name: median_ms(r, b, a) for name, r in rewards.items()}
+        finally:
+            for s in spinners:
+                s.terminate()
+            for s in spinners:
+                s.wait()
+        cells = ", ".join(f"{name} {ms:.1f}" for name, ms in row.items())
+        print(f"  {n} busy-loop process(es) beside it (load average {load:.2f} before): {cells}")
 
 
 if __name__ == "__main__":

@@ -349,6 +349,11 @@ def eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-card", default=default("data_card"),
                    help="the training data's card (e.g. data_cards/chid-default.md), linked from "
                         "MODEL_CARD.md")
+    p.add_argument("--flips", action="store_true",
+                   help="score as PushReward(flips=True): P averaged over the pair's flips")
+    p.add_argument("--average", nargs="+", default=[], metavar="CHECKPOINT",
+                   help="also these checkpoints, their P averaged with --checkpoint's, as "
+                        "PushReward([...]) scores")
     return p
 
 
@@ -362,7 +367,7 @@ def eval_main(argv=None) -> int:
     args = eval_parser().parse_args(argv)
     try:
         cfg = EvalConfig(args.checkpoint, args.data, args.out, args.batch_size, args.workers,
-                         args.data_card)
+                         args.data_card, args.flips, tuple(args.average))
     except ValueError as e:
         return usage_error(prog, str(e))
     command = _command(prog, argv)
@@ -371,6 +376,8 @@ def eval_main(argv=None) -> int:
         return fail(prog, f"--out {out} is a file; give a folder")
     try:
         state = read_checkpoint(cfg.checkpoint)
+        for other in cfg.average:
+            read_checkpoint(other)
         open_pairs(cfg.data).close()
         with _writing(out, prog):
             result = run(cfg, command=command,

@@ -164,6 +164,12 @@ class EvalConfig:
     batch_size: int = 64
     workers: int = 2               # data loading threads (chid.PairBatches)
     data_card: str | None = None   # path or URL of the training data's card, for MODEL_CARD.md
+    # Not in the paper: score as prnet.PushReward does with these options, which prnet-eval
+    # then measures: the pair's flips averaged (flip test-time augmentation), and the
+    # probabilities of these further checkpoints averaged with the checkpoint's. Either one
+    # scores with PushReward's folded BatchNorm; without them, the checkpoint's model as saved.
+    flips: bool = False
+    average: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.batch_size < 1 or self.workers < 0:

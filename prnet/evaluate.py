@@ -1,8 +1,8 @@
 """prnet-eval: a checkpoint's metrics on a CHID file, broken down, with plots.
 
 Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, ece, confusion, the
-time-reversal agreement, and breakdowns by number of objects, difficulty, object kind and change
-of the separation score),
+time-reversal agreement, and breakdowns by number of objects, difficulty, object kind, change
+of the separation score dS and its size |dS|),
 ``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
 ``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the
 :class:`prnet.config.EvalConfig` and the command line). The command is :func:`prnet.cli.eval_main`.
@@ -96,49 +96,69 @@ def reward_metrics(frame: pd.DataFrame) -> dict:
 # Bins of the true change of the separation score, S after - S before: the label is 1 when it
 # exceeds the margin (0.02 by default), so the bins next to it hold the hardest pairs.
 CHANGE_BINS = (-1.0, -0.2, -0.06, -0.02, 0.01, 0.06, 0.2, 1.0)
+# Bands of its size |dS|, either sign together: how far a pair's push moved the score at all.
+# Below 0.02, the margin, no pair is a separation; the bands above it grade how plainly the maps
+# show the change (docs/prnet.md, "Where the errors are").
+SIZE_BINS = (0.0, 0.01, 0.02, 0.06, 0.2, 1.0)
+
+
+def binned(values: np.ndarray, edges: tuple[float, ...], sign: bool) -> pd.Categorical:
+    """``values`` as the bins [edges[i], edges[i + 1]) they fall in, the last bin closed; each bin
+    named like "[+0.01, +0.06)" (with ``sign``) or "[0.01, 0.06)"."""
+    fmt = "+.2f" if sign else ".2f"
+    names = [f"[{lo:{fmt}}, {hi:{fmt}}{']' if hi == edges[-1] else ')'}"
+             for lo, hi in zip(edges[:-1], edges[1:])]
+    codes = np.searchsorted(edges[1:-1], values, side="right")   # the top edge in the last bin
+    return pd.Categorical.from_codes(codes, names)
 
 
 def breakdowns(frame: pd.DataFrame) -> dict:
     """:func:`reward_metrics` per number of objects, difficulty, object kind (a pair counts for
-    each kind in it) and bin of the separation score's change (:data:`CHANGE_BINS`)."""
+    each kind in it), bin of the separation score's change dS (:data:`CHANGE_BINS`) and band of
+    its size |dS| (:data:`SIZE_BINS`)."""
     change = (frame["separation_after"] - frame["separation_before"]).to_numpy()
-    edges = CHANGE_BINS
-    names = [f"[{lo:+.2f}, {hi:+.2f}{']' if hi == edges[-1] else ')'}"
-             for lo, hi in zip(edges[:-1], edges[1:])]
-    codes = np.searchsorted(edges[1:-1], change, side="right")   # dS = +1 falls in the last bin
-    frame = frame.assign(separation_change=pd.Categorical.from_codes(codes, names))
+    frame = frame.assign(separation_change=binned(change, CHANGE_BINS, sign=True),
+                         separation_change_size=binned(np.abs(change), SIZE_BINS, sign=False))
     out = {}
     for name, column, df in (("num_objects", "scene_num_objects", frame),
                              ("difficulty", "difficulty", frame),
                              ("kind", "kinds", frame.explode("kinds")),
-                             ("separation_change", "separation_change", frame)):
+                             ("separation_change", "separation_change", frame),
+                             ("separation_change_size", "separation_change_size", frame)):
         out[name] = {str(k): {m: v for m, v in reward_metrics(g).items() if m != "confusion"}
                      for k, g in df.groupby(column, observed=True)}
     return out
 
 
 @torch.inference_mode()
-def probabilities(model, loader, device) -> tuple[np.ndarray, np.ndarray]:
+def probabilities(model, loader, device, scorer=None) -> tuple[np.ndarray, np.ndarray]:
     """P(separation) of every pair of ``loader`` as (before, after) and reversed as (after,
-    before): one extra forward pass per batch, on the maps already loaded."""
+    before): one extra forward pass per batch, on the maps already loaded. ``scorer``: a
+    :class:`prnet.reward.PushReward` that scores instead of ``model`` (its flips, its averaged
+    checkpoints)."""
     model.eval()
     forward_p, reversed_p = [], []
     for before, after, *_ in loader:
         for out, (a, b) in ((forward_p, (before, after)), (reversed_p, (after, before))):
-            out.append(torch.softmax(forward(model, a, b, device).float(), 1)[:, 1].cpu())
+            p = (scorer.probability_of_maps(a, b) if scorer is not None
+                 else torch.softmax(forward(model, a, b, device).float(), 1)[:, 1])
+            out.append(p.cpu())
     return torch.cat(forward_p).numpy(), torch.cat(reversed_p).numpy()
 
 
-def predict(model, path, batch_size: int, workers: int, device) -> pd.DataFrame:
+def predict(model, path, batch_size: int, workers: int, device, scorer=None) -> pd.DataFrame:
     """The pair metadata of a CHID file with the model's P(separation) per pair, forward
-    (``probability``) and reversed (``probability_reversed``)."""
+    (``probability``) and reversed (``probability_reversed``); ``scorer`` as
+    :func:`probabilities`."""
     import chid
 
-    color = model.config.color
+    color = model.config.color or (scorer is not None and
+                                   any(m.config.color for m in scorer.models))
     pairs = chid.PushPairs(path, color=color)
     loader = ThreadedBatches(pairs, batch_size, workers, color=color)
     frame = pairs.frame.copy()
-    frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device)
+    frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device,
+                                                                        scorer)
     return frame
 
 
@@ -259,11 +279,16 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
 
     device = device or default_device()
     model = load_model(cfg.checkpoint, device)
-    frame = predict(model, cfg.data, cfg.batch_size, cfg.workers, device)
+    scorer = None
+    if cfg.flips or cfg.average:
+        from prnet.reward import PushReward
+        scorer = PushReward([cfg.checkpoint, *cfg.average], device, flips=cfg.flips)
+    frame = predict(model, cfg.data, cfg.batch_size, cfg.workers, device, scorer)
     result = reward_metrics(frame)
     result["ece_bins"] = ECE_BINS
     result["breakdown"] = breakdowns(frame)
     result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
+    result["scoring"] = {"flips": cfg.flips, "average": list(cfg.average)}
     state = read_checkpoint(cfg.checkpoint)
     result["train_config"] = state.get("train_config")
     with staged(Path(cfg.out)) as out:

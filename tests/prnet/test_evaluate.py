@@ -42,7 +42,8 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
             "confusion", "breakdown"} <= set(saved)
     assert saved["ece_bins"] == 10 and 0 <= saved["ece"] <= 1
     assert saved["reversal_pairs"] == 32 and 0 <= saved["reversal_agreement"] <= 1   # 32 label-1 pairs
-    assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change"}
+    assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change",
+                                       "separation_change_size"}
     change = saved["breakdown"]["separation_change"]   # the toy file: dS = 0.1 (label 0) or 0.6
     assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00]"]["n"] == 32
     assert change["[+0.06, +0.20)"]["roc_auc"] is None    # one class: NaN is written as null
@@ -81,6 +82,10 @@ def test_separation_change_bins_cover_the_whole_range():
                           "scene_num_objects": 3, "difficulty": "easy", "kinds": [("a",)] * 8})
     bins = breakdowns(frame)["separation_change"]
     assert [v["n"] for v in bins.values()] == [1, 1, 1, 1, 1, 1, 2]   # -1 and +1 included
+    # |dS|: 0; 0.02; 0.05; 0.1; 0.2, 0.5, 1, 1 (the top edge in the last band)
+    sizes = breakdowns(frame)["separation_change_size"]
+    assert list(sizes) == ["[0.00, 0.01)", "[0.02, 0.06)", "[0.06, 0.20)", "[0.20, 1.00]"]
+    assert [v["n"] for v in sizes.values()] == [1, 2, 1, 4]
 
 
 def test_ece_of_a_perfectly_calibrated_set_is_zero():
