@@ -4,10 +4,12 @@ again from the file give the same episodes, over many seeds.
     python bench/scene_roundtrip.py --seeds 20 --scenes-per-n 2
 
 For each seed it runs ``policy-eval --policy heuristic`` on the seeded scenes with
-``--save-scenes``, then on the saved file, and compares every outcome column of episodes.csv
-(separation, pushes, grasps, push-outs, rewards, the end). The scores may differ in the fourth
-decimal, since a replayed object is placed upright at its saved (x, y, yaw) and settles again;
-the largest difference is printed. Exit 1 if an outcome differs.
+``--save-scenes``, then on the saved file, and compares the two episodes.csv row by row: the
+outcome columns (separation, pushes, grasps, push-outs, rewards, the end) and every other column
+but :data:`IGNORED`, the scores included. A saved scene starts from a respawn at exactly the
+poses of the seeded episode's start (``rest``, ``chid.sim.Simulation.respawn_poses``), so the
+rows should be equal to the last digit; the number of equal outcomes, of equal rows and the
+largest start-score difference are printed. Exit 1 if a row differs.
 """
 from __future__ import annotations
 
@@ -22,6 +24,9 @@ from pathlib import Path
 OUTCOMES = ("n", "separated", "success", "pushes", "blocked_pushes", "grasp_attempts", "grasped",
             "multi_lifts", "unlifted", "objects_out", "grasp_ratio", "push_reward", "grasp_reward",
             "end")
+# A scene of a file has no seed; a seeded episode's physics_steps include the settle of its
+# packing, which a replay from settled poses skips; wall_s is a timing.
+IGNORED = ("seed", "physics_steps", "wall_s")
 
 
 def episodes(folder: Path) -> list[dict]:
@@ -38,7 +43,7 @@ def main(argv=None) -> int:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = [sys.executable, "-c", "import sys; from policy.cli.evaluate import eval_main; "
            "sys.exit(eval_main(sys.argv[1:]))", "--policy", "heuristic", "--no-progress"]
-    same = total = 0
+    same = equal = total = 0
     worst = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.seeds):
@@ -57,11 +62,12 @@ def main(argv=None) -> int:
             for a, b in zip(episodes(d / "a"), episodes(d / "b"), strict=True):
                 total += 1
                 same += all(a[k] == b[k] for k in OUTCOMES)
+                equal += all(a[k] == b[k] for k in a if k not in IGNORED)
                 worst = max(worst, abs(float(a["score_start"]) - float(b["score_start"])))
-    print(f"{same} of {total} replayed episodes have the seeded episode's outcomes "
-          f"({args.seeds} seeds, {args.scenes_per_n} scenes per n); largest start-score "
+    print(f"{same} of {total} replayed episodes have the seeded episode's outcomes, {equal} its "
+          f"whole row ({args.seeds} seeds, {args.scenes_per_n} scenes per n); largest start-score "
           f"difference {worst:.2e}")
-    return 0 if same == total else 1
+    return 0 if equal == total else 1
 
 
 if __name__ == "__main__":

@@ -40,6 +40,8 @@ class Simulation:
         self.bodies: list[int] = []
         self.hulls: list[np.ndarray] = []   # each body's collision vertices, (V, 3) m, body frame
         self.steps = 0  # physics steps taken by this client, for benchmarks
+        # the (n, 7) poses of the last respawn while nothing has moved since, else None
+        self._respawned: np.ndarray | None = None
         self.reset()
 
     # --- lifecycle -----------------------------------------------------------------------------
@@ -67,6 +69,7 @@ class Simulation:
         self._pusher_joint = pb.createConstraint(self.pusher, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                  [0, 0, 0], PARKED, physicsClientId=c)
         self.bodies, self.hulls = [], []
+        self._respawned = None
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -82,7 +85,7 @@ class Simulation:
     # --- building scenes -----------------------------------------------------------------------
     def spawn(self, kind, scale, color, xy, yaw: float) -> int:
         """Add one object resting on the table at robot-frame ``xy`` (m) with heading ``yaw`` (rad)."""
-        c = self.client
+        c, self._respawned = self.client, None
         scale = [float(s) for s in scale]
         col = pb.createCollisionShape(pb.GEOM_MESH, fileName=kind.collision_file, meshScale=scale,
                                       physicsClientId=c)
@@ -102,6 +105,7 @@ class Simulation:
         return body
 
     def _move(self, body: int, xy, yaw: float) -> None:
+        self._respawned = None
         pb.resetBasePositionAndOrientation(body, [xy[0], xy[1], self.workspace.z_min + 5e-4],
                                            quat_yaw(yaw), physicsClientId=self.client)
 
@@ -156,19 +160,25 @@ class Simulation:
         """Empty the world (:meth:`reset`) and place ``spec``'s objects, in its order, at exactly
         ``poses`` ((n, 7): x, y, z in m and quaternion xyzw, robot frame, as :meth:`poses`
         gives them), at rest and without settling. Two respawns of the same spec and poses give
-        the same simulator state, whatever came before: the canonical start of an episode."""
-        poses = np.asarray(poses, float)
+        the same simulator state, whatever came before: the canonical start of an episode.
+
+        The poses read back afterwards (:meth:`poses`) can differ from ``poses`` in the last bit
+        (PyBullet stores a rotation matrix and converts it back to a quaternion), and a respawn at
+        those need not give this state again: :meth:`respawn_poses` gives the poses that do."""
+        poses = np.array(poses, float)
         self.reset()
         for o, pose in zip(spec.objects, poses):
             body = self.spawn(catalogue.kinds[o.kind], o.scale, o.color, pose[:2], 0.0)
             pb.resetBasePositionAndOrientation(body, pose[:3].tolist(), pose[3:].tolist(),
                                                physicsClientId=self.client)
+        self._respawned = poses
 
     def remove(self, index: int) -> None:
         """Take object ``index`` (0-based, order of :attr:`bodies`) out of the world, e.g. after
         a grasp lifted it; later objects shift down by one index."""
         pb.removeBody(self.bodies.pop(index), physicsClientId=self.client)
         self.hulls.pop(index)
+        self._respawned = None
 
     # --- state ---------------------------------------------------------------------------------
     def position(self, body: int) -> np.ndarray:
@@ -181,6 +191,13 @@ class Simulation:
             pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
             out[i, :3], out[i, 3:] = pos, orn
         return out
+
+    def respawn_poses(self) -> np.ndarray:
+        """(n, 7) poses as :meth:`poses`, from which :meth:`respawn` rebuilds the current scene
+        bit for bit: those of the last respawn while nothing has moved since (no step, spawn,
+        removal, move of an object or of the pusher), else the poses read back (:meth:`poses`),
+        which rebuild it only to within rounding."""
+        return self.poses() if self._respawned is None else self._respawned.copy()
 
     def distances(self, cap: float) -> np.ndarray:
         """(n, n) closest distance in meters between objects' collision surfaces, capped at ``cap``.
@@ -237,6 +254,7 @@ class Simulation:
 
     # --- dynamics ------------------------------------------------------------------------------
     def step(self, n: int = 1) -> None:
+        self._respawned = None
         for _ in range(n):
             pb.stepSimulation(physicsClientId=self.client)
         self.steps += n
@@ -251,7 +269,7 @@ class Simulation:
         return False
 
     def _place_pusher(self, xyz, yaw: float) -> None:
-        orn = quat_yaw(yaw)
+        orn, self._respawned = quat_yaw(yaw), None
         pb.resetBasePositionAndOrientation(self.pusher, xyz, orn, physicsClientId=self.client)
         pb.resetBaseVelocity(self.pusher, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
         pb.changeConstraint(self._pusher_joint, list(xyz), orn, maxForce=self.physics.pusher_max_force,

@@ -108,10 +108,12 @@ class PushGraspEnv:
         upright on the table, then settled; or (n, 7) settled poses (x, y, z (m), quaternion
         xyzw, as :meth:`chid.sim.Simulation.poses` gives them), placed exactly, without settling.
         Every episode, seeded ones too (:meth:`reset`), starts from its objects respawned at
-        their settled poses (:meth:`chid.sim.Simulation.respawn`), so a scene saved with its
-        settled poses plays as the episode it came from. ValueError for poses of the wrong
-        shape, not finite, off the table or with objects overlapping, and for a scene the
-        simulator finds invalid (moving, overlapping or off the table)."""
+        their settled poses (:meth:`chid.sim.Simulation.respawn`); given settled poses, at
+        exactly those, so a scene saved with the poses of its start
+        (:meth:`chid.sim.Simulation.respawn_poses`) plays as the episode it came from, bit for
+        bit. ValueError for poses of the wrong shape, not finite, off the table or with objects
+        overlapping, and for a scene the simulator finds invalid (moving, overlapping or off the
+        table)."""
         if poses is None:
             valid = self.sim.load_scene(spec, self.catalogue)
         else:
@@ -139,14 +141,22 @@ class PushGraspEnv:
             valid = (poses.shape[1] == 7 or self.sim.settle()) and self.sim.is_valid()
         if not valid:
             raise ValueError("the scene is invalid (moving, overlapping or off the table)")
-        self._canonical_start(spec)
+        self._canonical_start(spec, poses if poses is not None and poses.shape[1] == 7 else None)
         self.seed = None
         return self._start(spec)
 
-    def _canonical_start(self, spec: SceneSpec) -> None:
-        """Respawn the scene at its own poses (:meth:`chid.sim.Simulation.respawn`) until they
-        read back unchanged (PyBullet normalises what it is given: at most a few times), so that
-        the poses an episode starts from, and a scene file saves, give this state exactly."""
+    def _canonical_start(self, spec: SceneSpec, settled=None) -> None:
+        """Respawn the scene (:meth:`chid.sim.Simulation.respawn`) at ``settled``, (n, 7) poses
+        given exactly (a saved scene's), or else at its own poses read back, again up to 4 times
+        while they read back changed. The start is the last respawn, and its poses
+        (:meth:`chid.sim.Simulation.respawn_poses`, what a scene file saves) give it exactly.
+
+        The repeats reach no fixed point in general (PyBullet's read-back can differ from what
+        it was given in the last bit, back and forth), so they make the start no more exact;
+        they stay because every seeded result of the docs was measured with them."""
+        if settled is not None:
+            self.sim.respawn(spec, self.catalogue, settled)
+            return
         for _ in range(4):
             poses = self.sim.poses()
             self.sim.respawn(spec, self.catalogue, poses)

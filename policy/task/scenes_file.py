@@ -106,10 +106,11 @@ FIELDS: tuple[Field, ...] = (
           "interpenetrate; the episode lets the scene settle first"),
     Field("scenes[].objects[].rest", "7 numbers", False, "m, m, m, quaternion xyzw",
           "the object's settled pose, robot frame, as `--save-scenes` writes it at full "
-          "precision: when every object of a scene has one, the episode starts from exactly "
-          "these poses, without settling, as the seeded episode it was saved from did (its "
-          "(x, y) must agree with `pose`'s within 1 mm); remove it to place the objects by "
-          "`pose`"),
+          "precision: the pose the episode's start was respawned at "
+          "(`chid.sim.Simulation.respawn_poses`). When every object of a scene has one, the "
+          "episode starts from a respawn at exactly these poses, without settling, and plays "
+          "as the seeded episode it was saved from, bit for bit (its (x, y) must agree with "
+          "`pose`'s within 1 mm); remove it to place the objects by `pose`"),
 )
 FIELD_BY_PATH = {f.path: f for f in FIELDS}
 
@@ -358,9 +359,11 @@ def scene_from_sim(sim, spec: SceneSpec, catalogue, name: str, source: str | Non
     """The scene now in ``sim`` (objects in ``spec``'s order, e.g. just after a reset and its
     settle) as a :class:`BenchmarkScene`: each object's kind, scale and colour from ``spec``, its
     (x, y) and heading (the yaw of its x axis) and its whole settled pose (``rest``) from the
-    simulator."""
+    simulator: at an episode's start, the poses it was respawned at
+    (:meth:`chid.sim.Simulation.respawn_poses`), from which ``reset_to`` rebuilds the start
+    exactly."""
     objects = []
-    for o, pose in zip(spec.objects, sim.poses()):
+    for o, pose in zip(spec.objects, sim.respawn_poses()):
         r = quaternion_matrix(pose[3:])
         yaw = float(np.arctan2(r[1, 0], r[0, 0]))
         objects.append(SceneObject(catalogue.kinds[o.kind].name, tuple(float(v) for v in o.scale),

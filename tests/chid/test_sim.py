@@ -101,6 +101,31 @@ def test_packed_scene_is_valid_and_reproducible():
     assert (clearance < 0.005).mean() >= 0.5
 
 
+def test_a_respawn_at_its_respawn_poses_plays_on_bit_for_bit():
+    """Simulation.respawn_poses gives the poses a respawn was given; PyBullet reads back others
+    (a rotation matrix turned back into a quaternion, here a bit off), and a push from a respawn
+    at those ends elsewhere. A respawn at the given poses, in another client after other work,
+    pushes the objects to the same poses, bit for bit; after a step the read-back is the state."""
+    cat, ws = builtin_catalogue(), Workspace()
+    cfg = SceneConfig(objects_min=6, objects_max=6, difficulty="difficult")
+    spec = sample_scene(np.random.default_rng(42), cat, "train", cfg, ws.center)
+    with Simulation(ws) as a, Simulation(ws) as b:
+        assert a.load_scene(spec, cat) and b.load_scene(spec, cat)
+        start = (np.concatenate(a.footprints())[:, 0].min() - 0.03, ws.center[1])   # behind all
+        a.respawn(spec, cat, a.poses())
+        given, read_back = a.respawn_poses(), a.poses()
+        assert not np.array_equal(read_back, given)
+        assert a.push(start, 0.0, 0.15) == "done"
+        np.testing.assert_array_equal(a.respawn_poses(), a.poses())
+        b.respawn(spec, cat, read_back)
+        assert b.push(start, 0.0, 0.15) == "done"
+        assert not np.array_equal(b.poses(), a.poses())
+        b.respawn(spec, cat, given)
+        np.testing.assert_array_equal(b.respawn_poses(), given)
+        assert b.push(start, 0.0, 0.15) == "done"
+        np.testing.assert_array_equal(b.poses(), a.poses())
+
+
 def test_rgbd_needs_visuals(sim):
     with pytest.raises(RuntimeError, match="visuals=True"):
         sim.render_rgbd()

@@ -249,28 +249,53 @@ def test_a_mesh_of_ones_own_enters_through_the_files_catalogue(tmp_path):
         load_scenes(tmp_path / "scenes.json")
 
 
-def test_a_saved_scene_starts_from_its_settled_poses_as_the_seeded_episode_did(tmp_path):
-    """The canonical start: a seeded episode and the replay of its saved scene begin from the
-    same poses, so their observations are equal map for map."""
-    from chid.catalogue import load_catalogue
-    from chid.sim import Simulation
-    from policy.task.env import EnvConfig, PushGraspEnv
-    from policy.task.scenes_file import load_scenes, scene_from_sim, write_scenes
+def play_pushes(env, pushes: int = 3) -> list[np.ndarray]:
+    """The poses at the start and after each of up to ``pushes`` heuristic pushes."""
+    from policy.agents.registry import make_policy
+    from policy.task.actions import PUSH
 
-    env = PushGraspEnv(Simulation(), load_catalogue(None), EnvConfig(split="test"))
-    seeded = env.reset(0, 5, 1)
-    scene = scene_from_sim(env.sim, env.spec, env.catalogue, "n5-scene1")
-    assert all(o.rest is not None and len(o.rest) == 7 for o in scene.objects)
-    write_scenes(tmp_path / "s.json", [scene])
+    policy = make_policy("heuristic", env=env.config, workspace=env.sim.workspace)
+    policy.reset(np.random.default_rng(0))
+    poses = [env.sim.poses()]
+    for _ in range(pushes):
+        action = policy.select(env.observation, PUSH)
+        if action is None or env.done:
+            break
+        env.step(action)
+        poses.append(env.sim.poses())
+    return poses
+
+
+# (1, 3, 1) and (1, 4, 0): their replays drifted by a bit and then diverged while the file saved
+# the poses read back after the start's respawn instead of the poses it was respawned at
+@pytest.mark.parametrize("seed, n, scene", [(0, 5, 1), (1, 3, 1), (1, 4, 0)])
+def test_a_saved_scene_replays_its_seeded_episode_bit_for_bit(env, tmp_path, seed, n, scene):
+    """The canonical start: a seeded episode and the replay of its saved scene start from the
+    same state, observe the same maps and push the objects to the same poses, bit for bit."""
+    seeded = env.reset(seed, n, scene)
+    saved = scene_from_sim(env.sim, env.spec, env.catalogue, f"n{n}-scene{scene}")
+    assert all(o.rest is not None and len(o.rest) == 7 for o in saved.objects)
+    seeded_poses = play_pushes(env)
+    assert len(seeded_poses) > 1
+    write_scenes(tmp_path / "s.json", [saved])
     loaded = load_scenes(tmp_path / "s.json").scenes[0]
-    assert loaded.start_poses().shape == (5, 7)
-    np.testing.assert_array_equal(loaded.start_poses(), env.sim.poses())   # exact through JSON
+    assert loaded.start_poses().shape == (n, 7)
+    np.testing.assert_array_equal(loaded.start_poses(), [o.rest for o in saved.objects])  # JSON
     replayed = env.reset_to(loaded.spec(env.catalogue), loaded.start_poses())
-    np.testing.assert_array_equal(env.sim.poses(), loaded.start_poses())
+    np.testing.assert_array_equal(env.sim.respawn_poses(), loaded.start_poses())
     np.testing.assert_array_equal(replayed.depth, seeded.depth)
     np.testing.assert_array_equal(replayed.color, seeded.color)
-    assert replayed.score == pytest.approx(seeded.score, abs=1e-12)
-    # without the rests the objects are placed upright by pose and settle again
+    assert replayed.score == seeded.score
+    replayed_poses = play_pushes(env)
+    assert len(replayed_poses) == len(seeded_poses)
+    for a, b in zip(seeded_poses, replayed_poses):
+        np.testing.assert_array_equal(b, a)
+
+
+def test_a_saved_scene_without_its_rests_is_placed_by_pose_and_settles_again(env, tmp_path):
+    seeded = env.reset(0, 5, 1)
+    write_scenes(tmp_path / "s.json", [scene_from_sim(env.sim, env.spec, env.catalogue, "s")])
+    loaded = load_scenes(tmp_path / "s.json").scenes[0]
     upright = [dataclasses.replace(o, rest=None) for o in loaded.objects]
     again = env.reset_to(loaded.spec(env.catalogue), np.array([o.pose for o in upright]))
     assert again.score == pytest.approx(seeded.score, abs=0.02)
