@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 
 from chid.card import to_yaml
 from chid.config import from_dict
@@ -21,6 +22,19 @@ from chid.files import markdown_table, write_text
 METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece", "reversal_agreement")
 # The entries of prnet-eval's metrics.json that a model card reads.
 CARD_FIELDS = ("data", "n", *METRICS, "reversal_pairs", "ece_bins", "confusion", "breakdown")
+
+
+# The card's breakdowns in prnet.evaluate's order (metrics.json keeps its keys sorted), and
+# their rows by the number they start with: objects, or a bin's lower edge.
+BREAKDOWN_ORDER = ("num_objects", "difficulty", "kind", "separation_change",
+                   "separation_change_size")
+
+
+def _row_order(name: str) -> tuple:
+    """Sort key of a breakdown row: numerically by the number it starts with ("3", "[-0.20,
+    -0.06)"), after them the others by name."""
+    match = re.match(r"\[?([+-]?\d+(?:\.\d+)?)", name)
+    return (0, float(match.group(1)), name) if match else (1, 0.0, name)
 
 
 def _defined(v) -> bool:
@@ -73,7 +87,8 @@ def _chain(chain: list[str] | None, train_config: dict | None) -> list[str]:
 
 
 def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str | None = None,
-               command: str | None = None, chain: list[str] | None = None) -> str:
+               command: str | None = None, chain: list[str] | None = None,
+               ceiling: dict | None = None, card_dir: str | os.PathLike = ".") -> str:
     """The Markdown model card of an evaluated checkpoint.
 
     ``result``: the dict :func:`prnet.evaluate.run` writes to ``metrics.json``; ``checkpoint``: the
@@ -81,7 +96,9 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
     ``parameters``: the model's parameter count; ``data_card``: path or URL of the training data's
     card; ``command``: the command that made the card; ``chain``: the command lines that make
     the model, from the data on, each reading what the one before it wrote
-    (:func:`prnet.cli.chain`).
+    (:func:`prnet.cli.chain`); ``ceiling``: the label's ceiling summary
+    (:func:`prnet.ceiling.read_summary`) for its section, whose figure is linked relative to
+    ``card_dir``, the card's folder.
     """
     mc = checkpoint["model_config"]
     tc = checkpoint.get("train_config") or {}
@@ -153,10 +170,16 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
           "aggregation by the label rule, is predicted 0 (`prnet/evaluate.py`)."]
     L += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
     L += markdown_table(["", "0", "1"], [["0", cm[0][0], cm[0][1]], ["1", cm[1][0], cm[1][1]]])
-    for key, table in result["breakdown"].items():
+    breakdown = result["breakdown"]
+    for key in sorted(breakdown, key=lambda k: (BREAKDOWN_ORDER + (k,)).index(k)):
+        table = breakdown[key]
         L += ["", f"### By {key.replace('_', ' ')}", ""]
         L += markdown_table([key, "pairs", *METRICS],
-                    [[k, v["n"], *(_num(v[m]) for m in METRICS)] for k, v in table.items()])
+                            [[k, table[k]["n"], *(_num(table[k][m]) for m in METRICS)]
+                             for k in sorted(table, key=_row_order)])
+    if ceiling is not None:
+        from prnet.ceiling import card_section
+        L += [""] + card_section(ceiling, mc, result["accuracy"], card_dir)[:-1]
     L += ["", "## Limitations", "",
           "- Simulation only: trained and tested on PyBullet renderings of collision geometry; "
           "real depth cameras add noise, holes and calibration error that it has not seen.",
@@ -174,8 +197,9 @@ def model_card(result: dict, checkpoint: dict, parameters: int, data_card: str |
 
 def write_model_card(path: str | os.PathLike, result: dict, checkpoint: dict, parameters: int,
                      data_card: str | None = None, command: str | None = None,
-                     chain: list[str] | None = None) -> str:
+                     chain: list[str] | None = None, ceiling: dict | None = None) -> str:
     """Write the :func:`model_card` to ``path`` atomically; return the path."""
     path = os.fspath(path)
-    write_text(path, model_card(result, checkpoint, parameters, data_card, command, chain))
+    write_text(path, model_card(result, checkpoint, parameters, data_card, command, chain,
+                                ceiling, os.path.dirname(os.path.abspath(path))))
     return path

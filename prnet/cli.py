@@ -409,6 +409,9 @@ def export_parser() -> argparse.ArgumentParser:
     p.add_argument("--card", default=None,
                    help="also write its model card here (e.g. data_cards/prnet-cpu.md), with "
                         "the chain of commands that made it")
+    p.add_argument("--ceiling", default=None,
+                   help="with --card: the label's ceiling (bench/label_ceiling.py --json) for "
+                        "the card's section on it")
     return p
 
 
@@ -442,6 +445,8 @@ def export_main(argv=None) -> int:
 
     prog = "prnet-export"
     args = export_parser().parse_args(argv)
+    if args.ceiling and not args.card:
+        return usage_error(prog, "--ceiling goes into the model card: give --card too")
     for flag, path in (("--out", args.out), ("--card", args.card)):
         problem = path and check_out(flag, path)
         if problem:
@@ -451,6 +456,10 @@ def export_main(argv=None) -> int:
         missing = _not_eval_metrics(metrics, card=bool(args.card))
         if missing:
             return fail(prog, f"{args.metrics} is not a prnet-eval metrics.json: {missing}")
+        ceiling = None
+        if args.ceiling:
+            from prnet.ceiling import read_summary
+            ceiling = read_summary(args.ceiling)
         state = read_checkpoint(args.checkpoint)
         with tempfile.TemporaryDirectory() as tmp:
             check = export(args.checkpoint, args.out, metrics, make_check_file(tmp))
@@ -459,7 +468,7 @@ def export_main(argv=None) -> int:
             command = _command(prog, argv)
             steps = chain(state.get("train_config"), str(metrics.get("data")), eval_command,
                           command)
-            write_card(args.out, args.card, metrics, data_card, command, steps)
+            write_card(args.out, args.card, metrics, data_card, command, steps, ceiling)
     except OSError as e:                      # a full disk: the file it names is as it was
         return fail(prog, _error_line(e))
     except ValueError as e:                   # CheckpointError and JSON errors

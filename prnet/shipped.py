@@ -94,12 +94,13 @@ def recorded_check(path: str | os.PathLike | None = None) -> tuple[GenerateConfi
 
 def write_card(shipped: str | os.PathLike, card: str | os.PathLike, metrics: dict,
                data_card: str | None = None, command: str | None = None,
-               chain: list[str] | None = None) -> str:
+               chain: list[str] | None = None, ceiling: dict | None = None) -> str:
     """Write the model card (:func:`prnet.card.model_card`) of the shipped file ``shipped`` to
     ``card``, from the prnet-eval ``metrics`` (the metrics.json dict, breakdowns and all) that
-    it was exported with; return the card's path."""
+    it was exported with, and the label's ``ceiling`` summary if given
+    (:func:`prnet.ceiling.read_summary`); return the card's path."""
     from prnet.card import write_model_card
 
     state = read_checkpoint(shipped)
     parameters = sum(p.numel() for p in load_model(shipped).parameters())
-    return write_model_card(card, metrics, state, parameters, data_card, command, chain)
+    return write_model_card(card, metrics, state, parameters, data_card, command, chain, ceiling)

@@ -98,7 +98,8 @@ def test_eval_writes_its_config_and_command_beside_the_results(evaluated):
     assert saved["command"] == "prnet-eval " + " ".join(argv)
     assert saved["config"] == {"checkpoint": str(checkpoint), "data": argv[3], "out": str(out),
                                "batch_size": 64, "workers": 0,
-                               "data_card": "data_cards/chid-default.md"}
+                               "data_card": "data_cards/chid-default.md", "flips": False,
+                               "average": []}
 
 
 def test_the_card_says_when_the_pairs_are_cut_to_a_window(evaluated):
@@ -137,3 +138,31 @@ def test_the_shipped_models_card_gives_its_chain_with_the_cpu_preset():
     assert card.index("## How to make it") < card.index("## Model details")
     assert f"Written by `{export}`" in card
     assert "## How to make it" not in model_card(result, state, 923_574)   # no chain given
+
+
+def test_the_card_places_the_model_below_the_ceiling_at_its_input(tmp_path):
+    from prnet.card import model_card
+    from prnet.shipped import shipped_checkpoint
+
+    state = read_checkpoint(shipped_checkpoint())    # window 160 at 128 px: the map at 179 px
+    result = {**state["test_metrics"], "accuracy": 0.861, "data": "chid-test.h5",
+              "ece_bins": 10, "confusion": [[1, 0], [0, 1]],
+              "breakdown": {"separation_change": {k: {"n": 1, **dict.fromkeys(METRICS, 0.5)}
+                                                  for k in ("[+0.20, +1.00]", "[-1.00, -0.20)")}}}
+    rules = lambda a: {"segmentation": {"accuracy": a, "by_n": {"3": a}, "by_size": {}},  # noqa: E731
+                       "depth components": {"accuracy": 0.7, "by_n": {"3": 0.7}, "by_size": {}}}
+    ceiling = {"command": "python bench/label_ceiling.py --file chid-test.h5", "file": "chid-test.h5",
+               "pairs": 100, "margin": 0.02, "cap_m": 0.02, "map_size": 224,
+               "resolution_m": 0.0035, "noise_ceiling": 0.977,
+               "png": str(tmp_path / "cards" / "ceiling.png"),
+               "sides": [{"side": 224, "pixel_mm": 3.5, "rules": rules(0.925)},
+                         {"side": 179, "pixel_mm": 4.38, "rules": rules(0.92)}]}
+    card = model_card(result, state, 1, ceiling=ceiling, card_dir=tmp_path / "cards")
+    assert "| 179 px | 4.38 mm | 92.0% | 70.0% | 92.0% |" in card
+    assert ("there the segmentation reader gets 92.0% right, and the model's 86.1% on the test "
+            "split is 5.9 points below it") in card
+    assert "caps every reader at 97.7%" in card and "](ceiling.png)" in card
+    assert card.index("## The label's ceiling") < card.index("## Limitations")
+    # metrics.json keeps its keys sorted; the card's rows go by their bins' lower edges
+    assert card.index("| [-1.00, -0.20) |") < card.index("| [+0.20, +1.00] |")
+    assert "## The label's ceiling" not in model_card(result, state, 1)

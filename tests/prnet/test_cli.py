@@ -123,3 +123,6 @@ def test_export_refuses_bad_files_in_one_line(tmp_path, capsys):
     assert "the folder of --card" in capsys.readouterr().err and not out.exists()
     assert export_main([*ok, "--out", str(tmp_path)]) == 1
     assert "is a directory" in capsys.readouterr().err
+    assert export_main([*ok, "--out", str(out), "--ceiling", str(tmp_path / "c.json")]) == 2
+    assert capsys.readouterr().err == ("prnet-export: error: --ceiling goes into the model card: "
+                                       "give --card too\n") and not out.exists()
