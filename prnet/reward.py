@@ -23,9 +23,9 @@ from prnet.shipped import shipped_checkpoint
 
 # With threads=None, PushReward scores a batch of at most this many pairs on one torch thread
 # (the policy's one pair per step, or a step's 16 candidates), and a larger batch on torch's own
-# setting. A small batch on two threads waits at every operator for a thread that a busy core
-# holds: 16 pairs took 10x as long with both cores busy, against 2x on one thread
-# (docs/experiments/reward-threads.md).
+# setting. A small batch on two threads waits at every operator for a thread whose core another
+# process holds, and a busy machine costs it far more than it costs one thread
+# (docs/experiments/reward-threads.md measures both).
 SMALL_BATCH = 32
 # Flip test-time augmentation: the pair seen as is and flipped horizontally, vertically and
 # both, the same flip for its two maps, as training flips them (prnet.data.augment, paper
