@@ -19,7 +19,8 @@
 # (tests/bench/test_gpu_check.py). Nothing is asserted about the numbers.
 #
 # Run:  bash bench/gpu_check.sh [--dry-run] [--out DIR]
-#       (PAIRS, STEPS, PUSH, WORKERS, STAGE_S in the environment override the sizes)
+#       (PAIRS, STEPS, PUSH, WORKERS, STAGE_S in the environment override the sizes; the toolkit
+#       installed, pip install -e ".[rl]", so that its commands are on PATH; PYTHON: which python)
 set -euo pipefail
 
 dry=0
@@ -28,7 +29,7 @@ while [ $# -gt 0 ]; do
     case "$1" in
         --dry-run) dry=1 ;;
         --out) out="${2:?--out needs a folder}"; shift ;;
-        -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "gpu_check.sh: unknown argument $1 (--dry-run, --out DIR)" >&2; exit 2 ;;
     esac
     shift
@@ -91,7 +92,7 @@ chid-generate --split train --pairs "$pairs" --shard-size 64 --workers "$cores" 
 echo "data: $pairs training pairs in $(( SECONDS - start )) s"
 
 # 2. the loader
-staged loading "$py" "$here/loading.py" --file "$out/train.h5" --workers 0 "$workers" --epochs 1 \
+staged loading "$py" "$here/loading.py" --file "$out/train.h5" --limit 4000 --workers 0 "$workers" --epochs 1 \
     --batch-size 32
 grep -E "^(num_workers=[0-9]+, per pair|threads=)" "$out/loading.log" | cut -d";" -f1 | sed "s/^/loader: /" || true
 
