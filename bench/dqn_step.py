@@ -1,9 +1,9 @@
-"""The cost of one DQN training step of a preset, broken down (environment, push reward, acting
-forward, update: TD target, online forward, backward; replay), and training steps/s, on
-this machine, one process, policy-train's torch threads (``--threads``, default 2).
+"""The cost of one DQN training step of a ``policy-train`` preset, broken down (environment,
+push reward, acting forward, update: TD target, online forward, backward; replay), and training
+steps/s, on this machine, one process, policy-train's torch threads (``--threads``, default 2).
 
-    python bench/dqn_step.py --push-steps 100 --grasp-steps 40             # cpu preset
-    python bench/dqn_step.py --push-steps 100 --grasp-steps 0 --reward prnet
+    python bench/dqn_step.py --push-steps 100 --grasp-steps 40             # the default preset
+    python bench/dqn_step.py --preset cpu --push-steps 100 --grasp-steps 0 --reward prnet
 
 ``--reward prnet`` uses an untrained PR-Net of the prnet CPU presets' architecture (its cost is
 that of a trained one). Steps run through :class:`policy.learning.trainer.Trainer`, the loop policy-train
@@ -19,13 +19,14 @@ from pathlib import Path
 import torch
 
 from policy.learning.dqn import batch_target, executed_q, to_tensors
-from policy.config import PRESETS, TrainConfig
+from policy.config import DEFAULT_TRAIN_PRESET, TRAIN_PRESETS
 from policy.learning.trainer import DEFAULT_THREADS, KINDS, Trainer
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default=DEFAULT_TRAIN_PRESET,
+                   help=f"a policy-train preset (default {DEFAULT_TRAIN_PRESET})")
     p.add_argument("--push-steps", type=int, default=100)
     p.add_argument("--grasp-steps", type=int, default=40)
     p.add_argument("--reward", choices=("ground_truth", "prnet"), default="ground_truth")
@@ -33,9 +34,9 @@ def main():
                    help=f"torch threads (default {DEFAULT_THREADS}, policy-train's)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    preset = PRESETS[args.preset]
-    preset = dataclasses.replace(preset, dqn=dataclasses.replace(
-        preset.dqn, push_steps=args.push_steps, grasp_steps=args.grasp_steps))
+    run = TRAIN_PRESETS[args.preset]
+    preset = dataclasses.replace(run.preset, dqn=dataclasses.replace(
+        run.preset.dqn, push_steps=args.push_steps, grasp_steps=args.grasp_steps))
     with tempfile.TemporaryDirectory() as tmp:
         prnet = None
         if args.reward == "prnet":
@@ -45,8 +46,8 @@ def main():
             prnet = str(Path(tmp) / "prnet.pt")
             save_checkpoint(prnet, PRNet(PRNET_PRESETS["cpu"]["model"]))
         # no evaluation and no checkpoint inside the measured steps
-        config = TrainConfig(preset=preset, preset_name=args.preset, reward=args.reward,
-                             prnet=prnet, checkpoint_every=10**9, eval_every=10**9)
+        config = dataclasses.replace(run, preset=preset, reward=args.reward, prnet=prnet,
+                                     checkpoint_every=10**9, eval_every=10**9)
         trainer = Trainer(config, Path(tmp))
         trainer.state.next_eval = trainer.state.next_checkpoint = 10**9
         t0 = time.perf_counter()
@@ -90,8 +91,8 @@ def main():
     print(f"update of batch {preset.dqn.batch_size} (median of 10), ms: "
           + ", ".join(f"{k} {statistics.median(v) * 1e3:.0f}" for k, v in times.items()))
     print(f"overall: {total:.2f} training steps/s ({args.threads} torch thread(s)); "
-          f"the preset's {preset.dqn.push_steps:,} push steps would take "
-          f"{preset.dqn.push_steps / max(total, 1e-9) / 60:.0f} min at this rate")
+          f"the preset's {run.preset.dqn.push_steps:,} push steps would take "
+          f"{run.preset.dqn.push_steps / max(total, 1e-9) / 60:.0f} min at this rate")
 
 
 if __name__ == "__main__":

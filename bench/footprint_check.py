@@ -10,7 +10,6 @@ PhysicsConfig.footprint_margin), and the largest overhang in mm.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")

@@ -326,7 +326,7 @@ def sensitivity(sets, chosen_on, header, reader):
                   for ep in eps) for eps in (chosen_on, held)]
         return f"{ok[0]}/{len(chosen_on)} | {ok[1]}/{len(held)}"
 
-    print(f"\n### the reader's settings: separated episodes, choose sets | fresh set\n")
+    print("\n### the reader's settings: separated episodes, choose sets | fresh set\n")
     print("| colour angle (deg) | height step | at the chosen clearance |")
     print("|---|---|---|")
     for j, (chroma, step) in enumerate(header["grid"]):

@@ -31,15 +31,25 @@ SCENES = 3_000_000      # scene indices past training's, the evaluation's and th
 
 def episode_rows(env, policy, n: int, scene: int, seed: int, config) -> list[tuple]:
     """(Q(s, a), max masked Q, reward, separated before the push, G) per push of one episode,
-    the episode as a training one (:func:`policy.learning.stop_fit.greedy_push_episode`)."""
+    the episode as a training one (:func:`policy.learning.stop_fit.greedy_push_episode`), the
+    rewards and terminals as the run trained on them: with ``separation_terminal``, the push
+    that reaches separation earns ``completion_reward`` more and, like every push made in a
+    separated scene, ends the return there."""
     env.reset(seed, n, scene)
     policy.reset(np.random.default_rng(scene))
-    rows = [[policy.last_q_action, policy.last_q_max, step.reward, separated]
-            for separated, _, step in greedy_push_episode(env, policy, n, config.pushes_per_object,
-                                                          config.after_separation)]
+    rows, terminal = [], []
+    for separated, _, step in greedy_push_episode(env, policy, n, config.pushes_per_object,
+                                                  config.after_separation):
+        reward, end = step.reward, step.info["reason"] in ("push-out", "empty")
+        if config.separation_terminal and (separated or env.separated()):
+            if not separated and step.info["reason"] != "push-out":
+                reward += config.completion_reward
+            end = True
+        rows.append([policy.last_q_action, policy.last_q_max, reward, separated])
+        terminal.append(end)
     g = 0.0
-    for row in reversed(rows):
-        g = row[2] + config.preset.dqn.gamma * g
+    for row, end in zip(reversed(rows), reversed(terminal)):
+        g = row[2] + (0.0 if end else config.preset.dqn.gamma * g)
         row.append(g)
     return [tuple(r) for r in rows]
 

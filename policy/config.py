@@ -32,20 +32,26 @@ class QNetConfig:
 
     # "densenet121" (the paper): one DenseNet-121 trunk on the color-state-map and one on the
     # depth-state-map, features concatenated (2 x 1024 = 2048 channels).
-    # "compact" (not in the paper; CPU preset): one small FCN on color and depth stacked as
-    # 4 channels, three conv-BN-ReLU stages to compact_channels[-1] channels.
+    # "compact" (not in the paper; CPU presets): one small FCN on color and depth stacked as
+    # 4 channels, conv-BN-ReLU stages (the first 5x5, the others 3x3) to compact_channels[-1].
     trunk: str = "densenet121"
     input_size: int = 224                  # maps are resized to this before the net (224: paper)
     rotations: int = NUM_DIRECTIONS        # 16 pushing / 16 grasping directions (section III-A)
     head_channels: int = 64                # two BN-ReLU-Conv1x1 blocks: 2048 -> 64 -> 1
-    compact_channels: tuple[int, int, int] = (16, 32, 64)   # compact trunk's stage widths
-    # The compact stages' strides (1 or 2); a stride-1 stage after a stride-2 one is dilated 2,
-    # so it keeps the receptive field that a stride-2 stage would have had.
-    compact_strides: tuple[int, int, int] = (2, 2, 2)
+    compact_channels: tuple[int, ...] = (16, 32, 64)    # compact trunk's stage widths
+    # The compact stages' strides (1 or 2), one per stage; the k-th stride-1 stage after the
+    # first is dilated 2^k (policy.nets.qnet.compact_dilations), so each one doubles the field
+    # it adds.
+    compact_strides: tuple[int, ...] = (2, 2, 2)
     # Rotated copies are padded to cover the map's diagonal so no pixel leaves the frame
-    # (VPG pads its 224 px heightmap to 320 the same way); the padding is the table (depth 0)
-    # and black color.
+    # (VPG pads its 224 px heightmap to 320 the same way).
     pad_to_diagonal: bool = True
+    # Not in the paper. False: the padding is black at depth 0 and Q is upsampled bilinearly
+    # from the trunk's cells as VPG does (align_corners=False), which puts a stride-4 cell 1.5 px
+    # off the pixel its receptive field is centred on. True: the padding reads as the table
+    # (depth 0, chid.geometry.TABLE_COLOR) and each cell sits on its centre pixel
+    # (policy.nets.qnet.cells_to_pixels). A net acts with the setting it was trained with.
+    table_frame: bool = False
     # Input normalisation, defined here once and stored with the weights:
     # color: c / 255, then (c - color_mean) / color_std per channel (ImageNet statistics,
     # which the pretrained DenseNet expects).
@@ -224,6 +230,17 @@ PRESETS["cpu-112"] = dataclasses.replace(
     PRESETS["cpu"], qnet=dataclasses.replace(PRESETS["cpu"].qnet, input_size=112),
     replay=dataclasses.replace(PRESETS["cpu"].replay, size=112))
 
+# The cpu-112 nets with a trunk that sees the corridor of its push: two more 64-channel stages
+# of stride 1, dilated 4 and 8 (policy.nets.qnet.compact_dilations), grow the receptive field
+# from 25 px (17.5 cm at 112 px, 8.7 cm ahead of the push's start) to 121 px (85 cm, 42 cm
+# ahead: the 15 cm push, the largest object and the space it lands in); a 16-rotation forward
+# costs about what cpu-112's does, as rotations and resampling dominate
+# (docs/experiments/terminal-separation.md).
+PRESETS["cpu-field"] = dataclasses.replace(
+    PRESETS["cpu-112"], qnet=dataclasses.replace(
+        PRESETS["cpu-112"].qnet, compact_channels=(16, 32, 64, 64, 64),
+        compact_strides=(2, 2, 1, 1, 1), table_frame=True))
+
 
 def get_preset(name: str) -> DQNPreset:
     try:
@@ -281,9 +298,20 @@ class TrainConfig:
     easy_share: float = 0.25
     # A push episode ends after 2n pushes (the protocol's success budget), at an environment's
     # end, or after_separation pushes made in a separated scene: those teach the net that a
-    # separated scene's pushes are worth little (the learned stop).
+    # separated scene's pushes are worth little (the Q stop).
     pushes_per_object: int = 2
     after_separation: int = 1
+    # Separation ends the push phase (the protocol scores reaching it): True makes the push
+    # that reaches S = 1 (the simulator's check, at training time only) a terminal transition
+    # whose reward gains completion_reward, and every push made in a separated scene terminal
+    # too (its value is its own reward: the signal of the Q stop). With gamma 0.5 and +0.5 for
+    # a separating push, completion_reward > 0.5 makes separating in one push worth more than
+    # in two (1.5 against 1.25 at 1.0). False (the paper's DQN as the earlier presets ran it):
+    # a transition is terminal only at a push-out or an empty table, so the completing push
+    # bootstraps from the separated scene's low value and the optimum postpones separation
+    # (docs/experiments/terminal-separation.md).
+    separation_terminal: bool = False
+    completion_reward: float = 1.0
     grasps_per_object: int = 2
     # 0: a new seeded scene for every episode; k > 0: the episodes cycle through k scenes (a
     # tiny scene set, for tests and overfitting checks)
@@ -306,6 +334,9 @@ class TrainConfig:
             if not (math.isfinite(value) and value <= 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be a number at most 0, "
                                  f"got {value}")
+        if not (math.isfinite(self.completion_reward) and self.completion_reward >= 0):
+            raise ValueError(f"--completion-reward must be a number at least 0, "
+                             f"got {self.completion_reward}")
         if self.method == "supervised" and self.reward == "local":
             raise ValueError("the supervised method's targets are the push reward's separation "
                              "judgements; the local reward of [16] judges by the net's own Q, "
@@ -334,6 +365,10 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 # run of seed 1 (docs/experiments/shipped-policy-choice.md). policy-train's default.
 TRAIN_PRESETS["dqn-cpu"] = dataclasses.replace(
     TRAIN_PRESETS["cpu-112"], no_change_reward=-0.5, push_out_reward=-0.5, seed=1)
+# The candidate successor: the cpu-field nets, separation terminal, the dqn-cpu rewards.
+TRAIN_PRESETS["dqn-cpu-field"] = dataclasses.replace(
+    TRAIN_PRESETS["cpu-field"], no_change_reward=-0.5, push_out_reward=-0.5,
+    separation_terminal=True, seed=1)
 DEFAULT_TRAIN_PRESET = "dqn-cpu"
 
 

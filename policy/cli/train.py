@@ -19,6 +19,7 @@ change too. The run's ``config.json`` then holds the new config, and each such r
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -81,6 +82,15 @@ def get_args_parser() -> OneLineParser:
                    help=f"pushes a push episode makes in a separated scene before it ends (the "
                         f"samples that teach the learned stop; default: the preset's, "
                         f"{base.after_separation})")
+    p.add_argument("--separation-terminal", action=argparse.BooleanOptionalAction,
+                   default=None,
+                   help=f"reaching separation ends the push phase: a terminal transition that "
+                        f"earns --completion-reward more (default: the preset's, "
+                        f"{base.separation_terminal})")
+    p.add_argument("--completion-reward", type=float, metavar="R",
+                   help=f"the extra reward of the push that reaches separation, at least 0, "
+                        f"with --separation-terminal (default: the preset's, "
+                        f"{base.completion_reward:g})")
     p.add_argument("--eval-objects", type=int, metavar="N",
                    help=f"objects in the held-out evaluation scenes that choose best.pt "
                         f"(default: the preset's, {base.eval_objects})")
@@ -139,6 +149,8 @@ def config_from_args(args) -> TrainConfig:
         ("no_change_reward", args.no_change_reward), ("push_out_reward", args.push_out_reward),
         ("objects", args.objects and tuple(args.objects)),
         ("after_separation", args.after_separation), ("eval_objects", args.eval_objects),
+        ("separation_terminal", args.separation_terminal),
+        ("completion_reward", args.completion_reward),
         ("seed", args.seed)) if value is not None}
     if args.no_nms:
         given["nms"] = False

@@ -119,8 +119,16 @@ def batch_target(online: QNet, target: QNet, batch: dict, config: DQNConfig,
     """(B,) TD targets y of a batch, the next state's value over its ``next_mask`` if present:
     the target net's max (DQN [33]) or, with ``config.double``, Double DQN's
     (:func:`next_q_double`)."""
-    args = (batch["next_color"], batch["next_depth"], angles, batch.get("next_mask"))
-    value = next_q_double(online, target, *args) if config.double else next_q_max(target, *args)
+    # A terminal transition's target is its reward: only the others' next states go through
+    # the nets.
+    live = ~batch["done"].bool()
+    value = torch.zeros_like(batch["reward"])
+    if live.any():
+        mask = batch.get("next_mask")
+        args = (batch["next_color"][live], batch["next_depth"][live], angles,
+                None if mask is None else mask[live])
+        value[live] = (next_q_double(online, target, *args) if config.double
+                       else next_q_max(target, *args))
     return td_target(batch["reward"], batch["done"], value, config.gamma)
 
 

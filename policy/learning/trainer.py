@@ -12,7 +12,9 @@ environment step and one DQN update (:mod:`policy.learning.dqn`): the action is 
 eq. (2)'s masked, PolicyNMS-suppressed Q (a random pixel of the mask and a random heading with
 probability epsilon, annealed over each phase), the TD target's max runs over the next state's
 action mask. Scenes: n in [3, 6] training objects, easy scenes first, then difficult ones
-(:class:`policy.config.TrainConfig`).
+(:class:`policy.config.TrainConfig`). With ``separation_terminal``, reaching separation ends the
+push phase: the push that reaches it is a terminal transition that earns ``completion_reward``
+more, and a push made in a separated scene is terminal too.
 
 Files in ``--out``: ``config.json`` (the command line and the config, written by the command),
 ``metrics.csv`` (a row per episode and per held-out evaluation), ``curves.png``, ``last.pt``
@@ -279,7 +281,8 @@ class Trainer:
         actions, ret, grasped, after, losses, tds, end = 0, 0.0, 0, 0, [], [], ""
         eps = epsilon(s.phase_step, schedule)
         while s.phase_step < steps and actions < budget and not env.done:
-            if kind == PUSH and env.separated():
+            was_separated = kind == PUSH and env.separated()
+            if was_separated:
                 if after >= cfg.after_separation:
                     break
                 after += 1
@@ -294,7 +297,13 @@ class Trainer:
             t2 = time.perf_counter()
             nxt = result.observation
             terminal = result.info["reason"] in ("push-out", "empty")
-            self.replay.add(obs.color, obs.depth, (action.direction, *action.pixel), result.reward,
+            reward = result.reward
+            if kind == PUSH and cfg.separation_terminal and (was_separated or env.separated()):
+                # TrainConfig.separation_terminal: reaching S = 1 ends the phase
+                completes = not was_separated and result.info["reason"] != "push-out"
+                reward += cfg.completion_reward if completes else 0.0
+                terminal = True
+            self.replay.add(obs.color, obs.depth, (action.direction, *action.pixel), reward,
                             terminal, nxt.color, nxt.depth, self.mask(nxt, kind))
             t3 = time.perf_counter()
             self.timings["act"] += t1 - t0
@@ -304,7 +313,7 @@ class Trainer:
             if out is not None:
                 losses.append(out["loss"])
                 tds.append(float(out["td_error"].abs().mean()))
-            obs, ret, actions = nxt, ret + result.reward, actions + 1
+            obs, ret, actions = nxt, ret + reward, actions + 1
             grasped += len(result.info.get("lifted", ()))
             end = result.info["reason"]
             s.step += 1

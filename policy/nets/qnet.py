@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision import models
 
+from chid.geometry import TABLE_COLOR
 from policy.config import QNetConfig
 from prnet.model import stacked
 
@@ -70,7 +71,8 @@ def rotate_from_axis(maps: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
 
 
 def _pad_to(x: torch.Tensor, side: int) -> torch.Tensor:
-    """Zero-pad (N, C, H, H) symmetrically to (N, C, side, side)."""
+    """Zero-pad (N, C, H, H) symmetrically to (N, C, side, side) (the left/top side takes the
+    smaller half)."""
     lo = (side - x.shape[-1]) // 2
     hi = side - x.shape[-1] - lo
     return F.pad(x, (lo, hi, lo, hi))
@@ -81,6 +83,17 @@ def _crop_to(x: torch.Tensor, side: int) -> torch.Tensor:
     return x[..., lo:lo + side, lo:lo + side]
 
 
+def cells_to_pixels(q: torch.Tensor, stride: int, offset: int, side: int) -> torch.Tensor:
+    """(N, C, h, h) trunk cells -> (N, C, side, side) pixels, bilinear, with cell j centred on
+    pixel ``stride * j + offset`` (its receptive field's centre, :func:`cell_offset`); pixels
+    beyond the first and last cell centres take the nearest cell's value."""
+    h = q.shape[-1]
+    inner = stride * (h - 1) + 1
+    q = F.interpolate(q, size=(inner, inner), mode="bilinear", align_corners=True)
+    lo, hi = offset, side - inner - offset
+    return F.pad(q, (lo, hi, lo, hi), mode="replicate")
+
+
 # --- trunks and head ----------------------------------------------------------------------------
 
 def _densenet121() -> nn.Module:
@@ -88,14 +101,25 @@ def _densenet121() -> nn.Module:
     return models.densenet121(weights=None).features
 
 
+def compact_dilations(strides: tuple[int, ...]) -> tuple[int, ...]:
+    """The compact trunk's dilation per stage: 1 for the first stage and each stride-2 one; the
+    k-th stride-1 stage after the first is dilated 2^k, so each adds twice the field of the one
+    before (a context module of dilated convolutions, Yu & Koltun 2016)."""
+    out, d = [], 1
+    for i, stride in enumerate(strides):
+        if stride == 1 and i > 0:
+            d *= 2
+        out.append(d if stride == 1 and i > 0 else 1)
+    return tuple(out)
+
+
 def _compact(in_channels: int, widths: tuple[int, ...], strides: tuple[int, ...]) -> nn.Module:
-    """Conv-BN-ReLU stages, 5x5 then 3x3, of the given strides: (N, C, H, W) ->
-    (N, widths[-1], H/s, W/s) with s the strides' product. A stride-1 stage after the first is
-    dilated 2 (the receptive field of the stride-2 stage it replaces)."""
+    """Conv-BN-ReLU stages, 5x5 then 3x3, of the given strides and :func:`compact_dilations`:
+    (N, C, H, W) -> (N, widths[-1], H/s, W/s) with s the strides' product. Every stage pads by
+    its half width, so cell j of the output is centred on input pixel s * j."""
     layers, c_in = [], in_channels
-    for i, (c_out, stride) in enumerate(zip(widths, strides)):
+    for i, (c_out, stride, dilation) in enumerate(zip(widths, strides, compact_dilations(strides))):
         k = 5 if i == 0 else 3
-        dilation = 2 if stride == 1 and i > 0 else 1
         layers += [nn.Conv2d(c_in, c_out, k, stride=stride, padding=dilation * (k // 2),
                              dilation=dilation, bias=False),
                    nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
@@ -108,6 +132,14 @@ def _head(channels: int, hidden: int) -> nn.Module:
     return nn.Sequential(
         nn.BatchNorm2d(channels), nn.ReLU(inplace=True), nn.Conv2d(channels, hidden, 1),
         nn.BatchNorm2d(hidden), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
+
+
+def cell_offset(config: QNetConfig) -> int:
+    """Input pixel of the centre of trunk cell 0 (cell j is centred on ``stride * j + offset``):
+    0 for the compact trunk (every stage pads by its half width); 14 for DenseNet-121, whose
+    7x7/2 conv and 3x3/2 pool centre cell j on 4j and whose three 2x2 average pools each move
+    the centre by half their input's stride (2 + 4 + 8)."""
+    return 14 if config.trunk == "densenet121" else 0
 
 
 class FCN(nn.Module):
@@ -179,15 +211,22 @@ class QNet(nn.Module):
         s, p = config.input_size, config.padded_size
         color = color.permute(0, 3, 1, 2).float() / 255.0
         depth = depth[:, None].float()
-        maps = torch.cat([color, depth], dim=1)                                  # (B, 4, H, H)
+        # Padding and rotation fill with zeros; with table_frame, colour is carried relative to
+        # the table's, so that what lies beyond the map reads as the table (depth 0, TABLE_COLOR).
+        table = color.new_tensor(TABLE_COLOR if config.table_frame else (0.0, 0.0, 0.0))
+        table = table.view(1, 3, 1, 1)
+        maps = torch.cat([color - table, depth], dim=1)                          # (B, 4, H, H)
         if h != s:
             maps = F.interpolate(maps, size=(s, s), mode="area" if h > s else "bilinear",
                                  align_corners=None if h > s else False)
         # Every rotation of every state is one image of one batch: (B * R, 4, P, P).
         maps = _pad_to(maps, p).repeat_interleave(r, dim=0)
         rotated = rotate_to_axis(maps, angles.reshape(-1))
-        q = self.fcn(*normalise(rotated[:, :3], rotated[:, 3:], config))         # (B*R, 1, h', w')
-        q = F.interpolate(q, size=(p, p), mode="bilinear", align_corners=False)
+        q = self.fcn(*normalise(rotated[:, :3] + table, rotated[:, 3:], config))  # (B*R, 1, h', w')
+        if config.table_frame:
+            q = cells_to_pixels(q, config.stride, cell_offset(config), p)
+        else:
+            q = F.interpolate(q, size=(p, p), mode="bilinear", align_corners=False)
         q = _crop_to(rotate_from_axis(q, angles.reshape(-1)), s)                 # (B*R, 1, S, S)
         if h != s:
             q = F.interpolate(q, size=(h, h), mode="bilinear", align_corners=False)

@@ -6,7 +6,7 @@ from torchvision import models
 
 from chid.push import NUM_DIRECTIONS, direction_angle
 from policy.config import PRESETS, QNetConfig
-from policy.nets.qnet import (
+from policy.nets.qnet import (cell_offset, cells_to_pixels,
     QNet,
     load_pretrained,
     q_maps,
@@ -106,27 +106,69 @@ def test_output_is_one_q_map_per_rotation_in_map_pixels(map_size):
     assert one.shape == (2, 1, map_size, map_size)
 
 
-@pytest.mark.parametrize("strides, cells, field", [((2, 2, 2), 12, 17), ((2, 2, 1), 23, 25),
-                                                   ((2, 1, 1), 46, 21)])
-def test_compact_strides_set_the_q_cell_and_dilation_keeps_the_receptive_field(strides, cells, field):
-    config = QNetConfig(trunk="compact", input_size=64, compact_channels=(4, 4, 4),
+def receptive_rows(fcn, cell: int) -> torch.Tensor:
+    """The input rows that reach output cell (cell, cell) of a compact trunk. Positive weights on
+    a positive input: every ReLU passes, and the input pixels that reach one output cell are
+    exactly its receptive field."""
+    for m in fcn.trunk.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.constant_(m.weight, 0.01)
+    p = fcn.config.padded_size
+    x = torch.rand(1, 4, p, p, requires_grad=True)
+    fcn.trunk(x + 0.1)[0, :, cell, cell].sum().backward()
+    return torch.nonzero(x.grad[0].abs().sum(0).sum(1)).flatten()
+
+
+@pytest.mark.parametrize("strides, cells, field", [((2, 2, 2), 23, 17), ((2, 2, 1), 46, 25),
+                                                   ((2, 1, 1), 91, 29), ((2, 2, 1, 1, 1), 46, 121)])
+def test_compact_strides_set_the_q_cell_and_dilation_grows_the_receptive_field(strides, cells, field):
+    config = QNetConfig(trunk="compact", input_size=128, compact_channels=(4,) * len(strides),
                         compact_strides=strides)
     assert config.stride == int(np.prod(strides))
-    assert config.padded_size % config.stride == 0 and config.padded_size >= 64 * np.sqrt(2)
+    assert config.padded_size % config.stride == 0 and config.padded_size >= 128 * np.sqrt(2)
     fcn = QNet(config).fcn.eval()
     p = config.padded_size
     out = fcn(torch.zeros(1, 3, p, p), torch.zeros(1, 1, p, p))
     assert out.shape[-2:] == (p // config.stride,) * 2 == (cells,) * 2
-    # Positive weights on a positive input: every ReLU passes, and the input pixels that reach
-    # one output cell are exactly its receptive field. The stride-8 trunk's 5x5 / 3x3 / 3x3
-    # stages see 5 + 2 * 2 + 2 * 4 = 17 px; a dilated stride-1 stage sees no less.
-    for m in fcn.trunk.modules():
-        if isinstance(m, nn.Conv2d):
-            nn.init.constant_(m.weight, 0.01)
-    x = torch.rand(1, 4, p, p, requires_grad=True)
-    fcn.trunk(x + 0.1)[0, :, cells // 2, cells // 2].sum().backward()
-    rows = torch.nonzero(x.grad[0].abs().sum(0).sum(1)).flatten()
+    # The stride-8 trunk's 5x5 / 3x3 / 3x3 stages see 5 + 2 * 2 + 2 * 4 = 17 px; the k-th
+    # stride-1 stage, dilated 2^k, adds 2 * 2^k times its input's stride.
+    rows = receptive_rows(fcn, cells // 2)
     assert int(rows.max() - rows.min()) + 1 == field
+    # cell j is centred on input pixel stride * j (policy.nets.qnet.cell_offset)
+    assert int(rows.max() + rows.min()) == 2 * config.stride * (cells // 2) + 2 * cell_offset(config)
+
+
+def test_cells_map_onto_the_pixels_they_are_centred_on():
+    # one hot cell j of a stride-4 trunk peaks at pixel 4 j + offset after upsampling
+    for offset in (0, 14):
+        q = torch.zeros(1, 1, 10, 10)
+        q[0, 0, 3, 6] = 1.0
+        up = cells_to_pixels(q, 4, offset, 4 * 10 + 2 * offset)
+        assert up.shape[-1] == 40 + 2 * offset
+        assert up[0, 0, 4 * 3 + offset, 4 * 6 + offset] == 1.0
+        assert float(up.sum()) == pytest.approx(16.0)       # a bilinear tent of 4 px a side
+
+
+def test_the_shipped_presets_push_net_sees_the_corridor_of_its_push():
+    """The field of a start pixel reaches the push's length, the largest object and the room it
+    lands in ahead of the start (TrainConfig.preset of the shipped preset): metres at its
+    input size."""
+    from chid.catalogue import load_catalogue
+    from chid.workspace import Workspace
+    from policy.config import TRAIN_PRESETS
+    from policy.task.env import EnvConfig
+
+    config = TRAIN_PRESETS["dqn-cpu-field"].preset.qnet
+    fcn = QNet(config).fcn.eval()
+    cells = config.padded_size // config.stride
+    rows = receptive_rows(fcn, cells // 2)
+    ws = Workspace()
+    metres_per_px = (ws.x_max - ws.x_min) / config.input_size
+    ahead_m = float(rows.max() - config.stride * (cells // 2)) * metres_per_px
+    largest_m = max(float(k.extents[:2].max()) * (1 + k.size_jitter)
+                    for k in load_catalogue().kinds)
+    assert ahead_m >= EnvConfig().push.length + largest_m + 0.05      # 5 cm to land in
+    assert ahead_m < 0.5                                              # and not the whole table
 
 
 def test_compact_strides_are_checked():
@@ -167,3 +209,34 @@ def test_densenet_trunks_load_a_local_torchvision_state_dict(tmp_path):
     with pytest.raises(ValueError, match="DenseNet-121"):
         load_pretrained(net, tmp_path / "other.pth")
 
+
+
+class Capture(nn.Module):
+    """A probe FCN that keeps its normalised colour input and returns zeros of one cell a pixel."""
+
+    def forward(self, color, depth):
+        self.color = color
+        return torch.zeros_like(depth[:, :1])
+
+
+@pytest.mark.parametrize("table_frame", [False, True])
+def test_the_padding_beyond_the_map_is_the_table_with_table_frame(table_frame):
+    from chid.geometry import TABLE_COLOR
+
+    config = QNetConfig(trunk="compact", input_size=32, compact_strides=(1, 1, 1),
+                        table_frame=table_frame)
+    net = QNet(config).eval()
+    net.fcn = Capture()
+    table = np.round(np.array(TABLE_COLOR) * 255).astype(np.uint8)
+    q_maps(net, np.broadcast_to(table, (32, 32, 3)).copy(), np.zeros((32, 32), np.float32),
+           direction_angle(np.array([3])))
+    mean = torch.tensor(config.color_mean).view(1, 3, 1, 1)
+    std = torch.tensor(config.color_std).view(1, 3, 1, 1)
+    seen = net.fcn.color * std + mean                       # back to [0, 1]
+    corner, centre = seen[0, :, 0, 0], seen[0, :, config.padded_size // 2, config.padded_size // 2]
+    assert torch.allclose(centre, torch.tensor(table / 255.0, dtype=torch.float32), atol=1e-3)
+    # VPG's zero padding is black beyond the map; the table frame carries the table on (within
+    # the uint8 rounding of the map's colour)
+    expected = torch.tensor(TABLE_COLOR if table_frame else (0.0, 0.0, 0.0), dtype=torch.float32)
+    assert torch.allclose(corner, expected, atol=1e-5)
+    assert torch.allclose(corner, centre, atol=1 / 255) == table_frame

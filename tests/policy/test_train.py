@@ -211,6 +211,8 @@ REFUSED = [
      "--no-change-reward must be a number at most 0"),
     (["--reward", "final", "--push-out-reward", "nan"], 2,
      "--push-out-reward must be a number at most 0"),
+    (["--reward", "final", "--completion-reward", "-1"], 2,
+     "--completion-reward must be a number at least 0"),
     (["--reward", "local", "--method", "supervised"], 2, "supervised method"),
     (["--reward", "final", "--objects", "0", "3"], 2, "objects"),
     (["--reward", "final", "--resume"], 1, "does not exist"),
@@ -289,9 +291,13 @@ def differing_fields(a: dict, b: dict, prefix: str = "") -> list[str]:
 def test_the_default_preset_is_the_shipped_weights_configuration():
     from policy.nets.checkpoint import shipped_checkpoint
 
-    # the config stored in policy/nets/weights/dqn-cpu.pt, field by field, the seed included
+    # the config stored in policy/nets/weights/dqn-cpu.pt, field by field, the seed included;
+    # fields added since the file was written are absent from it and read as their defaults,
+    # which are what the run did (separation_terminal False, table_frame False)
     stored = read_checkpoint(shipped_checkpoint())["config"]
-    assert differing_fields(stored, to_dict(TRAIN_PRESETS["dqn-cpu"])) == []
+    later = {"separation_terminal", "completion_reward", "preset.qnet.table_frame"}
+    assert [d for d in differing_fields(stored, to_dict(TRAIN_PRESETS["dqn-cpu"]))
+            if d.split(":")[0] not in later] == []
     assert from_dict(TrainConfig, stored) == TRAIN_PRESETS["dqn-cpu"]
     assert DEFAULT_TRAIN_PRESET == "dqn-cpu" and config_of() == TRAIN_PRESETS["dqn-cpu"]
     # each option changes its field of the preset and nothing else
@@ -315,6 +321,15 @@ def test_the_td_target_follows_the_preset_unless_given():
     assert dqn_of().double is False and dqn_of("--preset", "paper").double is False
     assert dqn_of("--target", "double").double is True
     assert dqn_of("--preset", "paper", "--target", "max").double is False
+
+
+def test_separation_ends_the_push_phase_where_the_preset_or_the_option_says():
+    assert config_of().separation_terminal is False                   # the shipped run's
+    field = config_of("--preset", "dqn-cpu-field")
+    assert field.separation_terminal is True and field.completion_reward == 1.0
+    given = config_of("--preset", "dqn-cpu-field", "--no-separation-terminal",
+                      "--completion-reward", "2")
+    assert given.separation_terminal is False and given.completion_reward == 2.0
 
 
 def test_gamma_follows_the_preset_unless_given():
@@ -531,3 +546,44 @@ def test_ema_pt_holds_the_moving_average_of_each_nets_weights(tmp_path, monkeypa
     assert not (tmp_path / "plain").exists()
     train(tiny(2, 0), tmp_path / "plain", progress=False)
     assert not (tmp_path / "plain" / "ema.pt").exists()         # no average unless asked
+
+
+def test_reaching_separation_is_a_terminal_transition_with_the_completion_reward(tmp_path):
+    """TrainConfig.separation_terminal: the push that reaches S = 1 is stored terminal with
+    completion_reward added, a push made in a separated scene terminal with its own reward, and
+    every other push as the environment pays it, terminal only at a push-out or an empty table."""
+    trainer = Trainer(tiny(60, 0, separation_terminal=True, completion_reward=0.75,
+                           objects=(3, 3), train_scenes=6, easy_share=0.2), tmp_path)
+    stored, seen = [], []
+    add = trainer.replay.add
+
+    def record_add(color, depth, action, reward, done, *rest):
+        stored.append((reward, done))
+        return add(color, depth, action, reward, done, *rest)
+
+    for env in trainer.envs.values():
+        def record_step(action, env=env, step=env.step):
+            before = env.separated()
+            result = step(action)
+            seen.append((before, env.separated(), result.info["reason"], result.reward))
+            return result
+        env.step = record_step
+    trainer.replay.add = record_add
+    try:
+        while trainer.state.phase_step < 60:
+            trainer.episode(PUSH)
+    finally:
+        trainer.close()
+    assert len(stored) == len(seen) == 60
+    kinds = set()
+    for (reward, done), (before, after, reason, paid) in zip(stored, seen):
+        if before:
+            kinds.add("in a separated scene")
+            assert done and reward == paid
+        elif after and reason != "push-out":
+            kinds.add("completes")
+            assert done and reward == pytest.approx(paid + 0.75)
+        else:
+            kinds.add("other")
+            assert done == (reason in ("push-out", "empty")) and reward == paid
+    assert kinds == {"in a separated scene", "completes", "other"}
