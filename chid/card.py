@@ -338,8 +338,9 @@ def dataset_card(paths: list[str], command: str, label_noise: dict | None = None
           f"- separation score S = mean_i min(c_i, {label.clearance_cap} m) / "
           f"{label.clearance_cap} m, in [0, 1];",
           f"- label 1 (separation) when S_after - S_before > {label.margin} and no object left "
-          f"the workspace, else 0 (aggregation). A push that moves an object's centre off the "
-          f"mapped table is always 0, flagged in `separation/out_of_workspace`, and ends the chain.",
+          f"the workspace, else 0 (aggregation). A push that moves any part of an object's "
+          f"footprint off the mapped table (closer than `physics.footprint_margin` to its edges) "
+          f"is always 0, flagged in `separation/out_of_workspace`, and ends the chain.",
           "",
           "Scores, clearances and the flag are stored, so another margin is "
           "`chid.separation.push_label(S_before, S_after, out_of_workspace, margin)` without "

@@ -21,6 +21,7 @@ class ScriptedEnv:
         self.n, self.script = n, list(script)
         self.catalogue, self.spec = None, SceneSpec("fixed", (0.5, 0.0), ())
         self.sim = SimpleNamespace(steps=0, poses=lambda: np.zeros((0, 7)),
+                                   respawn_poses=lambda: np.zeros((0, 7)),
                                    out_of_workspace=lambda: np.array(self.outs, bool))
 
     def reset(self, seed, n, scene):
