@@ -50,7 +50,9 @@ class QNetConfig:
     # from the trunk's cells as VPG does (align_corners=False), which puts a stride-4 cell 1.5 px
     # off the pixel its receptive field is centred on. True: the padding reads as the table
     # (depth 0, chid.geometry.TABLE_COLOR) and each cell sits on its centre pixel
-    # (policy.nets.qnet.cells_to_pixels). A net acts with the setting it was trained with.
+    # (policy.nets.qnet.cells_to_pixels). A net acts with the setting it was trained with. True
+    # separates fewer test scenes and pushes more objects off the table: black padding shows the
+    # net where the map ends (docs/experiments/terminal-separation.md).
     table_frame: bool = False
     # Input normalisation, defined here once and stored with the weights:
     # color: c / 255, then (c - color_mean) / color_std per channel (ImageNet statistics,
@@ -365,7 +367,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 # run of seed 1 (docs/experiments/shipped-policy-choice.md). policy-train's default.
 TRAIN_PRESETS["dqn-cpu"] = dataclasses.replace(
     TRAIN_PRESETS["cpu-112"], no_change_reward=-0.5, push_out_reward=-0.5, seed=1)
-# The candidate successor: the cpu-field nets, separation terminal, the dqn-cpu rewards.
+# The cpu-field nets with separation terminal and dqn-cpu's rewards and seed: it separates fewer
+# test scenes than dqn-cpu, as the table frame alone does (docs/experiments/terminal-separation.md).
 TRAIN_PRESETS["dqn-cpu-field"] = dataclasses.replace(
     TRAIN_PRESETS["cpu-field"], no_change_reward=-0.5, push_out_reward=-0.5,
     separation_terminal=True, seed=1)
