@@ -214,6 +214,18 @@ def write_json(path: str | os.PathLike, data) -> None:
     write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
+def read_json_keys(path: str | os.PathLike, keys: Sequence[str], what: str) -> dict:
+    """The JSON object in ``path`` that :func:`write_json` wrote; OSError when it cannot be read,
+    ValueError when it is not JSON or lacks one of ``keys`` (the message: ``what``, then the
+    missing keys)."""
+    with open(path) as f:
+        data = json.load(f)
+    missing = [k for k in keys if not isinstance(data, dict) or k not in data]
+    if missing:
+        raise ValueError(f"{what} (missing {', '.join(missing)})")
+    return data
+
+
 def write_csv(path: str | os.PathLike, rows: Iterable[dict], fields: Sequence[str] | None = None) -> None:
     """Write dict rows as CSV with a header (``fields``, default the first row's keys), atomically."""
     rows = list(rows)

@@ -23,14 +23,13 @@ imported only to measure, so that reading a summary loads no PyBullet.
 """
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
 
 from chid import schema
 from chid.config import GenerateConfig
-from chid.files import atomic_path, write_json
+from chid.files import atomic_path, read_json_keys, write_json
 from chid.push import direction_angle, push_candidates
 from chid.scenes import sample_scene
 from chid.separation import nearest_clearance, push_label, separation_score
@@ -177,13 +176,8 @@ def write_summary(path: str | os.PathLike, m: dict, command: str, file: str,
 def read_summary(path: str | os.PathLike) -> dict:
     """The summary that :func:`write_summary` wrote to ``path``; OSError when it cannot be read,
     ValueError when it is not JSON or lacks one of :data:`SUMMARY_KEYS`."""
-    with open(path) as f:
-        summary = json.load(f)
-    missing = [k for k in SUMMARY_KEYS if not isinstance(summary, dict) or k not in summary]
-    if missing:
-        raise ValueError(f"not a label-noise summary of bench/label_noise.py --json (missing "
-                         f"{', '.join(missing)})")
-    return summary
+    return read_json_keys(path, SUMMARY_KEYS,
+                          "not a label-noise summary of bench/label_noise.py --json")
 
 
 def plot(s: dict, path: str | os.PathLike) -> None:

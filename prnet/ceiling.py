@@ -36,6 +36,7 @@ from scipy import ndimage
 
 from chid import schema
 from chid.config import from_dict
+from chid.files import read_json_keys
 from chid.separation import separation_score
 from chid.workspace import Workspace
 
@@ -177,13 +178,8 @@ def write_summary(path: str | os.PathLike, summary: dict) -> None:
 def read_summary(path: str | os.PathLike) -> dict:
     """The summary that :func:`write_summary` wrote to ``path``; OSError when it cannot be read,
     ValueError when it is not JSON or lacks one of :data:`SUMMARY_KEYS`."""
-    with open(path) as f:
-        summary = json.load(f)
-    missing = [k for k in SUMMARY_KEYS if not isinstance(summary, dict) or k not in summary]
-    if missing:
-        raise ValueError(f"{path}: not a ceiling summary of bench/label_ceiling.py --json "
-                         f"(missing {', '.join(missing)})")
-    return summary
+    return read_json_keys(path, SUMMARY_KEYS,
+                          f"{path}: not a ceiling summary of bench/label_ceiling.py --json")
 
 
 def plot(summary: dict, path: str | os.PathLike, model: tuple[float, float] | None = None) -> None:
