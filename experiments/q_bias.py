@@ -22,6 +22,8 @@ from chid.catalogue import load_catalogue
 from chid.sim import Simulation
 from policy.agents.learned import DQNPolicy
 from policy.learning.stop_episodes import greedy_push_episode
+from policy.learning.trainer import stored_transition
+from policy.task.actions import PUSH
 from policy.nets.checkpoint import load_nets, shipped_checkpoint
 from policy.task.env import EnvConfig, PushGraspEnv
 from policy.task.rewards import make_push_reward
@@ -40,11 +42,8 @@ def episode_rows(env, policy, n: int, scene: int, seed: int, config) -> list[tup
     rows, terminal = [], []
     for separated, _, step in greedy_push_episode(env, policy, n, config.pushes_per_object,
                                                   config.after_separation):
-        reward, end = step.reward, step.info["reason"] in ("push-out", "empty")
-        if config.separation_terminal and (separated or env.separated()):
-            if not separated and step.info["reason"] != "push-out":
-                reward += config.completion_reward
-            end = True
+        reward, end = stored_transition(config, PUSH, step.reward, step.info["reason"],
+                                        separated, env.separated())
         rows.append([policy.last_q_action, policy.last_q_max, reward, separated])
         terminal.append(end)
     g = 0.0

@@ -96,6 +96,21 @@ class RunState:
     rows: list = field(default_factory=list)
 
 
+def stored_transition(config: TrainConfig, kind: str, reward: float, reason: str,
+                      was_separated: bool, separated: bool) -> tuple[float, bool]:
+    """The reward and terminal flag a step is stored with, from the environment's ``reward`` and
+    end ``reason`` and whether the scene was separated before and after it: terminal at a
+    push-out or an empty table; with ``separation_terminal``, a push that reaches separation (not
+    by a push-out) earns ``completion_reward`` more and is terminal, and so is a push made in a
+    separated scene."""
+    terminal = reason in ("push-out", "empty")
+    if kind == PUSH and config.separation_terminal and (was_separated or separated):
+        if not was_separated and reason != "push-out":
+            reward += config.completion_reward
+        terminal = True
+    return reward, terminal
+
+
 def phase_steps(config: TrainConfig, kind: str) -> int:
     return config.preset.dqn.push_steps if kind == PUSH else config.preset.dqn.grasp_steps
 
@@ -296,13 +311,8 @@ class Trainer:
             result = env.step(action)
             t2 = time.perf_counter()
             nxt = result.observation
-            terminal = result.info["reason"] in ("push-out", "empty")
-            reward = result.reward
-            if kind == PUSH and cfg.separation_terminal and (was_separated or env.separated()):
-                # TrainConfig.separation_terminal: reaching S = 1 ends the phase
-                completes = not was_separated and result.info["reason"] != "push-out"
-                reward += cfg.completion_reward if completes else 0.0
-                terminal = True
+            reward, terminal = stored_transition(cfg, kind, result.reward, result.info["reason"],
+                                                 was_separated, env.separated())
             self.replay.add(obs.color, obs.depth, (action.direction, *action.pixel), reward,
                             terminal, nxt.color, nxt.depth, self.mask(nxt, kind))
             t3 = time.perf_counter()
