@@ -213,16 +213,16 @@ class QNet(nn.Module):
         depth = depth[:, None].float()
         # Padding and rotation fill with zeros; with table_frame, colour is carried relative to
         # the table's, so that what lies beyond the map reads as the table (depth 0, TABLE_COLOR).
-        table = color.new_tensor(TABLE_COLOR if config.table_frame else (0.0, 0.0, 0.0))
-        table = table.view(1, 3, 1, 1)
-        maps = torch.cat([color - table, depth], dim=1)                          # (B, 4, H, H)
+        table = color.new_tensor(TABLE_COLOR).view(1, 3, 1, 1) if config.table_frame else None
+        maps = torch.cat([color if table is None else color - table, depth], dim=1)  # (B, 4, H, H)
         if h != s:
             maps = F.interpolate(maps, size=(s, s), mode="area" if h > s else "bilinear",
                                  align_corners=None if h > s else False)
         # Every rotation of every state is one image of one batch: (B * R, 4, P, P).
         maps = _pad_to(maps, p).repeat_interleave(r, dim=0)
         rotated = rotate_to_axis(maps, angles.reshape(-1))
-        q = self.fcn(*normalise(rotated[:, :3] + table, rotated[:, 3:], config))  # (B*R, 1, h', w')
+        rotated_color = rotated[:, :3] if table is None else rotated[:, :3] + table
+        q = self.fcn(*normalise(rotated_color, rotated[:, 3:], config))          # (B*R, 1, h', w')
         if config.table_frame:
             q = cells_to_pixels(q, config.stride, cell_offset(config), p)
         else:
