@@ -43,7 +43,9 @@ class PushPairs(Dataset):
     in the file); with ``color=True`` also ``before_color``/``after_color`` (3 x S x S uint8),
     with ``seg=True`` ``before_seg``/``after_seg`` (S x S int64), with ``clearance=True``
     ``before_clearance``/``after_clearance`` (M float32, meters, NaN = no object; object i is
-    ``seg`` value i + 1), with ``metadata=True`` a ``meta`` dict of the pair's scalar fields.
+    ``seg`` value i + 1), with ``delta=True`` ``delta`` (float32 tensor, the change of the
+    separation score S after - S before, computed in float32 from ``separation/after`` and
+    ``separation/before``), with ``metadata=True`` a ``meta`` dict of the pair's scalar fields.
 
     With ``depth_units=True``, ``before`` and ``after`` are the depth as stored instead: uint16
     units of ``scale_m`` (0.1 mm), half the bytes of float32 through a DataLoader's shared memory
@@ -56,13 +58,14 @@ class PushPairs(Dataset):
     """
 
     def __init__(self, path: str | os.PathLike, *, color: bool = False, seg: bool = False,
-                 clearance: bool = False, metadata: bool = False, depth_units: bool = False,
+                 clearance: bool = False, delta: bool = False, metadata: bool = False,
+                 depth_units: bool = False,
                  transform: Callable[[dict], dict] | None = None,
                  num_objects: int | Iterable[int] | None = None,
                  difficulty: str | Iterable[str] | None = None,
                  kinds: str | Iterable[str] | None = None):
         self.path = os.fspath(path)
-        self.color, self.seg, self.clearance = color, seg, clearance
+        self.color, self.seg, self.clearance, self.delta = color, seg, clearance, delta
         self.metadata, self.transform, self.depth_units = metadata, transform, depth_units
         self.frame = pair_metadata(self.path)
         with schema.open_pairs(self.path) as f:
@@ -87,6 +90,8 @@ class PushPairs(Dataset):
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
+        self._deltas = torch.from_numpy(self.frame["separation_after"].to_numpy(np.float32)
+                                        - self.frame["separation_before"].to_numpy(np.float32))
         self._file, self._raw, self._pid, self._ds = None, None, None, {}
         self._lock = threading.Lock()
 
@@ -172,7 +177,12 @@ class PushPairs(Dataset):
         the items' key order, with ``extra`` fields after ``index``."""
         return {"before": columns.pop("before"), "after": columns.pop("after"),
                 "label": self._labels[pos], "index": torch.from_numpy(rows.astype(np.int64)),
-                **extra, **columns}
+                **extra, **self._scalars(pos), **columns}
+
+    def _scalars(self, pos) -> dict[str, torch.Tensor]:
+        """The optional per-pair scalars of the pairs at positions ``pos`` (an int or an
+        array): ``delta`` with ``delta=True``, else nothing."""
+        return {"delta": self._deltas[pos]} if self.delta else {}
 
     def __getitems__(self, positions) -> list[dict]:
         """The items at ``positions``, in that order, equal to ``[self[i] for i in positions]``.
@@ -258,7 +268,7 @@ class PushPairs(Dataset):
         items = []
         for k, (i, j) in enumerate(zip(pos.tolist(), rows.tolist())):
             item = {"before": columns["before"][k], "after": columns["after"][k],
-                    "label": self._labels[i], "index": j,
+                    "label": self._labels[i], "index": j, **self._scalars(i),
                     **{name: values[k] for name, values in columns.items()
                        if name not in ("before", "after")}}
             if self.metadata:

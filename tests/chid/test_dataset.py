@@ -260,7 +260,8 @@ def test_a_chunk_whose_header_lies_is_refused_before_it_is_written(small_file, t
         ds[2]
 
 
-@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True)])
+@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True,
+                                              delta=True)])
 def test_pair_batches_are_the_batched_reads_and_cover_the_epoch_once(small_file, options):
     from torch.utils.data import Subset
 
@@ -338,7 +339,8 @@ def test_depth_units_are_the_stored_depth_and_convert_to_the_same_meters(small_f
         assert torch.equal(units.meters(item["after"]), ref["after"])
 
 
-@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True)])
+@pytest.mark.parametrize("options", [{}, dict(color=True, seg=True, clearance=True, depth_units=True,
+                                              delta=True)])
 def test_a_list_of_positions_gives_the_collated_batch_also_from_workers(small_file, options):
     from torch.utils.data import BatchSampler, default_collate
 
@@ -362,3 +364,25 @@ def test_a_list_of_positions_gives_the_collated_batch_also_from_workers(small_fi
         assert all(_identical(batch[key], reference[key]) for key in reference)
         seen += batch["index"].tolist()
     assert len(seen) == 24
+
+
+def test_delta_is_the_change_of_the_separation_score_in_items_and_batches(small_file):
+    from torch.utils.data import Subset
+
+    with open_pairs(small_file) as f:
+        change = f["separation/after"][...] - f["separation/before"][...]   # float32, as stored
+    assert change.dtype == np.float32 and np.abs(change).max() > 0
+    assert "delta" not in chid.PushPairs(small_file)[0]                   # opt-in
+    ds = chid.PushPairs(small_file, delta=True, seg=True, difficulty="easy")
+    item = ds[1]
+    assert list(item)[:5] == ["before", "after", "label", "index", "delta"]
+    assert item["delta"].dtype == torch.float32 and item["delta"].shape == ()
+    assert item["delta"].item() == change[item["index"]]
+    batch = ds[[3, 0, 2]]
+    assert torch.equal(batch["delta"], torch.from_numpy(change[ds.indices[[3, 0, 2]]]))
+    rows = np.random.default_rng(1).permutation(len(ds))
+    seen = list(chid.PairBatches(Subset(ds, rows), 4, threads=2, seed=0))
+    for b in seen:
+        assert b["delta"].dtype == torch.float32
+        assert torch.equal(b["delta"], torch.from_numpy(change[b["index"].numpy()]))
+    assert sum(len(b["delta"]) for b in seen) == len(ds)
