@@ -3,7 +3,9 @@
 ``PRNet(config)(before, after)`` takes two normalised (B, C, S, S) images (C = 3, or 1 for a
 compact trunk with ``input_channels=1``) and returns (B, 2)
 logits, class 1 = separation. :func:`prepare` turns depth-state-maps in meters into those
-images with the fixed normalisation stored in every checkpoint.
+images with the fixed normalisation stored in every checkpoint. A model with the auxiliary
+heads (``dense_head``, ``delta_weight``) also gives their outputs through
+:meth:`PRNet.forward_heads`; its logits are the same.
 """
 from __future__ import annotations
 
@@ -67,6 +69,14 @@ class PRNetConfig:
     # (chid.separation.clearance_map), trained alongside the classifier (TrainConfig.dense_weight).
     # It only shapes the training; the logits, and so the reward, do not use it.
     dense_head: bool = False
+    # Not in the paper, whose label is the only target: the weight of an auxiliary head's loss,
+    # the mean squared error of its prediction of the pair's change of the separation score
+    # dS = S_after - S_before (chid.PushPairs(delta=True)), added to the cross-entropy. The
+    # head is one linear layer beside the classifier's last, on the same features; it exists
+    # only when the weight is above 0 (a field of the model's config for that reason: the two
+    # cannot disagree), and prnet.PushReward then gives its prediction as ``.delta``. 0 = no
+    # head, the paper's model and the shipped one's.
+    delta_weight: float = 0.0
     # Not in the paper, whose PR-Net sees the whole map (CPU presets): each pair is cut to a
     # square window of `crop` x `crop` map pixels around its objects, the same window for both
     # maps (object_windows), before the resize to input_size; 0 = the whole map. At 128 px the
@@ -104,6 +114,13 @@ class PRNetConfig:
                              f"trunk, got {self.compact_depth}")
         if not 0 <= self.dropout < 1 or self.height_range_m <= 0:
             raise ValueError("need 0 <= dropout < 1 and height_range_m > 0")
+        if not self.delta_weight >= 0:      # also NaN
+            raise ValueError(f"delta_weight must be at least 0, got {self.delta_weight}")
+
+    @property
+    def delta_head(self) -> bool:
+        """Whether the model has the dS head (``delta_weight`` > 0)."""
+        return self.delta_weight > 0
 
 
 def map_channels(config: PRNetConfig) -> int:
@@ -264,23 +281,60 @@ class PRNet(nn.Module):
             tap = [m for m in self.trunk_before[:self.dense_tap] if isinstance(m, nn.Conv2d)][-1]
             self.dense = nn.Sequential(nn.Conv2d(tap.out_channels, 16, 3, padding=1),
                                        nn.ReLU(inplace=True), nn.Conv2d(16, DENSE_CHANNELS, 1))
+        if config.delta_head:       # on the features of the classifier's last layer
+            self.delta = nn.Linear(fc2, 1)
 
     def trunks(self) -> list[nn.Module]:
         one = self.trunk_after is self.trunk_before
         return [self.trunk_before] if one else [self.trunk_before, self.trunk_after]
 
     def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        return self.classifier(self.fuse(self._fused(before, after)))
+
+    def _fused(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        """The trunks' features of a pair, fused as the config says (the input of ``fuse``)."""
         if self.config.fusion == "early":
-            fused = self.trunk_before(stacked(before, after))
-        else:
-            fused = torch.cat([self.trunk_before(before), self.trunk_after(after)], dim=1)
-        return self.classifier(self.fuse(fused))
+            return self.trunk_before(stacked(before, after))
+        return torch.cat([self.trunk_before(before), self.trunk_after(after)], dim=1)
+
+    def _logits_and_delta(self, fused: torch.Tensor):
+        """(logits (B, 2), predicted dS (B,)) from the fused features: the classifier's layers
+        one by one (each a registered module, so that torch.fx traces it), the dS head on the
+        input of its last."""
+        x = self.fuse(fused)
+        *hidden, last = self.classifier
+        for layer in hidden:
+            x = layer(x)
+        return last(x), self.delta(x).squeeze(1)
 
     def forward_dense(self, before: torch.Tensor, after: torch.Tensor):
         """(logits (B, 2), dense (B, 4, S/4, S/4)): the dense head's occupancy and clearance
         predictions for before (channels 0, 1) and after (2, 3)."""
         if not self.config.dense_head:
             raise ValueError("this PR-Net has no dense head (PRNetConfig.dense_head)")
-        features = self.trunk_before[:self.dense_tap](stacked(before, after))
-        logits = self.classifier(self.fuse(self.trunk_before[self.dense_tap:](features)))
-        return logits, self.dense(features)
+        logits, dense, _ = self.forward_heads(before, after)
+        return logits, dense
+
+    def forward_delta(self, before: torch.Tensor, after: torch.Tensor):
+        """(logits (B, 2), predicted dS (B,)): the dS head's prediction of S_after - S_before
+        (``PRNetConfig.delta_weight``) beside the logits, in one pass. What
+        :class:`prnet.reward.PushReward` scores a model with the head with."""
+        if not self.config.delta_head:
+            raise ValueError("this PR-Net has no dS head (PRNetConfig.delta_weight is 0)")
+        return self._logits_and_delta(self._fused(before, after))
+
+    def forward_heads(self, before: torch.Tensor, after: torch.Tensor):
+        """(logits (B, 2), the dense head's maps or None, the dS head's (B,) prediction or
+        None): every head the model has, in one pass (training's forward); the logits are
+        those of :meth:`forward`."""
+        dense = None
+        if self.config.dense_head:
+            features = self.trunk_before[:self.dense_tap](stacked(before, after))
+            dense = self.dense(features)
+            fused = self.trunk_before[self.dense_tap:](features)
+        else:
+            fused = self._fused(before, after)
+        if self.config.delta_head:
+            logits, delta = self._logits_and_delta(fused)
+            return logits, dense, delta
+        return self.classifier(self.fuse(fused)), dense, None

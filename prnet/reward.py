@@ -3,7 +3,10 @@
 :class:`PushReward` scores pairs of state maps with one PR-Net checkpoint, or with several whose
 probabilities it averages, optionally averaged over the maps' flips too, on a deliberate number
 of torch threads (:data:`SMALL_BATCH`). What each option costs and buys is measured in
-docs/prnet.md ("Surer rewards") and docs/benchmarks.md ("PR-Net training and reward").
+docs/prnet.md ("Surer rewards") and docs/benchmarks.md ("PR-Net training and reward"). A
+checkpoint with the dS head (``PRNetConfig.delta_weight``) also gives its predicted change of
+the separation score, ``Reward.delta``, for rewards shaped by how much a push separates; the
+reward itself stays the paper's.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 import torch
+from torch import nn
 from torch.fx.experimental.optimization import fuse
 
 from prnet.checkpoint import default_device, load_model
@@ -37,6 +41,23 @@ FLIPS = ((), (-1,), (-2,), (-1, -2))
 class Reward:
     reward: np.ndarray       # (B,) +0.5 / -0.5
     probability: np.ndarray  # (B,) P(separation)
+    # (B,) float32, the predicted change of the separation score S_after - S_before (in [-1, 1]
+    # for CHID's S, not clipped), of the checkpoints with the dS head averaged; None when none
+    # has one (the shipped model, PRNetConfig.delta_weight = 0)
+    delta: np.ndarray | None = None
+
+
+class LogitsAndDelta(nn.Module):
+    """A PR-Net with the dS head as one module whose forward is
+    :meth:`prnet.model.PRNet.forward_delta`, (logits, predicted dS): what torch.fx traces, and
+    so folds, for the reward."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, before: torch.Tensor, after: torch.Tensor):
+        return self.model.forward_delta(before, after)
 
 
 @contextlib.contextmanager
@@ -68,6 +89,11 @@ class PushReward:
     in one batch four times as large. ``threads``: the torch threads while scoring; None, one
     thread for batches of at most :data:`SMALL_BATCH` pairs and torch's setting above. The
     process's setting is restored after each call.
+
+    The call's :class:`Reward` holds ``reward`` (+-0.5, paper eq. 8), ``probability`` and
+    ``delta``: the predicted dS = S_after - S_before per pair of the checkpoints with the dS head
+    (``PRNetConfig.delta_weight`` > 0), averaged over them (and over the flips with ``flips``),
+    or None when no checkpoint has one.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
@@ -90,13 +116,14 @@ class PushReward:
         # convolution (torch.fx's fuse). The CPU presets' model scores 16 pairs about 1.4x
         # faster so; P(separation) moves by float32 rounding (on 2,000 test pairs at most
         # 4.5e-4, one decision of the 2,000 changed, and closer to the float64 model than the
-        # unfolded one: docs/benchmarks.md, "PR-Net training and reward").
-        self.nets = [fuse(m) for m in self.models]
+        # unfolded one: docs/benchmarks.md, "PR-Net training and reward"). A model with the
+        # dS head is folded as LogitsAndDelta, which gives its prediction in the same pass.
+        self.nets = [fuse(LogitsAndDelta(m) if m.config.delta_head else m) for m in self.models]
         self.net = self.nets[0]
 
     @staticmethod
     def _batch(x) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(x, np.float32) if not torch.is_tensor(x) else x,
+        t = torch.as_tensor(np.ascontiguousarray(x, np.float32) if not torch.is_tensor(x) else x,
                             dtype=torch.float32)
         if t.ndim == 2:
             t = t[None, None]
@@ -109,7 +136,7 @@ class PushReward:
     @staticmethod
     def _color(x, depth: torch.Tensor) -> torch.Tensor:
         """(H, W, 3) or (B, H, W, 3) uint8 RGB -> (B, 3, H, W) in [0, 1], shaped like ``depth``."""
-        t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
+        t = torch.as_tensor(np.ascontiguousarray(x) if not torch.is_tensor(x) else x)
         t = t[None] if t.ndim == 3 else t
         if t.ndim != 4 or t.shape[-1] != 3 or t.shape[:3] != (depth.shape[0], *depth.shape[2:]):
             raise ValueError(f"expected color maps (H, W, 3) or (B, H, W, 3) matching the depth "
@@ -130,8 +157,9 @@ class PushReward:
             return self.threads
         return 1 if pairs <= SMALL_BATCH else None
 
-    def _model_probability(self, model, net, before: torch.Tensor, after: torch.Tensor):
-        """(B,) P(separation) of one model for (B, M, H, W) state maps, its channels taken."""
+    def _model_scores(self, model, net, before: torch.Tensor, after: torch.Tensor):
+        """((B,) P(separation), (B,) predicted dS or None) of one model for (B, M, H, W) state
+        maps, its channels taken."""
         cfg = model.config
         channels = map_channels(cfg)
         b, a = frame(before[:, :channels], after[:, :channels], cfg)
@@ -139,28 +167,42 @@ class PushReward:
         if self.flips:      # the flipped copies in one batch: (4 B, C, S, S)
             b = torch.cat([b.flip(d) if d else b for d in FLIPS])
             a = torch.cat([a.flip(d) if d else a for d in FLIPS])
-        p = torch.softmax(net(b, a).float(), dim=1)[:, 1]
-        return p.view(len(FLIPS) if self.flips else 1, -1).mean(0)
+        logits, delta = net(b, a) if cfg.delta_head else (net(b, a), None)
+        copies = len(FLIPS) if self.flips else 1
+        p = torch.softmax(logits.float(), dim=1)[:, 1].view(copies, -1).mean(0)
+        return p, None if delta is None else delta.float().view(copies, -1).mean(0)
 
     @torch.inference_mode()
-    def probability_of_maps(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
-        """(B,) P(separation) of (B, M, H, W) state maps as :func:`prnet.model.prepare` takes
-        them (channel 0 the heights in meters; with a colour model channels 1-3 its RGB in
-        [0, 1]), averaged over the models and, with ``flips``, over the flips."""
+    def score_maps(self, before: torch.Tensor, after: torch.Tensor):
+        """((B,) P(separation), (B,) predicted dS or None) of (B, M, H, W) state maps as
+        :func:`prnet.model.prepare` takes them (channel 0 the heights in meters; with a colour
+        model channels 1-3 its RGB in [0, 1]): P averaged over the models, dS over those with
+        the dS head (None when none has it), both over the flips with ``flips``."""
         if before.shape != after.shape:
             raise ValueError(f"before {tuple(before.shape)} and after {tuple(after.shape)} differ")
         before, after = before.to(self.device), after.to(self.device)
         with torch_threads(self.threads_for(before.shape[0])):
-            p = [self._model_probability(m, n, before, after)
-                 for m, n in zip(self.models, self.nets)]
-        return torch.stack(p).mean(0)
+            scores = [self._model_scores(m, n, before, after)
+                      for m, n in zip(self.models, self.nets)]
+        deltas = [d for _, d in scores if d is not None]
+        return (torch.stack([p for p, _ in scores]).mean(0),
+                torch.stack(deltas).mean(0) if deltas else None)
 
-    def probability(self, before, after, before_color=None, after_color=None) -> np.ndarray:
+    def probability_of_maps(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        """(B,) P(separation) of (B, M, H, W) state maps, as :meth:`score_maps`."""
+        return self.score_maps(before, after)[0]
+
+    def _scores(self, before, after, before_color, after_color):
         color = any(m.config.color for m in self.models)
         b = self._maps(before, before_color, color)
         a = self._maps(after, after_color, color)
-        return self.probability_of_maps(b, a).cpu().numpy()
+        return self.score_maps(b, a)
+
+    def probability(self, before, after, before_color=None, after_color=None) -> np.ndarray:
+        return self._scores(before, after, before_color, after_color)[0].cpu().numpy()
 
     def __call__(self, before, after, before_color=None, after_color=None) -> Reward:
-        p = self.probability(before, after, before_color, after_color)
-        return Reward(np.where(p >= DECISION_THRESHOLD, SEPARATION_REWARD, AGGREGATION_REWARD), p)
+        p, delta = self._scores(before, after, before_color, after_color)
+        p = p.cpu().numpy()
+        return Reward(np.where(p >= DECISION_THRESHOLD, SEPARATION_REWARD, AGGREGATION_REWARD), p,
+                      None if delta is None else delta.cpu().numpy())

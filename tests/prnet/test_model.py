@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 import torch
 from torchvision import models
@@ -228,3 +230,37 @@ def test_a_deeper_compact_trunk_adds_stride_1_layers_and_keeps_the_dense_tap_at_
         PRNetConfig(compact_depth=2)                 # the VGG-16 trunk has no such setting
     with pytest.raises(ValueError, match="compact_depth"):
         dataclasses.replace(base, compact_depth=0)
+
+
+def test_the_delta_head_exists_with_its_weight_and_leaves_the_logits_alone():
+    small = dict(backbone="compact", fusion="early", input_size=96, head_channels=16, fc=(32, 8),
+                 input_channels=1)
+    plain = PRNet(PRNetConfig(**small))
+    assert not PRNetConfig(**small).delta_head and not hasattr(plain, "delta")
+    cfg = PRNetConfig(**small, delta_weight=1.0)
+    torch.manual_seed(0)
+    model = PRNet(cfg).eval()
+    assert cfg.delta_head and isinstance(model.delta, torch.nn.Linear)
+    assert set(model.state_dict()) - set(plain.state_dict()) == {"delta.weight", "delta.bias"}
+    before, after = torch.randn(3, 1, 96, 96), torch.randn(3, 1, 96, 96)
+    with torch.no_grad():
+        logits, delta = model.forward_delta(before, after)
+        heads = model.forward_heads(before, after)
+        hidden = model.classifier[:-1](model.fuse(model.trunk_before(torch.cat([before, after], 1))))
+    assert logits.shape == (3, 2) and delta.shape == (3,)
+    torch.testing.assert_close(model(before, after), logits)
+    torch.testing.assert_close(heads[0], logits)
+    assert heads[1] is None and torch.equal(heads[2], delta)
+    torch.testing.assert_close(delta, model.delta(hidden)[:, 0])     # on the last hidden layer
+    # with the dense head too: one pass gives all three
+    both = PRNet(dataclasses.replace(cfg, dense_head=True)).eval()
+    with torch.no_grad():
+        logits, dense, delta = both.forward_heads(before, after)
+        torch.testing.assert_close(both.forward_dense(before, after)[1], dense)
+        torch.testing.assert_close(both.forward_delta(before, after)[1], delta)
+    assert dense.shape == (3, 4, 24, 24) and delta.shape == (3,)
+    with pytest.raises(ValueError, match="no dS head"):
+        plain.forward_delta(before, after)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="delta_weight must be at least 0"):
+            PRNetConfig(**small, delta_weight=bad)

@@ -93,3 +93,39 @@ def test_several_checkpoints_average_their_probabilities(tmp_path, maps):
     np.testing.assert_allclose(both.probability(*maps), (one[0] + one[1]) / 2, atol=1e-6)
     with pytest.raises(ValueError, match="needs a checkpoint"):
         PushReward([], "cpu")
+
+
+def test_delta_is_the_heads_prediction_per_pair_and_none_without_the_head(tmp_path, maps):
+    import dataclasses
+
+    from prnet.model import frame, prepare
+
+    plain_path = _checkpoint(tmp_path / "plain.pt", 0)
+    torch.manual_seed(1)
+    model = PRNet(dataclasses.replace(WHOLE, delta_weight=1.0)).eval()
+    with torch.no_grad():                 # a bias that moves dS off 0, as a trained head's would
+        model.delta.bias.fill_(0.3)
+    save_checkpoint(tmp_path / "delta.pt", model)
+    plain, head = PushReward(plain_path, "cpu"), PushReward(tmp_path / "delta.pt", "cpu")
+    assert plain(*maps).delta is None
+    r = head(*maps)
+    assert r.delta.shape == r.probability.shape == (3,) and r.delta.dtype == np.float32
+    assert set(np.unique(r.reward)) <= {-0.5, 0.5}
+    b, a = (torch.as_tensor(m)[:, None] for m in maps)
+    b, a = frame(b, a, model.config)
+    with torch.no_grad():
+        logits, expected = model.forward_delta(prepare(b, model.config), prepare(a, model.config))
+    # the reward's BatchNorm is folded into the convolutions: equal to float rounding
+    np.testing.assert_allclose(r.delta, expected.numpy(), atol=1e-4)
+    np.testing.assert_allclose(r.probability, torch.softmax(logits, 1)[:, 1].numpy(), atol=1e-4)
+    assert np.abs(r.delta - 0.3).max() > 1e-3      # per pair, not the bias alone
+    one = head(maps[0][1], maps[1][1])             # one pair as (H, W)
+    assert one.delta.shape == (1,) and one.delta[0] == pytest.approx(r.delta[1], abs=1e-5)
+    # several checkpoints: the mean of the heads' predictions, a model without one left out
+    mixed = PushReward([plain_path, tmp_path / "delta.pt"], "cpu")
+    np.testing.assert_allclose(mixed(*maps).delta, r.delta, atol=1e-6)
+    tta = PushReward(tmp_path / "delta.pt", "cpu", flips=True)
+    each = [head(m0[..., ::s0, ::s1], m1[..., ::s0, ::s1]).delta
+            for m0, m1 in [maps] for s0, s1 in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+    assert not np.allclose(each[0], each[3], atol=1e-5)     # the flips do see different inputs
+    np.testing.assert_allclose(tta(*maps).delta, np.mean(each, axis=0), atol=1e-5)
