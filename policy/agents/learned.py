@@ -9,7 +9,7 @@ import numpy as np
 from chid.push import NUM_DIRECTIONS
 from chid.workspace import Workspace
 from policy.agents.base import QMapPolicy
-from policy.nets.checkpoint import load_nets, load_separation, shipped_checkpoint
+from policy.nets.checkpoint import load_gap_stop, load_nets, load_separation, shipped_checkpoint
 from policy.nets.qnet import q_maps
 from policy.nets.separation_net import SeparationStop, separated_probability, windowed_mean
 from policy.task.actions import GRASP, PUSH, Action, action_angle
@@ -26,9 +26,11 @@ class DQNPolicy(QMapPolicy):
 
     Its stop declines a push (None) once it judges the scene separated, in one of three ways:
 
-    * ``gaps`` (a :class:`policy.task.gaps.GapConfig`, or True for its defaults): when the gaps
-      read from the state maps give every object its clearance (:func:`policy.task.gaps.read_gaps`;
-      docs/experiments/gap-stop.md), before any Q is computed;
+    * ``gaps`` (a :class:`policy.task.gaps.GapConfig`, or True for its defaults; None: the
+      checkpoint's, where it records one, :func:`policy.nets.checkpoint.load_gap_stop`; False:
+      none): when the gaps read from the state maps give every object its clearance
+      (:func:`policy.task.gaps.read_gaps`; docs/experiments/gap-stop.md), before any Q is
+      computed;
     * else SeparationNet, for a checkpoint whose stop reads it (``separation``: a
       :class:`policy.nets.separation_net.SeparationStop` (net, stop_p, window), loaded from the
       checkpoint when not given; False: not even so): when the mean of the net's p(s) over the
@@ -53,6 +55,7 @@ class DQNPolicy(QMapPolicy):
                 checkpoint = shipped_checkpoint()
             config, nets = load_nets(checkpoint)
             separation = load_separation(checkpoint) if separation is None else separation
+            gaps = load_gap_stop(checkpoint) if gaps is None else gaps
         self.config, self.nets = config, nets
         self.use_nms = config.nms
         self.gaps = (GapConfig() if gaps is True else gaps) if stop and gaps else None

@@ -19,7 +19,7 @@ from pathlib import Path
 from chid.cli import OneLineParser, check_out, closing_line, fail
 from chid.config import to_dict
 from chid.files import os_error_line
-from policy.nets.checkpoint import SHIPPED, SHIPPED_NAME, load_nets, load_separation
+from policy.nets.checkpoint import SHIPPED, SHIPPED_NAME, load_gap_stop, load_nets, load_separation
 from policy.release.shipped import export, write_card
 
 
@@ -59,7 +59,9 @@ def export_main(argv=None) -> int:
     except ValueError as e:                   # CheckpointError is a ValueError
         return fail(prog, str(e))
     config, separation = load_nets(args.out)[0], load_separation(args.out)
-    stop = (f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None
+    gaps = load_gap_stop(args.out)
+    stop = (f"gap stop {gaps.clearance * 100:.2f} cm" if gaps is not None
+            else f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None
             else f"SeparationNet stop_p {separation[1]:.4f}")
     detail = (f"{Path(args.out).stat().st_size / 1e6:.2f} MB: preset {config.preset_name}, "
               f"{to_dict(config)['preset']['qnet']['trunk']} trunk, reward {config.reward}, "

@@ -53,8 +53,8 @@ def policy_arguments(config: EvalConfig) -> dict:
         arguments["stop"] = config.stop != "oracle"
         if config.stop in ("q", "gaps"):
             arguments["separation"] = False
-        if config.stop == "gaps":
-            arguments["gaps"] = True
+        if config.stop != "learned":      # learned: the checkpoint's stop, gaps where it records them
+            arguments["gaps"] = config.stop == "gaps"
     return arguments
 
 

@@ -6,7 +6,9 @@ with ``torch.load(weights_only=True)``: ``format``, ``version``, ``config`` (the
 :class:`policy.config.TrainConfig` of the run, the nets' input normalisation included) and
 ``nets`` (``{"push": state dict, "grasp": state dict}``); a training checkpoint adds the target
 nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.learning.trainer`);
-one whose stop reads SeparationNet (:mod:`policy.learning.stop_fit`) adds ``separation_net``.
+one whose stop reads SeparationNet (:mod:`policy.learning.stop_fit`) adds ``separation_net``,
+and one whose stop reads the gaps in the state maps (``policy-export`` of an evaluation made with
+``--stop gaps``) adds ``gap_stop``, the :class:`policy.task.gaps.GapConfig` it reads them with.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import torch
 from chid.config import from_dict, to_dict
 from chid.files import atomic_path
 from policy.task.actions import GRASP, PUSH
+from policy.task.gaps import GapConfig
 from policy.config import TrainConfig
 from policy.nets.qnet import QNet
 from prnet.checkpoint import read_plain_checkpoint
@@ -101,6 +104,19 @@ def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu")
         raise CheckpointError(f"{path}: damaged DQN checkpoint (its separation_net window is "
                               f"{window!r})")
     return SeparationStop(net.to(device), float(entry["stop_p"]), window)
+
+
+def load_gap_stop(path: str | os.PathLike) -> GapConfig | None:
+    """The :class:`policy.task.gaps.GapConfig` of a checkpoint whose stop reads the gaps in the
+    state maps (its ``gap_stop`` entry), else None."""
+    entry = read_checkpoint(path).get("gap_stop")
+    if entry is None:
+        return None
+    try:
+        return from_dict(GapConfig, entry)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: damaged DQN checkpoint (its gap_stop: "
+                              f"{str(e).splitlines()[0]})") from None
 
 
 def shipped_checkpoint() -> Path:

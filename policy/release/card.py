@@ -113,7 +113,9 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
              "headings, computed by rotating the color- and depth-state-maps to each heading, "
              "running a fully convolutional net and rotating the Q map back. The policy acts by "
              "eq. (2), masked Q with PolicyNMS" + (" (on)" if config["nms"] else " (off)") + ", and "
-             + ("stops pushing once SeparationNet judges the scene separated (below). "
+             + ("stops pushing once the gaps it reads in the state maps give every object its "
+                "room (below). " if state.get("gap_stop") else
+                "stops pushing once SeparationNet judges the scene separated (below). "
                 if state.get("separation_net") else
                 "stops pushing when the Q of the push it chooses falls below its threshold. ")
              + "It reads the color- and depth-state-maps only, never the simulator's "
@@ -159,8 +161,19 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
         lines += [f"![Pushes per episode and grasp success against training steps]({curves})", "",
                   "*The run's `curves.png` (policy-train writes it).*", ""]
     lines += ["## Stop", ""]
-    separation = state.get("separation_net")
-    if fit and separation:
+    separation, gaps = state.get("separation_net"), state.get("gap_stop")
+    if gaps:
+        lines += ["Pushing stops once every object's top-view gap to its neighbours and to the "
+                  f"table's edge reaches {gaps['clearance'] * 100:.2f} cm, read from the color- "
+                  "and depth-state-maps by `policy.task.gaps.read_gaps` (not in the paper: "
+                  "[docs/differences.md](../docs/differences.md)): object pixels are the heights "
+                  f"above {gaps['height_min'] * 1000:g} mm, split into regions where neighbours' "
+                  f"colour directions differ by more than {gaps['chroma_deg']:g} degree or their "
+                  f"heights step by {gaps['step_m'] * 100:g} cm, and each region's gap comes from "
+                  "a distance transform. It reads geometry that every object has, so it needs no "
+                  "fit to these nets or to the kinds they trained on; its values were chosen on "
+                  "scenes of a fresh seed ([docs/policy.md](../docs/policy.md#the-gap-stop)).", ""]
+    elif fit and separation:
         net = separation["config"]
         best = min(separation["history"], key=lambda r: r["val_loss"])
         inputs = "color- and depth-state-maps" if net.get("color", True) else "depth-state-maps"
@@ -248,7 +261,7 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
         scenes = sorted({r["scenes"] for r in evaluation})
         lines += ["`policy-eval --policy dqn`: the paper's protocol "
                   f"(section IV-B) on seeded difficult scenes of test kinds, "
-                  f"{'/'.join(map(str, scenes))} per n, the learned stop "
+                  f"{'/'.join(map(str, scenes))} per n, the stop above "
                   "([docs/policy.md](../docs/policy.md#the-statistics) counts each statistic).", "",
                   *markdown_table(header, body), ""]
     else:

@@ -27,8 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from chid.config import to_dict
 from chid.workspace import Workspace
 from policy.task.actions import GRASP, PUSH, action_angle
+from policy.task.gaps import GapConfig
 from policy.nets.checkpoint import (KINDS, load_nets, load_separation, read_checkpoint,
                                     save_checkpoint)
 
@@ -71,9 +73,10 @@ def check_values(nets: dict, separation_net=None) -> dict:
     return out
 
 
-def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
+def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str, str]:
     """The :data:`EVAL_COLUMNS` of a policy-eval folder's results.csv, a dict of numbers per n,
-    and its command line (read by :func:`policy.evaluation.run_folders.read_eval_run`)."""
+    its command line and its stop (``EvalConfig.stop``; read by
+    :func:`policy.evaluation.run_folders.read_eval_run`)."""
     from policy.evaluation.run_folders import ResultsError, read_eval_run
 
     run = read_eval_run(Path(folder), "")
@@ -82,7 +85,7 @@ def read_eval(folder: str | os.PathLike) -> tuple[list[dict], str]:
     if missing:
         raise ResultsError(f"{folder}/results.csv: missing columns {', '.join(missing)}")
     return [{c: int(r[c]) if c in ("n", "scenes", "push_outs") else float(r[c])
-             for c in EVAL_COLUMNS} for r in rows], run.command
+             for c in EVAL_COLUMNS} for r in rows], run.command, run.stop
 
 
 def training_summary(run: str | os.PathLike) -> dict:
@@ -111,21 +114,28 @@ def training_summary(run: str | os.PathLike) -> dict:
 def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, evaluation=None) -> dict:
     """Write the shipped file ``out`` from a DQN checkpoint, with the training summary of its run
     folder ``run`` and the results of its policy-eval folder ``evaluation`` (both optional);
-    returns the self-check entry."""
+    returns the self-check entry.
+
+    The file stops as its recorded evaluation did: an evaluation made with ``--stop gaps``
+    records the gap stop (``gap_stop``, :class:`policy.task.gaps.GapConfig`'s defaults, which that
+    evaluation read the gaps with) in place of the checkpoint's SeparationNet; otherwise the
+    checkpoint's stop is kept."""
     state = read_checkpoint(checkpoint)
     config, nets = load_nets(checkpoint)
-    separation = load_separation(checkpoint)
-    extra = {"check": check_values(nets, separation and separation[0])}
+    keep = {k: state[k] for k in ("stop_fit", "separation_net", "gap_stop") if k in state}
+    extra = {}
     if run is not None:
         extra["training"] = training_summary(run)
     elif "training" in state:              # an exported file whose stop was re-fitted
         extra["training"] = state["training"]
     if evaluation is not None:
-        extra["evaluation"], extra["evaluation_command"] = read_eval(evaluation)
-    for key in ("stop_fit", "separation_net"):
-        if key in state:
-            extra[key] = state[key]
-    save_checkpoint(out, config, nets, **extra)
+        extra["evaluation"], extra["evaluation_command"], stop = read_eval(evaluation)
+        if stop == "gaps":
+            keep.pop("separation_net", None)
+            keep["gap_stop"] = to_dict(GapConfig())
+    separation = load_separation(checkpoint) if "separation_net" in keep else None
+    extra["check"] = check_values(nets, separation and separation[0])
+    save_checkpoint(out, config, nets, **extra, **keep)
     return extra["check"]
 
 

@@ -220,7 +220,8 @@ def test_policy_eval_runs_a_dqn_checkpoint_with_its_learned_stop(tmp_path, capsy
                     "--grasps-per-object", "1", "--no-progress", "--out", str(out)]) == 0
         row = next(csv.DictReader(open(out / "episodes.csv")))
         assert float(row["score_start"]) < 1 and int(row["pushes"]) in pushes, (stop, row)
-    assert policy_arguments(EvalConfig(policy="dqn", stop="oracle")) == {"stop": False}
+    assert policy_arguments(EvalConfig(policy="dqn", stop="oracle")) == {"stop": False,
+                                                                         "gaps": False}
     assert policy_arguments(EvalConfig(policy="heuristic")) == {}
 
 
@@ -249,8 +250,8 @@ def test_the_learned_stop_reads_a_checkpoints_separation_net_and_q_reads_its_pus
         row = next(csv.DictReader(open(out / "episodes.csv")))
         assert float(row["score_start"]) < 1 and int(row["pushes"]) == pushes, (stop, row)
     assert "ended by the q stop (Action-PNet's push Q)" in (out / "table.md").read_text()
-    assert policy_arguments(EvalConfig(policy="dqn", stop="q")) == {"stop": True,
-                                                                     "separation": False}
+    assert policy_arguments(EvalConfig(policy="dqn", stop="q")) == {
+        "stop": True, "separation": False, "gaps": False}
     assert policy_arguments(EvalConfig(policy="dqn", stop="gaps")) == {
         "stop": True, "separation": False, "gaps": True}
     capsys.readouterr()

@@ -82,7 +82,7 @@ def tiny_checkpoint(path, **config):
     return path
 
 
-def eval_folder(folder, rows=2):
+def eval_folder(folder, rows=2, stop="learned"):
     folder.mkdir()
     with open(folder / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, ["policy", *EVAL_COLUMNS])
@@ -92,7 +92,7 @@ def eval_folder(folder, rows=2):
                         "pushes_mean": 2.5, "pushes_std": 1.0, "grasp_success_pct": 97.5,
                         "grasp_success_pooled_pct": 98.0, "push_outs": 1})
     (folder / "config.json").write_text('{"command": "policy-eval --policy dqn --out eval", '
-                                        '"config": {"policy": "dqn", "stop": "learned"}}')
+                                        '"config": {"policy": "dqn", "stop": "%s"}}' % stop)
     return folder
 
 
@@ -107,7 +107,7 @@ def test_export_keeps_the_nets_and_drops_the_training_state(tmp_path, capsys):
     assert err.startswith("1 checkpoint in ") and err.rstrip().endswith(f"card -> {card}) -> {out}")
     state = read_checkpoint(out)
     assert not {"replay", "rng"} & set(state)
-    assert (state["evaluation"], state["evaluation_command"]) == read_eval(evaluation)
+    assert (state["evaluation"], state["evaluation_command"]) == read_eval(evaluation)[:2]
     assert state["evaluation_command"] == "policy-eval --policy dqn --out eval"
     for kind in KINDS:       # the same nets: the same Q on the check observation
         assert state["check"][kind] == check_values(load_nets(ckpt)[1])[kind]
@@ -181,6 +181,35 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
     else:
         assert "global max and mean, one logit" in text and "12 held-out training scenes," in text
         assert "10 other greedy push episodes" in text
+
+
+def test_an_evaluation_with_the_gap_stop_exports_a_file_that_stops_by_the_gaps(tmp_path, capsys):
+    from policy.agents.learned import DQNPolicy
+    from policy.evaluation.protocol import EvalConfig
+    from policy.evaluation.runner import policy_arguments
+    from policy.nets.checkpoint import load_gap_stop
+    from policy.task.gaps import GapConfig
+
+    ckpt = tiny_checkpoint(tmp_path / "last.pt")
+    assert load_gap_stop(ckpt) is None and DQNPolicy(checkpoint=ckpt).gaps is None
+    out, card = tmp_path / "shipped.pt", tmp_path / "dqn.md"
+    assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval",
+                                                                     stop="gaps")),
+                 "--out", str(out), "--card", str(card)]) == 0
+    assert "gap stop 1.95 cm" in capsys.readouterr().err
+    assert load_gap_stop(out) == GapConfig() and load_separation(out) is None
+    # the file's own stop ("learned") is the gap stop; --stop q and the oracle stop turn it off
+    for stop, gaps in (("learned", GapConfig()), ("gaps", GapConfig()), ("q", None),
+                       ("oracle", None)):
+        arguments = policy_arguments(EvalConfig(policy="dqn", checkpoint=str(out), stop=stop))
+        assert DQNPolicy(**arguments).gaps == gaps, stop
+    text = card.read_text()
+    assert "stops pushing once the gaps it reads in the state maps" in text
+    assert "reaches 1.95 cm" in text and "SeparationNet" not in text.split("## Stop")[1]
+    # exported again (without an evaluation), the file keeps its gap stop
+    again = tmp_path / "again.pt"
+    assert main(["--checkpoint", str(out), "--out", str(again)]) == 0
+    assert load_gap_stop(again) == GapConfig()
 
 
 def test_the_check_observation_is_fixed_and_shows_four_objects():
