@@ -112,6 +112,11 @@ def train_parser() -> argparse.ArgumentParser:
     p.add_argument("--compact-depth", type=int, default=None,
                    help=_preset_help("convolutions per stage of the compact trunk",
                                      "compact_depth"))
+    p.add_argument("--delta-weight", type=float, default=None, metavar="W",
+                   help=_preset_help("weight of the dS head's loss (mean squared error of its "
+                                     "predicted S after - S before) beside the cross-entropy; "
+                                     "above 0 the model has the head, 0 = none",
+                                     "delta_weight"))
     p.add_argument("--epochs", type=int, default=None, help=_preset_help("epochs", "epochs"))
     p.add_argument("--batch-size", type=int, default=None,
                    help=_preset_help("pairs per step", "batch_size"))
@@ -163,7 +168,8 @@ def config_from_args(args) -> TrainConfig:
     model = base.pop("model", PRNetConfig())
     model_over = {k: v for k, v in (("backbone", args.backbone), ("input_size", args.input_size),
                                     ("color", args.color), ("crop", args.crop),
-                                    ("compact_depth", args.compact_depth)) if v is not None}
+                                    ("compact_depth", args.compact_depth),
+                                    ("delta_weight", args.delta_weight)) if v is not None}
     if args.shared_trunk:
         model_over["shared_trunk"] = True
     model = dataclasses.replace(model, **model_over)
@@ -389,9 +395,12 @@ def eval_main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; {out} is as it was", file=sys.stderr)
         return INTERRUPTED
+    delta = result.get("delta")
     print(f"accuracy {result['accuracy']:.4f}, f1 {result['f1']:.4f}, roc_auc {result['roc_auc']:.4f}, "
-          f"ece {result['ece']:.4f}, reversal agreement {metric_text(result['reversal_agreement'])} "
-          f"on {result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
+          f"ece {result['ece']:.4f}, reversal agreement {metric_text(result['reversal_agreement'])}"
+          + (f", dS mae {metric_text(delta['mae'])}, pearson {metric_text(delta['pearson'])}"
+             if delta else "")
+          + f" on {result['n']} pairs; wrote {cfg.out}/metrics.json and MODEL_CARD.md")
     return 0
 
 

@@ -4,7 +4,10 @@
 with the time-reversed copies, and :class:`ThreadedBatches` the same batches read by threads;
 :class:`InMemoryBatches` serves the same batches from pairs
 decoded into memory once; :func:`augment` applies the reversal and the paper's random flips to
-whole batches; :func:`scene_split` holds out whole scenes for validation.
+whole batches; :func:`scene_split` holds out whole scenes for validation. With ``delta=True``
+each of them adds a sixth element, the pair's change of the separation score dS as stored (the
+dS head's target, ``PRNetConfig.delta_weight``), which :func:`reverse_delta` negates for the
+time-reversed copies.
 """
 from __future__ import annotations
 
@@ -40,13 +43,16 @@ class PairDataset(Dataset):
     ``len(pairs)`` on are the time-reversed copies when ``reverse_negatives`` is on. ``target`` is the pair's dense
     target (4, S/4, S/4), the before then after clearance maps (chid.separation.clearance_map) at
     1/4 resolution, when ``clearance_cap`` is given (``pairs`` then need ``seg`` and
-    ``clearance``), else :data:`NO_TARGET`. Flips, reversal and normalisation happen on whole
+    ``clearance``), else :data:`NO_TARGET`. With ``delta`` a sixth element, the pair's dS
+    (float32, S_after - S_before as stored, also for a reversed copy: ``pairs`` then need
+    ``delta``). Flips, reversal and normalisation happen on whole
     batches in the training process (:func:`augment`, :func:`prnet.train.forward`), where they
     are cheaper than per pair in loader workers."""
 
     def __init__(self, pairs, reverse_negatives: bool = False, clearance_cap: float | None = None,
-                 color: bool = False):
+                 color: bool = False, delta: bool = False):
         self.pairs, self.reverse, self.cap, self.color = pairs, reverse_negatives, clearance_cap, color
+        self.delta = delta
 
     def __len__(self):
         return len(self.pairs) * (2 if self.reverse else 1)
@@ -69,8 +75,9 @@ class PairDataset(Dataset):
             maps = [clearance_map(item[f"{w}_seg"].numpy(), item[f"{w}_clearance"].numpy(), self.cap)
                     for w in ("before", "after")]
             target = F.avg_pool2d(torch.from_numpy(np.concatenate(maps)), TARGET_POOL)
-        return (state_maps(item, "before", self.color), state_maps(item, "after", self.color),
-                item["label"], torch.tensor(i >= len(self.pairs)), target)
+        sample = (state_maps(item, "before", self.color), state_maps(item, "after", self.color),
+                  item["label"], torch.tensor(i >= len(self.pairs)), target)
+        return (*sample, item["delta"]) if self.delta else sample
 
 
 def frame_with_target(before, after, target, config: PRNetConfig):
@@ -105,33 +112,43 @@ def augment(before, after, label, reversed_, target, flips: bool, generator: tor
     return before, after, label, target
 
 
+def reverse_delta(delta: torch.Tensor, reversed_: torch.Tensor) -> torch.Tensor:
+    """A batch's dS targets with the time-reversed pairs' negated: (after, before) swaps S_before
+    and S_after. Flips keep S, and so dS."""
+    return torch.where(reversed_, -delta, delta)
+
+
 class ThreadedBatches:
     """:class:`PairDataset`'s (before, after, label, reversed, target) batches, without dense
     targets, read by ``threads`` threads of this process (:class:`chid.PairBatches`) instead of
     DataLoader worker processes, which pay for fresh shared memory on every batch
     (docs/benchmarks.md#loading); ``threads=0`` reads with one. ``sampler`` orders the positions
     of the pairs, then of their time-reversed copies with ``reverse_negatives``, as it would a
-    PairDataset's (default: in order)."""
+    PairDataset's (default: in order). With ``delta``, the pairs' dS as a sixth element, as
+    :class:`PairDataset` gives it (``pairs`` then need ``delta``)."""
 
     def __init__(self, pairs, batch_size: int, threads: int, *, sampler=None,
-                 drop_last: bool = False, reverse_negatives: bool = False, color: bool = False):
+                 drop_last: bool = False, reverse_negatives: bool = False, color: bool = False,
+                 delta: bool = False):
         import chid
 
-        self.n, self.color = len(pairs), color
+        self.n, self.color, self.delta = len(pairs), color, delta
         both = Subset(pairs, np.tile(np.arange(self.n), 2)) if reverse_negatives else pairs
         self.sampler = sampler if sampler is not None else SequentialSampler(range(len(both)))
         self.batches = chid.PairBatches(both, batch_size, sampler=self.sampler,
                                         drop_last=drop_last, threads=max(threads, 1),
                                         pin_memory=torch.cuda.is_available())
-        self.dataset = PairDataset(pairs, reverse_negatives, color=color)   # as a DataLoader's
+        # as a DataLoader's
+        self.dataset = PairDataset(pairs, reverse_negatives, color=color, delta=delta)
 
     def __len__(self) -> int:
         return len(self.batches)
 
     def __iter__(self):
         for b in self.batches:
-            yield (state_maps(b, "before", self.color), state_maps(b, "after", self.color),
-                   b["label"], b["position"] >= self.n, NO_TARGET)
+            batch = (state_maps(b, "before", self.color), state_maps(b, "after", self.color),
+                     b["label"], b["position"] >= self.n, NO_TARGET)
+            yield (*batch, b["delta"]) if self.delta else batch
 
 
 class InMemoryBatches:
@@ -148,12 +165,16 @@ class InMemoryBatches:
     :class:`~torch.utils.data.DistributedSampler` (``seed``, :meth:`set_epoch`) and this process
     serves its ``rank``'s part of it; every process holds all pairs, since every epoch deals
     them out anew.
+
+    With ``delta`` each batch has the pairs' dS (float32) as a sixth element, as
+    :class:`PairDataset` gives it (``pairs`` then need ``delta``).
     """
 
     def __init__(self, pairs, config: PRNetConfig, batch_size: int, shuffle: bool, drop_last: bool,
                  reverse_negatives: bool, generator: torch.Generator | None, workers: int,
                  progress: bool = False, desc: str = "loading", clearance_cap: float | None = None,
-                 color: bool = False, num_replicas: int = 1, rank: int = 0, seed: int = 0):
+                 color: bool = False, num_replicas: int = 1, rank: int = 0, seed: int = 0,
+                 delta: bool = False):
         from tqdm import tqdm
 
         n, s = len(pairs), config.input_size
@@ -162,12 +183,13 @@ class InMemoryBatches:
         self.before_color = torch.empty(n, 3, s, s, dtype=torch.uint8) if color else None
         self.after_color = torch.empty_like(self.before_color) if color else None
         self.label = torch.empty(n, dtype=torch.int64)
+        self.delta = torch.empty(n, dtype=torch.float32) if delta else None
         self.target = None
-        loader = DataLoader(PairDataset(pairs, clearance_cap=clearance_cap, color=color),
-                            batch_size=256, num_workers=workers)
+        loader = DataLoader(PairDataset(pairs, clearance_cap=clearance_cap, color=color,
+                                        delta=delta), batch_size=256, num_workers=workers)
         i = 0
-        for before, after, label, _, target in tqdm(loader, desc=desc, unit="batch",
-                                                    disable=not progress, leave=False):
+        for before, after, label, _, target, *change in tqdm(loader, desc=desc, unit="batch",
+                                                             disable=not progress, leave=False):
             k = len(label)
             before, after, target = frame_with_target(before, after, target, config)
             if target.numel():
@@ -181,11 +203,13 @@ class InMemoryBatches:
                 if color:
                     rgb[i:i + k] = (src[:, 1:] * 255.0).round().to(torch.uint8)
             self.label[i:i + k] = label
+            if delta:
+                self.delta[i:i + k] = change[0]
             i += k
         self.batch_size, self.shuffle, self.drop_last = batch_size, shuffle, drop_last
         self.reverse, self.generator = reverse_negatives, generator
         # what a DataLoader would serve
-        self.dataset = PairDataset(pairs, reverse_negatives, clearance_cap, color)
+        self.dataset = PairDataset(pairs, reverse_negatives, clearance_cap, color, delta)
         self.sampler = (DistributedSampler(range(self._count()), num_replicas, rank, shuffle=shuffle,
                                            seed=seed) if num_replicas > 1 else None)
 
@@ -214,8 +238,10 @@ class InMemoryBatches:
             chunk = order[k * self.batch_size:(k + 1) * self.batch_size]
             idx = chunk % n
             target = NO_TARGET.expand(len(idx), 0) if self.target is None else self.target[idx].float()
-            yield (self._maps(self.before, self.before_color, idx),
-                   self._maps(self.after, self.after_color, idx), self.label[idx], chunk >= n, target)
+            batch = (self._maps(self.before, self.before_color, idx),
+                     self._maps(self.after, self.after_color, idx), self.label[idx], chunk >= n,
+                     target)
+            yield batch if self.delta is None else (*batch, self.delta[idx])
 
     @staticmethod
     def _maps(depth, rgb, idx) -> torch.Tensor:

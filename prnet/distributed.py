@@ -81,16 +81,17 @@ def process_group(procs: Processes):
 
 
 class TrainForward(nn.Module):
-    """PR-Net's training forward, logits or (logits, dense maps), as one module's forward: DDP
-    reduces the gradients of what runs through the forward of the module it wraps, and
-    ``forward_dense`` is not ``PRNet.forward``."""
+    """PR-Net's training forward, logits or, with ``heads``, (logits, dense maps or None, dS or
+    None) (:meth:`prnet.model.PRNet.forward_heads`), as one module's forward: DDP reduces the
+    gradients of what runs through the forward of the module it wraps, and ``forward_heads`` is
+    not ``PRNet.forward``."""
 
     def __init__(self, model):
         super().__init__()
         self.model = model
 
-    def forward(self, before, after, dense: bool = False):
-        return self.model.forward_dense(before, after) if dense else self.model(before, after)
+    def forward(self, before, after, heads: bool = False):
+        return self.model.forward_heads(before, after) if heads else self.model(before, after)
 
 
 def wrap(model, procs: Processes, device: torch.device, sync_batchnorm: bool):

@@ -2,7 +2,8 @@
 
 Writes ``metrics.json`` (top-level accuracy, precision, recall, f1, roc_auc, ece, confusion, the
 time-reversal agreement, and breakdowns by number of objects, difficulty, object kind, change
-of the separation score dS and its size |dS|),
+of the separation score dS and its size |dS|; for a model with the dS head, ``delta``: the
+error of its predicted dS, :func:`delta_metrics`),
 ``metrics.md``, PNGs of the confusion matrix, the ROC curve and a reliability diagram,
 ``MODEL_CARD.md`` (:mod:`prnet.card`) and ``config.json`` (the
 :class:`prnet.config.EvalConfig` and the command line). The command is :func:`prnet.cli.eval_main`.
@@ -43,7 +44,7 @@ from prnet.checkpoint import default_device, load_model, read_checkpoint
 from prnet.config import EvalConfig
 from prnet.data import ThreadedBatches
 from prnet.model import DECISION_THRESHOLD
-from prnet.train import forward
+from prnet.train import forward, forward_heads
 
 
 ECE_BINS = 10    # equal-width bins of P(separation) for the calibration error and its diagram
@@ -130,26 +131,64 @@ def breakdowns(frame: pd.DataFrame) -> dict:
     return out
 
 
+def delta_metrics(predicted: np.ndarray, true: np.ndarray) -> dict:
+    """How well a dS head predicts the change of the separation score S_after - S_before:
+    ``n``, mean absolute error ``mae``, root mean squared error ``rmse``, Pearson's ``pearson``
+    and Spearman's ``spearman`` correlation (NaN where a side is constant), and ``sign_accuracy``,
+    the share of pairs whose predicted dS lies on the true one's side of 0 (a pair with dS = 0
+    counts as right when its prediction is at most 0)."""
+    p, t = np.asarray(predicted, float), np.asarray(true, float)
+    if p.size == 0:
+        return {"n": 0, **dict.fromkeys(("mae", "rmse", "pearson", "spearman",
+                                          "sign_accuracy"), float("nan"))}
+    varies = p.std() > 0 and t.std() > 0
+
+    def correlation(x, y) -> float:
+        return float(np.corrcoef(x, y)[0, 1]) if varies else float("nan")
+
+    ranks = [pd.Series(x).rank().to_numpy() for x in (p, t)]     # ties: their mean rank
+    return {"n": int(p.size), "mae": float(np.abs(p - t).mean()),
+            "rmse": float(np.sqrt(((p - t) ** 2).mean())), "pearson": correlation(p, t),
+            "spearman": correlation(*ranks), "sign_accuracy": float(((p > 0) == (t > 0)).mean())}
+
+
 @torch.inference_mode()
+def scores(model, loader, device, scorer=None) -> dict[str, np.ndarray]:
+    """Per pair of ``loader``: P(separation) as (before, after) (``probability``) and reversed
+    as (after, before) (``probability_reversed``, one extra forward pass per batch, on the maps
+    already loaded), and, for a model with the dS head, its predicted dS (``delta``, of the pair
+    as (before, after)). ``scorer``: a :class:`prnet.reward.PushReward` that scores instead of
+    ``model`` (its flips, its averaged checkpoints; ``delta`` where one of them has the head)."""
+    model.eval()
+    out = {"probability": [], "probability_reversed": [], "delta": []}
+    for before, after, *_ in loader:
+        for key, (a, b) in (("probability", (before, after)),
+                            ("probability_reversed", (after, before))):
+            delta = None
+            if scorer is not None:
+                p, delta = scorer.score_maps(a, b)
+            elif model.config.delta_head:
+                logits, _, delta = forward_heads(model, a, b, device)
+                p = torch.softmax(logits.float(), 1)[:, 1]
+            else:
+                p = torch.softmax(forward(model, a, b, device).float(), 1)[:, 1]
+            out[key].append(p.cpu())
+            if key == "probability" and delta is not None:
+                out["delta"].append(delta.float().cpu())
+    return {k: torch.cat(v).numpy() for k, v in out.items() if v}
+
+
 def probabilities(model, loader, device, scorer=None) -> tuple[np.ndarray, np.ndarray]:
     """P(separation) of every pair of ``loader`` as (before, after) and reversed as (after,
-    before): one extra forward pass per batch, on the maps already loaded. ``scorer``: a
-    :class:`prnet.reward.PushReward` that scores instead of ``model`` (its flips, its averaged
-    checkpoints)."""
-    model.eval()
-    forward_p, reversed_p = [], []
-    for before, after, *_ in loader:
-        for out, (a, b) in ((forward_p, (before, after)), (reversed_p, (after, before))):
-            p = (scorer.probability_of_maps(a, b) if scorer is not None
-                 else torch.softmax(forward(model, a, b, device).float(), 1)[:, 1])
-            out.append(p.cpu())
-    return torch.cat(forward_p).numpy(), torch.cat(reversed_p).numpy()
+    before) (:func:`scores`)."""
+    out = scores(model, loader, device, scorer)
+    return out["probability"], out["probability_reversed"]
 
 
 def predict(model, path, batch_size: int, workers: int, device, scorer=None) -> pd.DataFrame:
     """The pair metadata of a CHID file with the model's P(separation) per pair, forward
-    (``probability``) and reversed (``probability_reversed``); ``scorer`` as
-    :func:`probabilities`."""
+    (``probability``) and reversed (``probability_reversed``), and its predicted dS
+    (``delta_predicted``) where it has the dS head; ``scorer`` as :func:`scores`."""
     import chid
 
     color = model.config.color or (scorer is not None and
@@ -157,8 +196,11 @@ def predict(model, path, batch_size: int, workers: int, device, scorer=None) -> 
     pairs = chid.PushPairs(path, color=color)
     loader = ThreadedBatches(pairs, batch_size, workers, color=color)
     frame = pairs.frame.copy()
-    frame["probability"], frame["probability_reversed"] = probabilities(model, loader, device,
-                                                                        scorer)
+    out = scores(model, loader, device, scorer)
+    frame["probability"] = out["probability"]
+    frame["probability_reversed"] = out["probability_reversed"]
+    if "delta" in out:
+        frame["delta_predicted"] = out["delta"]
     return frame
 
 
@@ -237,6 +279,13 @@ def _markdown(result: dict, checkpoint: str, data: str) -> str:
     cm = result["confusion"]
     lines += ["", "Confusion (rows true, columns predicted; 0 = aggregation, 1 = separation):", ""]
     lines += markdown_table(["", 0, 1], [[0, *cm[0]], [1, *cm[1]]])
+    if "delta" in result:
+        d = result["delta"]
+        lines += ["", "## The dS head", "", f"Predicted against true S after - S before on "
+                  f"{d['n']} pairs:", ""]
+        lines += markdown_table(["metric", "value"], [[k, metric_text(d[k])] for k in
+                                                      ("mae", "rmse", "pearson", "spearman",
+                                                       "sign_accuracy")])
     for name, table in result["breakdown"].items():
         lines += ["", f"## By {name.replace('_', ' ')}", ""]
         lines += markdown_table([name, "pairs", *BREAKDOWN_COLUMNS],
@@ -287,6 +336,10 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
     result = reward_metrics(frame)
     result["ece_bins"] = ECE_BINS
     result["breakdown"] = breakdowns(frame)
+    if "delta_predicted" in frame:
+        true = (frame["separation_after"].to_numpy(np.float32)
+                - frame["separation_before"].to_numpy(np.float32))
+        result["delta"] = delta_metrics(frame["delta_predicted"].to_numpy(), true)
     result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
     result["scoring"] = {"flips": cfg.flips, "average": list(cfg.average)}
     state = read_checkpoint(cfg.checkpoint)

@@ -33,7 +33,7 @@ from prnet.backbones import get_backbone, load_pretrained
 from prnet.checkpoint import CheckpointError, default_device, read_checkpoint, save_checkpoint
 from prnet.config import TrainConfig
 from prnet.data import (InMemoryBatches, PairDataset, ThreadedBatches, augment, clearance_cap,
-                        frame_with_target, scene_split)
+                        frame_with_target, reverse_delta, scene_split)
 from prnet.distributed import SINGLE, Processes, per_process_batch, processes_from_env, unwrap
 from prnet.model import DECISION_THRESHOLD, PRNet, frame, prepare
 
@@ -53,13 +53,14 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     streaming from the file (:class:`ThreadedBatches` or DataLoaders, ``cfg.loader``), or
     :class:`InMemoryBatches` with ``cfg.in_memory``. Both yield
     (before, after, label, reversed, target) batches; targets only for training, and only with a
-    dense head. In a distributed run (``procs``) the training batches are this process's part
-    of each epoch (:func:`per_process_batch` pairs each; set the epoch with :func:`set_epoch`),
-    and only rank 0 gets validation batches (the others get None)."""
+    dense head; with the dS head (``cfg.model.delta_weight``), training and validation batches
+    add the pairs' dS as a sixth element. In a distributed run (``procs``) the training batches
+    are this process's part of each epoch (:func:`per_process_batch` pairs each; set the epoch
+    with :func:`set_epoch`), and only rank 0 gets validation batches (the others get None)."""
     import chid
 
-    dense, color = cfg.dense_weight > 0, cfg.model.color
-    train_pairs = chid.PushPairs(cfg.train, seg=dense, clearance=dense, color=color)
+    dense, color, delta = cfg.dense_weight > 0, cfg.model.color, cfg.model.delta_head
+    train_pairs = chid.PushPairs(cfg.train, seg=dense, clearance=dense, color=color, delta=delta)
     cap = clearance_cap(train_pairs.path) if dense else None
     if cfg.max_pairs:
         train_pairs = Subset(train_pairs, range(min(cfg.max_pairs, len(train_pairs))))
@@ -67,17 +68,18 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     else:
         frame = train_pairs.frame
     if cfg.val:
-        val_pairs = chid.PushPairs(cfg.val, color=color)
+        val_pairs = chid.PushPairs(cfg.val, color=color, delta=delta)
         train_idx = np.arange(len(frame))
     else:
         train_idx, val_idx = scene_split(frame, cfg.val_fraction, cfg.seed)
         # a reader of its own: validation needs no segmentation maps or clearances
-        val_pairs = Subset(chid.PushPairs(cfg.train, color=color), val_idx)
+        val_pairs = Subset(chid.PushPairs(cfg.train, color=color, delta=delta), val_idx)
     train_subset = Subset(train_pairs, train_idx)
     what = f"{len(train_subset) * (2 if cfg.reverse_negatives else 1)} train / {len(val_pairs)} val pairs"
     batch, split = per_process_batch(cfg, procs), procs.world_size > 1
     if cfg.in_memory:
-        kw = dict(batch_size=batch, workers=cfg.workers, progress=progress, color=color)
+        kw = dict(batch_size=batch, workers=cfg.workers, progress=progress, color=color,
+                  delta=delta)
         train = InMemoryBatches(train_subset, cfg.model, shuffle=True, drop_last=True,
                                 reverse_negatives=cfg.reverse_negatives, generator=generator,
                                 desc="loading train pairs", clearance_cap=cap, seed=cfg.seed,
@@ -86,7 +88,7 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
                               reverse_negatives=False, generator=None, desc="loading val pairs",
                               **kw) if procs.main else None
         return train, val, what + " in memory"
-    train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color)
+    train_set = PairDataset(train_subset, cfg.reverse_negatives, cap, color, delta)
     threads = cfg.loader == "threads" and cap is None
     if threads or cfg.read_block > 1:
         sampler = BlockShuffleSampler(train_set, cfg.read_block, seed=cfg.seed,
@@ -99,11 +101,12 @@ def load_data(cfg: TrainConfig, generator: torch.Generator, progress: bool = Fal
     if threads:
         train_loader = ThreadedBatches(train_subset, batch, cfg.workers, sampler=sampler,
                                        drop_last=share > batch,
-                                       reverse_negatives=cfg.reverse_negatives, color=color)
-        val_loader = ThreadedBatches(val_pairs, batch, cfg.workers,
-                                     color=color) if procs.main else None
+                                       reverse_negatives=cfg.reverse_negatives, color=color,
+                                       delta=delta)
+        val_loader = ThreadedBatches(val_pairs, batch, cfg.workers, color=color,
+                                     delta=delta) if procs.main else None
         return train_loader, val_loader, what
-    val_set = PairDataset(val_pairs, color=color)
+    val_set = PairDataset(val_pairs, color=color, delta=delta)
     kw = dict(batch_size=batch, num_workers=cfg.workers,
               persistent_workers=cfg.workers > 0, pin_memory=torch.cuda.is_available())
     train_loader = DataLoader(train_set, shuffle=sampler is None, sampler=sampler,
@@ -123,25 +126,48 @@ def forward(model, before: torch.Tensor, after: torch.Tensor, device, dense: boo
     """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`); with
     ``dense``, (logits, the dense head's maps). ``model``: a PRNet, or a DDP-wrapped
     :class:`prnet.distributed.TrainForward`."""
+    if dense:
+        logits, maps, _ = forward_heads(model, before, after, device)
+        return logits, maps
+    cfg = unwrap(model).config
+    b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
+    b, a = prepare(b, cfg), prepare(a, cfg)
+    return model(b, a)
+
+
+def forward_heads(model, before: torch.Tensor, after: torch.Tensor, device):
+    """(logits, the dense head's maps or None, the dS head's (B,) prediction or None) of a batch
+    of state-map pairs, as :func:`forward` (:meth:`prnet.model.PRNet.forward_heads`)."""
     cfg = unwrap(model).config
     b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
     b, a = prepare(b, cfg), prepare(a, cfg)
     if distributed.is_wrapped(model):
-        return model(b, a, dense)
-    return model.forward_dense(b, a) if dense else model(b, a)
+        return model(b, a, heads=True)
+    return model.forward_heads(b, a)
 
 
-def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0):
+def batch_loss(model, before, after, label, target, device, dense_weight: float = 0.0,
+               delta: torch.Tensor | None = None):
     """(logits, loss) of an augmented training batch: the cross-entropy, plus ``dense_weight``
     times the dense head's mean squared error against ``target`` (cut to the pair's crop window
-    like its maps, then pooled to the head's size)."""
+    like its maps, then pooled to the head's size), plus, for a model with the dS head and a
+    ``delta`` given (the batch's dS, :func:`prnet.data.reverse_delta` applied), the model's
+    ``delta_weight`` times the head's mean squared error against it."""
+    cfg = unwrap(model).config
+    delta = delta if cfg.delta_head else None
     if dense_weight > 0:     # cut once here: forward's frame leaves maps at the window's side
-        before, after, target = frame_with_target(before, after, target, unwrap(model).config)
-        logits, dense = forward(model, before, after, device, dense=True)
+        before, after, target = frame_with_target(before, after, target, cfg)
+    if dense_weight == 0 and delta is None:
+        logits = forward(model, before, after, device)
+        return logits, F.cross_entropy(logits, label)
+    logits, dense, predicted = forward_heads(model, before, after, device)
+    loss = F.cross_entropy(logits, label)
+    if dense_weight > 0:
         target = F.adaptive_avg_pool2d(target.to(device), dense.shape[-2:])
-        return logits, F.cross_entropy(logits, label) + dense_weight * F.mse_loss(dense.float(), target)
-    logits = forward(model, before, after, device)
-    return logits, F.cross_entropy(logits, label)
+        loss = loss + dense_weight * F.mse_loss(dense.float(), target)
+    if delta is not None:
+        loss = loss + cfg.delta_weight * F.mse_loss(predicted.float(), delta.to(device))
+    return logits, loss
 
 
 def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: int,
@@ -154,14 +180,16 @@ def train_one_epoch(model, loader, optimizer, scheduler, scaler, device, epoch: 
     loss_sum = wait = 0.0
     t_start = t_end = time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch}", unit="batch", disable=not progress, leave=False)
-    for before, after, label, reversed_, target in bar:
+    for before, after, label, reversed_, target, *change in bar:
         t_data = time.perf_counter()
         wait += t_data - t_end
+        delta = reverse_delta(change[0], reversed_) if change else None    # with the dS head
         before, after, label, target = augment(before, after, label, reversed_, target, flips,
                                                generator)
         label = label.to(device)
         with torch.autocast(device.type, enabled=scaler.is_enabled()):
-            logits, loss = batch_loss(model, before, after, label, target, device, dense_weight)
+            logits, loss = batch_loss(model, before, after, label, target, device, dense_weight,
+                                      delta)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(optimizer)
@@ -205,7 +233,7 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
         m.reset_running_stats()
         m.momentum = None                 # a cumulative average over the pass
     model.train()
-    for i, (before, after, label, reversed_, target) in enumerate(loader):
+    for i, (before, after, label, reversed_, target, *_) in enumerate(loader):
         if i == batches:
             break
         before, after, _, _ = augment(before, after, label, reversed_, target, flips, generator)
@@ -217,18 +245,29 @@ def precise_batchnorm(model, loader, device, batches: int, flips: bool, generato
 
 @torch.inference_mode()
 def evaluate(model, loader, device) -> dict:
-    """Loss, accuracy and the per-pair P(separation) and labels over a loader."""
+    """Loss, accuracy and the per-pair P(separation) and labels over a loader; for a model with
+    the dS head and batches with dS (:func:`load_data`), also ``delta_mae``, the mean absolute
+    error of its prediction."""
     model.eval()
     loss_fn = nn.CrossEntropyLoss(reduction="sum")
-    probs, labels, loss_sum = [], [], 0.0
-    for before, after, label, *_ in loader:
-        logits = forward(model, before, after, device).float()
+    probs, labels, errors, loss_sum = [], [], [], 0.0
+    for before, after, label, *rest in loader:
+        if unwrap(model).config.delta_head and len(rest) == 3:     # (reversed, target, dS)
+            logits, _, predicted = forward_heads(model, before, after, device)
+            errors.append((predicted.float().cpu() - rest[2]).abs())
+        else:
+            logits = forward(model, before, after, device)
+        logits = logits.float()
         loss_sum += loss_fn(logits, label.to(device)).item()
         probs.append(torch.softmax(logits, 1)[:, 1].cpu())
         labels.append(label)
     p, y = torch.cat(probs).numpy(), torch.cat(labels).numpy()
-    return {"loss": loss_sum / max(len(y), 1), "acc": float(((p >= DECISION_THRESHOLD) == y).mean()) if len(y) else 0.0,
-            "probability": p, "label": y}
+    out = {"loss": loss_sum / max(len(y), 1),
+           "acc": float(((p >= DECISION_THRESHOLD) == y).mean()) if len(y) else 0.0,
+           "probability": p, "label": y}
+    if errors:
+        out["delta_mae"] = float(torch.cat(errors).mean())
+    return out
 
 
 def _plot_curves(rows: list[dict], path: Path) -> None:
@@ -421,7 +460,9 @@ def train(cfg: TrainConfig, procs: Processes, resume: bool, progress: bool, devi
         rng_ranks = distributed.gather(procs, [torch.get_rng_state(), augment_rng.get_state()])
         if procs.main:
             val = evaluate(model, val_loader, device)
-            row.update(val_loss=val["loss"], val_acc=val["acc"], seconds=time.perf_counter() - t0)
+            row.update(val_loss=val["loss"], val_acc=val["acc"],
+                       **({"val_delta_mae": val["delta_mae"]} if "delta_mae" in val else {}),
+                       seconds=time.perf_counter() - t0)
             rows.append(row)
             extra = dict(train_config=to_dict(cfg), epoch=epoch,
                          history=rows, val_acc=val["acc"])

@@ -16,7 +16,11 @@ def _blank(n: int):
     return config, size, {f.name: np.zeros((n, *f.concrete_shape(size, m)), f.dtype) for f in FIELDS}
 
 
-def write_toy_file(path, n: int = 192, seed: int = 0):
+def write_toy_file(path, n: int = 192, seed: int = 0, graded: bool = False):
+    """With ``graded``, separation scores that vary from pair to pair (drawn from their own
+    generator, so that the maps and labels are the plain file's): S before in [0, 0.4) and a
+    change dS = S after - S before in [0.05, 0.5) for label 1, above the label rule's margin,
+    and in [-0.3, 0) for label 0."""
     config, size, arrays = _blank(n)
     rng = np.random.default_rng(seed)
     for i in range(n):
@@ -40,8 +44,21 @@ def write_toy_file(path, n: int = 192, seed: int = 0):
         arrays["scene/num_objects"][i] = 3 + i % 3
         arrays["scene/difficulty"][i] = i % 2
         arrays["objects/kind"][i] = [i % 4, 4, -1, -1, -1, -1]
+    if graded:
+        scores = np.random.default_rng(seed + 100)
+        label = arrays["label"].astype(bool)
+        s_before = scores.uniform(0.0, 0.4, n).astype(np.float32)
+        change = np.where(label, scores.uniform(0.05, 0.5, n), scores.uniform(-0.3, 0.0, n))
+        arrays["separation/before"] = s_before
+        arrays["separation/after"] = (s_before + change).astype(np.float32)
     write_pairs(path, arrays, config, builtin_catalogue().names, {"stats": "{}"})
     return path
+
+
+@pytest.fixture(scope="session")
+def graded_toy_file(tmp_path_factory):
+    """The toy file's maps and labels with separation scores that vary (write_toy_file)."""
+    return write_toy_file(tmp_path_factory.mktemp("toy") / "graded.h5", graded=True)
 
 
 @pytest.fixture(scope="session")

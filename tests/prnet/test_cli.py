@@ -38,6 +38,11 @@ def test_train_smoke_and_errors(toy_file, tmp_path, capsys):
     assert err.startswith("prnet-train: error: ") and "val-fraction" in err
     assert not (tmp_path / "y").exists()
     assert train_main(argv) == 1 and "--resume" in capsys.readouterr().err   # a run is there already
+    assert train_main(["--train", str(toy_file), "--out", str(tmp_path / "z"),
+                       "--delta-weight", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "delta_weight must be at least 0" in err and err.count("\n") == 1
+    assert not (tmp_path / "z").exists()
 
 
 def _parsed(argv: list[str]) -> TrainConfig:
@@ -61,6 +66,10 @@ def test_the_options_rebuilt_from_a_config_give_it_back(capsys):
                   "--color", "--crop", "0", "--lr", "0.0003", "--no-flips",
                   "--reverse-negatives", "--seed", "5"]),
     }
+    cases["delta"] = (preset_config("cpu", "t.h5", "run",
+                                    model=dataclasses.replace(cpu, delta_weight=0.5)),
+                      ["--train", "t.h5", "--out", "run", "--preset", "cpu", "--delta-weight",
+                       "0.5"])
     for name, (cfg, argv) in cases.items():
         assert train_argv(cfg) == argv, name
         assert _parsed(argv) == cfg, name

@@ -29,6 +29,7 @@ WORLD = 2
 EXACT = PRNetConfig(backbone="compact", input_size=96, head_channels=32, fc=(64, 32), dropout=0.0,
                     norm="group")
 BATCHNORM = dataclasses.replace(EXACT, norm="batch", dropout=0.1)
+DELTA = dataclasses.replace(EXACT, delta_weight=1.0)     # the dS head: its loss through DDP too
 
 
 def _config(toy_file, toy_test_file, out, **kw) -> TrainConfig:
@@ -87,7 +88,8 @@ def test_two_gloo_processes_train_like_one_process_of_the_global_batch(
             (cfg("stream"), True),
             (cfg("memory", in_memory=True), False),
             (cfg("bn", model=BATCHNORM, in_memory=True, epochs=1, precise_bn_batches=1,
-                 flips=True), False)]
+                 flips=True), False),
+            (cfg("delta", model=DELTA, in_memory=True, epochs=2), False)]
     results = tmp_path / "results"
     results.mkdir()
     mp.spawn(_process, args=(runs, [_free_port() for _ in runs], str(results)), nprocs=WORLD)
@@ -100,7 +102,8 @@ def test_two_gloo_processes_train_like_one_process_of_the_global_batch(
 
     torch.manual_seed(0)
     start = PRNet(EXACT).state_dict()
-    for k, kw in ((1, {}), (2, dict(in_memory=True))):
+    for k, kw in ((1, {}), (2, dict(in_memory=True)), (4, dict(model=DELTA, in_memory=True,
+                                                                epochs=2))):
         one = main(cfg(f"one-{k}", **kw), progress=False)
         single = one["model"].state_dict()
         # it trained: 3 steps move the weights by 2.6e-3, 500 times the tolerance
@@ -109,6 +112,9 @@ def test_two_gloo_processes_train_like_one_process_of_the_global_batch(
         for mine, theirs in zip(rank[k][0]["history"], one["history"]):
             assert mine["train_loss"] == pytest.approx(theirs["train_loss"], rel=1e-5)
             assert mine["val_loss"] == pytest.approx(theirs["val_loss"], rel=1e-4)
+            if "val_delta_mae" in theirs:
+                assert mine["val_delta_mae"] == pytest.approx(theirs["val_delta_mae"], rel=1e-4)
+    assert "delta.weight" in rank[4][0]["model"]
 
     assert [r["epoch"] for r in rank[1][0]["history"]] == [1, 2, 3]
     state = read_checkpoint(tmp_path / "stream" / "last.pt")

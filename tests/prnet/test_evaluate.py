@@ -8,8 +8,8 @@ import torch
 from torch import nn
 
 from prnet.config import EvalConfig, TrainConfig
-from prnet.evaluate import (classification_metrics, expected_calibration_error, probabilities,
-                            reversal_agreement, run)
+from prnet.evaluate import (classification_metrics, delta_metrics, expected_calibration_error,
+                            probabilities, reversal_agreement, run)
 from prnet.model import PRNetConfig
 from prnet.reward import AGGREGATION_REWARD, SEPARATION_REWARD, PushReward
 from prnet.train import main
@@ -44,6 +44,7 @@ def test_eval_writes_metrics_breakdowns_and_plots(trained, toy_test_file, tmp_pa
     assert saved["reversal_pairs"] == 32 and 0 <= saved["reversal_agreement"] <= 1   # 32 label-1 pairs
     assert set(saved["breakdown"]) == {"num_objects", "difficulty", "kind", "separation_change",
                                        "separation_change_size"}
+    assert "delta" not in saved and "dS head" not in (tmp_path / "metrics.md").read_text()
     change = saved["breakdown"]["separation_change"]   # the toy file: dS = 0.1 (label 0) or 0.6
     assert change["[+0.06, +0.20)"]["n"] == change["[+0.20, +1.00]"]["n"] == 32
     assert change["[+0.06, +0.20)"]["roc_auc"] is None    # one class: NaN is written as null
@@ -145,3 +146,45 @@ def test_reversal_agreement_of_a_model_that_ignores_order():
     # reversed = forward: of the 4 label-1 pairs, the 2 it calls aggregation either way agree
     assert reversal_agreement(p_rev, label) == (0.5, 4)
     assert np.isnan(reversal_agreement(p_rev, np.zeros(6))[0])
+
+
+def test_delta_metrics_by_hand():
+    m = delta_metrics(np.array([0.1, 0.3, -0.2, 0.0]), np.array([0.2, 0.3, 0.1, -0.1]))
+    assert m["n"] == 4
+    assert m["mae"] == pytest.approx((0.1 + 0 + 0.3 + 0.1) / 4)
+    assert m["rmse"] == pytest.approx(np.sqrt((0.01 + 0 + 0.09 + 0.01) / 4))
+    # ranks 3, 4, 1, 2 against 3, 4, 2, 1: Spearman 1 - 6 * 2 / (4 * 15)
+    assert m["spearman"] == pytest.approx(0.8)
+    assert m["pearson"] == pytest.approx(np.corrcoef([0.1, 0.3, -0.2, 0.0], [0.2, 0.3, 0.1, -0.1])[0, 1])
+    assert m["sign_accuracy"] == pytest.approx(3 / 4)      # -0.2 against +0.1 is on the wrong side
+    flat = delta_metrics(np.zeros(3), np.array([0.1, 0.2, 0.3]))
+    assert np.isnan(flat["pearson"]) and np.isnan(flat["spearman"]) and flat["mae"] == pytest.approx(0.2)
+    assert delta_metrics(np.zeros(0), np.zeros(0))["n"] == 0
+
+
+@pytest.mark.slow
+def test_train_and_eval_with_the_delta_head_from_the_command_line(graded_toy_file, tmp_path, capsys):
+    import chid
+    from prnet.cli import eval_main, train_main
+
+    run_dir = tmp_path / "run"
+    assert train_main(["--train", str(graded_toy_file), "--out", str(run_dir), "--quick",
+                       "--epochs", "1", "--max-pairs", "96", "--no-in-memory", "--workers", "0",
+                       "--delta-weight", "1.0", "--quiet"]) == 0, capsys.readouterr().err
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["config"]["model"]["delta_weight"] == 1.0
+    assert "val_delta_mae" in (run_dir / "metrics.csv").read_text().splitlines()[0]
+    out = tmp_path / "eval"
+    assert eval_main(["--checkpoint", str(run_dir / "best.pt"), "--data", str(graded_toy_file),
+                      "--out", str(out), "--workers", "0"]) == 0
+    assert "dS mae" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    pairs = chid.PushPairs(graded_toy_file, delta=True)
+    items = [pairs[i] for i in range(len(pairs))]
+    r = PushReward(run_dir / "best.pt", "cpu")(torch.stack([it["before"] for it in items]),
+                                              torch.stack([it["after"] for it in items]))
+    true = torch.stack([it["delta"] for it in items]).numpy()
+    assert metrics["delta"]["n"] == len(items)
+    # prnet-eval scores the model as saved, the reward with BatchNorm folded: equal to rounding
+    assert metrics["delta"]["mae"] == pytest.approx(np.abs(r.delta - true).mean(), abs=1e-4)
+    assert "## The dS head" in (out / "metrics.md").read_text()

@@ -230,3 +230,101 @@ def test_a_cropped_model_sees_the_same_windows_in_memory_streamed_and_as_a_rewar
         losses = [batch_loss(net.model.eval(), b, a, label, t, "cpu", 10.0)[1].item()
                   for b, a, t in (full, memory)]
     assert losses[0] == pytest.approx(losses[1], rel=1e-3)
+
+
+def _file_delta(path) -> np.ndarray:
+    import h5py
+
+    import chid.schema  # noqa: F401  (registers the maps' Blosc filter with h5py)
+    with h5py.File(path, "r") as f:
+        return f["separation/after"][...] - f["separation/before"][...]
+
+
+@pytest.mark.parametrize("in_memory", [False, True])
+def test_with_the_delta_head_the_batches_carry_the_files_ds(graded_toy_file, tmp_path, in_memory):
+    from prnet.data import reverse_delta
+
+    change = _file_delta(graded_toy_file)
+    assert change.std() > 0.1
+    head = dataclasses.replace(TINY, fusion="early", input_channels=1, delta_weight=1.0)
+    cfg = _cfg(graded_toy_file, tmp_path, model=head, in_memory=in_memory,
+               reverse_negatives=True)
+    train, val, _ = load_data(cfg, seed_everything(0))
+    rows = train.dataset.pairs.indices            # the training pairs' positions in the file
+    n = len(rows)
+    for i in (0, n - 1, n, 2 * n - 1):            # a pair and its time-reversed copy alike
+        sample = train.dataset[i]
+        assert len(sample) == 6 and sample[5].dtype == torch.float32
+        assert sample[5].item() == change[rows[i % n]]
+    batch = next(iter(train))
+    assert len(batch) == 6 and batch[5].shape == (cfg.batch_size,)
+    reversed_ = batch[3]
+    assert reversed_.any() and not reversed_.all()
+    assert torch.equal(reverse_delta(batch[5], reversed_)[reversed_], -batch[5][reversed_])
+    val_rows = val.dataset.pairs.indices
+    seen = torch.cat([b[5] for b in val]).numpy()              # in order
+    np.testing.assert_array_equal(seen, change[val_rows])
+    plain, _, _ = load_data(_cfg(graded_toy_file, tmp_path, in_memory=in_memory),
+                            seed_everything(0))
+    assert len(next(iter(plain))) == 5                          # without the head, as before
+
+
+def test_a_training_step_with_delta_weight_trains_the_head_on_ds(graded_toy_file, one_thread):
+    from prnet.model import PRNet
+    from prnet.train import batch_loss, forward_heads
+
+    torch.manual_seed(0)
+    head = dataclasses.replace(TINY, fusion="early", input_channels=1, delta_weight=2.0,
+                               dropout=0.0)
+    train, _, _ = load_data(_cfg(graded_toy_file, "unused", model=head), seed_everything(0))
+    before, after, label, _, _, delta = next(iter(train))
+    model = PRNet(head).train()
+    logits, loss = batch_loss(model, before, after, label, torch.zeros(0), "cpu", 0.0, delta)
+    _, _, predicted = forward_heads(model, before, after, "cpu")
+    ce = torch.nn.functional.cross_entropy(logits, label)
+    mse = torch.nn.functional.mse_loss(predicted, delta)
+    torch.testing.assert_close(loss, ce + 2.0 * mse)
+    loss.backward()
+    assert model.delta.weight.grad.abs().sum() > 0
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def ds_loss():
+        with torch.no_grad():
+            return torch.nn.functional.mse_loss(forward_heads(model, before, after, "cpu")[2],
+                                                delta).item()
+
+    first = ds_loss()
+    for _ in range(30):
+        opt.zero_grad()
+        batch_loss(model, before, after, label, torch.zeros(0), "cpu", 0.0, delta)[1].backward()
+        opt.step()
+    assert ds_loss() < 0.3 * first
+    # without dS targets the loss is the cross-entropy alone, as for a model without the head
+    logits, plain = batch_loss(model, before, after, label, torch.zeros(0), "cpu")
+    torch.testing.assert_close(plain, torch.nn.functional.cross_entropy(logits, label))
+
+
+@pytest.mark.slow
+def test_training_with_the_delta_head_reports_its_error_and_the_reward_gives_delta(
+        graded_toy_file, tmp_path):
+    from prnet.reward import PushReward
+
+    head = dataclasses.replace(TINY, fusion="early", input_channels=1, delta_weight=1.0)
+    cfg = _cfg(graded_toy_file, tmp_path / "run", model=head)
+    result = main(cfg, progress=False)
+    rows = result["history"]
+    assert all(0 <= r["val_delta_mae"] < 1 for r in rows)
+    # better than the best constant (the median), which a head that ignored the maps would be
+    _, val, _ = load_data(cfg, seed_everything(0))
+    change = _file_delta(graded_toy_file)[val.dataset.pairs.indices]
+    constant = np.abs(change - np.median(change)).mean()
+    assert rows[-1]["val_delta_mae"] < 0.75 * constant
+    state = read_checkpoint(tmp_path / "run" / "best.pt")
+    assert state["model_config"]["delta_weight"] == 1.0 and "delta.weight" in state["model"]
+    reward = PushReward(tmp_path / "run" / "best.pt", "cpu")
+    import chid
+    pairs = chid.PushPairs(graded_toy_file)
+    before = torch.stack([pairs[i]["before"] for i in range(8)])
+    after = torch.stack([pairs[i]["after"] for i in range(8)])
+    r = reward(before, after)
+    assert r.delta.shape == (8,) and np.isfinite(r.delta).all()
