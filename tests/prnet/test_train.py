@@ -233,10 +233,10 @@ def test_a_cropped_model_sees_the_same_windows_in_memory_streamed_and_as_a_rewar
 
 
 def _file_delta(path) -> np.ndarray:
-    import h5py
+    """S after - S before of every pair, read with h5py (float32, as stored)."""
+    from chid.schema import open_pairs      # an h5py.File, with the maps' filter registered
 
-    import chid.schema  # noqa: F401  (registers the maps' Blosc filter with h5py)
-    with h5py.File(path, "r") as f:
+    with open_pairs(path) as f:
         return f["separation/after"][...] - f["separation/before"][...]
 
 
@@ -328,3 +328,29 @@ def test_training_with_the_delta_head_reports_its_error_and_the_reward_gives_del
     after = torch.stack([pairs[i]["after"] for i in range(8)])
     r = reward(before, after)
     assert r.delta.shape == (8,) and np.isfinite(r.delta).all()
+
+
+def test_an_epoch_trains_the_time_reversed_copies_on_minus_ds(graded_toy_file, monkeypatch):
+    import prnet.train as train
+    from prnet.model import PRNet
+
+    head = dataclasses.replace(TINY, fusion="early", input_channels=1, delta_weight=1.0)
+    cfg = _cfg(graded_toy_file, "unused", model=head, reverse_negatives=True)
+    loader, _, _ = load_data(cfg, seed_everything(0))
+    batches = [next(iter(loader))]
+    seen = []
+    real = train.batch_loss
+
+    def spy(model, before, after, label, target, device, dense_weight=0.0, delta=None):
+        seen.append(delta)
+        return real(model, before, after, label, target, device, dense_weight, delta)
+
+    monkeypatch.setattr(train, "batch_loss", spy)
+    model = PRNet(head)
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1.0)
+    train.train_one_epoch(model, batches, opt, sched, torch.amp.GradScaler("cpu", enabled=False),
+                          torch.device("cpu"), 1, False, True, torch.Generator())
+    stored, reversed_ = batches[0][5], batches[0][3]
+    assert reversed_.any() and (stored[reversed_] != 0).all()
+    assert torch.equal(seen[0], torch.where(reversed_, -stored, stored))
