@@ -310,8 +310,10 @@ class TrainConfig:
     # a separating push, completion_reward > 0.5 makes separating in one push worth more than
     # in two (1.5 against 1.25 at 1.0). False (the paper's DQN as the earlier presets ran it):
     # a transition is terminal only at a push-out or an empty table, so the completing push
-    # bootstraps from the separated scene's low value and the optimum postpones separation
-    # (docs/experiments/terminal-separation.md).
+    # bootstraps from the separated scene's low value and the optimum postpones separation.
+    # Off by default: over three seeds of the shipped preset it separates fewer of the shipping
+    # rule's scenes than the shipped run (docs/experiments/terminal-separation.md,
+    # docs/experiments/terminal-separation-seeds.md).
     separation_terminal: bool = False
     completion_reward: float = 1.0
     grasps_per_object: int = 2
