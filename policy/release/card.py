@@ -22,6 +22,12 @@ from policy.task.rewards import RewardConfig
 INPUTS = ("--checkpoint", "--push-net", "--run", "--eval")    # the options a step reads
 
 
+# The stop a recorded evaluation ran (policy-eval --stop), in the card's words; files exported
+# before the stop was recorded were evaluated with their learned stop.
+EVALUATION_STOPS = {"gaps": "the gap stop", "learned": "the file's own stop (above)",
+                    "q": "the push Q threshold", "oracle": "the simulator's stop"}
+
+
 def _pct(v: float) -> str:
     """A percentage to one decimal, whole ones without it (56.00000000000001 -> "56")."""
     v = round(float(v), 1)
@@ -261,7 +267,9 @@ def model_card(state: dict, parameters: dict, command: str, paper: dict | None =
         scenes = sorted({r["scenes"] for r in evaluation})
         lines += ["`policy-eval --policy dqn`: the paper's protocol "
                   f"(section IV-B) on seeded difficult scenes of test kinds, "
-                  f"{'/'.join(map(str, scenes))} per n, the stop above "
+                  f"{'/'.join(map(str, scenes))} per n, "
+                  + EVALUATION_STOPS.get(state.get("evaluation_stop"), "the learned stop")
+                  + " "
                   "([docs/policy.md](../docs/policy.md#the-statistics) counts each statistic).", "",
                   *markdown_table(header, body), ""]
     else:

@@ -116,10 +116,11 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     folder ``run`` and the results of its policy-eval folder ``evaluation`` (both optional);
     returns the self-check entry.
 
-    The file stops as its recorded evaluation did: an evaluation made with ``--stop gaps``
-    records the gap stop (``gap_stop``, :class:`policy.task.gaps.GapConfig`'s defaults, which that
-    evaluation read the gaps with) in place of the checkpoint's SeparationNet; otherwise the
-    checkpoint's stop is kept."""
+    The file keeps the checkpoint's stop (SeparationNet, a recorded gap stop, or the Q
+    threshold) and records which stop the evaluation ran (``evaluation_stop``). A checkpoint
+    without a SeparationNet evaluated with ``--stop gaps`` gets the gap stop as its own
+    (``gap_stop``, :class:`policy.task.gaps.GapConfig`'s defaults, which that evaluation read
+    the gaps with), so that the file stops as it was evaluated."""
     state = read_checkpoint(checkpoint)
     config, nets = load_nets(checkpoint)
     keep = {k: state[k] for k in ("stop_fit", "separation_net", "gap_stop") if k in state}
@@ -130,8 +131,8 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
         extra["training"] = state["training"]
     if evaluation is not None:
         extra["evaluation"], extra["evaluation_command"], stop = read_eval(evaluation)
-        if stop == "gaps":
-            keep.pop("separation_net", None)
+        extra["evaluation_stop"] = stop
+        if stop == "gaps" and "separation_net" not in keep:
             keep["gap_stop"] = to_dict(GapConfig())
     separation = load_separation(checkpoint) if "separation_net" in keep else None
     extra["check"] = check_values(nets, separation and separation[0])

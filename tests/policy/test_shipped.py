@@ -155,9 +155,13 @@ def test_export_keeps_a_separation_stop_and_the_card_describes_it(tmp_path, caps
                                                         separated_states=40,
                                                         window=3 if contact and not folds else 1))
     out, card = tmp_path / "shipped.pt", tmp_path / "dqn.md"
-    assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval")),
+    # evaluated with the gap stop, a checkpoint with a SeparationNet keeps it as its own stop
+    stop = "gaps" if folds else "learned"
+    assert main(["--checkpoint", str(ckpt), "--eval", str(eval_folder(tmp_path / "eval", stop=stop)),
                  "--out", str(out), "--card", str(card)]) == 0
     assert "SeparationNet stop_p 0.6000" in capsys.readouterr().err
+    assert "gap_stop" not in read_checkpoint(out)
+    assert ("per n, the gap stop" if folds else "per n, the file's own stop") in card.read_text()
     shipped_net, stop_p, window = load_separation(out)
     assert stop_p == 0.6 and window == (3 if contact and not folds else 1)
     check = read_checkpoint(out)["check"]
@@ -206,6 +210,7 @@ def test_an_evaluation_with_the_gap_stop_exports_a_file_that_stops_by_the_gaps(t
     text = card.read_text()
     assert "stops pushing once the gaps it reads in the state maps" in text
     assert "reaches 1.95 cm" in text and "SeparationNet" not in text.split("## Stop")[1]
+    assert read_checkpoint(out)["evaluation_stop"] == "gaps" and "per n, the gap stop" in text
     # exported again (without an evaluation), the file keeps its gap stop
     again = tmp_path / "again.pt"
     assert main(["--checkpoint", str(out), "--out", str(again)]) == 0
