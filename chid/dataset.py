@@ -23,7 +23,7 @@ from torch.utils.data import BatchSampler, Dataset, Subset, default_collate, get
 
 from chid import schema
 from chid.config import DIFFICULTIES
-from chid.metadata import pair_metadata
+from chid.metadata import pair_metadata, separation_change
 from chid.sampler import BlockShuffleSampler
 
 WHEN = ("before", "after")
@@ -90,8 +90,7 @@ class PushPairs(Dataset):
         self.frame = self.frame[keep].reset_index(drop=True)
         self.indices = self.frame["pair"].to_numpy()
         self._labels = torch.from_numpy(self.frame["label"].to_numpy().astype(np.int64))
-        self._deltas = torch.from_numpy(self.frame["separation_after"].to_numpy(np.float32)
-                                        - self.frame["separation_before"].to_numpy(np.float32))
+        self._deltas = torch.from_numpy(separation_change(self.frame))
         self._file, self._raw, self._pid, self._ds = None, None, None, {}
         self._lock = threading.Lock()
 

@@ -33,3 +33,10 @@ def pair_metadata(path: str | os.PathLike) -> pd.DataFrame:
     df["difficulty"] = pd.Categorical.from_codes(df.pop("scene_difficulty"), DIFFICULTIES)
     df["kinds"] = [tuple(names[k] for k in row if k >= 0) for row in kinds]
     return df
+
+
+def separation_change(frame: pd.DataFrame) -> np.ndarray:
+    """(N,) float32 dS = S_after - S_before of :func:`pair_metadata` rows, computed in float32:
+    what ``chid.PushPairs(delta=True)`` serves and the dS head learns."""
+    return (frame["separation_after"].to_numpy(np.float32)
+            - frame["separation_before"].to_numpy(np.float32))

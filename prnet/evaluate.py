@@ -40,6 +40,7 @@ from sklearn import metrics as skm
 
 from chid.config import to_dict
 from chid.files import atomic_path, markdown_table, write_json, write_text
+from chid.metadata import separation_change
 from prnet.checkpoint import default_device, load_model, read_checkpoint
 from prnet.config import EvalConfig
 from prnet.data import ThreadedBatches
@@ -337,9 +338,8 @@ def run(cfg: EvalConfig, device: torch.device | None = None, command: str | None
     result["ece_bins"] = ECE_BINS
     result["breakdown"] = breakdowns(frame)
     if "delta_predicted" in frame:
-        true = (frame["separation_after"].to_numpy(np.float32)
-                - frame["separation_before"].to_numpy(np.float32))
-        result["delta"] = delta_metrics(frame["delta_predicted"].to_numpy(), true)
+        result["delta"] = delta_metrics(frame["delta_predicted"].to_numpy(),
+                                        separation_change(frame))
     result["checkpoint"], result["data"] = str(cfg.checkpoint), str(cfg.data)
     result["scoring"] = {"flips": cfg.flips, "average": list(cfg.average)}
     state = read_checkpoint(cfg.checkpoint)
