@@ -122,25 +122,24 @@ def set_epoch(batches, epoch: int) -> None:
         target.set_epoch(epoch)
 
 
-def forward(model, before: torch.Tensor, after: torch.Tensor, device, dense: bool = False):
-    """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`); with
-    ``dense``, (logits, the dense head's maps). ``model``: a PRNet, or a DDP-wrapped
-    :class:`prnet.distributed.TrainForward`."""
-    if dense:
-        logits, maps, _ = forward_heads(model, before, after, device)
-        return logits, maps
+def _inputs(model, before: torch.Tensor, after: torch.Tensor, device):
+    """The model's input images of a batch of (B, M, H, W) state-map pairs: framed
+    (:func:`prnet.model.frame`) and prepared (:func:`prnet.model.prepare`) on ``device``."""
     cfg = unwrap(model).config
     b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
-    b, a = prepare(b, cfg), prepare(a, cfg)
-    return model(b, a)
+    return prepare(b, cfg), prepare(a, cfg)
+
+
+def forward(model, before: torch.Tensor, after: torch.Tensor, device):
+    """Logits of a batch of (B, M, H, W) state-map pairs (:func:`prnet.model.prepare`).
+    ``model``: a PRNet, or a DDP-wrapped :class:`prnet.distributed.TrainForward`."""
+    return model(*_inputs(model, before, after, device))
 
 
 def forward_heads(model, before: torch.Tensor, after: torch.Tensor, device):
     """(logits, the dense head's maps or None, the dS head's (B,) prediction or None) of a batch
     of state-map pairs, as :func:`forward` (:meth:`prnet.model.PRNet.forward_heads`)."""
-    cfg = unwrap(model).config
-    b, a = frame(before.to(device, non_blocking=True), after.to(device, non_blocking=True), cfg)
-    b, a = prepare(b, cfg), prepare(a, cfg)
+    b, a = _inputs(model, before, after, device)
     if distributed.is_wrapped(model):
         return model(b, a, heads=True)
     return model.forward_heads(b, a)
