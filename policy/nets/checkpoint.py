@@ -7,8 +7,9 @@ with ``torch.load(weights_only=True)``: ``format``, ``version``, ``config`` (the
 ``nets`` (``{"push": state dict, "grasp": state dict}``); a training checkpoint adds the target
 nets, the optimizers, the replay buffer, the counters and the RNG states (:mod:`policy.learning.trainer`);
 one whose stop reads SeparationNet (:mod:`policy.learning.stop_fit`) adds ``separation_net``,
-and one whose stop reads the gaps in the state maps (``policy-export`` of an evaluation made with
-``--stop gaps``) adds ``gap_stop``, the :class:`policy.task.gaps.GapConfig` it reads them with.
+and one whose stop reads the gaps in the state maps (``policy-export`` of a checkpoint without
+SeparationNet, evaluated with ``--stop gaps``) adds ``gap_stop``, the
+:class:`policy.task.gaps.GapConfig` it reads them with.
 """
 from __future__ import annotations
 

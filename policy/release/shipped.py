@@ -134,7 +134,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
         extra["evaluation_stop"] = stop
         if stop == "gaps" and "separation_net" not in keep:
             keep["gap_stop"] = to_dict(GapConfig())
-    separation = load_separation(checkpoint) if "separation_net" in keep else None
+    separation = load_separation(checkpoint)
     extra["check"] = check_values(nets, separation and separation[0])
     save_checkpoint(out, config, nets, **extra, **keep)
     return extra["check"]
