@@ -24,6 +24,9 @@ from policy.task.rewards import RewardConfig
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 TRUNKS = ("densenet121", "compact")
+NORMS = ("batch", "group")
+NORM_GROUPS = 8                            # GroupNorm's groups (norm "group"; Wu & He 2018's 32
+                                           # is more than the compact stages' 16 channels)
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,11 @@ class QNetConfig:
     # first is dilated 2^k (policy.nets.qnet.compact_dilations), so each one doubles the field
     # it adds.
     compact_strides: tuple[int, ...] = (2, 2, 2)
+    # The head's and the compact trunk's normalisation: "batch" (BatchNorm, the paper's), or
+    # "group" (not in the paper): GroupNorm of NORM_GROUPS groups, which normalises each image
+    # alone, so that an update on 2 replayed images and acting on one normalise alike. A
+    # DenseNet trunk keeps its own BatchNorm.
+    norm: str = "batch"
     # Rotated copies are padded to cover the map's diagonal so no pixel leaves the frame
     # (VPG pads its 224 px heightmap to 320 the same way).
     pad_to_diagonal: bool = True
@@ -74,6 +82,12 @@ class QNetConfig:
             raise ValueError(f"input_size must be a multiple of 8 and >= 16, got {self.input_size}")
         if self.rotations < 1 or self.head_channels < 1 or min(self.compact_channels) < 1:
             raise ValueError("rotations, head_channels and compact_channels must be positive")
+        if self.norm not in NORMS:
+            raise ValueError(f"unknown norm {self.norm!r}; choose from {NORMS}")
+        if self.norm == "group" and (min(self.compact_channels) % NORM_GROUPS
+                                     or self.head_channels % NORM_GROUPS):
+            raise ValueError(f"norm 'group' needs compact_channels and head_channels divisible "
+                             f"by {NORM_GROUPS}")
         if len(self.compact_strides) != len(self.compact_channels) \
                 or not set(self.compact_strides) <= {1, 2}:
             raise ValueError(f"compact_strides must be 1 or 2 per stage, got {self.compact_strides}")

@@ -33,7 +33,7 @@ import torch
 from chid.cli import OneLineParser, check_out, closing_line, fail, stopped_keeping, usage_error
 from chid.config import from_dict, to_dict
 from chid.files import LockedError, os_error_line, run_lock, write_json
-from policy.config import (DEFAULT_TRAIN_PRESET, EXPLORATION, METHODS, REWARD_SOURCES,
+from policy.config import (DEFAULT_TRAIN_PRESET, EXPLORATION, METHODS, NORMS, REWARD_SOURCES,
                            TRAIN_PRESETS, TrainConfig, train_preset)
 from policy.learning.trainer import DEFAULT_THREADS, resume_refusal, train
 from policy.nets.checkpoint import CheckpointError, read_checkpoint
@@ -59,6 +59,9 @@ def get_args_parser() -> OneLineParser:
     p.add_argument("--gamma", type=float, help="the discount of the TD target, in [0, 1) (default: "
                    "the preset's, the paper's 0.5; 0 regresses each action's own reward); both "
                    "nets learn with it")
+    p.add_argument("--norm", choices=NORMS,
+                   help="the nets' normalisation: batch (BatchNorm, the paper's) or group "
+                        "(GroupNorm, each image normalised alone); default: the preset's")
     p.add_argument("--ema", type=float, metavar="DECAY",
                    help="also keep an exponential moving average of each net's weights with "
                         "this decay per update, written as ema.pt (default: the preset's, none)")
@@ -156,8 +159,11 @@ def config_from_args(args) -> TrainConfig:
         given["nms"] = False
     if args.no_angle_reward:
         given["angle_reward"] = False
-    return dataclasses.replace(config, preset=dataclasses.replace(config.preset, dqn=dqn),
-                               **given)
+    qnet = config.preset.qnet
+    if args.norm is not None:
+        qnet = dataclasses.replace(qnet, norm=args.norm)
+    preset = dataclasses.replace(config.preset, qnet=qnet, dqn=dqn)
+    return dataclasses.replace(config, preset=preset, **given)
 
 
 def prnet_weights(prog: str, config: TrainConfig) -> tuple[dict | None, int | None]:

@@ -25,7 +25,7 @@ from torch import nn
 from torchvision import models
 
 from chid.geometry import TABLE_COLOR
-from policy.config import QNetConfig
+from policy.config import NORM_GROUPS, QNetConfig
 from prnet.model import stacked
 
 # --- rotations ----------------------------------------------------------------------------------
@@ -113,8 +113,14 @@ def compact_dilations(strides: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _compact(in_channels: int, widths: tuple[int, ...], strides: tuple[int, ...]) -> nn.Module:
-    """Conv-BN-ReLU stages, 5x5 then 3x3, of the given strides and :func:`compact_dilations`:
+def _norm(channels: int, norm: str) -> nn.Module:
+    """QNetConfig.norm's layer over ``channels``: BatchNorm, or GroupNorm of NORM_GROUPS."""
+    return nn.BatchNorm2d(channels) if norm == "batch" else nn.GroupNorm(NORM_GROUPS, channels)
+
+
+def _compact(in_channels: int, widths: tuple[int, ...], strides: tuple[int, ...],
+             norm: str = "batch") -> nn.Module:
+    """Conv-norm-ReLU stages, 5x5 then 3x3, of the given strides and :func:`compact_dilations`:
     (N, C, H, W) -> (N, widths[-1], H/s, W/s) with s the strides' product. Every stage pads by
     its half width, so cell j of the output is centred on input pixel s * j."""
     layers, c_in = [], in_channels
@@ -122,16 +128,16 @@ def _compact(in_channels: int, widths: tuple[int, ...], strides: tuple[int, ...]
         k = 5 if i == 0 else 3
         layers += [nn.Conv2d(c_in, c_out, k, stride=stride, padding=dilation * (k // 2),
                              dilation=dilation, bias=False),
-                   nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+                   _norm(c_out, norm), nn.ReLU(inplace=True)]
         c_in = c_out
     return nn.Sequential(*layers)
 
 
-def _head(channels: int, hidden: int) -> nn.Module:
-    """Two identical BN-ReLU-Conv1x1 blocks, channels -> hidden -> 1 (section III-A)."""
+def _head(channels: int, hidden: int, norm: str = "batch") -> nn.Module:
+    """Two identical norm-ReLU-Conv1x1 blocks, channels -> hidden -> 1 (section III-A: BN)."""
     return nn.Sequential(
-        nn.BatchNorm2d(channels), nn.ReLU(inplace=True), nn.Conv2d(channels, hidden, 1),
-        nn.BatchNorm2d(hidden), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
+        _norm(channels, norm), nn.ReLU(inplace=True), nn.Conv2d(channels, hidden, 1),
+        _norm(hidden, norm), nn.ReLU(inplace=True), nn.Conv2d(hidden, 1, 1))
 
 
 def cell_offset(config: QNetConfig) -> int:
@@ -154,9 +160,9 @@ class FCN(nn.Module):
             channels = 2 * 1024
         else:
             self.trunk = _compact(3 + config.depth_channels, config.compact_channels,
-                                  config.compact_strides)
+                                  config.compact_strides, config.norm)
             channels = config.compact_channels[-1]
-        self.head = _head(channels, config.head_channels)
+        self.head = _head(channels, config.head_channels, config.norm)
 
     def forward(self, color: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         if self.config.trunk == "densenet121":

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -169,6 +171,26 @@ def test_the_shipped_presets_push_net_sees_the_corridor_of_its_push():
                     for k in load_catalogue().kinds)
     assert ahead_m >= EnvConfig().push.length + largest_m + 0.05      # 5 cm to land in
     assert ahead_m < 0.5                                              # and not the whole table
+
+
+def test_group_norm_scores_each_state_alone_whatever_the_batch_and_the_mode():
+    torch.manual_seed(0)
+    config = QNetConfig(trunk="compact", input_size=64, compact_channels=(16, 32, 64),
+                        compact_strides=(2, 2, 1), head_channels=32, norm="group")
+    net = QNet(config)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in net.modules())
+    color = torch.randint(0, 256, (3, 64, 64, 3), dtype=torch.uint8)
+    depth = torch.rand(3, 64, 64) * 0.1
+    batch = net.train()(color, depth, HEADINGS[:2])
+    alone = net.eval()(color[:1], depth[:1], HEADINGS[:2])
+    assert torch.allclose(batch[:1], alone, atol=1e-5)
+    bn = QNet(dataclasses.replace(config, norm="batch")).train()
+    assert not torch.allclose(bn(color, depth, HEADINGS[:2])[:1],
+                              bn.eval()(color[:1], depth[:1], HEADINGS[:2]), atol=1e-3)
+    with pytest.raises(ValueError, match="norm"):
+        QNetConfig(trunk="compact", norm="layer")
+    with pytest.raises(ValueError, match="divisible"):
+        QNetConfig(trunk="compact", compact_channels=(12, 32, 64), norm="group")
 
 
 def test_compact_strides_are_checked():

@@ -293,9 +293,10 @@ def test_the_default_preset_is_the_shipped_weights_configuration():
 
     # the config stored in policy/nets/weights/dqn-cpu.pt, field by field, the seed included;
     # fields added since the file was written are absent from it and read as their defaults,
-    # which are what the run did (separation_terminal False, table_frame False)
+    # which are what the run did (separation_terminal False, table_frame False, norm "batch")
     stored = read_checkpoint(shipped_checkpoint())["config"]
-    later = {"separation_terminal", "completion_reward", "preset.qnet.table_frame"}
+    later = {"separation_terminal", "completion_reward", "preset.qnet.table_frame",
+             "preset.qnet.norm"}
     assert [d for d in differing_fields(stored, to_dict(TRAIN_PRESETS["dqn-cpu"]))
             if d.split(":")[0] not in later] == []
     assert from_dict(TrainConfig, stored) == TRAIN_PRESETS["dqn-cpu"]
@@ -330,6 +331,12 @@ def test_separation_ends_the_push_phase_where_the_preset_or_the_option_says():
     given = config_of("--preset", "dqn-cpu-field", "--no-separation-terminal",
                       "--completion-reward", "2")
     assert given.separation_terminal is False and given.completion_reward == 2.0
+
+
+def test_the_norm_follows_the_preset_unless_given():
+    assert config_of().preset.qnet.norm == "batch"                     # the shipped run's
+    given = config_of("--norm", "group")
+    assert given.preset.qnet.norm == "group" and given.preset.qnet.input_size == 112
 
 
 def test_gamma_follows_the_preset_unless_given():
