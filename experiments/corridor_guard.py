@@ -5,8 +5,12 @@ docs/experiments/corridor-guard.md.
 
     python experiments/corridor_guard.py --seed 5 --stop gaps --out runs/corridor-s5.csv
     python experiments/corridor_guard.py --seed 5 --stop gaps --guards corridor:0.03 corridor:0.04
+    python experiments/corridor_guard.py --seed 5 --stop gaps --grasps 0 --guards chain:0.02 chain:0.02:0.2
 
-Each guard is ``corridor:MARGIN_M``, ``pusher`` (the pusher's end 5 cm inside) or ``off``. Prints,
+Each guard is ``corridor:MARGIN_M[:DRIFT]`` (the first blob the pusher meets carried on, its
+bounding box widened across the push by DRIFT times its ride), ``chain:MARGIN_M[:DRIFT]`` (the
+blobs that a carried blob meets carried in turn as well), ``pusher`` (the pusher's end 5 cm
+inside) or ``off``. Prints,
 per guard, the separation success and push-outs per n and in all, and writes every episode's row
 (the policy-eval columns, with the guard) to ``--out``.
 """
@@ -34,10 +38,13 @@ from policy.task.rewards import make_push_reward  # noqa: E402
 
 
 def guard_config(spec: str) -> MaskConfig:
-    """``corridor:MARGIN``, ``pusher`` or ``off`` as the MaskConfig of that guard."""
-    kind, _, margin = spec.partition(":")
-    if kind == "corridor":
-        return MaskConfig(edge_guard="corridor", corridor_margin=float(margin or 0.02))
+    """``chain:MARGIN[:DRIFT]`` (the blobs a carried blob meets carried too), ``corridor:MARGIN[:DRIFT]``
+    (the first blob met alone), ``pusher`` or ``off`` as the MaskConfig of that guard."""
+    kind, *numbers = spec.split(":")
+    if kind in ("chain", "corridor"):
+        margin, drift = (list(map(float, numbers)) + [0.02, 0.0][len(numbers):])[:2]
+        return MaskConfig(edge_guard="corridor", corridor_margin=margin, corridor_drift=drift,
+                          corridor_chain=kind == "chain")
     return MaskConfig(edge_guard=kind)
 
 
@@ -63,11 +70,14 @@ def main(argv=None) -> int:
                                                      "corridor:0.02"])
     p.add_argument("--objects", type=int, nargs=2, default=(3, 8))
     p.add_argument("--scenes-per-n", type=int, default=25)
+    p.add_argument("--grasps", type=int, default=EvalConfig.grasps_per_object,
+                   help="grasp attempts per object after the pushes (0: none; separation and "
+                   "push-outs are the push phase's)")
     p.add_argument("--out", help="CSV of every episode")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     config = EvalConfig(policy="dqn", stop=args.stop, seed=args.seed, objects=tuple(args.objects),
-                        scenes_per_n=args.scenes_per_n)
+                        scenes_per_n=args.scenes_per_n, grasps_per_object=args.grasps)
     rows = []
     ns = list(range(args.objects[0], args.objects[1] + 1))
     print(f"| guard (--stop {args.stop}, --seed {args.seed}) | "

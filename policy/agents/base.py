@@ -103,7 +103,8 @@ class QMapPolicy(Policy):
         if guard == "corridor" and depth is not None:
             reach = float(np.hypot(*PhysicsConfig().pusher_half_extents[:2]))   # as push_mask's band
             allowed = push_corridor_mask(mask, object_mask(depth, self.masks), self.env.push.length,
-                                         self.masks.corridor_margin, reach, self.workspace)
+                                         self.masks.corridor_margin, reach, self.workspace,
+                                         self.masks.corridor_chain, self.masks.corridor_drift)
         else:
             allowed = push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
                                      self.workspace)

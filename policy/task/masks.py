@@ -45,13 +45,20 @@ class MaskConfig:
     # docs/experiments/corridor-guard.md chose the margin on scenes of fresh seeds.
     edge_guard: str = "corridor"
     corridor_margin: float = 0.02
+    # The corridor guard's model of what a push carries (:func:`push_corridor_mask`):
+    # corridor_chain, the blobs that a carried blob meets are carried in turn (False: the first
+    # blob the pusher meets alone); corridor_drift, each carried blob may slip across the push
+    # by this share of its ride on either side.
+    corridor_chain: bool = False
+    corridor_drift: float = 0.0
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
             raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
-        if self.push_edge_margin < 0 or self.corridor_margin < 0:
-            raise ValueError(f"push_edge_margin and corridor_margin must be >= 0 m, got "
-                             f"{self.push_edge_margin} and {self.corridor_margin}")
+        if self.push_edge_margin < 0 or self.corridor_margin < 0 or self.corridor_drift < 0:
+            raise ValueError(f"push_edge_margin, corridor_margin and corridor_drift must be >= 0, "
+                             f"got {self.push_edge_margin}, {self.corridor_margin} and "
+                             f"{self.corridor_drift}")
         if self.edge_guard not in EDGE_GUARDS:
             raise ValueError(f"edge_guard must be one of {EDGE_GUARDS}, got {self.edge_guard!r}")
 
@@ -107,18 +114,47 @@ def push_edge_mask(mask: np.ndarray, length_m: float, margin_m: float,
     return mask[None] & ok_r[:, :, None] & ok_c[:, None, :]
 
 
+def blob_contacts(blobs: np.ndarray, count: int, u: np.ndarray) -> np.ndarray:
+    """(count, count) float: how far (px) blob a of the label map ``blobs`` (0: background,
+    1..count-1 the blobs) travels along the unit vector ``u`` (row, col per px) before it meets
+    blob b; inf where a, so moved, never meets b, 0 on the diagonal. Pixels are binned by their
+    offset across ``u`` (1 px bins, a's front widened by a bin on each side); in each bin b is
+    met where its rear lies ahead of a's front, one pixel of gap being contact."""
+    rows, cols = np.nonzero(blobs)
+    label = blobs[rows, cols]
+    along = rows * u[0] + cols * u[1]
+    across = np.rint(cols * u[0] - rows * u[1]).astype(int)
+    across -= across.min() - 1                                   # bins 1 .. B, 0 and B+1 empty
+    bins = across.max() + 2
+    front = np.full((count, bins), -np.inf)
+    rear = np.full((count, bins), np.inf)
+    np.maximum.at(front, (label, across), along)
+    np.minimum.at(rear, (label, across), along)
+    front[:, 1:-1] = np.maximum(front[:, 1:-1], np.maximum(front[:, :-2], front[:, 2:]))
+    gap = rear[None, :, :] - front[:, None, :]                   # (a, b, bin)
+    gap = np.where(gap > 0, gap, np.inf).min(axis=2)
+    contact = np.maximum(gap - 1.0, 0.0)
+    np.fill_diagonal(contact, 0.0)
+    contact[0, :] = contact[:, 0] = np.inf
+    contact[0, 0] = 0.0
+    return contact
+
+
 def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, margin_m: float,
-                       reach_m: float, workspace: Workspace = Workspace()) -> np.ndarray:
+                       reach_m: float, workspace: Workspace = Workspace(), chain: bool = True,
+                       drift: float = 0.0) -> np.ndarray:
     """(16, S, S) bool: ``mask`` ((S, S) push starts) for each push direction d, keeping the
     pushes whose corridor stays on the table: the pusher's centre travels ``length_m`` from p
-    along (cos, sin)(theta_d); where it first comes within ``reach_m`` (the pusher's half
+    along u = (cos, sin)(theta_d); where it first comes within ``reach_m`` (the pusher's half
     diagonal) of a pixel of ``objects`` (the object mask), that pixel's blob (8-connected; a
-    packed cluster is one) is carried the rest of the push, and its bounding box so moved must
-    lie ``margin_m`` inside the map on every side. A push that meets nothing is kept. Pixels
+    packed cluster is one) is carried the rest of the push, s. With ``chain``, each blob that a
+    carried blob meets on its way (:func:`blob_contacts`) is carried in turn for what is left of
+    s, and so on. Each carried blob's bounding box, moved along u by its ride and widened across
+    u by ``drift`` times it on each side (pushed objects turn and slip sideways), must lie
+    ``margin_m`` inside the map on every side. A push that meets nothing is kept. Pixels
     (row, col) of ``workspace``'s maps; lengths in m.
 
-    Objects that slide on after the pusher stops, or that a carried blob pushes in turn across
-    a gap, are left to the margin."""
+    Objects that slide on after the pusher stops are left to the margin."""
     from chid.push import NUM_DIRECTIONS, direction_angle
 
     mask, objects = np.asarray(mask, bool), np.asarray(objects, bool)
@@ -147,6 +183,7 @@ def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, m
     # two where it is not (a 2-px step cannot pass a blob grown by a reach of 1 px or more)
     spacing = 2.0 if reach >= 1.0 else 1.0
     steps = np.append(np.arange(0.0, travel, spacing), travel)
+    k = np.arange(len(starts))
     for d, theta in enumerate(direction_angle(np.arange(NUM_DIRECTIONS))):
         u = np.array([np.sin(theta), np.cos(theta)])                    # (row, col) per px
         path = starts[:, None, :] + steps[None, :, None] * u            # (N, K, 2)
@@ -155,12 +192,22 @@ def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, m
         hit = dist[r, c] <= reach                                       # (N, K)
         met = hit.any(axis=1)
         first = hit.argmax(axis=1)
-        k = np.arange(len(starts))
         blob = blob_of_label[nearest[r[k, first], c[k, first]]]
-        shift = (travel - steps[first])[:, None] * u                     # the blob's ride
-        ok = ((lo_r[blob] + shift[:, 0] >= edge) & (hi_r[blob] + shift[:, 0] <= rows_n - 1 - edge)
-              & (lo_c[blob] + shift[:, 1] >= edge) & (hi_c[blob] + shift[:, 1] <= cols_n - 1 - edge))
-        keep = ~met | ok
+        ride = travel - steps[first]                                    # the first blob's
+        if chain:                   # the shortest way (px of the first blob's ride) to each blob
+            way = blob_contacts(blobs, count, u)
+            for via in range(1, count):
+                way = np.minimum(way, way[:, via:via + 1] + way[via:via + 1, :])
+            rides = ride[:, None] - way[blob]                           # (N, blobs)
+        else:
+            rides = np.where(np.arange(count)[None, :] == blob[:, None], ride[:, None], -np.inf)
+        rides[:, 0] = -np.inf                                           # the background
+        carried = rides >= 0
+        s = np.where(carried, rides, 0.0)
+        wide_r, wide_c = drift * s * abs(u[1]), drift * s * abs(u[0])   # across u = (-u_c, u_r)
+        ok = ((lo_r + s * u[0] - wide_r >= edge) & (hi_r + s * u[0] + wide_r <= rows_n - 1 - edge)
+              & (lo_c + s * u[1] - wide_c >= edge) & (hi_c + s * u[1] + wide_c <= cols_n - 1 - edge))
+        keep = ~met | (ok | ~carried).all(axis=1)
         out[d, starts[keep, 0], starts[keep, 1]] = True
     return out
 

@@ -15,8 +15,8 @@ SCRIPTS = scripts("experiments")
 # Tiny inputs per script and a phrase its report must contain. ``{file}`` is a 24-pair CHID file,
 # ``{tmp}`` a fresh directory for what a script writes.
 CASES = {
-    "corridor_guard.py": (["--objects", 3, 3, "--scenes-per-n", 1, "--guards", "corridor:0.01",
-                           "pusher"], "| pusher |"),
+    "corridor_guard.py": (["--objects", 3, 3, "--scenes-per-n", 1, "--grasps", 0, "--guards",
+                           "corridor:0.01", "chain:0.02:0.1", "pusher"], "| chain:0.02:0.1 |"),
     "gap_stop.py": (["--per-n", 1, 1, 0, 0, "--objects", 3, 3, "--random-kinds", 2, "--save",
                      "{tmp}/gaps.npz"], "chosen on the choose sets"),
     "object_window.py": (["--file", "{file}", "--pairs", 12], "of the pairs whole"),

@@ -1,12 +1,13 @@
 """Dynamic action masks M(s_t, type) (eq. 1) and the edge guard, on hand-made heightmaps with
 known answers (policy/task/masks.py)."""
+import cv2
 import numpy as np
 import pytest
 
 from chid.config import PhysicsConfig, PushConfig
 from chid.push import direction_angle
 from chid.workspace import Workspace
-from policy.task.masks import (contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
+from policy.task.masks import (blob_contacts, contour_centres, grasp_mask, jaw_axis, object_mask, principal_angle,
                                push_corridor_mask, push_edge_mask, push_mask, pusher_band_px)
 from tests.policy.heightmaps import WS, S, heightmap
 
@@ -115,3 +116,53 @@ def test_push_corridor_mask_drops_the_pushes_that_carry_a_blob_off_the_map():
     assert carried == (169 + travel - np.floor(first_hit / 2) * 2 <= ws.size - 1 - 0.01 / ws.resolution)
     # an empty table keeps every start
     assert push_corridor_mask(mask, np.zeros_like(objects), 0.15, 0.01, reach, ws)[:, mask].all()
+
+
+def test_blob_contacts_measure_the_gap_ahead_along_the_push():
+    objects = np.zeros((60, 60), np.uint8)
+    objects[20:30, 10:20] = 1                         # blob a
+    objects[22:28, 27:33] = 1                         # blob b: 7 free px ahead of a along +col
+    objects[45:50, 10:20] = 1                         # blob c, beside a's path
+    count, blobs = cv2.connectedComponents(objects, connectivity=8)
+    a, b, c = blobs[25, 15], blobs[25, 30], blobs[47, 15]
+    east = blob_contacts(blobs, count, np.array([0.0, 1.0]))
+    assert east[a, b] == 7 and np.isinf(east[b, a]) and np.isinf(east[a, c])
+    assert east[a, a] == 0 and np.isinf(east[0, a])
+    west = blob_contacts(blobs, count, np.array([0.0, -1.0]))
+    assert west[b, a] == 7 and np.isinf(west[a, b])
+    south = blob_contacts(blobs, count, np.array([1.0, 0.0]))
+    assert south[a, c] == 45 - 29 - 1 and np.isinf(south[b, c])    # b's columns miss c's
+
+
+def test_push_corridor_mask_carries_the_blobs_a_carried_blob_meets():
+    ws = WS
+    assert ws.size == 224
+    objects = np.zeros((ws.size, ws.size), bool)
+    objects[100:120, 150:170] = True                  # a box ...
+    objects[104:116, 182:194] = True                  # ... and one 12 px ahead of it along +x
+    start = np.zeros_like(objects)
+    start[110, 140] = True
+    reach, margin = 0.016, 0.03                       # 4.6 px, 8.6 px
+    alone = push_corridor_mask(start, objects, 0.15, margin, reach, ws, chain=False)
+    chained = push_corridor_mask(start, objects, 0.15, margin, reach, ws)
+    # the pusher meets the first box after 6 px (2 px steps) and it rides 42.9 - 6 px to col 206,
+    # 8.5 px inside the limit; the second, met after 12 px of that, rides 24.9 px to col 218,
+    # 3.6 px past it
+    assert alone[0, 110, 140] and not chained[0, 110, 140]
+    assert chained[8, 110, 140] and chained[4, 110, 140]          # -x and +y meet nothing ahead
+    far = objects.copy()
+    far[104:116, 182:194] = False
+    far[104:116, 208:214] = True                      # 38 px ahead: the ride ends before it
+    assert push_corridor_mask(start, far, 0.15, margin, reach, ws)[0, 110, 140]
+
+
+def test_push_corridor_mask_drift_widens_the_ride_across_the_push():
+    ws = WS
+    objects = np.zeros((ws.size, ws.size), bool)
+    objects[12:22, 100:110] = True                    # a box 12 px from the -y edge
+    start = np.zeros_like(objects)
+    start[17, 90] = True                              # pushing it along +x, parallel to the edge
+    reach = 0.016
+    assert push_corridor_mask(start, objects, 0.15, 0.02, reach, ws, drift=0.0)[0, 17, 90]
+    # a ride of about 38 px widened by 0.2 each side: 7.6 px, past the 12 - 5.7 px left
+    assert not push_corridor_mask(start, objects, 0.15, 0.02, reach, ws, drift=0.2)[0, 17, 90]
