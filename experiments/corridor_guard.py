@@ -1,16 +1,16 @@
 """The edge guard of the Q-map policies (policy.task.masks.MaskConfig.edge_guard), measured on
-the shipped DQN: the pusher's end alone against the corridor of the push at several margins,
-on the protocol's episodes of one seed. The study and its numbers:
-docs/experiments/corridor-guard.md.
+the shipped DQN: the pusher's end alone against the corridor of the push (its first blob, or
+the chain of blobs it carries) at several margins, on the protocol's episodes of one seed. The
+studies and their numbers: docs/experiments/corridor-guard.md, docs/experiments/chain-guard.md.
 
     python experiments/corridor_guard.py --seed 5 --stop gaps --out runs/corridor-s5.csv
     python experiments/corridor_guard.py --seed 5 --stop gaps --guards corridor:0.03 corridor:0.04
-    python experiments/corridor_guard.py --seed 5 --stop gaps --grasps 0 --guards chain:0.02 chain:0.02:0.2
+    python experiments/corridor_guard.py --seed 5 --stop gaps --grasps 0 --guards corridor:0.02 chain:0.02 chain:0.03
 
-Each guard is ``corridor:MARGIN_M[:DRIFT]`` (the first blob the pusher meets carried on, its
-bounding box widened across the push by DRIFT times its ride), ``chain:MARGIN_M[:DRIFT]`` (the
-blobs that a carried blob meets carried in turn as well), ``pusher`` (the pusher's end 5 cm
-inside) or ``off``. Prints,
+Each guard is ``corridor:MARGIN_M`` (the first blob the pusher meets carried on),
+``chain:MARGIN_M`` (the blobs that a carried blob meets carried in turn as well, the default
+guard), ``pusher`` (the pusher's end 5 cm inside) or ``off``. The study of the chain:
+docs/experiments/chain-guard.md. Prints,
 per guard, the separation success and push-outs per n and in all, and writes every episode's row
 (the policy-eval columns, with the guard) to ``--out``.
 """
@@ -38,12 +38,11 @@ from policy.task.rewards import make_push_reward  # noqa: E402
 
 
 def guard_config(spec: str) -> MaskConfig:
-    """``chain:MARGIN[:DRIFT]`` (the blobs a carried blob meets carried too), ``corridor:MARGIN[:DRIFT]``
-    (the first blob met alone), ``pusher`` or ``off`` as the MaskConfig of that guard."""
-    kind, *numbers = spec.split(":")
+    """``chain:MARGIN`` (the blobs a carried blob meets carried too), ``corridor:MARGIN`` (the
+    first blob met alone), ``pusher`` or ``off`` as the MaskConfig of that guard."""
+    kind, _, margin = spec.partition(":")
     if kind in ("chain", "corridor"):
-        margin, drift = (list(map(float, numbers)) + [0.02, 0.0][len(numbers):])[:2]
-        return MaskConfig(edge_guard="corridor", corridor_margin=margin, corridor_drift=drift,
+        return MaskConfig(edge_guard="corridor", corridor_margin=float(margin or 0.03),
                           corridor_chain=kind == "chain")
     return MaskConfig(edge_guard=kind)
 

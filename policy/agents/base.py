@@ -91,9 +91,9 @@ class QMapPolicy(Policy):
     def direction_mask(self, mask: np.ndarray, kind: str, depth: np.ndarray | None = None
                        ) -> np.ndarray:
         """The actions eq. (2) chooses from: for pushes (16, S, S), ``mask`` per direction less
-        the pushes the edge guard drops (``MaskConfig.edge_guard``: "corridor", those whose
-        swept strip would carry a blob of ``depth``'s object mask within
-        ``MaskConfig.corridor_margin`` of the map's edge, :func:`policy.task.masks.push_corridor_mask`;
+        the pushes the edge guard drops (``MaskConfig.edge_guard``: "corridor", those that
+        would carry a blob of ``depth``'s object mask within ``MaskConfig.corridor_margin`` of
+        the map's edge, :func:`policy.task.masks.push_corridor_mask`;
         "pusher", those whose pusher would end within ``MaskConfig.push_edge_margin`` of it,
         :func:`policy.task.masks.push_edge_mask`), or ``mask`` itself when that leaves none;
         for grasps ``mask`` itself."""
@@ -104,7 +104,7 @@ class QMapPolicy(Policy):
             reach = float(np.hypot(*PhysicsConfig().pusher_half_extents[:2]))   # as push_mask's band
             allowed = push_corridor_mask(mask, object_mask(depth, self.masks), self.env.push.length,
                                          self.masks.corridor_margin, reach, self.workspace,
-                                         self.masks.corridor_chain, self.masks.corridor_drift)
+                                         self.masks.corridor_chain)
         else:
             allowed = push_edge_mask(mask, self.env.push.length, self.masks.push_edge_margin,
                                      self.workspace)

@@ -37,28 +37,25 @@ class MaskConfig:
     # push-outs only.
     push_edge_margin: float = 0.05
     # Not in the paper: which edge guard the Q-map policies use. "corridor" (the default):
-    # a push is kept only when every blob of the object mask that the pusher's swept strip
-    # meets, moved on by the rest of the push, stays ``corridor_margin`` inside the map
-    # (:func:`push_corridor_mask`): pushed objects ride ahead of the pusher and push others,
-    # and a footprint partly off the map is a push-out (chid's footprint rule). "pusher": the
-    # pusher's end alone, ``push_edge_margin`` inside (:func:`push_edge_mask`). "off": none.
-    # docs/experiments/corridor-guard.md chose the margin on scenes of fresh seeds.
+    # a push is kept only when every blob of the object mask that it carries stays
+    # ``corridor_margin`` inside the map (:func:`push_corridor_mask`): the blob the pusher's
+    # swept strip meets first, moved on by the rest of the push, and with ``corridor_chain``
+    # each blob that a carried blob meets, moved on by what is left of its ride; a footprint
+    # partly off the map is a push-out (chid's footprint rule). corridor_chain False carries
+    # the first blob alone. "pusher": the pusher's end alone, ``push_edge_margin`` inside
+    # (:func:`push_edge_mask`). "off": none. The chain and its 3 cm margin were chosen on
+    # scenes of fresh seeds (docs/experiments/chain-guard.md; the first blob alone at 2 cm:
+    # docs/experiments/corridor-guard.md).
     edge_guard: str = "corridor"
-    corridor_margin: float = 0.02
-    # The corridor guard's model of what a push carries (:func:`push_corridor_mask`):
-    # corridor_chain, the blobs that a carried blob meets are carried in turn (False: the first
-    # blob the pusher meets alone); corridor_drift, each carried blob may slip across the push
-    # by this share of its ride on either side.
-    corridor_chain: bool = False
-    corridor_drift: float = 0.0
+    corridor_margin: float = 0.03
+    corridor_chain: bool = True
 
     def __post_init__(self):
         if self.object_threshold <= 0 or self.open_px < 1 or self.grasp_radius_px < 0:
             raise ValueError("need object_threshold > 0, open_px >= 1, grasp_radius_px >= 0")
-        if self.push_edge_margin < 0 or self.corridor_margin < 0 or self.corridor_drift < 0:
-            raise ValueError(f"push_edge_margin, corridor_margin and corridor_drift must be >= 0, "
-                             f"got {self.push_edge_margin}, {self.corridor_margin} and "
-                             f"{self.corridor_drift}")
+        if self.push_edge_margin < 0 or self.corridor_margin < 0:
+            raise ValueError(f"push_edge_margin and corridor_margin must be >= 0 m, got "
+                             f"{self.push_edge_margin} and {self.corridor_margin}")
         if self.edge_guard not in EDGE_GUARDS:
             raise ValueError(f"edge_guard must be one of {EDGE_GUARDS}, got {self.edge_guard!r}")
 
@@ -141,20 +138,20 @@ def blob_contacts(blobs: np.ndarray, count: int, u: np.ndarray) -> np.ndarray:
 
 
 def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, margin_m: float,
-                       reach_m: float, workspace: Workspace = Workspace(), chain: bool = True,
-                       drift: float = 0.0) -> np.ndarray:
+                       reach_m: float, workspace: Workspace = Workspace(), chain: bool = True
+                       ) -> np.ndarray:
     """(16, S, S) bool: ``mask`` ((S, S) push starts) for each push direction d, keeping the
     pushes whose corridor stays on the table: the pusher's centre travels ``length_m`` from p
     along u = (cos, sin)(theta_d); where it first comes within ``reach_m`` (the pusher's half
     diagonal) of a pixel of ``objects`` (the object mask), that pixel's blob (8-connected; a
     packed cluster is one) is carried the rest of the push, s. With ``chain``, each blob that a
     carried blob meets on its way (:func:`blob_contacts`) is carried in turn for what is left of
-    s, and so on. Each carried blob's bounding box, moved along u by its ride and widened across
-    u by ``drift`` times it on each side (pushed objects turn and slip sideways), must lie
+    s, and so on. Each carried blob's bounding box, moved along u by its ride, must lie
     ``margin_m`` inside the map on every side. A push that meets nothing is kept. Pixels
     (row, col) of ``workspace``'s maps; lengths in m.
 
-    Objects that slide on after the pusher stops are left to the margin."""
+    Objects that turn, slip sideways or slide on after the pusher stops are left to the
+    margin."""
     from chid.push import NUM_DIRECTIONS, direction_angle
 
     mask, objects = np.asarray(mask, bool), np.asarray(objects, bool)
@@ -204,9 +201,8 @@ def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, m
         rides[:, 0] = -np.inf                                           # the background
         carried = rides >= 0
         s = np.where(carried, rides, 0.0)
-        wide_r, wide_c = drift * s * abs(u[1]), drift * s * abs(u[0])   # across u = (-u_c, u_r)
-        ok = ((lo_r + s * u[0] - wide_r >= edge) & (hi_r + s * u[0] + wide_r <= rows_n - 1 - edge)
-              & (lo_c + s * u[1] - wide_c >= edge) & (hi_c + s * u[1] + wide_c <= cols_n - 1 - edge))
+        ok = ((lo_r + s * u[0] >= edge) & (hi_r + s * u[0] <= rows_n - 1 - edge)
+              & (lo_c + s * u[1] >= edge) & (hi_c + s * u[1] <= cols_n - 1 - edge))
         keep = ~met | (ok | ~carried).all(axis=1)
         out[d, starts[keep, 0], starts[keep, 1]] = True
     return out

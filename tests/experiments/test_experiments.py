@@ -16,7 +16,7 @@ SCRIPTS = scripts("experiments")
 # ``{tmp}`` a fresh directory for what a script writes.
 CASES = {
     "corridor_guard.py": (["--objects", 3, 3, "--scenes-per-n", 1, "--grasps", 0, "--guards",
-                           "corridor:0.01", "chain:0.02:0.1", "pusher"], "| chain:0.02:0.1 |"),
+                           "corridor:0.01", "chain:0.02", "pusher"], "| chain:0.02 |"),
     "gap_stop.py": (["--per-n", 1, 1, 0, 0, "--objects", 3, 3, "--random-kinds", 2, "--save",
                      "{tmp}/gaps.npz"], "chosen on the choose sets"),
     "object_window.py": (["--file", "{file}", "--pairs", 12], "of the pairs whole"),

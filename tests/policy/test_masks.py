@@ -154,15 +154,3 @@ def test_push_corridor_mask_carries_the_blobs_a_carried_blob_meets():
     far[104:116, 182:194] = False
     far[104:116, 208:214] = True                      # 38 px ahead: the ride ends before it
     assert push_corridor_mask(start, far, 0.15, margin, reach, ws)[0, 110, 140]
-
-
-def test_push_corridor_mask_drift_widens_the_ride_across_the_push():
-    ws = WS
-    objects = np.zeros((ws.size, ws.size), bool)
-    objects[12:22, 100:110] = True                    # a box 12 px from the -y edge
-    start = np.zeros_like(objects)
-    start[17, 90] = True                              # pushing it along +x, parallel to the edge
-    reach = 0.016
-    assert push_corridor_mask(start, objects, 0.15, 0.02, reach, ws, drift=0.0)[0, 17, 90]
-    # a ride of about 38 px widened by 0.2 each side: 7.6 px, past the 12 - 5.7 px left
-    assert not push_corridor_mask(start, objects, 0.15, 0.02, reach, ws, drift=0.2)[0, 17, 90]
