@@ -9,7 +9,8 @@ import numpy as np
 from chid.push import NUM_DIRECTIONS
 from chid.workspace import Workspace
 from policy.agents.base import QMapPolicy
-from policy.nets.checkpoint import load_gap_stop, load_nets, load_separation, shipped_checkpoint
+from policy.nets.checkpoint import (load_gap_stop, load_nets, load_separation, read_checkpoint,
+                                   shipped_checkpoint)
 from policy.nets.qnet import q_maps
 from policy.nets.separation_net import SeparationStop, separated_probability, windowed_mean
 from policy.task.actions import GRASP, PUSH, Action, action_angle
@@ -53,9 +54,11 @@ class DQNPolicy(QMapPolicy):
         if nets is None:
             if checkpoint is None:
                 checkpoint = shipped_checkpoint()
-            config, nets = load_nets(checkpoint)
-            separation = load_separation(checkpoint) if separation is None else separation
-            gaps = load_gap_stop(checkpoint) if gaps is None else gaps
+            state = read_checkpoint(checkpoint)                 # read once for all three
+            config, nets = load_nets(checkpoint, state=state)
+            if separation is None:
+                separation = load_separation(checkpoint, state=state)
+            gaps = load_gap_stop(checkpoint, state) if gaps is None else gaps
         self.config, self.nets = config, nets
         self.use_nms = config.nms
         self.gaps = (GapConfig() if gaps is True else gaps) if stop and gaps else None

@@ -70,9 +70,12 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
                                  CheckpointError)
 
 
-def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
-    """(TrainConfig, {kind: QNet in eval mode on ``device``}) of a checkpoint."""
-    state = read_checkpoint(path)
+def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu",
+              state: dict | None = None):
+    """(TrainConfig, {kind: QNet in eval mode on ``device``}) of a checkpoint; ``state``: the
+    file's :func:`read_checkpoint` where the caller has read it already (as for the other
+    ``load_*``)."""
+    state = read_checkpoint(path) if state is None else state
     try:
         config = from_dict(TrainConfig, state["config"])
         nets = {}
@@ -84,14 +87,15 @@ def load_nets(path: str | os.PathLike, device: torch.device | str = "cpu"):
     return config, {k: n.to(device).eval() for k, n in nets.items()}
 
 
-def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu"):
+def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu",
+                    state: dict | None = None):
     """The :class:`policy.nets.separation_net.SeparationStop` (SeparationNet in eval mode on
     ``device``, stop_p, window) of a checkpoint whose stop reads it (``policy-fit-stop``,
     :mod:`policy.learning.stop_fit`), else None; a checkpoint from before the window reads one
     state."""
     from policy.nets.separation_net import SeparationStop, separation_net_from_state
 
-    entry = read_checkpoint(path).get("separation_net")
+    entry = (read_checkpoint(path) if state is None else state).get("separation_net")
     if entry is None:
         return None
     if not isinstance(entry, dict) or "stop_p" not in entry:
@@ -107,10 +111,10 @@ def load_separation(path: str | os.PathLike, device: torch.device | str = "cpu")
     return SeparationStop(net.to(device), float(entry["stop_p"]), window)
 
 
-def load_gap_stop(path: str | os.PathLike) -> GapConfig | None:
+def load_gap_stop(path: str | os.PathLike, state: dict | None = None) -> GapConfig | None:
     """The :class:`policy.task.gaps.GapConfig` of a checkpoint whose stop reads the gaps in the
     state maps (its ``gap_stop`` entry), else None."""
-    entry = read_checkpoint(path).get("gap_stop")
+    entry = (read_checkpoint(path) if state is None else state).get("gap_stop")
     if entry is None:
         return None
     try:

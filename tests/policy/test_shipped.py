@@ -50,6 +50,18 @@ def test_the_shipped_nets_reproduce_their_recorded_q_values():
 
 
 @pytest.mark.slow
+def test_the_dqn_policy_reads_its_checkpoint_once(monkeypatch):
+    import policy.nets.checkpoint as checkpoint
+    from policy.agents.learned import DQNPolicy
+
+    reads = []
+    plain = checkpoint.read_plain_checkpoint
+    monkeypatch.setattr(checkpoint, "read_plain_checkpoint",
+                        lambda *a, **k: reads.append(a[0]) or plain(*a, **k))
+    policy = DQNPolicy(checkpoint=shipped_checkpoint())
+    assert reads == [shipped_checkpoint()] and policy.separation is not None and policy.nets
+
+
 def test_the_shipped_policy_acts_inside_its_masks():
     from chid.catalogue import load_catalogue
     from chid.sim import Simulation
