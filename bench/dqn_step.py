@@ -4,6 +4,7 @@ steps/s, on this machine, one process, policy-train's torch threads (``--threads
 
     python bench/dqn_step.py --push-steps 100 --grasp-steps 40             # the default preset
     python bench/dqn_step.py --preset cpu --push-steps 100 --grasp-steps 0 --reward prnet
+    python bench/dqn_step.py --push-steps 100 --grasp-steps 0 --reward prnet --norm group
 
 ``--reward prnet`` uses an untrained PR-Net of the prnet CPU presets' architecture (its cost is
 that of a trained one). Steps run through :class:`policy.learning.trainer.Trainer`, the loop policy-train
@@ -19,7 +20,7 @@ from pathlib import Path
 import torch
 
 from policy.learning.dqn import batch_target, executed_q, to_tensors
-from policy.config import DEFAULT_TRAIN_PRESET, TRAIN_PRESETS
+from policy.config import DEFAULT_TRAIN_PRESET, NORMS, TRAIN_PRESETS
 from policy.learning.trainer import DEFAULT_THREADS, KINDS, Trainer
 
 
@@ -30,12 +31,15 @@ def main():
     p.add_argument("--push-steps", type=int, default=100)
     p.add_argument("--grasp-steps", type=int, default=40)
     p.add_argument("--reward", choices=("ground_truth", "prnet"), default="ground_truth")
+    p.add_argument("--norm", choices=NORMS, help="the nets' normalisation (default: the preset's)")
     p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
                    help=f"torch threads (default {DEFAULT_THREADS}, policy-train's)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     run = TRAIN_PRESETS[args.preset]
-    preset = dataclasses.replace(run.preset, dqn=dataclasses.replace(
+    qnet = run.preset.qnet if args.norm is None else dataclasses.replace(run.preset.qnet,
+                                                                         norm=args.norm)
+    preset = dataclasses.replace(run.preset, qnet=qnet, dqn=dataclasses.replace(
         run.preset.dqn, push_steps=args.push_steps, grasp_steps=args.grasp_steps))
     with tempfile.TemporaryDirectory() as tmp:
         prnet = None

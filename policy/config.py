@@ -49,7 +49,8 @@ class QNetConfig:
     # The head's and the compact trunk's normalisation: "batch" (BatchNorm, the paper's), or
     # "group" (not in the paper): GroupNorm of NORM_GROUPS groups, which normalises each image
     # alone, so that an update on 2 replayed images and acting on one normalise alike. A
-    # DenseNet trunk keeps its own BatchNorm.
+    # DenseNet trunk keeps its own BatchNorm. "batch" in every preset: on one seed, "group"
+    # separates no more fresh scenes (docs/experiments/group-norm.md).
     norm: str = "batch"
     # Rotated copies are padded to cover the map's diagonal so no pixel leaves the frame
     # (VPG pads its 224 px heightmap to 320 the same way).
@@ -307,9 +308,10 @@ class TrainConfig:
     # (TRAIN_PRESETS["dqn-cpu"]). The defaults stay the paper's, as the rows of docs/results.md do.
     no_change_reward: float = field_default(RewardConfig, "no_change")
     push_out_reward: float = field_default(RewardConfig, "push_out")
-    # Training scenes (section IV-A): n in [3, 6] training objects; easy scenes (gaps between
-    # objects) first, then difficult (tightly packed) ones. The paper gives no switch point:
-    # the first easy_share of each phase's steps.
+    # Training scenes (section IV-A): n in [3, 6] training objects (3..8, as many as the test's
+    # largest, separates fewer test scenes on one seed: docs/experiments/training-scenes-to-8.md);
+    # easy scenes (gaps between objects) first, then difficult (tightly packed) ones. The paper
+    # gives no switch point: the first easy_share of each phase's steps.
     objects: tuple[int, int] = (3, 6)
     easy_share: float = 0.25
     # A push episode ends after 2n pushes (the protocol's success budget), at an environment's
