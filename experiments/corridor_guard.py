@@ -42,8 +42,8 @@ def guard_config(spec: str) -> MaskConfig:
     first blob met alone), ``pusher`` or ``off`` as the MaskConfig of that guard."""
     kind, _, margin = spec.partition(":")
     if kind in ("chain", "corridor"):
-        return MaskConfig(edge_guard="corridor", corridor_margin=float(margin or 0.03),
-                          corridor_chain=kind == "chain")
+        margins = {"corridor_margin": float(margin)} if margin else {}    # else the default
+        return MaskConfig(edge_guard="corridor", corridor_chain=kind == "chain", **margins)
     return MaskConfig(edge_guard=kind)
 
 

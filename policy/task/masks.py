@@ -195,9 +195,9 @@ def push_corridor_mask(mask: np.ndarray, objects: np.ndarray, length_m: float, m
             way = blob_contacts(blobs, count, u)
             for via in range(1, count):
                 way = np.minimum(way, way[:, via:via + 1] + way[via:via + 1, :])
-            rides = ride[:, None] - way[blob]                           # (N, blobs)
-        else:
-            rides = np.where(np.arange(count)[None, :] == blob[:, None], ride[:, None], -np.inf)
+        else:                                                           # the first blob alone
+            way = np.where(np.eye(count, dtype=bool), 0.0, np.inf)
+        rides = ride[:, None] - way[blob]                               # (N, blobs)
         rides[:, 0] = -np.inf                                           # the background
         carried = rides >= 0
         s = np.where(carried, rides, 0.0)
