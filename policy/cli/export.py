@@ -19,7 +19,8 @@ from pathlib import Path
 from chid.cli import OneLineParser, check_out, closing_line, fail
 from chid.config import to_dict
 from chid.files import os_error_line
-from policy.nets.checkpoint import SHIPPED, SHIPPED_NAME, load_gap_stop, load_nets, load_separation
+from policy.nets.checkpoint import (SHIPPED, SHIPPED_NAME, load_gap_stop, load_nets,
+                                    load_separation, read_checkpoint)
 from policy.release.shipped import export, write_card
 
 
@@ -58,8 +59,9 @@ def export_main(argv=None) -> int:
         return fail(prog, os_error_line(e))
     except ValueError as e:                   # CheckpointError is a ValueError
         return fail(prog, str(e))
-    config, separation = load_nets(args.out)[0], load_separation(args.out)
-    gaps = load_gap_stop(args.out)
+    state = read_checkpoint(args.out)
+    config, separation = load_nets(args.out, state=state)[0], load_separation(args.out, state=state)
+    gaps = load_gap_stop(args.out, state)
     stop = (f"gap stop {gaps.clearance * 100:.2f} cm" if gaps is not None
             else f"stop_q {config.preset.dqn.stop_q:.4f}" if separation is None
             else f"SeparationNet stop_p {separation[1]:.4f}")

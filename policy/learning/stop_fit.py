@@ -269,18 +269,19 @@ def calibrate(checkpoint, out, config: StopFitConfig = StopFitConfig(), png=None
     from policy.nets.separation_net import separation_net_state
     from policy.task.env import EnvConfig
 
-    run, nets = load_nets(checkpoint)
     state = read_checkpoint(checkpoint)
+    run, nets = load_nets(checkpoint, state=state)
     old = state.get("stop_fit") or {}     # the fit this one replaces, if any
     source = None
     if push_net is not None:
-        other, other_nets = load_nets(push_net)
+        other_state = read_checkpoint(push_net)
+        other, other_nets = load_nets(push_net, state=other_state)
         if other != run:
             raise ValueError(f"--push-net {push_net} is not a checkpoint of the run of "
                              f"{checkpoint} (its config differs)")
         nets = {**nets, PUSH: other_nets[PUSH]}
         source = {"checkpoint": Path(push_net).name,
-                  "step": read_checkpoint(push_net).get("run", {}).get("step")}
+                  "step": other_state.get("run", {}).get("step")}
     seed = run.seed if config.seed is None else config.seed
     env_config = EnvConfig(split="train", difficulty="difficult",
                            max_actions=run.objects[1] * run.pushes_per_object + 2)
@@ -291,7 +292,7 @@ def calibrate(checkpoint, out, config: StopFitConfig = StopFitConfig(), png=None
               if mode in ("held-kinds", "folds") else [])
     kept, trained = None, {}
     if mode == "refit":
-        kept = load_separation(checkpoint)
+        kept = load_separation(checkpoint, state=state)
         if kept is None:
             raise ValueError(f"{checkpoint}: its stop does not read SeparationNet; nothing to "
                              f"re-fit")

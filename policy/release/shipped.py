@@ -122,7 +122,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
     (``gap_stop``, :class:`policy.task.gaps.GapConfig`'s defaults, which that evaluation read
     the gaps with), so that the file stops as it was evaluated."""
     state = read_checkpoint(checkpoint)
-    config, nets = load_nets(checkpoint)
+    config, nets = load_nets(checkpoint, state=state)
     keep = {k: state[k] for k in ("stop_fit", "separation_net", "gap_stop") if k in state}
     extra = {}
     if run is not None:
@@ -134,7 +134,7 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, run=None, eval
         extra["evaluation_stop"] = stop
         if stop == "gaps" and "separation_net" not in keep:
             keep["gap_stop"] = to_dict(GapConfig())
-    separation = load_separation(checkpoint)
+    separation = load_separation(checkpoint, state=state)
     extra["check"] = check_values(nets, separation and separation[0])
     save_checkpoint(out, config, nets, **extra, **keep)
     return extra["check"]
@@ -156,8 +156,9 @@ def write_card(shipped: str | os.PathLike, card: str | os.PathLike, run=None,
             shutil.copyfile(Path(run) / "curves.png", tmp)
     elif run is not None or not curves.is_file():   # no run: the card's curves, if there
         curves = None
-    nets = load_nets(shipped)[1]
-    write_text(card, model_card(read_checkpoint(shipped), {k: parameter_count(n) for k, n in nets.items()},
+    state = read_checkpoint(shipped)
+    nets = load_nets(shipped, state=state)[1]
+    write_text(card, model_card(state, {k: parameter_count(n) for k, n in nets.items()},
                                 command, paper=paper_rows(), curves=curves and curves.name))
 
 
